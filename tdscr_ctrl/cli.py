@@ -1,0 +1,65 @@
+"""The ``tdscr`` command: one subcommand per module in ``tdscr_ctrl/commands``.
+
+Each command module defines ``HELP`` (one line), ``add_arguments(parser)`` and
+``run(args) -> int``; modules are imported only when their command runs, so
+``tdscr --help`` stays fast. Project errors (:class:`TdscrError`) end the command
+with their message and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from .errors import TdscrError
+
+#: command -> (module, one-line help). Order is the order of ``tdscr --help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "fk": ("tdscr_ctrl.commands.fk", "forward kinematics of a description on a CSV of tendon inputs"),
+    "ik": ("tdscr_ctrl.commands.ik", "inverse kinematics of one target or a task file"),
+    "workspace": ("tdscr_ctrl.commands.workspace", "workspace and dexterity (paper Fig. 6): PNG + CSV"),
+    "simulate": ("tdscr_ctrl.commands.simulate", "drive a simulated plant through an excitation, write measured data"),
+    "plan": ("tdscr_ctrl.commands.plan", "offline trajectory optimisation of a task (CasADi Opti + Ipopt)"),
+    "follow": ("tdscr_ctrl.commands.follow", "closed-loop following of a task (MPC + filter) on a plant, recorded"),
+    "poses": ("tdscr_ctrl.commands.poses", "the paper's Table I in simulation: open and closed loop on the pose grid"),
+    "inspect": ("tdscr_ctrl.commands.inspect", "summary of a recorded run; export its measured data as CSV"),
+    "replay": ("tdscr_ctrl.commands.replay", "feed a recording's raw sensor streams back through the estimator"),
+    "view": ("tdscr_ctrl.commands.view", "open a recording in the rerun viewer"),
+    "calibrate": ("tdscr_ctrl.commands.calibrate", "fit, diagnose and extend the model from measured data"),
+    "predict": ("tdscr_ctrl.commands.predict", "predicted tip poses of a description on a data file"),
+    "bench": ("tdscr_ctrl.commands.bench", "benchmarks: medians, p95 and ratios measured on this machine"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("RERUN_ANALYTICS", "false")  # the project never sends rerun analytics
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="tdscr", description="tdscr-ctrl: model, control and calibration of a TDSCR")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in COMMANDS.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0
+    name = argv[0]
+    if name not in COMMANDS:
+        parser.error(f"unknown command {name!r}; see 'tdscr --help'")
+    module_name, help_ = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    cmd = argparse.ArgumentParser(prog=f"tdscr {name}", description=getattr(module, "DESCRIPTION", help_))
+    module.add_arguments(cmd)
+    args = cmd.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except TdscrError as exc:
+        print(f"tdscr {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"tdscr {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

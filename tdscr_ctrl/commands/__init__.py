@@ -1,0 +1,1 @@
+"""One module per ``tdscr`` subcommand (see tdscr_ctrl/cli.py)."""

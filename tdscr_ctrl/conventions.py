@@ -1,0 +1,107 @@
+"""Frames, units and signs of tdscr-ctrl: the one module that encodes shared/CONVENTIONS.md.
+
+Base (bending-plane) frame: origin on the spring axis at the base of segment I,
+``y`` along the catheter axis (distal), ``x`` lateral in the bending plane.
+Tip heading ``phi`` is measured from ``+y``, positive clockwise (towards ``+x``).
+``q > 0`` means a pulled tendon, bending its segment towards ``+x``.
+3-D frame: ``Z`` along the axis (distal), ``X`` = bending-plane ``x`` at ``rot = 0``;
+``rot`` turns the bending plane about ``+Z`` (right-hand rule); ``ins`` moves the base along ``+Z``.
+
+Every interface a user sees (files, CLI, logs) is in mm and degrees; the model is SI.
+Conversions happen here, once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MM_PER_M = 1000.0
+DEG_PER_RAD = 180.0 / np.pi
+PULL, RELEASE = 1, -1  #: tendon motion directions (sign of tendon velocity; +1 = pulled in)
+
+
+def mm_to_m(v_mm):
+    return np.asarray(v_mm, dtype=float) / MM_PER_M
+
+
+def m_to_mm(v_m):
+    return np.asarray(v_m, dtype=float) * MM_PER_M
+
+
+def deg_to_rad(v_deg):
+    return np.asarray(v_deg, dtype=float) / DEG_PER_RAD
+
+
+def rad_to_deg(v_rad):
+    return np.asarray(v_rad, dtype=float) * DEG_PER_RAD
+
+
+def wrap_deg(angle_deg):
+    """Wrap an angle (deg) into [-180, 180)."""
+    return (np.asarray(angle_deg, dtype=float) + 180.0) % 360.0 - 180.0
+
+
+def planar_rotation(theta_rad):
+    """The paper's eq. (16) rotation R(t) = [[cos t, sin t], [-sin t, cos t]] (clockwise-positive)."""
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    return np.array([[c, s], [-s, c]])
+
+
+def initial_direction(q_mm) -> np.ndarray:
+    """Direction with which a tendon first reaches ``q`` from the straight catheter: sign(q), +1 at 0."""
+    q = np.asarray(q_mm, dtype=float)
+    return np.where(q < 0.0, RELEASE, PULL).astype(int)
+
+
+def directions_from_sequence(q_mm, deadband_mm: float = 0.0, initial=None) -> np.ndarray:
+    """Motion direction of each tendon at each row of a time-ordered sequence (CONVENTIONS rule 8).
+
+    ``q_mm`` has shape (N, k). A tendon starts from the straight catheter moving with
+    sign(q) (or with ``initial``, shape (k,), when the sequence does not start straight);
+    afterwards its direction is that of its last motion larger than ``deadband_mm``
+    (encoder noise/quantisation), held while it does not move.
+    """
+    q = np.atleast_2d(np.asarray(q_mm, dtype=float))
+    n, k = q.shape
+    out = np.empty((n, k), dtype=int)
+    d = initial_direction(q[0]) if initial is None else np.asarray(initial, dtype=int).copy()
+    ref = q[0].copy() if initial is not None else np.zeros(k)
+    for i in range(n):
+        dq = q[i] - ref
+        moved = np.abs(dq) > deadband_mm
+        d = np.where(moved, np.where(dq > 0, PULL, RELEASE), d)
+        ref = np.where(moved, q[i], ref)
+        out[i] = d
+    return out
+
+
+def pose3d_from_planar(x_mm, y_mm, phi_deg, rot_deg, ins_mm):
+    """Tip position (X, Y, Z) in mm and unit approach direction in the 3-D frame.
+
+    The bending-plane point (x, y) lies at ``x`` along the rotated plane axis
+    (cos rot, sin rot, 0) and at ``y + ins`` along ``Z``; the heading ``phi`` tilts the
+    approach direction from ``+Z`` towards that axis.
+    """
+    r = np.radians(rot_deg)
+    p = np.radians(phi_deg)
+    pos = np.stack([x_mm * np.cos(r), x_mm * np.sin(r), y_mm + ins_mm], axis=-1)
+    d = np.stack([np.sin(p) * np.cos(r), np.sin(p) * np.sin(r), np.cos(p)], axis=-1)
+    return pos, d
+
+
+def planar_from_pose3d(pos_mm, direction, rot_deg):
+    """Express a 3-D target in the bending plane at rotation ``rot_deg``.
+
+    Returns (x_mm, z_mm, phi_deg, out_of_plane): lateral offset in the plane, axial
+    coordinate, in-plane heading of the direction's projection, and the out-of-plane
+    component of the unit direction (0 when the direction lies in the plane).
+    """
+    r = np.radians(rot_deg)
+    e_x = np.array([np.cos(r), np.sin(r), 0.0])
+    e_n = np.array([-np.sin(r), np.cos(r), 0.0])
+    pos = np.asarray(pos_mm, dtype=float)
+    d = np.asarray(direction, dtype=float)
+    d = d / np.linalg.norm(d)
+    x = float(pos @ e_x)
+    phi = float(np.degrees(np.arctan2(d @ e_x, d[2])))
+    return x, float(pos[2]), phi, float(d @ e_n)

@@ -1,0 +1,37 @@
+"""Shared fixtures: descriptions and built models (built once per session: CasADi graphs take seconds)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("RERUN_ANALYTICS", "false")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+MODELS = ROOT / "models"
+
+
+@pytest.fixture(scope="session")
+def paper_desc():
+    from tdscr_ctrl.description import load_description
+
+    return load_description(MODELS / "paper_prototype.toml")
+
+
+@pytest.fixture(scope="session")
+def paper_model(paper_desc):
+    from tdscr_ctrl.model import build_model
+
+    return build_model(paper_desc, "improved")
+
+
+@pytest.fixture(scope="session")
+def reference_csv():
+    p = SHARED / "reference" / "paper_prototype_improved_poses.csv"
+    if not p.exists():
+        pytest.fail(f"reference file missing: {p} (shared/ must sit beside the repository)")
+    return p
