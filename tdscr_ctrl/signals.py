@@ -66,3 +66,60 @@ class SafetyReport:
     sent: Setpoint
     clipped: tuple[str, ...] = ()  # names of the limits that were active
     refused: str = ""  # non-empty: the request was refused (held instead) and why
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The tip estimate after one control step (base frame, mm/deg).
+
+    ``pose`` is the fused estimate, ``std`` its 1-sigma, ``model_pose`` the encoder-only
+    model prediction (no camera), ``bias`` the filter's model-error states (documented
+    by the estimator), and the counters say what happened to camera data this step.
+    """
+
+    t_s: float
+    pose: np.ndarray  # (3,) x_mm, y_mm, phi_deg
+    std: np.ndarray  # (3,)
+    model_pose: np.ndarray  # (3,)
+    bias: np.ndarray
+    camera_used: int = 0
+    camera_rejected: int = 0
+    camera_dropouts: int = 0
+    ok: bool = True  # False: the estimate is not usable (NaN input, diverged): control must hold
+
+
+@dataclass(frozen=True)
+class SolverStats:
+    """What the controller's solver did in one step."""
+
+    status: str  # "solved", "hold:<reason>", ...
+    iterations: int = 0
+    step_time_s: float = 0.0  # linearisation + QP
+    qp_time_s: float = 0.0  # the QP solver's own share
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """Everything the closed loop hands to the recorder for one control step.
+
+    The loop builds it; the recorder writes it to fixed entity paths; inspect and
+    replay read it back. Optional fields are None when a run has no such data.
+    """
+
+    step: int
+    t_s: float
+    encoder: EncoderState
+    sent: Setpoint
+    requested: Setpoint | None = None
+    safety_clipped: tuple[str, ...] = ()
+    safety_refused: str = ""
+    camera: tuple[CameraSample, ...] = ()  # samples that arrived during this step
+    estimate: Estimate | None = None
+    reference: np.ndarray | None = None  # (3,) x_mm, y_mm, phi_deg
+    truth: np.ndarray | None = None  # (3,) simulated true tip pose (simulation only)
+    shape_mm: np.ndarray | None = None  # (M, 2) spring-axis points, bending plane
+    tension_N: np.ndarray | None = None  # (2,)
+    tip_error_mm: float | None = None  # distance to the reference / path centre line
+    heading_error_deg: float | None = None
+    inside_corridor: bool | None = None
+    solver: SolverStats | None = None

@@ -1,0 +1,30 @@
+"""Tasks: ``planners/*.toml`` -> paths, pose sets, ring sequences, superselection targets.
+
+Every task file has a top-level ``kind``; :func:`load_task` dispatches to the module
+``tdscr_ctrl.tasks.<kind>``, whose ``parse(data, path)`` returns a frozen dataclass
+with a ``name``. Kinds: ``pose_set``, ``path``, ``rings``, ``aortic_arch``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import tomllib
+from pathlib import Path
+
+from ..errors import DescriptionError
+
+KINDS = ("pose_set", "path", "rings", "aortic_arch")
+
+
+def load_task(path: str | Path):
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise DescriptionError(path, "-", f"cannot read the file: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise DescriptionError(path, "-", f"not valid TOML: {exc}") from None
+    kind = data.get("kind")
+    if kind not in KINDS:
+        raise DescriptionError(path, "kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+    return importlib.import_module(f"{__name__}.{kind}").parse(data, str(path))
