@@ -38,7 +38,7 @@ VARIANTS: tuple[Variant, ...] = ("improved", "simplified", "pcc")
 #: Effects that change the mechanics (the rest act on the drive or on the camera).
 MECHANICAL_EFFECTS = ("compliance", "coupling", "tip_load")
 FK_NEWTON_ITERATIONS = 5  #: unrolled Newton steps of q(tau) = q_cmd from the capstan start (tests: < 1e-12 m)
-TIP_LOAD_FIXED_POINT = 4  #: shape <-> load-moment fixed-point passes when a tip load is present
+TIP_LOAD_FIXED_POINT = 8  #: shape <-> load-moment passes with a tip load (5 mN: ~1e-7 mm; 20 mN: ~1e-3 mm)
 FK_WARM_ITERATIONS = 3  #: Newton steps of fk_warm from a nearby tau
 CSE = False  #: common-subexpression elimination when building Functions
 
@@ -93,6 +93,7 @@ class ChainSymbols:
     points: ca.SX  # (2, ncells+1) spring-axis points from the base to the tip (m)
     phis: ca.SX  # (ncells,) cell angles (rad)
     total_angle: ca.SX  # (nseg,) bending angle of each segment (rad)
+    m_next: ca.SX  # (ncells,) load part of the cell angles implied by this shape (tip load; else 0)
 
 
 def _segment_taus(tau1, s, mu, n, variant: Variant, m):
@@ -109,7 +110,14 @@ def _segment_taus(tau1, s, mu, n, variant: Variant, m):
     return taus
 
 
-def _build_chain(desc: Description, variant: Variant, tau, s, p) -> ChainSymbols:
+def _build_chain(desc: Description, variant: Variant, tau, s, p, m_in=None) -> ChainSymbols:
+    """One symbolic pass of the chain.
+
+    Without a tip load the pass is explicit in ``tau``. With one, the cell angles carry a
+    load part ``m`` (rad) that depends on the shape: given ``m_in`` (SX, ncells) the pass
+    uses it and reports in ``m_next`` the load angles its own shape implies; without
+    ``m_in`` it iterates that fixed point TIP_LOAD_FIXED_POINT times from m = 0.
+    """
     layout = param_layout(desc)
     P = lambda name: p[layout.index(name)]  # noqa: E731
     D0 = desc.D0_mm / MM_PER_M
@@ -121,9 +129,11 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p) -> ChainSymbols
     mu = [0.0 if variant == "pcc" else P(f"mu_{j}") for j in range(1, nseg + 1)]
     k = [D0 * l0[j] / EI[j] for j in range(nseg)]
     load = next((e for e in desc.effects if e.name == "tip_load"), None)
-    passes = TIP_LOAD_FIXED_POINT if load is not None else 1
+    if m_in is not None:
+        m, passes = [[m_in[sum(n[:j]) + i] for i in range(n[j])] for j in range(nseg)], 1
+    else:
+        m, passes = [[0.0] * n[j] for j in range(nseg)], (TIP_LOAD_FIXED_POINT if load is not None else 1)
 
-    m = [[0.0] * n[j] for j in range(nseg)]  # load part of each cell angle (rad)
     for _ in range(passes):
         phis, pts, totals = [], [(0.0, 0.0)], []
         x = y = theta = 0.0
@@ -135,6 +145,7 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p) -> ChainSymbols
                 pts.append((x, y))
             phis.append(seg_phis)
             totals.append(ca.sum1(ca.vertcat(*seg_phis)))
+        m_next = [[0.0] * n[j] for j in range(nseg)]
         if load is not None:
             fx = P(effect_param_name(load, "fx_N"))
             fy = P(effect_param_name(load, "fy_N"))
@@ -144,8 +155,10 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p) -> ChainSymbols
                 for i in range(n[j]):
                     xb, yb = pts[idx]  # cell base
                     moment = (yt - yb) * fx - (xt - xb) * fy  # clockwise-positive (N m)
-                    m[j][i] = moment * l0[j] / EI[j]
+                    m_next[j][i] = moment * l0[j] / EI[j]
                     idx += 1
+        if m_in is None:
+            m = m_next
 
     tension = [tau[j] / k[j] for j in range(nseg)]
     q = [D0 * totals[j] for j in range(nseg)]
@@ -164,6 +177,7 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p) -> ChainSymbols
         points=xs,
         phis=ca.vertcat(*all_phis),
         total_angle=ca.vertcat(*totals),
+        m_next=ca.vertcat(*[v for seg in m_next for v in seg]),
     )
 
 
@@ -189,6 +203,7 @@ class CatheterModel:
         self.layout = param_layout(desc)
         self.nseg = desc.n_segments
         self.ncells = sum(s.cells for s in desc.segments)
+        self.has_tip_load = any(e.name == "tip_load" for e in desc.effects)
         self._D0_m = desc.D0_mm / MM_PER_M
         self._build()
 
@@ -205,16 +220,34 @@ class CatheterModel:
             "chain", [tau, s, p], [c.pose, c.q, c.tension, c.points, c.phis, c.total_angle],
             ["tau", "s", "p"], ["pose", "q", "tension", "points", "phis", "total_angle"], opts,
         )
-        # Displacement control: unrolled Newton on q(tau) = q_cmd.
+        # Displacement control: unrolled Newton on q(tau) = q_cmd. With a tip load, the load
+        # angles m are held during Newton steps and updated from the shape between them.
         q_of_tau = ca.Function("q_of_tau", [tau, s, p], [c.q, ca.jacobian(c.q, tau)], opts)
         q_cmd = ca.SX.sym("q", nseg)
         n_cells = ca.DM([seg.cells for seg in self.desc.segments])
         t = self._capstan_start(q_cmd, s, p, n_cells)
-        for _ in range(FK_NEWTON_ITERATIONS):
-            qm, J = q_of_tau(t, s, p)
-            t = t - ca.solve(J, qm - q_cmd)
-        q_res = q_of_tau(t, s, p)[0] - q_cmd
-        c_at = self.chain(t, s, p)
+        if self.has_tip_load:
+            mm = ca.SX.sym("m", self.ncells)
+            cm = _build_chain(self.desc, self.variant, tau, s, p, m_in=mm)
+            q_of_tau_m = ca.Function("q_of_tau_m", [tau, s, p, mm], [cm.q, ca.jacobian(cm.q, tau)], opts)
+            m_of = ca.Function("m_next", [tau, s, p, mm], [cm.m_next], opts)
+            m_val = ca.DM.zeros(self.ncells)
+            for k_pass in range(TIP_LOAD_FIXED_POINT):
+                for _ in range(FK_NEWTON_ITERATIONS if k_pass == 0 else 2):
+                    qm, J = q_of_tau_m(t, s, p, m_val)
+                    t = t - ca.solve(J, qm - q_cmd)
+                m_val = m_of(t, s, p, m_val)
+            for _ in range(2):
+                qm, J = q_of_tau_m(t, s, p, m_val)
+                t = t - ca.solve(J, qm - q_cmd)
+            c_at = ca.Function("chain_m", [tau, s, p, mm], [cm.pose, cm.q, cm.tension, cm.points, cm.phis, cm.total_angle], opts)(t, s, p, m_val)
+            q_res = q_of_tau_m(t, s, p, m_val)[0] - q_cmd
+        else:
+            for _ in range(FK_NEWTON_ITERATIONS):
+                qm, J = q_of_tau(t, s, p)
+                t = t - ca.solve(J, qm - q_cmd)
+            q_res = q_of_tau(t, s, p)[0] - q_cmd
+            c_at = self.chain(t, s, p)
         pose, tension, points, total = c_at[0], c_at[2], c_at[3], c_at[5]
         self.fk = ca.Function(
             "fk", [q_cmd, s, p], [pose, tension, t, total, q_res],
@@ -229,21 +262,32 @@ class CatheterModel:
             "jac_tau", [ts, s, p], [cs.pose, cs.q, Jp, Jq, cs.total_angle, cs.tension],
             ["tau", "s", "p"], ["pose", "q", "dpose_dtau", "dq_dtau", "total_angle", "tension"], opts,
         )
-        _, _, Jp_t, Jq_t, _, _ = self.jac_tau(t, s, p)
+        if self.has_tip_load:
+            # Jacobian with the load angles held at their converged values (dm/dq neglected:
+            # first order in the load); exact for every description without a tip load.
+            Jm = ca.Function("jac_m", [tau, s, p, mm], [ca.jacobian(cm.pose, tau), ca.jacobian(cm.q, tau)], opts)
+            Jp_t, Jq_t = Jm(t, s, p, m_val)
+        else:
+            _, _, Jp_t, Jq_t, _, _ = self.jac_tau(t, s, p)
         self.fk_jac = ca.Function(
             "fk_jac", [q_cmd, s, p], [pose, ca.mtimes(Jp_t, ca.inv(Jq_t))],
             ["q", "s", "p"], ["pose", "dpose_dq"], opts,
         )
         # Warm-started inversion for loops that move a little per step (plant, estimator):
         # FK_WARM_ITERATIONS Newton steps from the previous tau; q_residual tells if it converged.
+        # (With a tip load the load fixed point is restarted anyway: fk_warm is fk.)
         tw = ca.SX.sym("tau_guess", nseg)
-        t2 = tw
-        for _ in range(FK_WARM_ITERATIONS):
-            qm, J = q_of_tau(t2, s, p)
-            t2 = t2 - ca.solve(J, qm - q_cmd)
-        cw = self.chain(t2, s, p)
+        if self.has_tip_load:
+            fw = self.fk(q_cmd, s, p)
+        else:
+            t2 = tw
+            for _ in range(FK_WARM_ITERATIONS):
+                qm, J = q_of_tau(t2, s, p)
+                t2 = t2 - ca.solve(J, qm - q_cmd)
+            cw = self.chain(t2, s, p)
+            fw = [cw[0], cw[2], t2, cw[5], q_of_tau(t2, s, p)[0] - q_cmd]
         self.fk_warm = ca.Function(
-            "fk_warm", [q_cmd, s, p, tw], [cw[0], cw[2], t2, cw[5], q_of_tau(t2, s, p)[0] - q_cmd],
+            "fk_warm", [q_cmd, s, p, tw], list(fw),
             ["q", "s", "p", "tau_guess"], ["pose", "tension", "tau", "total_angle", "q_residual"], opts,
         )
         self.shape = ca.Function("shape", [q_cmd, s, p], [points], ["q", "s", "p"], ["points"], opts)
