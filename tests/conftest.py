@@ -11,7 +11,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "false")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
+SHARED = Path(os.environ.get("TDSCR_SHARED", ROOT.parent / "shared"))  # CI lays shared/ beside the clone
 MODELS = ROOT / "models"
 
 
@@ -33,5 +33,5 @@ def paper_model(paper_desc):
 def reference_csv():
     p = SHARED / "reference" / "paper_prototype_improved_poses.csv"
     if not p.exists():
-        pytest.fail(f"reference file missing: {p} (shared/ must sit beside the repository)")
+        pytest.fail(f"reference file missing: {p} (shared/ must sit beside the repository, or set TDSCR_SHARED)")
     return p
