@@ -17,6 +17,7 @@ import numpy as np
 #: section name -> module (each: run(quick) -> list[Row])
 SECTIONS: dict[str, str] = {
     "model": "tdscr_ctrl.bench.model",
+    "plant": "tdscr_ctrl.bench.plant",
     "recording": "tdscr_ctrl.bench.recording",
     "estimation": "tdscr_ctrl.bench.estimation",
     "control": "tdscr_ctrl.bench.control",

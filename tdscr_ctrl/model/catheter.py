@@ -392,13 +392,19 @@ class CatheterModel:
         }
 
 
-_MODELS: dict[tuple[int, str], CatheterModel] = {}
+_MODELS: dict[tuple[str, str], CatheterModel] = {}
 
 
 def build_model(desc: Description, variant: Variant = "improved") -> CatheterModel:
-    """Build (or fetch the already built) symbolic model of a description and variant."""
-    key = (id(desc), variant)
+    """Build (or fetch the already built) symbolic model of a description and variant.
+
+    Models are cached by the description's content (its TOML form, name aside), so two
+    loads of the same file, or a calibrated copy equal to the nominal, share one build.
+    """
+    from ..description import description_to_toml, replace as _replace
+
+    key = (description_to_toml(_replace(desc, name="", text="", source="")), variant)
     m = _MODELS.get(key)
-    if m is None or m.desc is not desc:
+    if m is None:
         m = _MODELS[key] = CatheterModel(desc, variant)
     return m

@@ -1,0 +1,180 @@
+"""Plant files: ``models/plants/<name>.toml`` -> a frozen :class:`PlantConfig`.
+
+A plant file describes a simulated catheter the way a lab would describe its bench:
+
+.. code-block:: toml
+
+    name = "default"
+    description = "what this plant is for"
+    truth = "../paper_prototype.toml"   # the catheter description it starts from (relative to this file)
+    variant = "improved"                # propagation variant of the truth model
+    seed = 1                            # seed of every random stream (camera noise, dropouts, outliers)
+
+    [overrides]                         # truth numbers that differ from that description
+    mu = [0.23, 0.33]                   # friction coefficient per segment
+    EI_Nm2 = [12.2e-6, 5.2e-6]          # bending stiffness per segment
+
+    [[effect]]                          # effects the controller's model does not have
+    name = "backlash"                   # same format as [[effect]] in a description
+    segment = 1
+    width_mm = 0.06
+
+    [servo]                             # position loops of the drives
+    time_constant_s = 0.02
+    q_rate_mm_s = 10.0
+    rot_rate_deg_s = 180.0
+    ins_rate_mm_s = 40.0
+
+    [encoders]                          # sensor_spec.py
+    [camera]
+
+The truth description is the referenced one with the overrides applied and the plant's
+effects added (an effect listed in both is an error). The referenced description as
+filed is kept as ``nominal``: what a lab's controller believes before calibration.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..description import Description, load_description, parse_effect
+from ..errors import DescriptionError
+from ..model.catheter import VARIANTS, Variant
+from ..sensor_spec import SensorSpec, parse_sensor_spec
+
+_TOP = {"name", "description", "truth", "variant", "seed", "overrides", "effect", "servo", "encoders", "camera"}
+_OVERRIDES = {"mu", "EI_Nm2"}
+
+
+@dataclass(frozen=True)
+class ServoSettings:
+    """Position loops of the four drives: first-order lag ``time_constant_s``, rate-limited."""
+
+    time_constant_s: float = 0.02  # lag of the position loop
+    q_rate_mm_s: float = 10.0  # tendon drive speed limit (hardware; the safety layer's is lower)
+    rot_rate_deg_s: float = 180.0
+    ins_rate_mm_s: float = 40.0
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """A parsed plant file."""
+
+    name: str
+    path: str
+    truth_path: str
+    nominal: Description  # the referenced description as filed
+    truth: Description  # nominal + overrides + the plant's effects
+    variant: Variant = "improved"
+    seed: int = 0
+    overrides: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
+    servo: ServoSettings = field(default_factory=ServoSettings)
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    text: str = ""
+
+    def with_seed(self, seed: int) -> "PlantConfig":
+        return replace(self, seed=int(seed))
+
+
+def _num(path, key, v, *, positive=False, nonneg=False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise DescriptionError(path, key, f"must be a finite number, got {v!r}")
+    v = float(v)
+    if positive and v <= 0:
+        raise DescriptionError(path, key, f"must be > 0, got {v}")
+    if nonneg and v < 0:
+        raise DescriptionError(path, key, f"must be >= 0, got {v}")
+    return v
+
+
+def _servo(path, table: Mapping[str, Any] | None) -> ServoSettings:
+    table = table or {}
+    allowed = set(ServoSettings.__dataclass_fields__)
+    for k in sorted(set(table) - allowed):
+        raise DescriptionError(path, f"servo.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    vals = {k: _num(path, f"servo.{k}", v, positive=True) for k, v in table.items()}
+    return ServoSettings(**vals)
+
+
+def _apply_overrides(path, desc: Description, table: Mapping[str, Any]) -> tuple[Description, dict]:
+    for k in sorted(set(table) - _OVERRIDES):
+        raise DescriptionError(path, f"overrides.{k}", f"unknown key (allowed: {', '.join(sorted(_OVERRIDES))})")
+    out = {}
+    segs = list(desc.segments)
+    for key, attr in (("mu", "mu"), ("EI_Nm2", "EI_Nm2")):
+        if key not in table:
+            continue
+        v = table[key]
+        if not isinstance(v, list) or len(v) != desc.n_segments:
+            raise DescriptionError(path, f"overrides.{key}", f"must list one value per segment ({desc.n_segments}), got {v!r}")
+        vals = tuple(_num(path, f"overrides.{key}", x, nonneg=(key == "mu"), positive=(key != "mu")) for x in v)
+        segs = [replace(s, **{attr: x}) for s, x in zip(segs, vals)]
+        out[key] = vals
+    return replace(desc, segments=tuple(segs)), out
+
+
+def parse_plant(data: Mapping[str, Any], path: str | Path) -> PlantConfig:
+    """Validate a parsed plant file (``path`` resolves ``truth``) and build a :class:`PlantConfig`."""
+    path = Path(path)
+    for k in sorted(set(data) - _TOP):
+        raise DescriptionError(path, k, f"unknown key (allowed: {', '.join(sorted(_TOP))})")
+    for k in ("name", "truth"):
+        if k not in data:
+            raise DescriptionError(path, k, "missing")
+    if not isinstance(data["truth"], str):
+        raise DescriptionError(path, "truth", f"must be a path (relative to the plant file), got {data['truth']!r}")
+    truth_path = (path.parent / data["truth"]).resolve()
+    if not truth_path.exists():
+        raise DescriptionError(path, "truth", f"the description {data['truth']!r} does not exist (looked at {truth_path})")
+    nominal = load_description(truth_path)
+    variant = data.get("variant", "improved")
+    if variant not in VARIANTS:
+        raise DescriptionError(path, "variant", f"must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DescriptionError(path, "seed", f"must be a whole number >= 0, got {seed!r}")
+    overrides = data.get("overrides", {})
+    if not isinstance(overrides, Mapping):
+        raise DescriptionError(path, "overrides", "must be a table")
+    truth, ov = _apply_overrides(path, nominal, overrides)
+    raw = data.get("effect", [])
+    if not isinstance(raw, list):
+        raise DescriptionError(path, "effect", "must be [[effect]] tables")
+    effects = tuple(parse_effect(e, str(path), i, truth.n_segments) for i, e in enumerate(raw, 1))
+    keys = [e.key() for e in truth.effects + effects]
+    if len(set(keys)) != len(keys):
+        raise DescriptionError(path, "effect", f"an effect is listed twice (plant file and truth description): {keys}")
+    name = str(data["name"])
+    truth = replace(truth, effects=truth.effects + effects, name=f"{name}_truth", source=str(path))
+    sensors = parse_sensor_spec(data.get("encoders"), data.get("camera"), str(path))
+    return PlantConfig(
+        name=name,
+        path=str(path),
+        truth_path=str(truth_path),
+        nominal=nominal,
+        truth=truth,
+        variant=variant,
+        seed=seed,
+        overrides=ov,
+        servo=_servo(path, data.get("servo")),
+        sensors=sensors,
+        text=str(data.get("description", "")),
+    )
+
+
+def load_plant_config(path: str | Path) -> PlantConfig:
+    """Read and validate a plant file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DescriptionError(path, "-", f"cannot read the plant file: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DescriptionError(path, "-", f"not valid TOML: {exc}") from None
+    return parse_plant(data, path)
