@@ -1,6 +1,6 @@
 """The ``tdscr`` command: one subcommand per module in ``tdscr_ctrl/commands``.
 
-Each command module defines ``HELP`` (one line), ``add_arguments(parser)`` and
+Each command module defines ``DESCRIPTION`` (its help text), ``add_arguments(parser)`` and
 ``run(args) -> int``; modules are imported only when their command runs, so
 ``tdscr --help`` stays fast. Project errors (:class:`TdscrError`) end the command
 with their message and exit code 2, never a traceback.

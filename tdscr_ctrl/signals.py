@@ -123,3 +123,4 @@ class StepRecord:
     heading_error_deg: float | None = None
     inside_corridor: bool | None = None
     solver: SolverStats | None = None
+    camera_rejected_t_taken_s: tuple[float, ...] = ()  # t_taken_s of samples the estimator rejected this step

@@ -1,0 +1,172 @@
+"""Summary of a recorded run (tracking, corridor, solver, camera, safety) and CSV export.
+
+Every number is computed here from the arrays read back from the recording
+(:func:`read.read_run`); :meth:`RunSummary.format` prints them.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..conventions import wrap_deg
+from ..data import write_measured
+from .read import RunData, measured_data, read_run
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Statistics of an error's magnitude over the steps that have it."""
+
+    n: int
+    mae: float  # mean |e|
+    max: float  # max |e|
+    p95: float  # 95th percentile of |e|
+    rms: float
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> "ErrorStats | None":
+        a = np.abs(np.asarray(values, float))
+        a = a[np.isfinite(a)]
+        if a.size == 0:
+            return None
+        return cls(int(a.size), float(a.mean()), float(a.max()), float(np.percentile(a, 95)), float(np.sqrt(np.mean(a**2))))
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    path: str
+    task_name: str
+    status: str
+    steps: int
+    duration_s: float
+    dt_s: float  # median step period (sim time)
+    tip_error_mm: ErrorStats | None
+    heading_error_deg: ErrorStats | None
+    inside_corridor_pct: float | None  # None: the run has no corridor samples
+    corridor_mm: float | None
+    estimate_error_mm: ErrorStats | None  # |estimate - truth| in x, y (simulation)
+    estimate_heading_error_deg: ErrorStats | None
+    solver_steps: int
+    solver_step_ms: tuple[float, float] | None  # (median, p95)
+    solver_qp_ms: tuple[float, float] | None
+    solver_iterations: tuple[float, int] | None  # (median, max)
+    solver_status: dict[str, int]
+    holds: int  # solver statuses "hold:..."
+    camera_samples: int
+    camera_valid: int
+    camera_dropouts: int  # invalid frames (valid=False) among the samples
+    camera_used: int  # the estimator's counters, summed over the steps
+    camera_rejected: int
+    estimate_not_ok: int
+    estimate_steps: int
+    safety_clipped_steps: int
+    safety_clipped: dict[str, int]  # limit name -> steps where it was active
+    safety_refused_steps: int
+    safety_refused: dict[str, int]  # reason -> steps
+    notes: tuple[str, ...]
+
+    def format(self) -> str:
+        f = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+
+        def err(name: str, s: ErrorStats | None, unit: str) -> str:
+            if s is None:
+                return f"  {name:<22} (none)"
+            return (f"  {name:<22} MAE {f(s.mae)} {unit}  max {f(s.max)}  p95 {f(s.p95)}  rms {f(s.rms)}  "
+                    f"(n={s.n})")
+
+        lines = [
+            f"run      {self.path}",
+            f"task     {self.task_name or '-'}   ended: {self.status}",
+            f"steps    {self.steps}   duration {f(self.duration_s)} s   step {f(self.dt_s * 1e3, 2)} ms",
+            "tracking",
+            err("tip error", self.tip_error_mm, "mm"),
+            err("heading error", self.heading_error_deg, "deg"),
+        ]
+        if self.inside_corridor_pct is not None:
+            cw = f" (half-width {f(self.corridor_mm)} mm)" if self.corridor_mm is not None else ""
+            lines.append(f"  inside corridor        {self.inside_corridor_pct:.1f} % of samples{cw}")
+        if self.estimate_error_mm is not None:
+            lines += ["estimation (estimate vs simulated truth)",
+                      err("position", self.estimate_error_mm, "mm"),
+                      err("heading", self.estimate_heading_error_deg, "deg")]
+        lines.append("solver")
+        if self.solver_steps:
+            lines.append(f"  step time              median {f(self.solver_step_ms[0])} ms  p95 {f(self.solver_step_ms[1])} ms")
+            lines.append(f"  QP time                median {f(self.solver_qp_ms[0])} ms  p95 {f(self.solver_qp_ms[1])} ms")
+            lines.append(f"  iterations             median {self.solver_iterations[0]:g}  max {self.solver_iterations[1]}")
+            st = ", ".join(f"{k}: {v}" for k, v in sorted(self.solver_status.items(), key=lambda kv: -kv[1]))
+            lines.append(f"  status                 {st}   (holds: {self.holds})")
+        else:
+            lines.append("  (no solver data)")
+        filt = (f"  used by the filter {self.camera_used}  rejected as outliers {self.camera_rejected}"
+                if self.estimate_steps else "  (no estimator in this run)")
+        lines += ["camera", f"  samples {self.camera_samples}  valid {self.camera_valid}  "
+                            f"dropouts {self.camera_dropouts}" + filt]
+        if self.estimate_not_ok:
+            lines.append(f"  estimate not usable in {self.estimate_not_ok} steps")
+        lines.append("safety")
+        clip = ", ".join(f"{k}: {v}" for k, v in sorted(self.safety_clipped.items())) or "-"
+        ref = ", ".join(f"{k}: {v}" for k, v in sorted(self.safety_refused.items())) or "-"
+        lines.append(f"  clipped in {self.safety_clipped_steps} steps ({clip})")
+        lines.append(f"  refused in {self.safety_refused_steps} steps ({ref})")
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def _median_p95(a: np.ndarray) -> tuple[float, float] | None:
+    a = a[np.isfinite(a)]
+    return None if a.size == 0 else (float(np.median(a)), float(np.percentile(a, 95)))
+
+
+def summarize(run: RunData) -> RunSummary:
+    """Compute the run's summary from its arrays."""
+    n = len(run)
+    t = run.t_s
+    duration = float(t[-1] - t[0]) if n > 1 else 0.0
+    dt = float(np.median(np.diff(t))) if n > 1 else 0.0
+    inside = (100.0 * float(np.mean(run.inside_corridor[run.has_inside_corridor]))
+              if run.has_inside_corridor.any() else None)
+    both = run.has_estimate & run.has_truth
+    est_err = est_head = None
+    if both.any():
+        d = run.estimate_pose[both] - run.truth[both]
+        est_err = ErrorStats.of(np.hypot(d[:, 0], d[:, 1]))
+        est_head = ErrorStats.of(wrap_deg(d[:, 2]))
+    sol = run.has_solver
+    statuses = Counter(s for s, h in zip(run.solver_status, sol) if h)
+    clipped = Counter(name for c in run.safety_clipped for name in c)
+    refused = Counter(r for r in run.safety_refused if r)
+    iters = run.solver_iterations[sol]
+    return RunSummary(
+        path=str(run.path), task_name=run.task_name, status=run.status, steps=n, duration_s=duration, dt_s=dt,
+        tip_error_mm=ErrorStats.of(run.tip_error_mm[run.has_tip_error]),
+        heading_error_deg=ErrorStats.of(run.heading_error_deg[run.has_heading_error]),
+        inside_corridor_pct=inside, corridor_mm=run.corridor_mm,
+        estimate_error_mm=est_err, estimate_heading_error_deg=est_head,
+        solver_steps=int(sol.sum()),
+        solver_step_ms=_median_p95(run.solver_step_time_ms[sol]),
+        solver_qp_ms=_median_p95(run.solver_qp_time_ms[sol]),
+        solver_iterations=(float(np.median(iters)), int(iters.max())) if iters.size else None,
+        solver_status=dict(statuses), holds=sum(v for k, v in statuses.items() if k.startswith("hold")),
+        camera_samples=int(run.camera_step.size), camera_valid=int(run.camera_valid.sum()),
+        camera_dropouts=int((~run.camera_valid).sum()),
+        camera_used=int(run.camera_used[run.has_estimate].sum()),
+        camera_rejected=int(run.camera_rejected[run.has_estimate].sum()),
+        estimate_not_ok=int((run.has_estimate & ~run.estimate_ok).sum()), estimate_steps=int(run.has_estimate.sum()),
+        safety_clipped_steps=sum(1 for c in run.safety_clipped if c), safety_clipped=dict(clipped),
+        safety_refused_steps=sum(1 for r in run.safety_refused if r), safety_refused=dict(refused),
+        notes=run.notes,
+    )
+
+
+def inspect_run(path: str | Path) -> RunSummary:
+    return summarize(read_run(path))
+
+
+def export_csv(run: RunData | str | Path, out: str | Path) -> Path:
+    """Write the run's measured data (CONVENTIONS format) to ``out``; returns the path."""
+    return write_measured(out, measured_data(run), float_format="%.12g")
