@@ -29,7 +29,7 @@ import numpy as np
 from ..conventions import MM_PER_M, m_to_mm, mm_to_m, rad_to_deg
 from ..description import Description, Effect
 from ..errors import InputError
-from .geometry import chain_step
+from .geometry import chain_step_cs
 from .propagation import improved_ratio, simplified_ratio
 
 Variant = Literal["improved", "simplified", "pcc"]
@@ -136,12 +136,13 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p, m_in=None) -> C
 
     for _ in range(passes):
         phis, pts, totals = [], [(0.0, 0.0)], []
-        x = y = theta = 0.0
+        x = y = 0.0
+        cth, sth = 1.0, 0.0  # cos and sin of the heading theta
         for j in range(nseg):
             taus = _segment_taus(tau[j], s[j], mu[j], n[j], variant, m[j])
             seg_phis = [taus[i] + m[j][i] for i in range(n[j])]
             for phi in seg_phis:
-                x, y, theta = chain_step(x, y, theta, phi, l0[j], offset)
+                x, y, cth, sth = chain_step_cs(x, y, cth, sth, phi, l0[j], offset)
                 pts.append((x, y))
             phis.append(seg_phis)
             totals.append(ca.sum1(ca.vertcat(*seg_phis)))
@@ -170,6 +171,7 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p, m_in=None) -> C
             q[0] = q[0] - P(effect_param_name(e, "mm_per_N")) / MM_PER_M * tension[1]
     all_phis = [phi for seg_phis in phis for phi in seg_phis]
     xs = ca.horzcat(*[ca.vertcat(px, py) for px, py in pts])
+    theta = sum(totals[1:], totals[0])
     return ChainSymbols(
         pose=ca.vertcat(x, y, theta),
         q=ca.vertcat(*q),
@@ -225,7 +227,7 @@ class CatheterModel:
         q_of_tau = ca.Function("q_of_tau", [tau, s, p], [c.q, ca.jacobian(c.q, tau)], opts)
         q_cmd = ca.SX.sym("q", nseg)
         n_cells = ca.DM([seg.cells for seg in self.desc.segments])
-        t = self._capstan_start(q_cmd, s, p, n_cells)
+        t = self.capstan_start(q_cmd, s, p, n_cells)
         if self.has_tip_load:
             mm = ca.SX.sym("m", self.ncells)
             cm = _build_chain(self.desc, self.variant, tau, s, p, m_in=mm)
@@ -301,7 +303,7 @@ class CatheterModel:
             "fk_tension", [T, s, p], [ct[0], ct[1], ct[3]], ["T", "s", "p"], ["pose", "q", "points"], opts
         )
 
-    def _capstan_start(self, q_cmd, s, p, n_cells):
+    def capstan_start(self, q_cmd, s, p, n_cells):
         """Start of the Newton inversion: tensions decaying geometrically along the segment.
 
         With the simplified ratio rho = 1 - 2 s mu sin(tau_mean / 2) at the mean cell angle,

@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 #: Newton iterations per cell; the start is within (mu*phi)^2 ~ 1e-4 so 3 give ~1e-30.
-IMPROVED_NEWTON_ITERATIONS = 4
+IMPROVED_NEWTON_ITERATIONS = 3
 
 
 def improved_ratio(tau, m_i, m_next, s, mu, iterations: int = IMPROVED_NEWTON_ITERATIONS):

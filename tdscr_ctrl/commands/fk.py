@@ -1,0 +1,108 @@
+"""``tdscr fk MODEL --in FILE.csv --out OUT.csv``: forward kinematics on a CSV of tendon inputs.
+
+Input columns ``q1_mm, q2_mm, dir1, dir2`` (as in shared/reference/*.csv; other columns are
+kept). Output: the same rows and columns plus ``x_mm, y_mm, phi_deg, T1_N, T2_N`` (replaced
+when the input already has them), computed by the model under displacement control.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+DESCRIPTION = (
+    "Forward kinematics of a catheter description on a CSV of tendon displacements and motion directions "
+    "(columns q1_mm, q2_mm, dir1, dir2). Writes the rows with x_mm, y_mm, phi_deg, T1_N, T2_N added."
+)
+IN_COLUMNS = ("q1_mm", "q2_mm", "dir1", "dir2")
+OUT_COLUMNS = ("x_mm", "y_mm", "phi_deg", "T1_N", "T2_N")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("model", metavar="MODEL", help="catheter description, e.g. models/paper_prototype.toml")
+    p.add_argument("--in", dest="inp", metavar="FILE.csv", required=True, help="input CSV (q1_mm,q2_mm,dir1,dir2)")
+    p.add_argument("--out", metavar="OUT.csv", required=True, help="output CSV")
+    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
+                   help="tension propagation model (default improved)")
+
+
+def read_inputs(path: Path):
+    """Rows (as dicts, column order) and the (N, 2) q_mm and dirs arrays; DataError on anything unusable."""
+    import numpy as np
+
+    from ..errors import DataError
+
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            header = list(reader.fieldnames or [])
+            rows = list(reader)
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    missing = [c for c in IN_COLUMNS if c not in header]
+    if missing:
+        raise DataError(f"{path}: missing column(s) {', '.join(missing)} (need {', '.join(IN_COLUMNS)}; "
+                        f"found {', '.join(header) or 'no header'})")
+    if not rows:
+        raise DataError(f"{path}: no data rows")
+    q = np.empty((len(rows), 2))
+    d = np.empty((len(rows), 2), dtype=int)
+    for i, r in enumerate(rows):
+        line = i + 2  # header is line 1
+        for j, c in enumerate(("q1_mm", "q2_mm")):
+            try:
+                v = float(r[c])
+            except (TypeError, ValueError):
+                raise DataError(f"{path}: line {line}: {c} = {r[c]!r} is not a number") from None
+            if not np.isfinite(v):
+                raise DataError(f"{path}: line {line}: {c} = {r[c]} is not finite")
+            q[i, j] = v
+        for j, c in enumerate(("dir1", "dir2")):
+            try:
+                v = float(r[c])
+            except (TypeError, ValueError):
+                raise DataError(f"{path}: line {line}: {c} = {r[c]!r} is not a number") from None
+            if v not in (-1.0, 1.0):
+                raise DataError(f"{path}: line {line}: {c} = {r[c]!r} must be +1 (pulled) or -1 (released)")
+            d[i, j] = int(v)
+    return header, rows, q, d
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..description import load_description
+    from ..errors import InputError
+    from ..model import build_model
+
+    out = Path(args.out)
+    if not out.parent.exists():
+        raise InputError(f"--out: the directory {out.parent} does not exist")
+    desc = load_description(args.model)
+    header, rows, q, d = read_inputs(Path(args.inp))
+    model = build_model(desc, args.variant)
+    if model.nseg != 2:
+        raise InputError(f"{desc.name} has {model.nseg} segment(s); tdscr fk takes two-segment catheters")
+    res = model.tip_pose(q, d)
+    worst = float(np.max(np.abs(res["q_residual_mm"])))
+    if worst > 1e-9:
+        print(f"tdscr fk: warning: displacement inversion residual up to {worst:.2e} mm", file=sys.stderr)
+    qb = desc.q_bend_limit_mm()
+    beyond = int(np.sum(np.any(np.abs(q) > qb + 1e-12, axis=1)))
+    if beyond:
+        print(f"tdscr fk: warning: {beyond} row(s) bend a segment beyond its {desc.bending_limit_deg:g} deg limit "
+              f"(|q| > {qb:.4f} mm); computed anyway", file=sys.stderr)
+    cols = header + [c for c in OUT_COLUMNS if c not in header]
+    values = {"x_mm": res["x_mm"], "y_mm": res["y_mm"], "phi_deg": res["phi_deg"],
+              "T1_N": res["T_N"][:, 0], "T2_N": res["T_N"][:, 1]}
+    with open(out, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for i, r in enumerate(rows):
+            row = dict(r)
+            for c, v in values.items():
+                row[c] = f"{float(v[i]):.9f}"
+            w.writerow(row)
+    print(f"tdscr fk: {len(rows)} rows, model {desc.name} ({args.variant}) -> {out}")
+    return 0

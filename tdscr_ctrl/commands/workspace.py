@@ -1,0 +1,92 @@
+"""``tdscr workspace MODEL --out DIR``: workspace and dexterity (paper Fig. 6), PNG + CSV + summary."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+DESCRIPTION = (
+    "Workspace and dexterity of a two-segment catheter (paper Fig. 6): for each radial offset, the range of tip "
+    "orientations reachable with rotation allowed and each segment within its bending limit; dexterity = range "
+    "/ 360 deg. Writes DIR/workspace_<model>_<variant>.png and .csv and prints our figures next to the paper's."
+)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("model", metavar="MODEL", help="catheter description, e.g. models/paper_prototype.toml")
+    p.add_argument("--out", metavar="DIR", required=True, help="directory for the PNG and the CSV (created)")
+    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved")
+    p.add_argument("--heading-step", type=float, default=0.5, metavar="DEG",
+                   help="heading resolution (deg; divides 360), default 0.5")
+    p.add_argument("--samples", type=int, default=61, help="samples per heading line (default 61)")
+    p.add_argument("--offset-step", type=float, default=1.0, metavar="MM", help="offset bin width (default 1 mm)")
+    p.add_argument("--no-compile", action="store_true", help="evaluate in the CasADi VM (no C compiler needed)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from ..description import load_description
+    from ..errors import InputError
+    from ..model import build_model
+    from ..workspace import (
+        PAPER_BEST_BAND_MM,
+        PAPER_BEST_RANGE_DEG,
+        PAPER_DEXTERITY_HALF_MM,
+        PAPER_OFFSET_RANGE_MM,
+        compute_workspace,
+        plot,
+        write_csv,
+    )
+
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out: cannot create {out}: {exc.strerror or exc}") from None
+    desc = load_description(args.model)
+    model = build_model(desc, args.variant)
+    t0 = time.perf_counter()
+    bar = tqdm(total=100, desc="workspace", unit="%", file=sys.stderr, disable=args.quiet, leave=False)
+
+    def progress(frac):
+        bar.n = int(round(100 * frac))
+        bar.refresh()
+
+    ws = compute_workspace(model, heading_step_deg=args.heading_step, samples=args.samples,
+                           offset_step_mm=args.offset_step, compiled=not args.no_compile, progress=progress)
+    bar.close()
+    nowrap = ws.refold(wrap=False)
+    dt = time.perf_counter() - t0
+    stem = f"workspace_{desc.name}_{args.variant}"
+    png, csv_path = out / f"{stem}.png", out / f"{stem}.csv"
+    write_csv(ws, csv_path)
+    plot(ws, png)
+    s, sn = ws.summary(), nowrap.summary()
+    a, b = PAPER_BEST_BAND_MM
+    print(f"tdscr workspace: {desc.name} ({args.variant}), each segment <= {desc.bending_limit_deg:g} deg, "
+          f"rotation allowed; {ws.evaluations} model evaluations in {dt:.1f} s")
+    rows = [
+        ("radial offset range (mm)", f"[-{PAPER_OFFSET_RANGE_MM:g}, {PAPER_OFFSET_RANGE_MM:g}]",
+         f"[{-s['max_offset_mm']:.1f}, {s['max_offset_mm']:.1f}]"),
+        ("dexterity > 0.5 within (mm)", f"[-{PAPER_DEXTERITY_HALF_MM:g}, {PAPER_DEXTERITY_HALF_MM:g}]",
+         "[{:.0f}, {:.0f}]".format(*s["dexterity_above_half_mm"])),
+        ("largest range (deg) at |x| (mm)", f"{PAPER_BEST_RANGE_DEG:g} at {a:g}-{b:g}",
+         "{:.1f} at {:.0f}-{:.0f}".format(s["max_range_deg"], *s["max_range_at_abs_offset_mm"])),
+        (f"range (deg) over |x| = {a:g}-{b:g} mm", f"{PAPER_BEST_RANGE_DEG:g}",
+         "{:.1f} .. {:.1f}".format(*s["range_deg_at_30_45_mm"])),
+        ("range (deg) at x = 0", "-", f"{s['range_deg_at_0_mm']:.1f}"),
+        ("same, headings beyond +-180 deg not folded", "", "largest {:.1f} at {:.0f}-{:.0f} mm; {:.1f} .. {:.1f} "
+         "over {:g}-{:g} mm".format(sn["max_range_deg"], *sn["max_range_at_abs_offset_mm"],
+                                    *sn["range_deg_at_30_45_mm"], a, b)),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows + [("", "paper", "")])
+    print(f"  {'':<{w0}}  {'paper':<{w1}}  our model")
+    for r in rows:
+        print(f"  {r[0]:<{w0}}  {r[1]:<{w1}}  {r[2]}")
+    print(f"wrote {png} and {csv_path}")
+    return 0

@@ -1,0 +1,73 @@
+"""Inverse kinematics of the two-segment catheter: in-plane (x, phi) -> (q1, q2), and 3-D.
+
+Three solvers share one problem definition (:mod:`.problem`: residual rows, limits as a
+box on the first-cell angles ``tau``, directions, result assembly) and the model's own
+Functions::
+
+    target (x_mm, phi_deg) ──make_problem──> Problem ──┬─ paper  (eq. 19 guess, FD Jacobian, eq. 21 Newton)
+                                                       ├─ ipopt  (nlpsol, limits as constraints)
+                                                       └─ fast   (compiled bounded LM loop, exact Jacobian)
+                                   model.chain / jac_tau ┘
+                                                       └──assemble──> IKResult (q, dirs, achieved pose,
+                                                                      errors, reachable, status, time)
+    3-D target (position, direction) ──spatial──> two rotations x two headings ──> best IK3DResult
+
+Mode I moves both segments; mode II moves the distal one with the proximal tendon held
+at ``q_held_mm`` (the heading is met, the lateral position is reported). Targets that
+cannot be met return the closest pose within the limits with ``reachable=False``.
+"""
+
+from __future__ import annotations
+
+from .fast import FastIK, fast_ik
+from .ipopt import IpoptIK, ipopt_ik
+from .paper import PaperIK, paper_ik
+from .result import IK3DResult, IKResult
+from .settings import (
+    MODES,
+    POSE_METRIC_MM_PER_DEG,
+    SOLVERS,
+    FastSettings,
+    IKMode,
+    IKSettings,
+    IKSolverName,
+    IpoptSettings,
+    PaperSettings,
+    check_settings,
+)
+from .spatial import solve_ik_3d
+
+
+def solver_for(model, solver: IKSolverName):
+    """The (cached, built once per model) solver object of a name."""
+    if solver == "fast":
+        return fast_ik(model)
+    if solver == "paper":
+        return paper_ik(model)
+    if solver == "ipopt":
+        return ipopt_ik(model)
+    from ..errors import InputError
+
+    raise InputError(f"unknown IK solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+
+
+def solve_ik(model, x_mm, phi_deg, *, solver: IKSolverName = "fast", mode: IKMode = "I", dirs=None,
+             q_held_mm=None, warm=None, p=None, settings: IKSettings | None = None) -> IKResult:
+    """Tendon displacements that put the tip at lateral offset ``x_mm`` with heading ``phi_deg``.
+
+    ``dirs`` (2,) fixes the tendon motion directions (+1 pulled, -1 released), as the
+    control loop knows them; by default each tendon reaches its q from the straight
+    catheter (direction sign(q)). ``mode="II"`` holds the proximal tendon at
+    ``q_held_mm``. ``warm``: a previous IKResult or first-cell angles (rad). ``p``: model
+    parameters (default nominal). Raises InputError on a non-finite target.
+    """
+    st = check_settings(solver, settings)
+    return solver_for(model, solver).solve(x_mm, phi_deg, warm=warm, dirs=dirs, mode=mode, q_held_mm=q_held_mm,
+                                           p=p, settings=st)
+
+
+__all__ = [
+    "FastIK", "FastSettings", "IK3DResult", "IKMode", "IKResult", "IKSettings", "IKSolverName", "IpoptIK",
+    "IpoptSettings", "MODES", "POSE_METRIC_MM_PER_DEG", "PaperIK", "PaperSettings", "SOLVERS", "solve_ik",
+    "solve_ik_3d", "solver_for",
+]

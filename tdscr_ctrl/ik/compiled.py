@@ -1,0 +1,174 @@
+"""CasADi Functions compiled to C with the machine's C compiler, called through ctypes.
+
+The IK loop and the workspace sweep call one Function many times with small inputs.
+The CasADi virtual machine costs ~60 us per chain evaluation plus ~14 us of Python
+call overhead; generated C compiled with ``gcc -O2`` evaluates the same graph in ~9 us
+and a ctypes call into it costs ~1 us. :func:`compile_function` generates the C code of
+a Function, compiles it once into a shared object cached under :func:`cache_dir`
+(keyed by a hash of the source, the compiler and its flags) and returns a callable
+with the Function's signature. When no compiler works, it says so once on stderr and
+falls back to the Function itself (same results, slower).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+#: Compiler command and flags. -O2: -O3/-march=native gain < 10 % here and make the cache machine-specific.
+CC = os.environ.get("CC", "gcc")
+CFLAGS = ("-O2", "-fPIC", "-shared")
+_CC_VERSION: str | None = None
+_WARNED: set[str] = set()
+
+
+def cache_dir() -> Path:
+    """Where compiled objects live: $TDSCR_CACHE_DIR, else $XDG_CACHE_HOME/tdscr_ctrl, else ~/.cache/tdscr_ctrl."""
+    env = os.environ.get("TDSCR_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "tdscr_ctrl"
+
+
+def _compiler_version() -> str:
+    global _CC_VERSION
+    if _CC_VERSION is None:
+        try:
+            out = subprocess.run([CC, "--version"], capture_output=True, text=True, timeout=30)
+            _CC_VERSION = out.stdout.splitlines()[0] if out.returncode == 0 and out.stdout else ""
+        except (OSError, subprocess.SubprocessError):
+            _CC_VERSION = ""
+    return _CC_VERSION
+
+
+def _say(key: str, message: str) -> None:
+    if key not in _WARNED:
+        _WARNED.add(key)
+        print(f"tdscr_ctrl: {message}", file=sys.stderr)
+
+
+class CompiledFunction:
+    """A Function evaluated by its compiled C code (``backend == "c"``) or by CasADi (``"casadi"``).
+
+    Call with one array per Function input (dense, column-major like CasADi); returns a
+    tuple of 1-D float arrays (the outputs' nonzeros, column-major). Output buffers are
+    reused between calls: copy what you keep.
+    """
+
+    def __init__(self, f: ca.Function, library: Path | None):
+        self.function = f
+        self.name = f.name()
+        self.n_in, self.n_out = f.n_in(), f.n_out()
+        self.in_sizes = [f.nnz_in(i) for i in range(self.n_in)]
+        self.out_sizes = [f.nnz_out(i) for i in range(self.n_out)]
+        for i in range(self.n_in):
+            if not f.sparsity_in(i).is_dense():
+                raise ValueError(f"{self.name}: input {i} must be dense")
+        self.backend = "casadi"
+        self.library = library
+        if library is not None:
+            self._load(library)
+
+    def _load(self, library: Path) -> None:
+        lib = ctypes.CDLL(str(library))
+        fn = getattr(lib, self.name)
+        work = getattr(lib, f"{self.name}_work")
+        ci = ctypes.c_longlong
+        sz = [ci(0) for _ in range(4)]
+        work(*(ctypes.byref(s) for s in sz))
+        n_arg, n_res, n_iw, n_w = (int(s.value) for s in sz)
+        self._in_bufs = [np.zeros(n) for n in self.in_sizes]
+        self._out_bufs = [np.zeros(n) for n in self.out_sizes]
+        dp = ctypes.POINTER(ctypes.c_double)
+        self._arg = (dp * max(n_arg, 1))(*[b.ctypes.data_as(dp) for b in self._in_bufs])
+        self._res = (dp * max(n_res, 1))(*[b.ctypes.data_as(dp) for b in self._out_bufs])
+        self._iw = (ci * max(n_iw, 1))()
+        self._w = (ctypes.c_double * max(n_w, 1))()
+        getattr(lib, f"{self.name}_incref")()
+        checkout = getattr(lib, f"{self.name}_checkout", None)
+        self._mem = int(checkout()) if checkout is not None else 0
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        self._fn, self._lib = fn, lib
+        self._ptrs = (ctypes.addressof(self._arg), ctypes.addressof(self._res),
+                      ctypes.addressof(self._iw), ctypes.addressof(self._w))
+        self.backend = "c"
+
+    def call_vector(self, u: np.ndarray) -> np.ndarray:
+        """Fast path for a Function of one dense vector input and one output: returns the output buffer."""
+        if self.backend == "c":
+            self._in_bufs[0][:] = u
+            a, r, iw, w = self._ptrs
+            if self._fn(a, r, iw, w, self._mem) != 0:
+                raise FloatingPointError(f"compiled function {self.name} reported an evaluation error")
+            return self._out_bufs[0]
+        return np.asarray(self.function(u), dtype=float).ravel(order="F")
+
+    def __call__(self, *inputs) -> tuple[np.ndarray, ...]:
+        if self.backend == "c":
+            for buf, x in zip(self._in_bufs, inputs):
+                buf[:] = np.ravel(x, order="F")
+            a, r, iw, w = self._ptrs
+            if self._fn(a, r, iw, w, self._mem) != 0:
+                raise FloatingPointError(f"compiled function {self.name} reported an evaluation error")
+            return tuple(self._out_bufs)
+        f = self.function
+        out = f.call([ca.DM(np.reshape(np.asarray(x, float), (f.size1_in(i), f.size2_in(i)), order="F"))
+                      for i, x in enumerate(inputs)])
+        return tuple(np.asarray(o, dtype=float).ravel(order="F") for o in out)
+
+
+def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True) -> CompiledFunction:
+    """Compile ``f`` to C (cached) and return a callable; fall back to CasADi if that is impossible.
+
+    ``purpose`` names the job in the one-line messages (first compilation, fallback).
+    ``enabled=False`` (or the environment variable TDSCR_NO_COMPILE) returns the
+    CasADi-evaluated version directly.
+    """
+    if not enabled or os.environ.get("TDSCR_NO_COMPILE"):
+        return CompiledFunction(f, None)
+    version = _compiler_version()
+    if not version:
+        _say("nocc", f"no working C compiler ({CC}): compiled functions (fast IK, workspace sweep) run in the "
+                     "CasADi VM instead (same results, slower)")
+        return CompiledFunction(f, None)
+    with tempfile.TemporaryDirectory(prefix="tdscr_cg_") as tmp:
+        src_name = f"{f.name()}.c"
+        cg = ca.CodeGenerator(src_name, {"with_header": False})
+        cg.add(f)
+        cg.generate(tmp + os.sep)
+        src = Path(tmp, src_name).read_text()
+        key = hashlib.sha256("\0".join([src, version, " ".join(CFLAGS), platform.machine(),
+                                        ca.__version__]).encode()).hexdigest()[:16]
+        target = cache_dir() / f"{f.name()}_{key}.so"
+        if not target.exists():
+            _say(f"cc:{f.name()}", f"compiling {purpose or f.name()} with {CC} (once; cached in {cache_dir()}) ...")
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                obj = Path(tmp, f"{f.name()}.so")
+                res = subprocess.run([CC, *CFLAGS, "-o", str(obj), str(Path(tmp, src_name)), "-lm"],
+                                     capture_output=True, text=True, timeout=900)
+                if res.returncode != 0:
+                    raise OSError(res.stderr.strip().splitlines()[-1] if res.stderr.strip() else "compiler failed")
+                part = target.with_suffix(f".{os.getpid()}.part")
+                shutil.copyfile(obj, part)
+                os.replace(part, target)  # atomic: a concurrent process sees all or nothing
+            except (OSError, subprocess.SubprocessError) as exc:
+                _say(f"ccfail:{f.name()}", f"cannot compile {purpose or f.name()} ({exc}); using the CasADi VM (slower)")
+                return CompiledFunction(f, None)
+    try:
+        return CompiledFunction(f, target)
+    except (OSError, AttributeError) as exc:
+        _say(f"load:{f.name()}", f"cannot load {target} ({exc}); using the CasADi VM (slower)")
+        return CompiledFunction(f, None)

@@ -1,0 +1,151 @@
+"""The paper's IK method (sec. IV-B, Fig. 5) as the baseline, faithful and without handicaps.
+
+1. Initial guess: eq. (19) (two PCC arcs) solved for the segment angles theta_I, theta_II
+   (:mod:`tdscr_ctrl.ik.guess`); first-cell angles p^0 = theta / n.
+2. Iterate on the first-cell angles p^k: the tip pose psi^k = (x, phi) from the forward
+   kinematics (the model's explicit chain in first-cell angles, the paper's FKM); stop
+   when |x - x_t| <= 0.1 mm and |phi - phi_t| <= 0.5 deg or after N iterations.
+3. Jacobian by finite differences: each first-cell angle increased by Delta-alpha, the
+   tip poses of the perturbed inputs computed (eq. 20).
+4. Newton update (eq. 21) with psi^{k+1} set to the target:
+   p^{k+1} = p^k + J^-1 (psi_t - psi^k).
+
+The one addition (also what keeps commands safe): each update is clipped to the box of
+the bending, stroke and tension limits (:class:`~tdscr_ctrl.ik.problem.LimitBox`); the
+paper limits each segment to 150 deg. A target the iteration cannot meet ends flagged
+after N iterations (the paper's method has no notion of a closest pose: the returned
+pose is the last iterate, within the limits). Mode II iterates the distal first-cell
+angle alone with the proximal one fixed by the held tendon.
+
+Model evaluations go through the model's own CasADi Functions (the VM), one call per
+pose, as any user of the model calls them; ``compiled_fkm=True`` evaluates the same
+Functions as compiled C instead (the benchmark reports both, to separate what
+compilation gains from what the fast solver's algorithm gains). The PCC guess is the
+small compiled eq. (19) solver in both cases, so that the baseline does not pay a VM
+call for it.
+"""
+
+from __future__ import annotations
+
+import time
+import weakref
+
+import casadi as ca
+import numpy as np
+
+from ..conventions import MM_PER_M, deg_to_rad
+from ..errors import InputError
+from .compiled import compile_function
+from .guess import compiled_pcc_guess, first_cell_angles
+from .problem import LimitBox, Problem, RawSolution, assemble, make_problem, solve_with_directions
+from .result import IKResult
+from .settings import IKMode, PaperSettings
+
+
+class PaperIK:
+    """The paper's Newton iteration with a finite-difference Jacobian on the first-cell angles."""
+
+    def __init__(self, model, settings: PaperSettings | None = None, compiled_fkm: bool = False):
+        self.model = model
+        self.settings = settings or PaperSettings()
+        self.compiled_fkm = compiled_fkm
+        self.limits = LimitBox(model)
+        self.limits.prepare(model.p_nominal)
+        tau, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", len(model.p_nominal))
+        pose, q, tension, _, _, total = model.chain(tau, s, p)
+        #: the forward kinematics in first-cell angles: the model's chain, tip outputs only
+        fkm = ca.Function("paper_fkm", [tau, s, p], [pose, q, tension, total])
+        fkm_pose = ca.Function("paper_fkm_pose", [tau, s, p], [pose])  # the perturbed poses of eq. (20)
+        if compiled_fkm:  # one compiled function serves both (the extra outputs cost little in C)
+            cf = compile_function(ca.Function("paper_fkm_c", [tau, s, p], fkm.call([tau, s, p]), {"cse": True}),
+                                  purpose=f"paper IK forward kinematics of {model.desc.name}")
+            self.fkm = lambda *a: cf(*a)
+            self.fkm_pose = lambda *a: cf(*a)[0]
+        else:
+            self.fkm, self.fkm_pose = fkm, fkm_pose
+        desc = model.desc
+        self.guess = compiled_pcc_guess(desc)
+        self._cells = np.array([seg.cells for seg in desc.segments], dtype=float)
+
+    def initial_guess(self, x_mm: float, phi_deg: float) -> np.ndarray:
+        """Eq. (19) solved for (theta_I, theta_II), as first-cell angles theta / n (rad)."""
+        return first_cell_angles(self.guess(x_mm, phi_deg)[0], self._cells)
+
+    def solve(self, x_mm, phi_deg, *, warm=None, dirs=None, mode: IKMode = "I", q_held_mm=None, p=None,
+              settings: PaperSettings | None = None) -> IKResult:
+        t0 = time.perf_counter()
+        st = settings or self.settings
+        prob = make_problem(self.model, x_mm, phi_deg, mode, q_held_mm, dirs, st)
+        pp = self.model.p_nominal if p is None else np.asarray(p, dtype=float)
+        s0 = None
+        if warm is None:
+            if prob.mode == "I":
+                tau0 = self.initial_guess(prob.x_mm, prob.phi_deg)
+            else:
+                th1 = prob.q_held_mm / self.model.desc.D0_mm
+                tau0 = first_cell_angles([th1, np.radians(prob.phi_deg) - th1], self._cells)
+        elif isinstance(warm, IKResult):
+            tau0 = np.asarray(warm.tau, dtype=float)
+            if prob.dirs is None:
+                s0 = np.asarray(warm.dirs, dtype=float)
+        else:
+            tau0 = np.asarray(warm, dtype=float).ravel()
+            if tau0.shape != (2,) or not np.all(np.isfinite(tau0)):
+                raise InputError(f"warm start must be an IKResult or two finite first-cell angles (rad), got {warm!r}")
+        if s0 is not None and prob.mode == "II":
+            s0[0] = prob.held_dir
+        sol, s, ok = solve_with_directions(prob, tau0, lambda s, t: self._newton(prob, s, pp, t, st), s0=s0)
+        return assemble(prob, sol, s, ok, self.limits, st, "paper", t0)
+
+    def _newton(self, prob: Problem, s, p, tau0, st: PaperSettings) -> RawSolution:
+        lo, hi = self.limits.box(s, p)
+        fkm = self.fkm
+        tgt = np.array([prob.x_mm / MM_PER_M, float(deg_to_rad(prob.phi_deg))])
+        tol = np.array([st.pos_tol_mm / MM_PER_M, float(deg_to_rad(st.ang_tol_deg))])
+        h = st.fd_step_rad
+        pk = np.clip(np.asarray(tau0, dtype=float), lo, hi)
+        if prob.mode == "II":
+            # proximal first-cell angle fixed by the held tendon (displacement-control FK)
+            q = np.array([prob.q_held_mm / MM_PER_M, 0.0])
+            pk[0] = float(np.asarray(self.model.fk(q, s, p)[2]).ravel()[0])
+        k = 0
+        while True:
+            pose, q, tension, total = (np.array(v, dtype=float).ravel() for v in fkm(pk, s, p))  # copies
+            psi = np.array([pose[0], pose[2]])
+            err = tgt - psi
+            if prob.mode == "I":
+                done = abs(err[0]) <= tol[0] and abs(err[1]) <= tol[1]
+            else:
+                done = abs(err[1]) <= tol[1]
+            if done or k >= st.max_iterations:
+                stop = "converged" if done else "max_iterations"
+                return RawSolution(pk.copy(), pose, q, tension, total, k, stop)
+            if prob.mode == "I":
+                J = np.empty((2, 2))
+                for j in range(2):
+                    pj = pk.copy()
+                    pj[j] += h
+                    pose_j = np.asarray(self.fkm_pose(pj, s, p)).ravel()
+                    J[:, j] = (np.array([pose_j[0], pose_j[2]]) - psi) / h
+                try:
+                    step = np.linalg.solve(J, err)
+                except np.linalg.LinAlgError:
+                    step = np.linalg.lstsq(J, err, rcond=None)[0]
+                pk = np.clip(pk + step, lo, hi)
+            else:
+                pj = pk.copy()
+                pj[1] += h
+                dphi = (float(np.asarray(self.fkm_pose(pj, s, p)).ravel()[2]) - psi[1]) / h
+                if dphi != 0.0:
+                    pk[1] = float(np.clip(pk[1] + err[1] / dphi, lo[1], hi[1]))
+            k += 1
+
+
+_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def paper_ik(model) -> PaperIK:
+    f = _CACHE.get(model)
+    if f is None:
+        f = _CACHE[model] = PaperIK(model)
+    return f

@@ -1,0 +1,78 @@
+"""``kind = "pose_set"``: a set of in-plane tip poses (x_mm, phi_deg), e.g. the paper's pose grid.
+
+A file gives a ``[grid]`` table (``x_mm`` and ``phi_deg`` lists, crossed: x outer, phi
+inner), or a list of ``[[pose]]`` tables (``x_mm``, ``phi_deg``), or both (grid first).
+Poses are in the bending-plane base frame (CONVENTIONS), mm and degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import DescriptionError
+
+_TOP = {"kind", "name", "description", "grid", "pose"}
+_GRID = {"x_mm", "phi_deg"}
+_POSE = {"x_mm", "phi_deg"}
+
+
+@dataclass(frozen=True)
+class PoseSet:
+    """In-plane target poses: ``poses[i] = (x_mm, phi_deg)``."""
+
+    name: str
+    description: str
+    poses: tuple[tuple[float, float], ...]
+    source: str = ""
+
+    def as_array(self) -> np.ndarray:
+        """(N, 2) array of x_mm, phi_deg."""
+        return np.array(self.poses, dtype=float).reshape(-1, 2)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def _number(path: str, key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise DescriptionError(path, key, f"must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _numbers(path: str, key: str, v: Any) -> list[float]:
+    if not isinstance(v, list) or not v:
+        raise DescriptionError(path, key, f"must be a non-empty list of numbers, got {v!r}")
+    return [_number(path, key, x) for x in v]
+
+
+def _keys(path: str, table: Mapping[str, Any], allowed: set[str], where: str, required: set[str]) -> None:
+    if not isinstance(table, Mapping):
+        raise DescriptionError(path, where.rstrip("."), "must be a table")
+    for k in sorted(set(table) - allowed):
+        raise DescriptionError(path, where + k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for k in sorted(required - set(table)):
+        raise DescriptionError(path, where + k, "missing")
+
+
+def parse(data: Mapping[str, Any], path: str = "<pose_set>") -> PoseSet:
+    _keys(path, data, _TOP, "", {"kind", "name"})
+    poses: list[tuple[float, float]] = []
+    if "grid" in data:
+        g = data["grid"]
+        _keys(path, g, _GRID, "grid.", _GRID)
+        xs, phis = _numbers(path, "grid.x_mm", g["x_mm"]), _numbers(path, "grid.phi_deg", g["phi_deg"])
+        poses += [(x, phi) for x in xs for phi in phis]
+    if "pose" in data:
+        if not isinstance(data["pose"], list):
+            raise DescriptionError(path, "pose", "must be a list of [[pose]] tables")
+        for i, p in enumerate(data["pose"], start=1):
+            _keys(path, p, _POSE, f"pose[{i}].", _POSE)
+            poses.append((_number(path, f"pose[{i}].x_mm", p["x_mm"]), _number(path, f"pose[{i}].phi_deg", p["phi_deg"])))
+    if not poses:
+        raise DescriptionError(path, "grid", "a pose set needs a [grid] table or [[pose]] entries")
+    return PoseSet(name=str(data["name"]), description=str(data.get("description", "")), poses=tuple(poses),
+                   source=str(path))
