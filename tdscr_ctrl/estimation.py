@@ -1,0 +1,702 @@
+"""Tip state estimation: the encoder-driven model fused with the (slow, late, noisy) camera.
+
+Data flow, one control step (:meth:`TipEstimator.step`)::
+
+    EncoderState ──drive effects, rule-8 directions──> tendon q, s ──model.fk_warm──> model pose m_k
+                                                                                        │
+    CameraSample(s) ──camera frame -> base frame──> z at t_taken ──Mahalanobis gate──┐  │
+                                                                                     ▼  ▼
+                      anchor (filter state at the newest camera sample's t_taken) ──KF──> Estimate
+
+The filter (a linear Kalman filter, filterpy's ``predict``/``update``)
+-------------------------------------------------------------------------
+State ``s = [x, y, phi, b_x, b_y, b_phi]`` (mm, mm, deg): the tip pose and the model
+error ``b = true pose - model pose`` (``Estimate.bias``). The encoders are the filter's
+*input*: the model turns each reading into a pose ``m_k``, and
+
+    pose_k = m_k + b_k + e_k     e_k ~ N(0, Q_e,k)   encoder quantisation through the Jacobian
+    b_k    = b_{k-1} + w_k       w_k ~ N(0, Q_b,k)   model error: a random walk
+    z      = pose(t_taken) + v   v ~ N(0, R)         camera, mapped to the base frame
+
+``Q_b,k = diag(lam * bias_sigma^2 (travel_k / bias_travel_mm + dt_k / bias_time_s)
++ reversal_sigma^2 * reversals_k)``: the model error wanders with tendon travel and
+(slowly) with time, and is renewed when a tendon reverses (friction and play change
+sides). ``lam`` (per axis, 1 = as derived) is adapted online by covariance matching of
+the camera innovations (weighted least squares with a 1 s memory, wild innovations
+clipped), so a model that turns out better or worse than the paper's accuracy gets a
+consistent covariance.
+
+The model is nonlinear in ``q`` but ``q`` is measured, so the filter is *linear in its
+state*: ``F = [[0, I], [0, I]]``, ``u = [m_k, 0]``, ``H = [I, 0]``. A plain Kalman filter
+is therefore the exact Bayesian filter of this model (an EKF would linearise nothing and
+a UKF would spend 13 sigma points on a linear map), so the KF is the right filterpy tool.
+
+Latency, exactly, in closed form
+--------------------------------
+``F`` is idempotent (``F^n = F``) and the process noise adds up, so the transition from
+any instant ``i`` to any later ``j`` is one step: ``F``, input ``m_j`` and the noise
+``[[dC + Q_e,j, dC], [dC, dC]]`` with ``dC = C_j - C_i``, where ``C`` is the cumulative
+model-error variance kept per control step. The filter therefore lives at an *anchor*:
+the state at the ``t_taken`` of the newest camera sample applied. A new sample is
+applied by one transition from the anchor to its ``t_taken`` (model pose and ``C``
+interpolated between the buffered control steps), which becomes the new anchor; the
+estimate "now" is one transition from the anchor to the present step. Because nothing
+but encoders (known inputs) happens between the anchor and now, this gives the same
+numbers as rolling back to ``t_taken``, updating, and re-propagating step by step
+(tests/test_estimation.py checks it against that brute-force filter to 1e-9), at O(1)
+cost per sample, and a delayed camera ends bit for bit where an undelayed one ends. A
+sample taken before the anchor (out of order) rolls back over the anchors instead: from
+the last anchor before its ``t_taken``, it and the later samples are re-applied in time
+order.
+
+Noise from the descriptions (:func:`filter_settings_for`, docs/estimation.md): ``R`` from
+the camera's noise sigmas (rotated and scaled into the base frame by the description's
+calibrated camera frame), ``Q_e = J diag(res^2 / 12) J^T`` from the encoder resolution
+and the model Jacobian, the initial model error, its random walk and its renewal at
+reversals from the model's accuracy as the paper measured it, for the model's variant.
+
+Robustness: a dropout (``valid=False``) is counted and skipped (prediction only: the
+covariance keeps growing); a sample whose Mahalanobis distance exceeds the chi-square
+gate is rejected and recorded (:attr:`TipEstimator.rejected`); when several consecutive
+rejected samples agree with each other (the model error jumped) the filter re-acquires
+on the camera. A NaN reading, a time that does not advance, a model that cannot place
+the reading, or a non-finite filter give ``Estimate(ok=False)`` (the fields repeat the
+last good estimate) and never raise: the loop holds. Camera samples that arrive during
+a bad step are kept and applied at the next good one.
+
+What the filter cannot do: tell a camera-frame error from a model error (both are the
+same residual); the camera frame must come calibrated (a ``camera_misalignment`` effect
+in the model's description, as calibration writes it). Where the model is exact (no
+effect acts on that axis) the filter can only tie it.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import asdict, dataclass, fields
+from typing import Literal, Sequence
+
+import numpy as np
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
+from scipy.stats import chi2
+
+from .actuator import DirectionTracker
+from .conventions import DEG_PER_RAD, MM_PER_M, planar_rotation, wrap_deg
+from .description import Description
+from .errors import InputError
+from .model.catheter import VARIANTS, CatheterModel
+from .model.effects import DriveEffects, camera_params, play_step
+from .sensor_spec import SensorSpec
+from .signals import CameraSample, EncoderState, Estimate
+
+#: Paper VI-B, Table I (pose control over 20 poses, x in [0, 40] mm, phi in [-45, 90] deg):
+#: mean absolute tip error of the improved model 1.44 mm (Euclidean, position) and
+#: 2.63 deg; the improved model is 46.5 % / 57.6 % better than the simplified model and
+#: 72.7 % / 83.0 % better than PCC in these metrics. -> (position MAE mm, heading MAE deg).
+PAPER_MODEL_MAE: dict[str, tuple[float, float]] = {
+    "improved": (1.44, 2.63),
+    "simplified": (1.44 / (1.0 - 0.465), 2.63 / (1.0 - 0.576)),
+    "pcc": (1.44 / (1.0 - 0.727), 2.63 / (1.0 - 0.830)),
+}
+#: Length of the catheter those errors were measured on (paper V; models/paper_prototype.toml).
+PAPER_CATHETER_LENGTH_MM = 72.6
+#: ASSUMED (no measurement): with the catheter at rest the model error (tendon creep,
+#: thermal drift of the tendon zeros) wanders by the model's accuracy in this time.
+MODEL_ERROR_REST_TIME_S = 60.0
+#: Noise adaptation (covariance matching of the innovations): memory in seconds of camera
+#: frames, and the range the derived model-error random walk may be scaled within.
+ADAPT_MEMORY_S = 1.0
+ADAPT_RANGE = (1e-4, 1e2)
+ADAPT_CLIP = float(chi2.ppf(0.99, 1))  #: innovations above the 99 % point count as that much
+#: Probability that a consistent camera sample passes the gate (chi-square, 3 dof).
+GATE_PROBABILITY = 1.0 - 1e-4
+#: A run of rejected samples is a jump of the model error, not outliers, when its chance
+#: as outliers (outlier_prob ** n) is below this.
+REACQUIRE_FALSE_ALARM = 1e-6
+
+_Z3 = np.zeros((3, 3))
+_I3 = np.eye(3)
+_F = np.block([[_Z3, _I3], [_Z3, _I3]])  # pose_j = m_j + b_i (+ noise); b_j = b_i (+ noise)
+_B = np.eye(6)
+_H = np.hstack([_I3, _Z3])
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Everything the filter uses, in user units (mm, deg, s). :func:`filter_settings_for`
+    derives each field from the sensor and model descriptions; docs/estimation.md gives
+    the derivation."""
+
+    control_rate_hz: float
+    variant: str  # model propagation variant the accuracy figures are for
+    camera_sigma: tuple[float, float, float]  # 1-sigma of camera x_mm, y_mm, phi_deg, camera frame
+    camera_frame: tuple[float, float, float, float]  # rotation_deg, scale, offset_x_mm, offset_y_mm
+    encoder_sigma_mm: float  # 1-sigma quantisation error of a tendon encoder: resolution / sqrt(12)
+    direction_deadband_mm: float  # tendon motion needed to change its direction (rule 8)
+    bias_sigma: tuple[float, float, float]  # a-priori model error 1-sigma: x_mm, y_mm, phi_deg
+    bias_travel_mm: float  # tendon travel over which the model error's variance grows by bias_sigma^2
+    bias_time_s: float  # time (at rest) over which it grows by bias_sigma^2
+    reversal_sigma: tuple[float, float, float]  # model error renewed at each tendon reversal: x_mm, y_mm, phi_deg
+    reversal_keep: float  # share of the model error (estimate) that survives a tendon reversal
+    gate_probability: float  # chi-square (3 dof) probability of the Mahalanobis gate
+    reacquire_after: int  # consecutive consistent rejections that mean "the model error jumped"
+    history_s: float  # how far back camera samples can be applied (latency + jitter margin)
+    fk_tolerance_mm: float  # accepted tendon residual of the warm-started model inversion
+    jacobian_period_s: float  # how often the model Jacobian (for the quantisation noise) is refreshed
+    adapt_updates: int  # memory (camera updates) of the noise adaptation; 0: no adaptation
+    adapt_range: tuple[float, float]  # bounds of the adapted scale of the model-error random walk
+    adapt_prior_travel_mm: float  # the derived noise counts as one update after this much tendon travel
+
+    def __post_init__(self) -> None:
+        try:
+            self._check()
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"FilterSettings: a field has the wrong type ({exc})") from None
+
+    def _check(self) -> None:
+        checks = {
+            "control_rate_hz": self.control_rate_hz > 0,
+            "variant": self.variant in VARIANTS,
+            "camera_sigma": len(self.camera_sigma) == 3 and all(s > 0 for s in self.camera_sigma),
+            "camera_frame": len(self.camera_frame) == 4 and self.camera_frame[1] > 0,
+            "encoder_sigma_mm": self.encoder_sigma_mm >= 0,
+            "direction_deadband_mm": self.direction_deadband_mm >= 0,
+            "bias_sigma": len(self.bias_sigma) == 3 and all(s > 0 for s in self.bias_sigma),
+            "bias_travel_mm": self.bias_travel_mm > 0,
+            "bias_time_s": self.bias_time_s > 0,
+            "reversal_sigma": len(self.reversal_sigma) == 3 and all(s >= 0 for s in self.reversal_sigma),
+            "reversal_keep": 0.0 <= self.reversal_keep <= 1.0,
+            "gate_probability": 0.0 < self.gate_probability < 1.0,
+            "reacquire_after": self.reacquire_after >= 1,
+            "history_s": self.history_s > 0,
+            "fk_tolerance_mm": self.fk_tolerance_mm > 0,
+            "jacobian_period_s": self.jacobian_period_s >= 0,
+            "adapt_updates": self.adapt_updates >= 0,
+            "adapt_range": len(self.adapt_range) == 2 and 0 < self.adapt_range[0] <= 1.0 <= self.adapt_range[1],
+            "adapt_prior_travel_mm": self.adapt_prior_travel_mm > 0,
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not ok or not np.all(np.isfinite(np.asarray(value, dtype=float) if name != "variant" else 0.0)):
+                raise InputError(f"FilterSettings.{name} = {value!r} is not valid")
+
+    @property
+    def gate_d2(self) -> float:
+        """Squared Mahalanobis distance above which a camera sample is rejected."""
+        return float(chi2.ppf(self.gate_probability, 3))
+
+    @property
+    def R_camera(self) -> np.ndarray:
+        """Camera noise covariance in the base frame (mm^2, deg^2)."""
+        rot, scale, _, _ = self.camera_frame
+        sx, sy, sp = self.camera_sigma
+        A = planar_rotation(math.radians(rot)).T / scale  # d(base xy) / d(camera xy)
+        R = np.zeros((3, 3))
+        R[:2, :2] = A @ np.diag([sx**2, sy**2]) @ A.T
+        R[2, 2] = sp**2
+        return R
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d) -> "FilterSettings":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        missing = names - set(d)
+        if unknown or missing:
+            raise InputError(
+                f"filter settings: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}"
+            )
+        kw = dict(d)
+        tuples = {"camera_sigma", "camera_frame", "bias_sigma", "reversal_sigma", "adapt_range"}
+        ints = {"reacquire_after", "adapt_updates"}
+        for k in tuples:
+            kw[k] = tuple(float(v) for v in kw[k])
+        for k in ints:
+            kw[k] = int(kw[k])
+        kw["variant"] = str(kw["variant"])
+        for k in names - tuples - ints - {"variant"}:
+            kw[k] = float(kw[k])
+        return cls(**kw)
+
+
+def model_accuracy_sigma(desc: Description, variant: str) -> tuple[float, float, float]:
+    """A-priori 1-sigma model error (x_mm, y_mm, phi_deg) of a model variant.
+
+    From the paper's measured mean absolute errors (:data:`PAPER_MODEL_MAE`): for a
+    zero-mean Gaussian, the mean of |e| is sigma sqrt(2/pi) in 1-D and the mean of the
+    Euclidean norm of an isotropic 2-D error is sigma sqrt(pi/2). Position errors scale
+    with the catheter length (ASSUMED: the same relative accuracy), heading errors do not.
+    """
+    if variant not in PAPER_MODEL_MAE:
+        raise InputError(f"unknown model variant {variant!r}; choose one of {', '.join(PAPER_MODEL_MAE)}")
+    pos_mae, phi_mae = PAPER_MODEL_MAE[variant]
+    length = sum(s.length_mm for s in desc.segments)
+    s_xy = pos_mae * (length / PAPER_CATHETER_LENGTH_MM) / math.sqrt(math.pi / 2.0)
+    s_phi = phi_mae * math.sqrt(math.pi / 2.0)
+    return (s_xy, s_xy, s_phi)
+
+
+def filter_settings_for(
+    desc: Description, sensors: SensorSpec, *, control_rate_hz: float, variant: Literal["improved", "simplified", "pcc"] | str = "improved"
+) -> FilterSettings:
+    """Derive the filter's settings from the model's description and the sensors.
+
+    - camera noise, frame: ``sensors.camera`` sigmas; the description's calibrated
+      ``camera_misalignment`` effect (identity if none) maps them to the base frame;
+    - encoder: quantisation 1-sigma ``resolution / sqrt(12)``; direction deadband of
+      1.5 counts (a one-count change, e.g. a servo dithering at rest, is not a reversal;
+      two counts are); warm-start tolerance 1 % of a count;
+    - model error: a-priori sigma from the paper's measured accuracy of ``variant``
+      (:func:`model_accuracy_sigma`); as a random walk it builds up by that much over one
+      tendon stroke (``D0 * bending limit``, eq. 18: the model is exact straight, paper V:
+      its error grows with the bending) and, at rest, over :data:`MODEL_ERROR_REST_TIME_S`;
+      a tendon reversal renews its uncertainty by the same sigma (friction and play change
+      sides) and keeps its estimate (``reversal_keep = 1``: compliance, coupling, a tip load,
+      drift or a friction-coefficient error persist through a reversal);
+    - noise adaptation: 1 s of camera frames of memory, the random walk scaled within
+      :data:`ADAPT_RANGE`; the derived value weighs as one frame at the drive's rate limit;
+    - gate: chi-square at :data:`GATE_PROBABILITY`; re-acquisition after the smallest
+      n >= 2 with ``outlier_prob ** n < REACQUIRE_FALSE_ALARM``;
+    - history: three times (latency + camera period), at least 0.25 s; the Jacobian of
+      the quantisation noise is refreshed once per camera period (it only scales Q_e).
+    """
+    if not (isinstance(control_rate_hz, (int, float)) and math.isfinite(control_rate_hz) and control_rate_hz > 0):
+        raise InputError(f"control_rate_hz must be a positive number, got {control_rate_hz!r}")
+    cam, enc = sensors.camera, sensors.encoder
+    res = enc.resolution_mm
+    # A perfect (zero-noise) camera would make R singular: floor at 1 % of a count / 1e-4 deg.
+    sigma = (max(cam.noise_xy_mm, 0.01 * res, 1e-6), max(cam.noise_xy_mm, 0.01 * res, 1e-6), max(cam.noise_phi_deg, 1e-4))
+    p_out = cam.outlier_prob
+    if p_out <= 0.0:
+        n_reacq = 2
+    else:
+        n_reacq = max(2, math.ceil(math.log(REACQUIRE_FALSE_ALARM) / math.log(min(p_out, 0.5))))
+    return FilterSettings(
+        control_rate_hz=float(control_rate_hz),
+        variant=str(variant),
+        camera_sigma=sigma,
+        camera_frame=tuple(float(v) for v in camera_params(desc)),
+        encoder_sigma_mm=res / math.sqrt(12.0),
+        direction_deadband_mm=1.5 * res,
+        bias_sigma=model_accuracy_sigma(desc, variant),
+        bias_travel_mm=desc.q_bend_limit_mm(),
+        bias_time_s=MODEL_ERROR_REST_TIME_S,
+        reversal_sigma=model_accuracy_sigma(desc, variant),
+        reversal_keep=1.0,
+        gate_probability=GATE_PROBABILITY,
+        reacquire_after=n_reacq,
+        history_s=max(0.25, 3.0 * (cam.latency_s + 1.0 / cam.rate_hz)),
+        fk_tolerance_mm=max(0.01 * res, 1e-9),
+        jacobian_period_s=1.0 / cam.rate_hz,
+        adapt_updates=max(1, round(ADAPT_MEMORY_S * cam.rate_hz)),
+        adapt_range=ADAPT_RANGE,
+        adapt_prior_travel_mm=desc.limits.q_rate_mm_s / cam.rate_hz,
+    )
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A camera sample the filter did not use: why, and how far it was from the estimate."""
+
+    t_taken_s: float
+    t_arrival_s: float
+    reason: Literal["gate", "stale", "non-finite"]
+    mahalanobis2: float = float("nan")
+
+
+@dataclass
+class EstimatorCounts:
+    """Running totals of what happened to inputs (for reports and tests)."""
+
+    steps: int = 0
+    not_ok: int = 0
+    camera_used: int = 0
+    camera_rejected: int = 0
+    camera_dropouts: int = 0
+    reacquisitions: int = 0
+    out_of_order: int = 0
+    fk_fallbacks: int = 0
+    resets: int = 0
+
+
+@dataclass(frozen=True)
+class _Meas:
+    """A camera sample ready to apply: base-frame pose, its noise, and the model at t_taken."""
+
+    t_s: float
+    t_arrival_s: float
+    z: np.ndarray  # (3,) base frame
+    R: np.ndarray  # (3, 3)
+    m: np.ndarray  # (3,) model pose at t_taken
+    C: np.ndarray  # (7,) at t_taken: discounted cumulative model-error variance, random walk (3) and
+    # reversal renewals (3), and the number of reversals so far (see _bias_noise)
+    Qe: np.ndarray  # (3, 3) model-pose noise at t_taken
+
+
+@dataclass(frozen=True)
+class _Anchor:
+    """Filter state at the t_taken of an applied sample (or at the start / a re-acquisition).
+
+    ``lam`` scales the bias random walk per axis (noise adaptation); ``num``/``den`` are the
+    running sums it is the ratio of.
+    """
+
+    t_s: float
+    C: np.ndarray  # (7,) as _Meas.C
+    x: np.ndarray  # (6,)
+    P: np.ndarray  # (6, 6)
+    lam: np.ndarray  # (3,)
+    num: np.ndarray  # (3,)
+    den: np.ndarray  # (3,)
+    meas: _Meas | None = None  # the sample that produced it (None: start or re-acquisition)
+
+
+def _decay(Ca: np.ndarray, Cb: np.ndarray, keep: float) -> float:
+    """Factor by which the model error is kept from Ca to Cb: keep ** (reversals in between)."""
+    n = Cb[6] - Ca[6]
+    return 1.0 if n == 0 else keep**n
+
+
+def _bias_noise(Ca: np.ndarray, Cb: np.ndarray, lam: np.ndarray, keep: float) -> tuple[float, np.ndarray]:
+    """(decay, diagonal of the model-error noise) accumulated from Ca to Cb (C = [D_rw, D_rev, N])."""
+    f = _decay(Ca, Cb, keep)
+    return f, lam * (Cb[:3] - f * f * Ca[:3]) + (Cb[3:6] - f * f * Ca[3:6])
+
+
+def _transition(a: _Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact multi-step prediction from an anchor to an instant with model pose m, cumulative C."""
+    f, q = _bias_noise(a.C, C, a.lam, keep)
+    dC = np.diag(q)
+    Q = np.empty((6, 6))
+    Q[:3, :3] = dC + Qe
+    Q[:3, 3:] = Q[3:, :3] = Q[3:, 3:] = dC
+    F = _F if f == 1.0 else f * _F
+    x, P = kf_predict(a.x, a.P, F=F, Q=Q, u=np.concatenate([m, np.zeros(3)]), B=_B)
+    return x, 0.5 * (P + P.T)
+
+
+def _innovation(x: np.ndarray, P: np.ndarray, meas: _Meas) -> tuple[np.ndarray, np.ndarray, float]:
+    """Heading-unwrapped measurement, its innovation, squared Mahalanobis distance."""
+    z = meas.z.copy()
+    z[2] = x[2] + float(wrap_deg(z[2] - x[2]))  # the camera may wrap phi to [-180, 180)
+    y = z - x[:3]
+    d2 = float(y @ np.linalg.solve(P[:3, :3] + meas.R, y))
+    return z, y, d2
+
+
+class TipEstimator:
+    """Kalman filter of the tip pose from encoders (through the model) and camera samples.
+
+    ``model`` is the controller's model (never the plant's truth); ``p`` its parameter
+    vector (default ``model.p_nominal``; a calibrated vector after calibration). The
+    model's description supplies the drive effects (a calibrated backlash or drift is
+    applied to the encoder readings before the model); the camera frame comes from the
+    settings. See the module docstring for the equations.
+
+    After each :meth:`step`: :attr:`pose_cov` is the 3x3 covariance of the returned pose
+    (mm^2, mm deg, deg^2), :attr:`rejected` lists every rejected camera sample
+    (:class:`Rejection`), :attr:`counts` holds the running totals and :attr:`noise_scale`
+    the adapted scale of the model-error random walk per axis (x, y, phi).
+    """
+
+    def __init__(self, model: CatheterModel, settings: FilterSettings, p: np.ndarray | None = None):
+        self.model = model
+        self.settings = settings
+        self.p = model.p_nominal if p is None else np.asarray(p, dtype=float).copy()
+        if self.p.shape != model.p_nominal.shape or not np.all(np.isfinite(self.p)):
+            raise InputError(f"parameter vector must be {model.p_nominal.size} finite numbers, got {p!r}")
+        self._drive = DriveEffects.of(model.desc)
+        self._R = settings.R_camera
+        self._gate_d2 = settings.gate_d2
+        self._sb2 = np.square(np.asarray(settings.bias_sigma, dtype=float))
+        self._Sb = np.diag(self._sb2)
+        self._enc_var = settings.encoder_sigma_mm**2
+        self._rev2 = np.square(np.asarray(settings.reversal_sigma, dtype=float))
+        self._keep = float(settings.reversal_keep)
+        self._keep2 = self._keep**2
+        self._s_prev: np.ndarray | None = None
+        self._tol_m = settings.fk_tolerance_mm / MM_PER_M
+        self._alpha = 1.0 / settings.adapt_updates if settings.adapt_updates > 0 else 0.0
+        self._lam_lo, self._lam_hi = settings.adapt_range
+        self.rejected: list[Rejection] = []
+        self.counts = EstimatorCounts()
+        self.pose_cov = np.full((3, 3), np.nan)
+        self._t: list[float] = []
+        self._m: list[np.ndarray] = []
+        self._C: list[np.ndarray] = []
+        self._Qe: list[np.ndarray] = []
+        self._pending: list[CameraSample] = []
+        self._tracker = DirectionTracker(model.nseg, settings.direction_deadband_mm)
+        self._tendon_prev: np.ndarray | None = None
+        self._tau_prev: np.ndarray | None = None
+        self._fk_key: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (q_t, s, pose) of the last fk
+        self._J: np.ndarray | None = None
+        self._t_J = -math.inf
+        self._last: Estimate | None = None
+        self._anchors: list[_Anchor] = []
+        self._streak: list[_Meas] = []
+
+    # ---- public --------------------------------------------------------------------
+    @property
+    def rejected_t_taken_s(self) -> tuple[float, ...]:
+        """``t_taken_s`` of every rejected camera sample so far (for the recorder)."""
+        return tuple(r.t_taken_s for r in self.rejected)
+
+    @property
+    def noise_scale(self) -> np.ndarray:
+        """Current adapted scale of the model-error random walk (x, y, phi); 1 = as derived."""
+        return self._anchors[-1].lam.copy() if self._anchors else np.ones(3)
+
+    def step(self, encoder: EncoderState, camera: Sequence[CameraSample]) -> Estimate:
+        """Predict with this encoder reading, apply this step's camera samples at their
+        ``t_taken_s``, and return the estimate at ``encoder.t_s`` (mm, deg). Never raises
+        on bad data: ``ok=False`` then (see the module docstring)."""
+        self.counts.steps += 1
+        self._pending.extend(camera)
+        got = self._model_step(encoder)
+        if got is None:
+            return self._not_ok(encoder.t_s)
+        m, C, Qe = got
+        used = rejected = dropouts = 0
+        pending, self._pending = self._pending, []
+        for smp in sorted(pending, key=lambda c: (c.t_taken_s, c.t_arrival_s)):
+            verdict = self._apply(smp)
+            if verdict == "pending":
+                self._pending.append(smp)
+            elif verdict == "used":
+                used += 1
+            elif verdict == "dropout":
+                dropouts += 1
+            else:
+                rejected += 1
+        self.counts.camera_used += used
+        self.counts.camera_rejected += rejected
+        self.counts.camera_dropouts += dropouts
+        x, P = _transition(self._anchors[-1], m, C, Qe, self._keep)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            self.counts.resets += 1
+            self._anchors = [self._prior_anchor(self._t[-1], m, C, Qe)]
+            self._streak = []
+            return self._not_ok(encoder.t_s)
+        self._trim()
+        self.pose_cov = P[:3, :3].copy()
+        est = Estimate(
+            t_s=float(encoder.t_s),
+            pose=x[:3].copy(),
+            std=np.sqrt(np.diag(P[:3, :3])),
+            model_pose=m.copy(),
+            bias=x[3:].copy(),
+            camera_used=used,
+            camera_rejected=rejected,
+            camera_dropouts=dropouts,
+            ok=True,
+        )
+        self._last = est
+        return est
+
+    # ---- model side ------------------------------------------------------------------
+    def _prior_anchor(self, t: float, m: np.ndarray, C: np.ndarray, Qe: np.ndarray) -> _Anchor:
+        """The a-priori state: pose = model pose, model error 0 with the model's accuracy."""
+        Sb = self._Sb
+        # the derived noise (lam = 1) counts as one update after adapt_prior_travel_mm of travel
+        d0 = self._sb2 * self.settings.adapt_prior_travel_mm / self.settings.bias_travel_mm
+        w0 = d0 * d0 / (np.diag(self._R) + d0) ** 2
+        return _Anchor(t, C.copy(), np.concatenate([m, np.zeros(3)]), np.block([[Sb + Qe, Sb], [Sb, Sb]]),
+                       np.ones(3), w0.copy(), w0.copy())
+
+    def _model_step(self, encoder: EncoderState):
+        """Encoder reading -> (model pose, cumulative C, Q_e), appended to the history; None if unusable."""
+        q_enc = np.asarray(encoder.q_mm, dtype=float)
+        t = float(encoder.t_s)
+        if q_enc.shape != (self.model.nseg,) or not np.all(np.isfinite(q_enc)) or not math.isfinite(t):
+            return None
+        if self._t and t <= self._t[-1]:
+            return None
+        # drive effects of the model's description (calibrated): drift, then the play operator
+        q_t = q_enc + self._drive.drift_mm_s * t
+        if np.any(self._drive.backlash_mm > 0):
+            prev = np.zeros_like(q_t) if self._tendon_prev is None else self._tendon_prev
+            q_t = play_step(prev, q_t, self._drive.backlash_mm)
+        s = self._tracker.peek(q_t)
+        q_m = q_t / MM_PER_M
+        pose_si = tau = None
+        if self._fk_key is not None and np.array_equal(self._fk_key[0], q_t) and np.array_equal(self._fk_key[1], s):
+            pose_si, tau = self._fk_key[2], self._tau_prev  # nothing moved (a hold): the same pose
+        elif self._tau_prev is not None:
+            out = self.model.fk_warm(q_m, s, self.p, self._tau_prev)
+            if np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
+                pose_si, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
+            else:
+                self.counts.fk_fallbacks += 1
+        if pose_si is None:
+            out = self.model.fk(q_m, s, self.p)
+            if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
+                return None
+            pose_si, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
+        if not (np.all(np.isfinite(pose_si)) and np.all(np.isfinite(tau))):
+            return None
+        self._fk_key = (q_t.copy(), s.copy(), pose_si)
+        self._tracker.update(q_t)
+        m = np.array([pose_si[0] * MM_PER_M, pose_si[1] * MM_PER_M, pose_si[2] * DEG_PER_RAD])
+        # Jacobian (mm/mm, deg/mm) for the quantisation noise, refreshed every jacobian_period_s
+        if self._J is None or t - self._t_J >= self.settings.jacobian_period_s:
+            jt = self.model.jac_tau(tau, s, self.p)
+            J = np.asarray(jt[2]) @ np.linalg.inv(np.asarray(jt[3]))
+            J[2] *= DEG_PER_RAD / MM_PER_M
+            if np.all(np.isfinite(J)):
+                self._J, self._t_J = J, t
+        Qe = self._enc_var * (self._J @ self._J.T) if self._J is not None else np.zeros((3, 3))
+        # model-error random walk: bias_sigma^2 per bias_travel_mm of tendon travel and per bias_time_s
+        if self._t:
+            travel = float(np.sum(np.abs(q_t - self._tendon_prev)))
+            dt = t - self._t[-1]
+            C = self._C[-1].copy()
+            # a reversed tendon renews its share of the model error: kept by reversal_keep, renewed by reversal_sigma^2
+            for _ in range(int(np.count_nonzero(s != self._s_prev))):
+                C[:6] *= self._keep2
+                C[3:6] += self._rev2
+                C[6] += 1.0
+            C[:3] += self._sb2 * (travel / self.settings.bias_travel_mm + dt / self.settings.bias_time_s)
+        else:
+            C = np.zeros(7)
+        self._s_prev = s.copy()
+        self._t.append(t)
+        self._m.append(m)
+        self._C.append(C)
+        self._Qe.append(Qe)
+        self._tendon_prev = q_t
+        self._tau_prev = tau
+        if not self._anchors:  # first good reading: the prior is anchored here
+            self._anchors = [self._prior_anchor(t, m, C, Qe)]
+        return m, C, Qe
+
+    def _at(self, t: float):
+        """Model pose, cumulative C and Q_e at time t, linear between the buffered steps."""
+        i = bisect_right(self._t, t) - 1
+        if i >= len(self._t) - 1:
+            return self._m[-1], self._C[-1], self._Qe[-1]
+        t0, t1 = self._t[i], self._t[i + 1]
+        w = (t - t0) / (t1 - t0)
+        lerp = lambda a, b: a + w * (b - a)  # noqa: E731
+        # a reversal is detected at a step: a sample taken before that step is before it
+        C = lerp(self._C[i], self._C[i + 1]) if self._C[i][6] == self._C[i + 1][6] else self._C[i]
+        return lerp(self._m[i], self._m[i + 1]), C, lerp(self._Qe[i], self._Qe[i + 1])
+
+    # ---- camera side -----------------------------------------------------------------
+    def _apply(self, smp: CameraSample) -> str:
+        if not smp.valid:
+            return "dropout"
+        zc = np.array([smp.x_mm, smp.y_mm, smp.phi_deg], dtype=float)
+        t, t_arr = float(smp.t_taken_s), float(smp.t_arrival_s)
+        if not (np.all(np.isfinite(zc)) and math.isfinite(t)):
+            self.rejected.append(Rejection(t, t_arr, "non-finite"))
+            return "rejected"
+        if t > self._t[-1]:
+            return "pending"  # taken after the newest encoder reading: apply when the encoders cover it
+        k = bisect_right([a.t_s for a in self._anchors], t) - 1  # last anchor at or before t
+        later = [a.meas for a in self._anchors[k + 1 :]]
+        if t < self._t[0] or k < 0 or any(mm is None for mm in later):
+            # older than the history, or before a re-acquisition: it cannot be applied exactly
+            self.rejected.append(Rejection(t, t_arr, "stale"))
+            return "rejected"
+        rot, scale, ox, oy = self.settings.camera_frame
+        xy = planar_rotation(math.radians(rot)).T @ ((zc[:2] - np.array([ox, oy])) / scale)
+        m, C, Qe = self._at(t)
+        meas = _Meas(t, t_arr, np.array([xy[0], xy[1], zc[2] - rot]), self._R, m, C, Qe)
+        if later:
+            self.counts.out_of_order += 1
+        new = self._update(self._anchors[k], meas, gate=True)
+        if new is None:
+            if not later:
+                self._maybe_reacquire(meas)
+            return "rejected"
+        self._streak = []
+        anchors = self._anchors[: k + 1] + [new]
+        for mm in later:  # re-apply the samples taken after this one (each was accepted once)
+            anchors.append(self._update(anchors[-1], mm, gate=False))
+        self._anchors = anchors
+        return "used"
+
+    def _update(self, a: _Anchor, meas: _Meas, gate: bool) -> _Anchor | None:
+        """Transition from anchor ``a`` to the sample, gate, update, adapt: the new anchor (None: rejected)."""
+        x, P = _transition(a, meas.m, meas.C, meas.Qe, self._keep)
+        z, y, d2 = _innovation(x, P, meas)
+        if gate and d2 > self._gate_d2:
+            self.rejected.append(Rejection(meas.t_s, meas.t_arrival_s, "gate", d2))
+            return None
+        x, P = kf_update(x, P, z, meas.R, _H)
+        lam, num, den = self._adapt(a, meas, y)
+        return _Anchor(meas.t_s, meas.C, x, 0.5 * (P + P.T), lam, num, den, meas)
+
+    def _adapt(self, a: _Anchor, meas: _Meas, y: np.ndarray):
+        """Covariance matching, per axis: E[y^2] = base + lam dC, base = P_bb(anchor) + Q_e + R.
+        Weighted least squares for lam (weights 1/Var(y^2) = 1/(2 S^2))
+        with exponential forgetting; y^2 clipped at ADAPT_CLIP S so that a few wild
+        innovations (reversal transients) do not set the scale of the typical ones."""
+        if self._alpha <= 0.0 or meas.C[6] != a.C[6]:
+            # (a reversal renewal in the interval: its innovation says nothing clean about lam)
+            return a.lam, a.num, a.den
+        dC = meas.C[:3] - a.C[:3]
+        base = np.diag(a.P[3:, 3:]) + np.diag(meas.Qe) + np.diag(meas.R)
+        S = base + a.lam * dC
+        y2 = np.minimum(y * y, ADAPT_CLIP * S)
+        w = dC / (S * S)
+        al = self._alpha
+        num = (1.0 - al) * a.num + al * w * (y2 - base)
+        den = (1.0 - al) * a.den + al * w * dC
+        return np.clip(num / den, self._lam_lo, self._lam_hi), num, den
+
+    def _maybe_reacquire(self, meas: _Meas) -> None:
+        """After ``reacquire_after`` consecutive rejections that agree with each other, the
+        model error has jumped: restart the bias from the newest sample (covariance R + Q_e)."""
+        self._streak.append(meas)
+        n = self.settings.reacquire_after
+        if len(self._streak) < n:
+            return
+        last = self._streak[-1]
+        a = self._anchors[-1]
+        for prev in self._streak[-n:-1]:
+            d = last.z - last.m - (prev.z - prev.m)
+            d[2] = float(wrap_deg(d[2]))
+            S = last.R + prev.R + last.Qe + prev.Qe + np.diag(_bias_noise(prev.C, last.C, np.maximum(a.lam, 1.0), self._keep)[1])
+            if float(d @ np.linalg.solve(S, d)) > self._gate_d2:
+                self._streak = self._streak[-(n - 1):]
+                return
+        Pb = last.R + last.Qe
+        x = np.concatenate([last.z, last.z - last.m])
+        # the jump is evidence that the model error moves faster than lam says: it enters the
+        # noise adaptation (clipped, as every innovation)
+        xp, _ = _transition(a, last.m, last.C, last.Qe, self._keep)
+        y = last.z - xp[:3]
+        y[2] = float(wrap_deg(y[2]))
+        lam, num, den = self._adapt(a, last, y)
+        self._anchors.append(_Anchor(last.t_s, last.C, x, np.block([[Pb, Pb], [Pb, Pb]]), lam, num, den))
+        self.counts.reacquisitions += 1
+        self._streak = []
+
+    # ---- housekeeping ----------------------------------------------------------------
+    def _trim(self) -> None:
+        t_min = self._t[-1] - self.settings.history_s
+        n = bisect_right(self._t, t_min) - 1
+        if n > 64:  # drop in blocks (amortised O(1))
+            del self._t[:n], self._m[:n], self._C[:n], self._Qe[:n]
+        k = bisect_right([a.t_s for a in self._anchors], t_min) - 1
+        if k > 0:
+            del self._anchors[:k]
+
+    def _not_ok(self, t_s: float) -> Estimate:
+        self.counts.not_ok += 1
+        last = self._last
+        nan3 = np.full(3, np.nan)
+        return Estimate(
+            t_s=float(t_s) if math.isfinite(t_s) else float("nan"),
+            pose=nan3.copy() if last is None else last.pose.copy(),
+            std=nan3.copy() if last is None else last.std.copy(),
+            model_pose=nan3.copy() if last is None else last.model_pose.copy(),
+            bias=nan3.copy() if last is None else last.bias.copy(),
+            ok=False,
+        )

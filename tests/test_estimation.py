@@ -1,0 +1,346 @@
+"""The tip estimator: hand-computed Kalman steps, exact latency handling, dropouts, outliers,
+bad encoder readings, determinism, and the filter against model-alone and camera-alone.
+
+Synthetic runs are generated from the model itself: encoder readings on the 1 um grid ->
+model pose (directions as the estimator's own rule) -> truth = model pose + an injected
+model error; camera = truth + seeded noise, with latency, dropouts and outliers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.conventions import directions_from_sequence
+from tdscr_ctrl.errors import InputError
+from tdscr_ctrl.estimation import (
+    PAPER_MODEL_MAE,
+    FilterSettings,
+    TipEstimator,
+    filter_settings_for,
+    model_accuracy_sigma,
+)
+from tdscr_ctrl.model.effects import camera_from_base, effect
+from tdscr_ctrl.sensor_spec import CameraSpec, SensorSpec
+from tdscr_ctrl.signals import CameraSample, EncoderState
+
+RATE = 200.0
+RES = 1e-3
+
+
+@pytest.fixture(scope="module")
+def settings(paper_desc):
+    return filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE)
+
+
+def sinus_q(n, rate=RATE, amp=(2.0, 1.5), f=(0.5, 0.8)):
+    """Encoder readings on the 1 um grid: both tendons moving, both directions."""
+    t = np.arange(n) / rate
+    q = np.c_[amp[0] * np.sin(2 * np.pi * f[0] * t), amp[1] * np.sin(2 * np.pi * f[1] * t + 0.7)]
+    return t, np.round(q / RES) * RES
+
+
+def model_poses(model, q, deadband_mm):
+    d = directions_from_sequence(q, deadband_mm)
+    out = model.tip_pose(q, d)
+    return np.c_[out["x_mm"], out["y_mm"], out["phi_deg"]]
+
+
+def camera_stream(truth, t, every, latency_steps, sigma, seed, outliers=(), dropouts=()):
+    """{arrival step: [CameraSample]} for frames every ``every`` steps (frame index in outliers/dropouts)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for i, k in enumerate(range(0, len(t), every)):
+        z = truth[k] + rng.standard_normal(3) * sigma
+        if i in outliers:
+            z = truth[k] + 30.0 * np.asarray(sigma)
+        valid = i not in dropouts
+        s = CameraSample(float(t[k]), float(t[k]) + latency_steps / RATE, *(z if valid else (np.nan,) * 3), valid=valid)
+        out.setdefault(k + latency_steps, []).append(s)
+    return out
+
+
+def run(est, t, q, stream, nan_steps=()):
+    res = []
+    for k in range(len(t)):
+        qk = (math.nan, math.nan) if k in nan_steps else (float(q[k, 0]), float(q[k, 1]))
+        res.append(est.step(EncoderState(float(t[k]), qk), stream.get(k, [])))
+    return res
+
+
+SIGMA = np.array([0.1, 0.1, 0.5])
+
+
+# ---- settings ------------------------------------------------------------------------
+def test_settings_derivation_and_round_trip(paper_desc, settings):
+    cam = CameraSpec()
+    assert settings.camera_sigma == (cam.noise_xy_mm, cam.noise_xy_mm, cam.noise_phi_deg)
+    np.testing.assert_allclose(settings.R_camera, np.diag([0.01, 0.01, 0.25]))
+    assert settings.encoder_sigma_mm == pytest.approx(RES / math.sqrt(12))
+    # a-priori model error from the paper's MAE: sigma_xy = MAE / sqrt(pi/2), sigma_phi = MAE sqrt(pi/2)
+    pos, phi = PAPER_MODEL_MAE["improved"]
+    assert settings.bias_sigma[0] == pytest.approx(pos / math.sqrt(math.pi / 2))
+    assert settings.bias_sigma[2] == pytest.approx(phi * math.sqrt(math.pi / 2))
+    assert settings.bias_travel_mm == pytest.approx(paper_desc.q_bend_limit_mm())
+    assert model_accuracy_sigma(paper_desc, "pcc")[0] > model_accuracy_sigma(paper_desc, "simplified")[0] > settings.bias_sigma[0]
+    assert settings.reacquire_after == 3  # 0.01 ** 3 < 1e-6
+    assert FilterSettings.from_dict(settings.to_dict()) == settings
+    with pytest.raises(InputError):
+        FilterSettings.from_dict({**settings.to_dict(), "bogus": 1})
+    with pytest.raises(InputError):
+        dataclasses.replace(settings, camera_sigma=(0.1, -1.0, 0.5))
+    with pytest.raises(InputError):
+        filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=float("nan"))
+
+
+def test_camera_frame_from_a_calibrated_description(paper_desc, paper_model):
+    cam = effect("camera_misalignment", rotation_deg=3.0, scale=1.02, offset_x_mm=0.8, offset_y_mm=-0.5)
+    desc = paper_desc.with_effects((cam,))
+    st = filter_settings_for(desc, SensorSpec(), control_rate_hz=RATE)
+    assert st.camera_frame == (3.0, 1.02, 0.8, -0.5)
+    t, q = sinus_q(200)
+    truth = model_poses(paper_model, q, st.direction_deadband_mm) + np.array([0.4, -0.3, 1.0])
+    xc, yc, pc = camera_from_base(truth[:, 0], truth[:, 1], truth[:, 2], *st.camera_frame)
+    seen = np.c_[xc, yc, pc]
+    stream = {k: [CameraSample(t[k], t[k], *seen[k])] for k in range(0, 200, 6)}
+    est = run(TipEstimator(paper_model, st), t, q, stream)
+    err = est[-1].pose - truth[-1]
+    assert np.all(np.abs(err) < [0.01, 0.01, 0.02])  # base frame, not camera frame
+    assert est[-1].bias == pytest.approx([0.4, -0.3, 1.0], abs=0.02)
+
+
+# ---- the Kalman filter against hand-computed steps ---------------------------------------
+def test_linear_case_matches_hand_computed_kalman_steps(paper_model, settings):
+    """Catheter at rest: the model pose is constant, the bias a random walk in time only.
+
+    Reference: a 3-state bias filter written out here (independently of the 6-state filterpy
+    filter of the estimator): P- = P + Sb dt/T; S = P- + Qe + R; K = P- S^-1;
+    b += K (z - m - b); P = P- - K S K^T; the estimate is m + b with covariance P + Qe.
+    """
+    st = dataclasses.replace(settings, adapt_updates=0)
+    q = np.array([1.0, 0.5])
+    n = 12
+    t = np.arange(n) / RATE
+    b_true = np.array([0.3, -0.2, 1.0])
+    # model pose and Jacobian from a different path of the model (fk_jac, not fk_warm/jac_tau)
+    pose_si, J_si = (np.asarray(v) for v in paper_model.fk_jac(q / 1e3, [1.0, 1.0], paper_model.p_nominal))
+    m = np.array([pose_si[0, 0] * 1e3, pose_si[1, 0] * 1e3, math.degrees(pose_si[2, 0])])
+    assert m[2] == pytest.approx(math.degrees((q[0] + q[1]) / 1.4), abs=1e-9)  # heading = sum q / D0 (eq. 18)
+    J = J_si.copy()
+    J[2] *= 180.0 / math.pi / 1e3
+    Qe = st.encoder_sigma_mm**2 * J @ J.T
+    R = st.R_camera
+    Sb = np.diag(np.square(st.bias_sigma))
+    rng = np.random.default_rng(4)
+    zs = m + b_true + rng.standard_normal((n, 3)) * SIGMA
+
+    est = TipEstimator(paper_model, st)
+    b, P = np.zeros(3), Sb.copy()
+    for k in range(n):
+        e = est.step(EncoderState(float(t[k]), tuple(q)), [CameraSample(float(t[k]), float(t[k]), *zs[k])])
+        if k > 0:
+            P = P + Sb * (1.0 / RATE) / st.bias_time_s
+        S = P + Qe + R
+        K = P @ np.linalg.inv(S)
+        b = b + K @ (zs[k] - m - b)
+        P = P - K @ S @ K.T
+        np.testing.assert_allclose(e.model_pose, m, atol=1e-9)
+        np.testing.assert_allclose(e.bias, b, atol=1e-9)
+        np.testing.assert_allclose(e.pose, m + b, atol=1e-9)
+        np.testing.assert_allclose(est.pose_cov, P + Qe, atol=1e-9)
+    # and the very first step, by hand: b1 = Sb (Sb + Qe + R)^-1 (z - m)
+    e1 = TipEstimator(paper_model, st).step(EncoderState(0.0, tuple(q)), [CameraSample(0.0, 0.0, *zs[0])])
+    np.testing.assert_allclose(e1.bias, Sb @ np.linalg.solve(Sb + Qe + R, zs[0] - m), atol=1e-12)
+
+
+# ---- latency ---------------------------------------------------------------------------
+def brute_force_rollback(settings, t, q, m, stream):
+    """Reference for latency: a 6-state KF stepped at every control step; a delayed sample
+    rolls the filter back to the step it was taken at, updates, and re-propagates step by
+    step to now. No closed form, no anchors (encoder quantisation noise off: Q_e = 0). The model
+    error's random walk grows with tendon travel and time; at each tendon reversal (directions
+    by CONVENTIONS rule 8 with the filter's deadband) it is scaled by reversal_keep and renewed
+    by reversal_sigma^2."""
+    F = np.block([[np.zeros((3, 3)), np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
+    H = np.hstack([np.eye(3), np.zeros((3, 3))])
+    sb2 = np.square(settings.bias_sigma)
+    R = settings.R_camera
+    n = len(t)
+    xs, Ps, dQ = [None] * n, [None] * n, [None] * n
+    Sb = np.diag(sb2)
+    xs[0], Ps[0] = np.r_[m[0], 0, 0, 0], np.block([[Sb, Sb], [Sb, Sb]])
+    dirs = directions_from_sequence(q, settings.direction_deadband_mm)
+    rev2 = np.square(settings.reversal_sigma)
+    Fk = [F] * n
+    for k in range(1, n):
+        travel = np.abs(q[k] - q[k - 1]).sum()
+        r = np.count_nonzero(dirs[k] != dirs[k - 1])
+        # a reversal: b -> keep b + renewal (each), then the random walk of this step's travel
+        renew = sum(settings.reversal_keep ** (2 * i) for i in range(r)) * rev2
+        dC = np.diag(sb2 * (travel / settings.bias_travel_mm + (t[k] - t[k - 1]) / settings.bias_time_s) + renew)
+        dQ[k] = np.block([[dC, dC], [dC, dC]])
+        Fk[k] = settings.reversal_keep**r * F
+    out = []
+    for k in range(n):
+        if k > 0:
+            xs[k] = Fk[k] @ xs[k - 1] + np.r_[m[k], 0, 0, 0]
+            Ps[k] = Fk[k] @ Ps[k - 1] @ Fk[k].T + dQ[k]
+        for smp in stream.get(k, []):
+            j = int(round(smp.t_taken_s * RATE))
+            y = smp.pose() - H @ xs[j]
+            S = H @ Ps[j] @ H.T + R
+            K = Ps[j] @ H.T @ np.linalg.inv(S)
+            xs[j] = xs[j] + K @ y
+            Ps[j] = (np.eye(6) - K @ H) @ Ps[j]
+            for i in range(j + 1, k + 1):  # re-propagate to now
+                xs[i] = Fk[i] @ xs[i - 1] + np.r_[m[i], 0, 0, 0]
+                Ps[i] = Fk[i] @ Ps[i - 1] @ Fk[i].T + dQ[i]
+        out.append((xs[k][:3].copy(), Ps[k][:3, :3].copy()))
+    return out
+
+
+@pytest.mark.parametrize("keep", [1.0, 0.5])
+def test_latency_closed_form_equals_brute_force_rollback(paper_model, settings, keep):
+    st = dataclasses.replace(settings, adapt_updates=0, encoder_sigma_mm=0.0, reversal_keep=keep)
+    t, q = sinus_q(240)
+    m = model_poses(paper_model, q, st.direction_deadband_mm)
+    truth = m + np.array([0.5, -0.4, 2.0]) + 0.3 * np.sin(t)[:, None]
+    stream = camera_stream(truth, t, every=6, latency_steps=10, sigma=SIGMA, seed=1)
+    est = TipEstimator(paper_model, st)
+    got = run(est, t, q, stream)
+    assert est.counts.camera_rejected == 0 and est.counts.camera_used > 30
+    assert np.count_nonzero(np.diff(directions_from_sequence(q, st.direction_deadband_mm), axis=0)) >= 2
+    # the reference runs on the estimator's own model poses (the filter's input; fk_warm agrees
+    # with the batch fk only to the warm-start tolerance)
+    ref = brute_force_rollback(st, t, q, np.array([e.model_pose for e in got]), stream)
+    for e, (x_ref, P_ref) in zip(got, ref):
+        np.testing.assert_allclose(e.pose, x_ref, atol=1e-9)
+        np.testing.assert_allclose(e.std, np.sqrt(np.diag(P_ref)), atol=1e-9)
+    np.testing.assert_allclose(est.pose_cov, ref[-1][1], atol=1e-12)
+
+
+def test_delayed_camera_ends_where_undelayed_camera_ends(paper_model, settings):
+    """Same samples, 50 ms latency or none (adaptation and quantisation noise on): once the
+    delayed ones are in, the estimate is the same, bit for bit."""
+    t, q = sinus_q(260)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    truth = m + np.array([0.5, -0.4, 2.0])
+    late = camera_stream(truth[:240], t[:240], every=6, latency_steps=10, sigma=SIGMA, seed=2)
+    now = camera_stream(truth[:240], t[:240], every=6, latency_steps=0, sigma=SIGMA, seed=2)
+    a = run(TipEstimator(paper_model, settings), t, q, late)
+    b = run(TipEstimator(paper_model, settings), t, q, now)
+    assert not np.array_equal(a[200].pose, b[200].pose)  # in flight, the delayed one knows less
+    for attr in ("pose", "std", "bias"):
+        np.testing.assert_array_equal(getattr(a[-1], attr), getattr(b[-1], attr))
+
+
+def test_out_of_order_samples_are_rolled_back(paper_model, settings):
+    t, q = sinus_q(200)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    stream = camera_stream(m + [0.3, 0.2, -1.0], t, every=6, latency_steps=10, sigma=SIGMA, seed=3)
+    swapped = {k: list(v) for k, v in stream.items()}
+    # two consecutive frames arrive swapped: the later-taken one first
+    k1, k2 = sorted(swapped)[5], sorted(swapped)[6]
+    swapped[k1], swapped[k2] = swapped[k2], swapped[k1]
+    est = TipEstimator(paper_model, settings)
+    a = run(est, t, q, swapped)
+    b = run(TipEstimator(paper_model, settings), t, q, stream)
+    assert est.counts.out_of_order == 1
+    np.testing.assert_allclose(a[-1].pose, b[-1].pose, atol=1e-9)
+    np.testing.assert_allclose(a[-1].std, b[-1].std, atol=1e-9)
+
+
+# ---- dropouts, outliers, bad readings -------------------------------------------------
+def test_dropouts_predict_only_and_the_covariance_grows(paper_model, settings):
+    t, q = sinus_q(200)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    drop = set(range(10, 20))  # frames 10..19: steps 60..114
+    stream = camera_stream(m + [0.3, 0.2, -1.0], t, every=6, latency_steps=0, sigma=SIGMA, seed=5, dropouts=drop)
+    est = TipEstimator(paper_model, settings)
+    res = run(est, t, q, stream)
+    assert est.counts.camera_dropouts == len(drop)
+    assert sum(e.camera_dropouts for e in res) == len(drop)
+    window = res[61:114]
+    var = [np.sum(e.std**2) for e in window]
+    assert all(b > a for a, b in zip(var, var[1:]))  # moving catheter: grows at every step
+    for e in window:  # prediction only: the model error stays where the last sample left it
+        np.testing.assert_array_equal(e.bias, window[0].bias)
+        np.testing.assert_allclose(e.pose, e.model_pose + e.bias, atol=1e-12)
+    assert all(e.ok for e in res)
+
+
+def test_outliers_are_gated_counted_and_change_nothing(paper_model, settings):
+    t, q = sinus_q(200)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    truth = m + [0.3, 0.2, -1.0]
+    wild = camera_stream(truth, t, every=6, latency_steps=10, sigma=SIGMA, seed=6, outliers={12, 20})
+    lost = camera_stream(truth, t, every=6, latency_steps=10, sigma=SIGMA, seed=6, dropouts={12, 20})
+    est = TipEstimator(paper_model, settings)
+    a = run(est, t, q, wild)
+    b = run(TipEstimator(paper_model, settings), t, q, lost)
+    assert est.counts.camera_rejected == 2 and est.counts.reacquisitions == 0
+    assert sum(e.camera_rejected for e in a) == 2
+    assert est.rejected_t_taken_s == pytest.approx((t[72], t[120]))
+    assert all(r.reason == "gate" and r.mahalanobis2 > settings.gate_d2 for r in est.rejected)
+    for ea, eb in zip(a, b):
+        np.testing.assert_array_equal(ea.pose, eb.pose)
+
+
+def test_a_jump_of_the_model_error_is_reacquired(paper_model, settings):
+    """A catheter at rest (no reversal renews the error) whose model error jumps: gated at
+    first, then re-acquired from consecutive samples that agree with each other."""
+    t = np.arange(240) / RATE
+    q = np.tile([1.2, -0.8], (240, 1))
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    truth = m + np.where(t[:, None] < 0.5, [0.2, 0.1, 0.5], [3.2, -2.9, 8.5])  # a 3 mm, 8 deg jump
+    stream = camera_stream(truth, t, every=6, latency_steps=10, sigma=0.2 * SIGMA, seed=7)
+    est = TipEstimator(paper_model, settings)
+    res = run(est, t, q, stream)
+    assert est.counts.reacquisitions == 1 and est.counts.camera_rejected == settings.reacquire_after
+    assert np.all(np.abs(res[-1].pose - truth[-1]) < [0.05, 0.05, 0.2])
+
+
+def test_nan_encoder_gives_not_ok_and_loses_no_camera_sample(paper_model, settings):
+    t, q = sinus_q(120)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    stream = camera_stream(m + [0.3, 0.2, -1.0], t, every=6, latency_steps=10, sigma=SIGMA, seed=8)
+    nan_steps = {40, 41, 52}  # 40 and 52 are arrival steps: their samples are applied at 42 and 53
+    assert 40 in stream and 52 in stream and 42 not in stream and 53 not in stream
+    est = TipEstimator(paper_model, settings)
+    res = run(est, t, q, stream, nan_steps=nan_steps)
+    assert [k for k, e in enumerate(res) if not e.ok] == sorted(nan_steps)
+    assert all(np.all(np.isfinite(e.pose)) for e in res)
+    assert res[42].camera_used == 1 and res[53].camera_used == 1
+    assert est.counts.camera_used == sum(len(v) for k, v in stream.items() if k < 120)
+    # time that does not advance is bad input too
+    e = est.step(EncoderState(float(t[-1]), (0.0, 0.0)), [])
+    assert not e.ok
+    assert est.step(EncoderState(float(t[-1]) + 1 / RATE, tuple(q[-1])), []).ok
+
+
+def test_replay_determinism(paper_model, settings):
+    t, q = sinus_q(200)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    stream = camera_stream(m + [0.3, 0.2, -1.0], t, every=6, latency_steps=10, sigma=SIGMA, seed=9,
+                           outliers={4}, dropouts={9})
+    a = run(TipEstimator(paper_model, settings), t, q, stream)
+    b = run(TipEstimator(paper_model, settings), t, q, stream)
+    for ea, eb in zip(a, b):
+        for attr in ("pose", "std", "model_pose", "bias"):
+            np.testing.assert_array_equal(getattr(ea, attr), getattr(eb, attr))
+        assert (ea.camera_used, ea.camera_rejected, ea.camera_dropouts, ea.ok) == (eb.camera_used, eb.camera_rejected, eb.camera_dropouts, eb.ok)
+
+
+# ---- against model-alone and camera-alone, on the simulated plant ----------------------
+@pytest.mark.parametrize("plant", ["default", "compliance"])
+def test_filter_beats_model_and_camera_on_a_short_simulated_run(plant):
+    from tdscr_ctrl.bench.estimation import evaluate_plant
+
+    c = evaluate_plant(plant, duration_s=2.5, control_rate_hz=200.0)
+    assert c.filter.pos_mae_mm < min(c.model.pos_mae_mm, c.camera.pos_mae_mm)
+    assert c.filter.phi_mae_deg < min(c.model.phi_mae_deg, c.camera.phi_mae_deg)
+    assert c.camera_used > 50
+    assert 0.0 < c.nees_inside_95 <= 1.0
