@@ -44,7 +44,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .conventions import MM_PER_M, PULL, RELEASE, initial_direction
+from .conventions import MM_PER_M, PULL, RELEASE, DirectionTracker  # noqa: F401  (DirectionTracker re-exported)
 from .description import Description
 from .errors import InputError
 from .signals import CameraSample, EncoderState, SafetyReport, Setpoint
@@ -81,33 +81,6 @@ class Camera(Protocol):
     returned before, in arrival order; a dropout frame comes as ``valid=False`` with NaN pose."""
 
     def poll(self, t_s: float) -> list[CameraSample]: ...
-
-
-class DirectionTracker:
-    """CONVENTIONS rule 8 one step at a time: the direction of each tendon's last motion.
-
-    Starts from the straight catheter (reference 0, direction +1 as ``initial_direction``
-    gives at 0); ``update(q_mm)`` records a motion larger than ``deadband_mm`` from the
-    position of the last recorded motion and returns the directions (+1 pulled, -1
-    released). Over a sequence it gives what ``conventions.directions_from_sequence`` gives.
-    """
-
-    def __init__(self, n: int, deadband_mm: float = 1e-9, q0_mm=None):
-        q0 = np.zeros(n) if q0_mm is None else np.asarray(q0_mm, dtype=float).copy()
-        self.deadband_mm = float(deadband_mm)
-        self.ref_mm = np.zeros(n) if q0_mm is None else q0.copy()
-        self.dirs = initial_direction(q0).astype(float)
-
-    def peek(self, q_mm) -> np.ndarray:
-        dq = np.asarray(q_mm, dtype=float) - self.ref_mm
-        return np.where(np.abs(dq) > self.deadband_mm, np.where(dq > 0, PULL, RELEASE), self.dirs).astype(float)
-
-    def update(self, q_mm) -> np.ndarray:
-        q = np.asarray(q_mm, dtype=float)
-        moved = np.abs(q - self.ref_mm) > self.deadband_mm
-        self.dirs = self.peek(q)
-        self.ref_mm = np.where(moved, q, self.ref_mm)
-        return self.dirs
 
 
 @dataclass(frozen=True)

@@ -53,26 +53,45 @@ def initial_direction(q_mm) -> np.ndarray:
     return np.where(q < 0.0, RELEASE, PULL).astype(int)
 
 
+class DirectionTracker:
+    """CONVENTIONS rule 8 one step at a time: the direction of each tendon's last motion.
+
+    Starts from the straight catheter (reference 0, direction +1 as ``initial_direction``
+    gives at 0), or from ``q0_mm`` with directions ``dirs0``; ``update(q_mm)`` records a
+    motion larger than ``deadband_mm`` from the position of the last recorded motion and
+    returns the directions (+1 pulled, -1 released).
+    """
+
+    def __init__(self, n: int, deadband_mm: float = 1e-9, q0_mm=None, dirs0=None):
+        q0 = np.zeros(n) if q0_mm is None else np.asarray(q0_mm, dtype=float).copy()
+        self.deadband_mm = float(deadband_mm)
+        self.ref_mm = q0.copy()
+        self.dirs = (initial_direction(q0) if dirs0 is None else np.asarray(dirs0)).astype(float)
+
+    def peek(self, q_mm) -> np.ndarray:
+        dq = np.asarray(q_mm, dtype=float) - self.ref_mm
+        return np.where(np.abs(dq) > self.deadband_mm, np.where(dq > 0, PULL, RELEASE), self.dirs).astype(float)
+
+    def update(self, q_mm) -> np.ndarray:
+        q = np.asarray(q_mm, dtype=float)
+        moved = np.abs(q - self.ref_mm) > self.deadband_mm
+        self.dirs = self.peek(q)
+        self.ref_mm = np.where(moved, q, self.ref_mm)
+        return self.dirs
+
+
 def directions_from_sequence(q_mm, deadband_mm: float = 0.0, initial=None) -> np.ndarray:
     """Motion direction of each tendon at each row of a time-ordered sequence (CONVENTIONS rule 8).
 
-    ``q_mm`` has shape (N, k). A tendon starts from the straight catheter moving with
-    sign(q) (or with ``initial``, shape (k,), when the sequence does not start straight);
-    afterwards its direction is that of its last motion larger than ``deadband_mm``
-    (encoder noise/quantisation), held while it does not move.
+    ``q_mm`` has shape (N, k). A tendon starts from the straight catheter (or, with
+    ``initial`` (k,), from the first row moving in those directions); afterwards its
+    direction is that of its last motion larger than ``deadband_mm`` (encoder noise,
+    quantisation), held while it does not move. The row-by-row form is
+    :class:`DirectionTracker`.
     """
     q = np.atleast_2d(np.asarray(q_mm, dtype=float))
-    n, k = q.shape
-    out = np.empty((n, k), dtype=int)
-    d = initial_direction(q[0]) if initial is None else np.asarray(initial, dtype=int).copy()
-    ref = q[0].copy() if initial is not None else np.zeros(k)
-    for i in range(n):
-        dq = q[i] - ref
-        moved = np.abs(dq) > deadband_mm
-        d = np.where(moved, np.where(dq > 0, PULL, RELEASE), d)
-        ref = np.where(moved, q[i], ref)
-        out[i] = d
-    return out
+    tr = DirectionTracker(q.shape[1], deadband_mm, None if initial is None else q[0], initial)
+    return np.array([tr.update(row) for row in q], dtype=int).reshape(q.shape)
 
 
 def pose3d_from_planar(x_mm, y_mm, phi_deg, rot_deg, ins_mm):

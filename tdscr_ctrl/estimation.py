@@ -82,7 +82,7 @@ from filterpy.kalman import predict as kf_predict
 from filterpy.kalman import update as kf_update
 from scipy.stats import chi2
 
-from .actuator import DirectionTracker
+from .conventions import DirectionTracker
 from .conventions import DEG_PER_RAD, MM_PER_M, planar_rotation, wrap_deg
 from .description import Description
 from .errors import InputError

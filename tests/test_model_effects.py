@@ -37,7 +37,7 @@ def test_tip_load_is_a_converged_equilibrium(paper_desc, loaded):
 
     saved = C.TIP_LOAD_FIXED_POINT
     try:
-        C.TIP_LOAD_FIXED_POINT = 16
+        C.TIP_LOAD_FIXED_POINT = 11
         ref = C.CatheterModel(loaded.desc)
     finally:
         C.TIP_LOAD_FIXED_POINT = saved

@@ -34,7 +34,7 @@ from ..model.catheter import MECHANICAL_EFFECTS, CatheterModel
 from ..model.effects import DriveEffects, camera_params, play_step
 from ..sensor_spec import SensorSpec
 from ..signals import EncoderState, Setpoint
-from ..actuator import DirectionTracker
+from ..conventions import DirectionTracker
 from .config import PlantConfig
 from .sensors import SimCamera, encoder_resolutions, quantise
 from .servo import servo_step
