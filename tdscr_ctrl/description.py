@@ -30,6 +30,9 @@ EFFECT_PARAMS: dict[str, tuple[tuple[str, ...], bool]] = {
     "camera_misalignment": (("rotation_deg", "scale", "offset_x_mm", "offset_y_mm"), False),
 }
 
+#: Model variants a description may give a measured accuracy for (model/catheter.py builds them).
+MODEL_VARIANTS = ("improved", "simplified", "pcc")
+
 #: Identity parameters of each effect (the effect switched off).
 EFFECT_NEUTRAL: dict[str, dict[str, float]] = {
     "backlash": {"width_mm": 0.0},
@@ -94,6 +97,8 @@ class Description:
     effects: tuple[Effect, ...] = ()
     text: str = ""
     source: str = ""
+    #: measured open-loop accuracy per model variant: variant -> (pos_mae_mm, ang_mae_deg)
+    accuracy: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def n_segments(self) -> int:
@@ -111,7 +116,7 @@ class Description:
         return replace(self, segments=segs)
 
 
-_TOP = {"name", "description", "catheter", "segment", "limits", "effect"}
+_TOP = {"name", "description", "catheter", "segment", "limits", "effect", "accuracy"}
 _CATHETER = {"D0_mm", "bending_limit_deg"}
 _SEGMENT_REQ = {"name", "length_mm", "cells", "EI_Nm2", "mu"}
 _SEGMENT_OPT = {"backbone_mm", "tendon_mm", "spring_wire_mm", "pitch_mm"}
@@ -199,6 +204,19 @@ def parse_description(data: Mapping[str, Any], path: str = "<description>") -> D
         ins_rate_mm_s=_num(path, "limits.ins_rate_mm_s", lim.get("ins_rate_mm_s", 0.0), nonneg=True),
     )
     effects = tuple(parse_effect(e, path, i, len(segs)) for i, e in enumerate(data.get("effect", []), 1))
+    accuracy = {}
+    for variant, table in data.get("accuracy", {}).items():
+        w = f"accuracy.{variant}."
+        if variant not in MODEL_VARIANTS:
+            raise DescriptionError(path, f"accuracy.{variant}", f"unknown model variant (known: {', '.join(MODEL_VARIANTS)})")
+        if not isinstance(table, dict):
+            raise DescriptionError(path, f"accuracy.{variant}", "must be a table with pos_mae_mm and ang_mae_deg")
+        _only(path, table, {"pos_mae_mm", "ang_mae_deg"}, w)
+        _need(path, table, {"pos_mae_mm", "ang_mae_deg"}, w)
+        accuracy[variant] = (
+            _num(path, w + "pos_mae_mm", table["pos_mae_mm"], positive=True),
+            _num(path, w + "ang_mae_deg", table["ang_mae_deg"], positive=True),
+        )
     keys = [e.key() for e in effects]
     if len(set(keys)) != len(keys):
         raise DescriptionError(path, "effect", f"an effect is listed twice: {keys}")
@@ -211,6 +229,7 @@ def parse_description(data: Mapping[str, Any], path: str = "<description>") -> D
         effects=effects,
         text=str(data.get("description", "")),
         source=str(path),
+        accuracy=accuracy,
     )
 
 
@@ -278,6 +297,8 @@ def description_to_toml(desc: Description, header: str = "") -> str:
             "ins_rate_mm_s": lim.ins_rate_mm_s,
         },
     }
+    if desc.accuracy:
+        data["accuracy"] = {v: {"pos_mae_mm": a[0], "ang_mae_deg": a[1]} for v, a in desc.accuracy.items()}
     if desc.effects:
         data["effect"] = [
             {"name": e.name, **({"segment": e.segment} if e.segment is not None else {}), **dict(e.params)}

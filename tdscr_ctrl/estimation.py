@@ -91,17 +91,6 @@ from .model.effects import DriveEffects, camera_params, play_step
 from .sensor_spec import SensorSpec
 from .signals import CameraSample, EncoderState, Estimate
 
-#: Paper VI-B, Table I (pose control over 20 poses, x in [0, 40] mm, phi in [-45, 90] deg):
-#: mean absolute tip error of the improved model 1.44 mm (Euclidean, position) and
-#: 2.63 deg; the improved model is 46.5 % / 57.6 % better than the simplified model and
-#: 72.7 % / 83.0 % better than PCC in these metrics. -> (position MAE mm, heading MAE deg).
-PAPER_MODEL_MAE: dict[str, tuple[float, float]] = {
-    "improved": (1.44, 2.63),
-    "simplified": (1.44 / (1.0 - 0.465), 2.63 / (1.0 - 0.576)),
-    "pcc": (1.44 / (1.0 - 0.727), 2.63 / (1.0 - 0.830)),
-}
-#: Length of the catheter those errors were measured on (paper V; models/paper_prototype.toml).
-PAPER_CATHETER_LENGTH_MM = 72.6
 #: ASSUMED (no measurement): with the catheter at rest the model error (tendon creep,
 #: thermal drift of the tendon zeros) wanders by the model's accuracy in this time.
 MODEL_ERROR_REST_TIME_S = 60.0
@@ -226,16 +215,20 @@ class FilterSettings:
 def model_accuracy_sigma(desc: Description, variant: str) -> tuple[float, float, float]:
     """A-priori 1-sigma model error (x_mm, y_mm, phi_deg) of a model variant.
 
-    From the paper's measured mean absolute errors (:data:`PAPER_MODEL_MAE`): for a
-    zero-mean Gaussian, the mean of |e| is sigma sqrt(2/pi) in 1-D and the mean of the
-    Euclidean norm of an isotropic 2-D error is sigma sqrt(pi/2). Position errors scale
-    with the catheter length (ASSUMED: the same relative accuracy), heading errors do not.
+    From the description's measured mean absolute errors (``[accuracy.<variant>]``; for the
+    paper prototype its Table I): for a zero-mean Gaussian, the mean of |e| is
+    sigma sqrt(2/pi) in 1-D and the mean of the Euclidean norm of an isotropic 2-D error
+    is sigma sqrt(pi/2).
     """
-    if variant not in PAPER_MODEL_MAE:
-        raise InputError(f"unknown model variant {variant!r}; choose one of {', '.join(PAPER_MODEL_MAE)}")
-    pos_mae, phi_mae = PAPER_MODEL_MAE[variant]
-    length = sum(s.length_mm for s in desc.segments)
-    s_xy = pos_mae * (length / PAPER_CATHETER_LENGTH_MM) / math.sqrt(math.pi / 2.0)
+    if variant not in VARIANTS:
+        raise InputError(f"unknown model variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    if variant not in desc.accuracy:
+        raise InputError(
+            f"description {desc.name!r} ({desc.source or 'in memory'}) has no [accuracy.{variant}] table: the "
+            f"filter needs the model's measured accuracy (pos_mae_mm, ang_mae_deg) to size its model error"
+        )
+    pos_mae, phi_mae = desc.accuracy[variant]
+    s_xy = pos_mae / math.sqrt(math.pi / 2.0)
     s_phi = phi_mae * math.sqrt(math.pi / 2.0)
     return (s_xy, s_xy, s_phi)
 

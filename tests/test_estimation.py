@@ -17,7 +17,6 @@ import pytest
 from tdscr_ctrl.conventions import directions_from_sequence
 from tdscr_ctrl.errors import InputError
 from tdscr_ctrl.estimation import (
-    PAPER_MODEL_MAE,
     FilterSettings,
     TipEstimator,
     filter_settings_for,
@@ -81,7 +80,8 @@ def test_settings_derivation_and_round_trip(paper_desc, settings):
     np.testing.assert_allclose(settings.R_camera, np.diag([0.01, 0.01, 0.25]))
     assert settings.encoder_sigma_mm == pytest.approx(RES / math.sqrt(12))
     # a-priori model error from the paper's MAE: sigma_xy = MAE / sqrt(pi/2), sigma_phi = MAE sqrt(pi/2)
-    pos, phi = PAPER_MODEL_MAE["improved"]
+    pos, phi = paper_desc.accuracy["improved"]
+    assert (pos, phi) == (1.44, 2.63)  # paper Table I, from models/paper_prototype.toml
     assert settings.bias_sigma[0] == pytest.approx(pos / math.sqrt(math.pi / 2))
     assert settings.bias_sigma[2] == pytest.approx(phi * math.sqrt(math.pi / 2))
     assert settings.bias_travel_mm == pytest.approx(paper_desc.q_bend_limit_mm())

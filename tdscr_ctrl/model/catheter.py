@@ -27,13 +27,13 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M, m_to_mm, mm_to_m, rad_to_deg
-from ..description import Description, Effect
+from ..description import MODEL_VARIANTS, Description, Effect
 from ..errors import InputError
 from .geometry import chain_step_cs
 from .propagation import improved_ratio, simplified_ratio
 
 Variant = Literal["improved", "simplified", "pcc"]
-VARIANTS: tuple[Variant, ...] = ("improved", "simplified", "pcc")
+VARIANTS: tuple[Variant, ...] = MODEL_VARIANTS  # type: ignore[assignment]
 
 #: Effects that change the mechanics (the rest act on the drive or on the camera).
 MECHANICAL_EFFECTS = ("compliance", "coupling", "tip_load")
