@@ -1,0 +1,144 @@
+"""``tdscr bench`` section "control": the MPC step, its QP, and the trajectory optimisation.
+
+The MPC is timed at 1 kHz settings (one control period = 1 ms) on states along the
+planned paper path (planners/paper_path.toml): at each sampled knot the encoders are the
+plan's inputs, the estimate is the model's tip with a model error of a few tenths of a
+mm (what the filter reports on the default plant), the reference and the feed-forward
+are the plan's over the horizon. Rows:
+
+- the whole MPC step (linearisation + building the QP + the QP), with the persistent
+  OSQP problem (set up once, updated in place, warm-started) and its QP share;
+- the linearisation alone: compiled C (the default) vs the CasADi VM;
+- the same QPs solved by the persistent OSQP problem and by qpsolvers (which sets up a
+  new OSQP problem on every call): the ratio is qpsolvers / persistent;
+- the trajectory optimisation of the paper path (IK warm start + Opti/Ipopt rounds).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import Row, timing_row
+
+ROOT = Path(__file__).resolve().parents[2]
+SECTION = "control"
+
+
+def _states(model, plan, n: int, horizon_s, lead_s: float, rng):
+    """(y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs) at n knots of the follow phase."""
+    tr = plan.trajectory
+    fol = np.flatnonzero([p == "follow" for p in tr.phase])
+    ks = fol[np.linspace(0, len(fol) - 2, n).astype(int)]
+    out = []
+    for k in ks:
+        t = tr.t_s[k]
+        u = tr.u[k]
+        o = model.tip_pose(u[:2], tr.dirs[k])
+        y = np.array([o["x_mm"], o["y_mm"] + u[3], o["phi_deg"]]) + rng.normal(0.0, [0.2, 0.2, 1.0])
+        ry, ru = tr.sample(t + horizon_s + lead_s)
+        out.append((y, u, tr.dirs[k], u, ry, ru, tr.dirs_at(t + horizon_s + lead_s)))
+    return out
+
+
+def run(quick: bool) -> list[Row]:
+    from ..description import load_description
+    from ..model import build_model
+    from ..mpc import MPC, Linearizer, MPCSettings, solve_with_qpsolvers
+    from ..tasks import load_task
+    from ..trajopt import TrajoptSettings, plan_path
+
+    rows: list[Row] = []
+    desc = load_description(ROOT / "models" / "paper_prototype.toml")
+    model = build_model(desc, "improved")
+    task = load_task(ROOT / "planners" / "paper_path.toml")
+    rng = np.random.default_rng(0)
+
+    # trajectory optimisation of the paper path (the first call also builds the IK's compiled code)
+    plan_path(task, model, TrajoptSettings())
+    reps = 1 if quick else 3
+    times, plan = [], None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        plan = plan_path(task, model, TrajoptSettings())
+        times.append(time.perf_counter() - t0)
+    rows.append(timing_row(SECTION, "trajectory optimisation, paper path (IK + Opti/Ipopt)", np.array(times), "s",
+                           note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, target < 5 s"))
+
+    # the MPC step at 1 kHz settings, persistent OSQP
+    mpc = MPC(model, MPCSettings(), control_rate_hz=1000.0)
+    n_states = 60 if quick else 300
+    states = _states(model, plan, n_states, mpc.horizon_s, mpc.settings.lead_s, rng)
+    step_t, qp_t, iters = [], [], []
+    for rep in range(2 if quick else 5):
+        for y, u, d, up, ry, ru, rd in states:
+            r = mpc.step(y_est=y, u_meas=u, dirs=d, u_prev=up, ref_y=ry, ref_u=ru, ref_dirs=rd)
+            if rep == 0:
+                continue  # warm-up pass (compiled code loaded, caches)
+            step_t.append(r.step_time_s)
+            qp_t.append(r.qp_time_s)
+            iters.append(r.iterations)
+    step_t, qp_t = np.array(step_t), np.array(qp_t)
+    share = float(np.median(qp_t) / np.median(step_t))
+    rows.append(timing_row(SECTION, "MPC step (linearisation + QP), persistent OSQP", step_t, "ms",
+                           note=f"target median < 2 ms (1 kHz: < 1 ms); N = {mpc.settings.horizon}, "
+                                f"{mpc.structure.n} variables, {mpc.structure.m} constraints",
+                           extra={"holds": int(mpc.counts['hold'])}))
+    rows.append(timing_row(SECTION, "  of which the QP (OSQP update + warm-started solve)", qp_t, "ms",
+                           note=f"{100 * share:.0f} % of the step; OSQP iterations median {np.median(iters):.0f}"))
+
+    # linearisation alone: compiled vs CasADi VM
+    lin_c = Linearizer(model, compile=True)
+    lin_vm = Linearizer(model, compile=False)
+    qs = [(s[1][:2], s[2]) for s in states]
+
+    def sweep(lin):
+        def f():
+            for q, d in qs:
+                lin(q, d, model.p_nominal)
+        return f
+
+    k = len(qs)
+    t_c = np.array([t / k for t in _times(sweep(lin_c), 3 if quick else 10)])
+    t_vm = np.array([t / k for t in _times(sweep(lin_vm), 3 if quick else 10)])
+    rows.append(timing_row(SECTION, f"linearisation (jac_tau + Newton step), compiled C [{lin_c.backend}]", t_c, "ms",
+                           ratio=float(np.median(t_vm) / np.median(t_c)), baseline="CasADi VM"))
+    rows.append(timing_row(SECTION, "linearisation, CasADi VM", t_vm, "ms"))
+
+    # persistent OSQP vs qpsolvers (a new problem per call) on the same QPs
+    qps = []
+    mpc2 = MPC(model, MPCSettings(), control_rate_hz=1000.0)
+    for y, u, d, up, ry, ru, rd in states[: (30 if quick else 120)]:
+        lin = mpc2.lin(u[:2], d, mpc2.p)
+        qps.append(mpc2.build_qp(lin, y, u, up, ry, ru, rd))
+    t_p, t_q, diff = [], [], []
+    for qp, P, A in qps:
+        a = mpc2.osqp.solve(qp, P, A)
+        t_p.append(a.qp_time_s)
+    for qp, P, A in qps:
+        b = solve_with_qpsolvers(qp, mpc2.settings)
+        t_q.append(b.qp_time_s)
+    # agreement of the two answers on the last QPs (the persistent one is warm-started along the sequence)
+    for qp, P, A in qps[-5:]:
+        a = mpc2.osqp.solve(qp, P, A)
+        b = solve_with_qpsolvers(qp, mpc2.settings)
+        if a.x is not None and b.x is not None:
+            diff.append(float(np.max(np.abs(a.x[:4] - b.x[:4]))))
+    t_p, t_q = np.array(t_p[1:]), np.array(t_q[1:])
+    rows.append(timing_row(SECTION, "QP: persistent OSQP (update + warm start)", t_p, "ms",
+                           ratio=float(np.median(t_q) / np.median(t_p)), baseline="qpsolvers (new problem per call)"))
+    rows.append(timing_row(SECTION, "QP: qpsolvers -> OSQP, set up every call", t_q, "ms",
+                           note=f"first moves agree within {max(diff) if diff else float('nan'):.2e} mm/deg"))
+    return rows
+
+
+def _times(fn, repeat: int) -> list[float]:
+    fn()
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out

@@ -1,0 +1,53 @@
+"""``tdscr plan TASK``: offline trajectory optimisation of a task; writes a trajectory file and a plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DESCRIPTION = (
+    "Plan a task offline (planners/*.toml): for a path, IK along it as the warm start, then CasADi "
+    "Opti + Ipopt over the actuator trajectories (q1, q2, rot, ins) with the model linearised at the "
+    "plan and refreshed until the true model agrees: tip on the path, heading along the tangent "
+    "(soft), position, rate, acceleration, tension and bending limits, tendon directions kept. For "
+    "rings and aortic-arch targets, 3-D IK waypoints joined in actuator space. Writes the trajectory "
+    "(CSV, for 'tdscr follow --trajectory') and a PNG."
+)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("task", help="task file, e.g. planners/paper_path.toml")
+    p.add_argument("--model", default="models/paper_prototype.toml", help="catheter description")
+    p.add_argument("--ins-stroke", type=float, metavar="MM",
+                   help="insertion stroke of the controller's description [0, MM] mm instead of the file's "
+                        "(the filed 150 mm is ASSUMED; the rings need more)")
+    p.add_argument("--variant", default="improved", choices=("improved", "simplified", "pcc"))
+    p.add_argument("--out", help="trajectory file (default: logs/<task>_trajectory.csv; the plot beside it)")
+    p.add_argument("--knot-dt", type=float, default=0.1, help="time between knots, s (default: %(default)s)")
+
+
+def run(args) -> int:
+    from ..description import load_description
+    from ..model import build_model
+    from ..tasks import load_task
+    from ..trajopt import TrajoptSettings, plan_task, plot_plan, write_trajectory
+    from .follow import with_ins_stroke
+
+    task = load_task(args.task)
+    model = build_model(with_ins_stroke(load_description(args.model), args.ins_stroke), args.variant)
+    st = TrajoptSettings(knot_dt_s=args.knot_dt)
+    print(f"tdscr plan {args.task}: {task.name!r} on {model.desc.name} ({args.variant})", flush=True)
+    res = plan_task(task, model, st, progress=lambda m: print(m, flush=True))
+    out = Path(args.out) if args.out else Path("logs") / f"{task.name}_trajectory.csv"
+    write_trajectory(res.trajectory, out)
+    png = plot_plan(res, task, out.with_suffix(".png"), model)
+    tr = res.trajectory
+    print(f"status: {res.status} after {res.rounds} rounds, {res.ipopt_iterations} Ipopt iterations")
+    print(f"time: {res.solve_time_s:.2f} s in all (IK warm start {res.ik_time_s:.2f} s, optimisation {res.opt_time_s:.2f} s)")
+    print(f"plan (the model's own tip along it): max distance to the reference {res.max_position_error_mm:.3f} mm"
+          + (f", to the centre line {res.max_centre_distance_mm:.3f} mm" if res.max_centre_distance_mm == res.max_centre_distance_mm else "")
+          + f"; heading error max {res.max_heading_error_deg:.2f} deg, RMS {res.rms_heading_error_deg:.2f} deg")
+    for n in res.notes:
+        print(f"note: {n}")
+    print(f"trajectory: {out} ({len(tr.t_s)} rows, {tr.duration_s:.1f} s)")
+    print(f"plot: {png}")
+    return 0

@@ -1,0 +1,284 @@
+"""The closed loop: reference -> control -> actuate -> sense -> estimate -> record, every control period.
+
+::
+
+    Trajectory (trajopt) ──reference over the horizon──┐
+    TipEstimator (encoders + camera) ──estimate────────┼──> MPC ──Setpoint──> SafeActuator ──> plant / hardware
+    SafeActuator.read(), Camera.poll() ──sense─────────┘                                  │
+    every step ──StepRecord──> RunRecorder (logs/<UTC>_<task>.rrd)                          │
+    truth (simulation only) ──────────────────────────── scored, never seen by the controller
+
+The controller sees only what a bench would give it: encoder readings and camera samples,
+through the estimator. A simulated plant's truth (``truth`` callback) is recorded and
+scored, and nothing else. A hold (the estimate is not usable, the QP failed, any
+non-finite number) repeats the last command; the safety layer is the last line, not the
+first: the MPC keeps its commands within the limits itself.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .conventions import DirectionTracker
+from .mpc import MPC, ControlStep
+from .signals import Estimate, Setpoint, SolverStats, StepRecord
+
+#: direction deadband of the controller's own tracker (as the estimator's: 1.5 encoder counts of 1 um)
+DIRECTION_DEADBAND_MM = 1.5e-3
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """How the loop runs: rate (Hz), how often the (costly) true shape is recorded, progress output."""
+
+    control_rate_hz: float = 250.0
+    shape_every: int = 10  # record the true catheter shape every n steps (0: never)
+    progress_every_s: float = 5.0  # print progress every this much simulated time (0: silent)
+
+
+@dataclass
+class LoopRun:
+    """What a run produced, step by step (arrays grow while running; :meth:`freeze` makes them numpy).
+
+    World plane: x_mm, z_mm = y + ins, phi_deg at the encoder's rotation. ``truth_world``
+    uses the plant's true insertion (simulation only; NaN rows on hardware).
+    """
+
+    t_s: list = field(default_factory=list)
+    phase: list = field(default_factory=list)
+    ref_world: list = field(default_factory=list)
+    est_world: list = field(default_factory=list)
+    est_ok: list = field(default_factory=list)
+    truth_world: list = field(default_factory=list)
+    truth_rot_ins: list = field(default_factory=list)
+    u_sent: list = field(default_factory=list)
+    u_meas: list = field(default_factory=list)
+    status: list = field(default_factory=list)
+    step_time_s: list = field(default_factory=list)
+    qp_time_s: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    clipped: list = field(default_factory=list)
+    refused: list = field(default_factory=list)
+    wall_s: float = 0.0
+    recording: str = ""
+
+    def freeze(self) -> "LoopRun":
+        out = LoopRun(**{k: (np.asarray(v) if isinstance(v, list) and k not in ("phase", "status", "clipped",
+                                                                                  "refused") else v)
+                         for k, v in self.__dict__.items()})
+        return out
+
+    @property
+    def holds(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for s in self.status:
+            if s != "solved":
+                out[s] = out.get(s, 0) + 1
+        return out
+
+
+def world_from_base(pose_base, ins_mm: float) -> np.ndarray:
+    """Base-frame tip pose (x_mm, y_mm, phi_deg) -> world plane (x_mm, z_mm = y + ins, phi_deg)."""
+    p = np.asarray(pose_base, dtype=float)
+    return np.array([p[0], p[1] + ins_mm, p[2]])
+
+
+class PlantTruth:
+    """The simulation's truth, for scoring and recording only (the controller never sees it)."""
+
+    def __init__(self, plant):
+        self.plant = plant
+
+    def now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(true base pose (3,), true drive positions (4,) q1, q2, rot, ins, true tensions (2,))."""
+        return self.plant.truth_pose(), self.plant.drive_positions(), self.plant.truth_tension_N()
+
+    def shape_mm(self) -> np.ndarray:
+        return self.plant.truth_shape_mm()
+
+
+def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: LoopSettings, recorder=None,
+             truth: PlantTruth | None = None,
+             score: Callable[[float, np.ndarray], tuple[float | None, float | None, bool | None]] | None = None,
+             duration_s: float | None = None, progress: Callable[[str], None] | None = None) -> LoopRun:
+    """Run the closed loop along ``trajectory`` for its duration (or ``duration_s``).
+
+    ``actuator``: the SafeActuator in front of the backend; ``camera``: a Camera;
+    ``estimator``: a TipEstimator; ``truth``: the simulation's truth (None on hardware);
+    ``score(t, truth_world)`` -> (tip error mm, heading error deg, inside corridor) for the record.
+    """
+    dt = 1.0 / settings.control_rate_hz
+    T = trajectory.duration_s if duration_s is None else float(duration_s)
+    n_steps = int(math.floor(T / dt + 1e-9)) + 1
+    run, wall0 = LoopRun(), time.perf_counter()
+    tracker = DirectionTracker(2, DIRECTION_DEADBAND_MM)
+    u_prev = actuator.read().as_array()
+    actuator.send(Setpoint.from_array(u_prev))  # start: hold where the drives are (sets the rate limits' clock)
+    u_prev = actuator.last_report.sent.as_array()
+    t0 = actuator.now() + dt
+    actuator.wait_until(t0)
+    look = mpc.horizon_s + mpc.settings.lead_s
+    n_rejected = len(getattr(estimator, "rejected", ()))
+    for k in range(n_steps):
+        t = k * dt  # time since the start of the run
+        ref_y, ref_u = trajectory.sample(t + look)  # reference over the horizon
+        ref_d = trajectory.dirs_at(t + look)
+        enc = actuator.read()  # sense
+        samples = camera.poll(t0 + t)
+        est: Estimate = estimator.step(enc, samples)  # estimate
+        u_meas = enc.as_array()
+        dirs = tracker.update(u_meas[:2]) if np.all(np.isfinite(u_meas[:2])) else tracker.dirs
+        y_est = world_from_base(est.pose, u_meas[3])
+        if est.ok:  # control
+            ctrl: ControlStep = mpc.step(y_est=y_est, u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
+                                         ref_u=ref_u, ref_dirs=ref_d)
+        else:
+            ctrl = mpc.hold(u_prev, "estimate not usable")
+        actuator.send(Setpoint.from_array(ctrl.u))  # actuate
+        u_prev = actuator.last_report.sent.as_array()
+        rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
+        n_rejected += len(rejected)
+        _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
+                rejected, settings)  # record
+        if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
+            progress(f"  t = {t:6.1f} s / {T:.1f} s  ({run.phase[-1]})  wall {time.perf_counter() - wall0:.1f} s")
+        actuator.wait_until(t0 + t + dt)  # time runs on to the next step
+    run.wall_s = time.perf_counter() - wall0
+    return run.freeze()
+
+
+def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, rep, truth, score, rejected,
+            settings: LoopSettings) -> None:
+    """Score the truth (simulation only), append to the run, hand the step to the recorder."""
+    u_meas = enc.as_array()
+    tb = drive = tension = None
+    tw = np.full(3, np.nan)
+    err = head = inside = None
+    if truth is not None:
+        tb, drive, tension = truth.now()
+        tw = world_from_base(tb, drive[3])
+        if score is not None:
+            err, head, inside = score(t, tw)
+    ref_now = trajectory.sample(t)[0][0]
+    run.t_s.append(t)
+    run.phase.append(trajectory.phase_at(t))
+    run.ref_world.append(ref_now)
+    run.est_world.append(y_est)
+    run.est_ok.append(bool(est.ok))
+    run.truth_world.append(tw)
+    run.truth_rot_ins.append((drive[2], drive[3]) if drive is not None else (np.nan, np.nan))
+    run.u_sent.append(rep.sent.as_array())
+    run.u_meas.append(u_meas)
+    run.status.append(ctrl.status)
+    run.step_time_s.append(ctrl.step_time_s)
+    run.qp_time_s.append(ctrl.qp_time_s)
+    run.iterations.append(ctrl.iterations)
+    run.clipped.append(rep.clipped)
+    run.refused.append(rep.refused)
+    if recorder is None:
+        return
+    shape = truth.shape_mm() if (truth is not None and settings.shape_every and k % settings.shape_every == 0) else None
+    recorder.log_step(StepRecord(
+        step=k, t_s=t, encoder=enc, sent=rep.sent, requested=rep.requested, safety_clipped=rep.clipped,
+        safety_refused=rep.refused, camera=tuple(samples), estimate=est,
+        reference=np.array([ref_now[0], ref_now[1] - u_meas[3], ref_now[2]]),  # base frame, as the recorder wants
+        truth=None if tb is None else np.asarray(tb, float), shape_mm=shape,
+        tension_N=None if tension is None else np.asarray(tension, float),
+        tip_error_mm=err, heading_error_deg=head, inside_corridor=inside,
+        solver=SolverStats(ctrl.status, int(ctrl.iterations), float(ctrl.step_time_s), float(ctrl.qp_time_s)),
+        camera_rejected_t_taken_s=rejected,
+    ))
+
+
+# ---- a whole run: plant, safety layer, estimator, MPC, recorder --------------------------------
+@dataclass(frozen=True)
+class FollowConfig:
+    """What ``tdscr follow`` (and ``tdscr poses``) run on: files, rate, seed, QP backend."""
+
+    plant_path: str = "models/plants/default.toml"
+    control_rate_hz: float = 250.0
+    seed: int | None = None
+    logs_dir: str = "logs"
+    mpc: "object" = None  # MPCSettings (None: defaults)
+    duration_s: float | None = None
+    shape_every: int = 10
+
+
+@dataclass(frozen=True, eq=False)
+class FollowResult:
+    """A finished run: the step arrays, solver and safety statistics, the recording's path."""
+
+    run: LoopRun
+    recording: str
+    mpc_counts: dict
+    hold_reasons: dict
+    safety: object  # actuator.SafetySummary
+    estimator_counts: object  # estimation.EstimatorCounts
+    plant_name: str
+    control_rate_hz: float
+    linearizer_backend: str
+
+    def solver_lines(self) -> list[str]:
+        r = self.run
+        st, qp = np.asarray(r.step_time_s) * 1e3, np.asarray(r.qp_time_s) * 1e3
+        solved = np.array([s == "solved" for s in r.status])
+        it = np.asarray(r.iterations)[solved]
+        lines = [
+            f"MPC: {len(r.status)} steps at {self.control_rate_hz:g} Hz, {int(solved.sum())} solved, "
+            f"{int((~solved).sum())} holds, {self.mpc_counts.get('fallback', 0)} fallbacks to qpsolvers",
+            f"MPC step (linearisation + QP): median {np.median(st[solved]) if solved.any() else float('nan'):.3f} ms, "
+            f"p95 {np.percentile(st[solved], 95) if solved.any() else float('nan'):.3f} ms, max {st.max():.3f} ms; "
+            f"QP alone median {np.median(qp[solved]) if solved.any() else float('nan'):.3f} ms; "
+            f"OSQP iterations median {np.median(it) if it.size else 0:.0f} (linearisation: {self.linearizer_backend})",
+        ]
+        for reason, n in sorted(r.holds.items(), key=lambda kv: -kv[1])[:6]:
+            lines.append(f"  hold x{n}: {reason}")
+        return lines
+
+
+def follow(task, trajectory, model, config: FollowConfig, *, score=None, static: dict | None = None,
+           progress: Callable[[str], None] | None = None, plant=None, estimator=None, actuator=None) -> FollowResult:
+    """Set up the simulated plant, the safety layer, the filter and the MPC; run and record the loop.
+
+    ``model`` is the controller's model (its description's limits are the safety layer's);
+    the plant keeps its own truth. ``score(t, truth_world)`` fills the record's error fields.
+    ``plant``/``estimator``/``actuator`` may be given (tests inject faults through them).
+    """
+    from .actuator import SafeActuator
+    from .estimation import TipEstimator, filter_settings_for
+    from .mpc import MPC, MPCSettings
+    from .plant import load_plant
+    from .recording.sink import RunRecorder
+
+    rate = float(config.control_rate_hz)
+    if plant is None:
+        plant = load_plant(config.plant_path, seed=config.seed, control_rate_hz=rate)
+    if actuator is None:
+        actuator = SafeActuator(plant.actuator, model.desc, model=model)
+    fs = filter_settings_for(model.desc, plant.sensors, control_rate_hz=rate, variant=model.variant)
+    if estimator is None:
+        estimator = TipEstimator(model, fs)
+    mpc_settings = config.mpc or MPCSettings()
+    mpc = MPC(model, mpc_settings, control_rate_hz=rate)
+    loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every)
+    with RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:
+        st = dict(static or {})
+        rec.log_static(
+            model.desc, task=st.pop("task", None), filter_settings=fs.to_dict(),
+            controller_settings={"mpc": mpc_settings.to_dict(), "loop": loop_settings.__dict__,
+                                 "trajectory": dict(trajectory.meta)},
+            plant={"file": str(config.plant_path), "name": getattr(plant, "name", ""), "seed": getattr(plant, "seed", None)},
+            **st,
+        )
+        run = run_loop(actuator=actuator, camera=plant.camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
+                       settings=loop_settings, recorder=rec, truth=PlantTruth(plant), score=score,
+                       duration_s=config.duration_s, progress=progress)
+        path = str(rec.path)
+    run.recording = path
+    return FollowResult(run, path, dict(mpc.counts), dict(mpc.hold_reasons), actuator.summary(),
+                        estimator.counts, getattr(plant, "name", ""), rate, mpc.lin.backend)

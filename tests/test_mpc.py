@@ -1,0 +1,180 @@
+"""The MPC: its linearisation against finite differences, the QP it builds, warm starts, holds, convergence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.mpc import NU, MPC, Linearizer, MPCSettings, QPAnswer
+
+RATE_HZ = 250.0
+
+
+@pytest.fixture(scope="module")
+def lin(paper_model):
+    return Linearizer(paper_model, compile=False)
+
+
+def _mpc(model, **kw) -> MPC:
+    return MPC(model, MPCSettings(compile=False, **kw), control_rate_hz=RATE_HZ)
+
+
+def _world(model, u, dirs):
+    o = model.tip_pose(u[:2], dirs)
+    return np.array([o["x_mm"], o["y_mm"] + u[3], o["phi_deg"]])
+
+
+def test_linearisation_matches_finite_differences(paper_model, lin):
+    p = paper_model.p_nominal
+    for q, d in (([1.0, -0.5], [1, -1]), ([-2.0, 2.8], [-1, 1]), ([0.3, 1.9], [1, 1])):
+        q = np.array(q)
+        L = lin(q, d, p)
+        o = paper_model.tip_pose(q, d)
+        np.testing.assert_allclose(L.pose, [o["x_mm"], o["y_mm"], o["phi_deg"]], atol=1e-9)
+        np.testing.assert_allclose(L.tension_N, o["T_N"], atol=1e-12)
+        h = 1e-5
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = h
+            a, b = paper_model.tip_pose(q + e, d), paper_model.tip_pose(q - e, d)
+            fd = np.array([a["x_mm"] - b["x_mm"], a["y_mm"] - b["y_mm"], a["phi_deg"] - b["phi_deg"]]) / (2 * h)
+            np.testing.assert_allclose(L.J[:, j], fd, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(L.dT_dq[:, j], (a["T_N"] - b["T_N"]) / (2 * h), rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(L.dbend_dq[:, j], (a["total_angle_deg"] - b["total_angle_deg"]) / (2 * h),
+                                       rtol=1e-5, atol=1e-5)
+
+
+def test_linearisation_newton_step_tracks_a_moving_reading(paper_model):
+    lz = Linearizer(paper_model, compile=False)
+    d = [1, 1]
+    q = np.array([1.0, 1.0])
+    lz(q, d, paper_model.p_nominal)
+    calls = lz.full_calls
+    L = lz(q + 0.004, d, paper_model.p_nominal)  # one control step of motion: no full solve
+    assert lz.full_calls == calls
+    o = paper_model.tip_pose(q + 0.004, d)
+    assert abs(L.pose[0] - o["x_mm"]) < 1e-3 and abs(L.pose[2] - o["phi_deg"]) < 1e-9
+    lz(q + 1.0, d, paper_model.p_nominal)  # a jump: solved from scratch
+    assert lz.full_calls == calls + 1
+
+
+def _inputs(model, mpc, u, dirs, offset=(0.5, 0.3, 2.0)):
+    y = _world(model, u, dirs)
+    N = mpc.settings.horizon
+    return dict(y_est=y, u_meas=u, dirs=dirs, u_prev=u, ref_y=np.tile(y + np.array(offset), (N, 1)),
+                ref_u=np.tile(u, (N, 1)))
+
+
+def test_qp_dimensions_limits_and_fixed_pattern(paper_model, paper_desc):
+    mpc = _mpc(paper_model)
+    N = mpc.settings.horizon
+    u = np.array([1.0, 0.5, 0.0, 20.0])
+    r = mpc.step(**_inputs(paper_model, mpc, u, [1, 1]), ref_dirs=np.tile([1, -1], (N, 1)))
+    assert r.status == "solved"
+    qp = mpc.last_qp
+    assert qp.P.shape == (NU * N, NU * N) and qp.A.shape == (12 * N, NU * N)
+    kinds = np.array(qp.row_kind)
+    assert [int(np.sum(kinds == k)) for k in ("bound", "rate", "tension", "bend")] == [NU * N, NU * N, 2 * N, 2 * N]
+    # P: upper triangular, its symmetric completion positive definite
+    Pd = qp.P.toarray()
+    assert np.allclose(np.tril(Pd, -1), 0.0)
+    assert np.linalg.eigvalsh(Pd + np.triu(Pd, 1).T).min() > 0
+    # bounds: the description's limits with the margin
+    lim, m = paper_desc.limits, mpc.settings.limit_margin
+    qb = min(lim.q_mm[1], paper_desc.q_bend_limit_mm()) * m
+    bl, bh = qp.l[kinds == "bound"].reshape(N, NU), qp.u[kinds == "bound"].reshape(N, NU)
+    np.testing.assert_allclose(bh[:, :2], qb)
+    np.testing.assert_allclose(bl[:, :2], -qb)
+    assert np.all(bl[:, 3] > lim.ins_mm[0]) and np.all(bh[:, 3] < lim.ins_mm[1])
+    # rates: the first move within rate x one control period, one-sided for the kept directions
+    rl, rh = qp.l[kinds == "rate"].reshape(N, NU), qp.u[kinds == "rate"].reshape(N, NU)
+    step = lim.q_rate_mm_s * m / RATE_HZ
+    assert rl[0, 0] == pytest.approx(u[0]) and rh[0, 0] == pytest.approx(u[0] + step)  # q1 kept pulling
+    assert rl[0, 1] == pytest.approx(u[1] - step) and rh[0, 1] == pytest.approx(u[1])  # q2 kept releasing
+    assert rh[1, 3] == pytest.approx(lim.ins_rate_mm_s * m * mpc.settings.step_s)
+    # tension rows: |T| within the limit in the linearisation
+    assert np.all(qp.u[kinds == "tension"] > 0) and np.all(qp.l[kinds == "tension"] < 0)
+    # the command is inside the first step's box
+    assert abs(r.u[0] - u[0]) <= step + 1e-12 and r.u[0] >= u[0] - 1e-12 and r.u[1] <= u[1] + 1e-12
+    # the pattern is the same at another state (the persistent problem is only updated)
+    pat = (qp.P.indptr.copy(), qp.P.indices.copy(), qp.A.indptr.copy(), qp.A.indices.copy())
+    u2 = np.array([-1.5, 2.0, 10.0, 60.0])
+    mpc.step(**_inputs(paper_model, mpc, u2, [-1, 1]))
+    qp2 = mpc.last_qp
+    for a, b in zip(pat, (qp2.P.indptr, qp2.P.indices, qp2.A.indptr, qp2.A.indices)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_persistent_osqp_is_set_up_once_and_warm_started(paper_model):
+    mpc = _mpc(paper_model)
+    u = np.array([0.8, -0.4, 0.0, 30.0])
+    inp = _inputs(paper_model, mpc, u, [1, -1], offset=(0.05, 0.02, 0.1))
+    its = [mpc.step(**inp).iterations for _ in range(6)]
+    assert mpc.osqp.setups == 1
+    assert mpc.osqp.warm_starts == 5
+    assert its[-1] <= its[0]  # the same problem again, warm-started: no more work than cold
+
+
+def test_qpsolvers_backend_agrees_with_persistent_osqp(paper_model):
+    a, b = _mpc(paper_model), _mpc(paper_model, backend="qpsolvers")
+    u = np.array([0.5, 1.0, 0.0, 40.0])
+    inp = _inputs(paper_model, a, u, [1, 1], offset=(0.02, -0.03, 0.2))
+    ra, rb = a.step(**inp), b.step(**inp)
+    assert ra.status == rb.status == "solved"
+    assert rb.backend.startswith("qpsolvers")
+    np.testing.assert_allclose(ra.u, rb.u, atol=1e-4)
+
+
+def test_holds_on_bad_input_and_solver_failure(paper_model):
+    mpc = _mpc(paper_model, fallback=False)
+    u = np.array([0.5, 0.5, 0.0, 10.0])
+    inp = _inputs(paper_model, mpc, u, [1, 1])
+    for key, bad in (("y_est", np.array([np.nan, 0.0, 0.0])), ("u_meas", np.array([0.5, np.inf, 0, 10.0]))):
+        r = mpc.step(**{**inp, key: bad})
+        assert r.held and r.status.startswith("hold:non-finite")
+        np.testing.assert_array_equal(r.u, u)
+    fail = QPAnswer(None, "primal infeasible", 7, 0.0, "osqp")
+    mpc.osqp.solve = lambda qp, P, A: fail  # an infeasible / failed QP
+    r = mpc.step(**inp)
+    assert r.status == "hold:QP primal infeasible"
+    np.testing.assert_array_equal(r.u, u)
+    # with the fallback, qpsolvers answers instead
+    mpc2 = _mpc(paper_model)
+    mpc2.osqp.solve = lambda qp, P, A: fail
+    r2 = mpc2.step(**inp)
+    assert r2.status == "solved" and "qpsolvers" in r2.backend and mpc2.counts["fallback"] == 1
+
+
+def test_commands_stay_within_limits(paper_model, paper_desc):
+    mpc = _mpc(paper_model)
+    rng = np.random.default_rng(4)
+    lo, hi = mpc.limits.lo, mpc.limits.hi
+    for _ in range(15):
+        u = np.array([*rng.uniform(-3.4, 3.4, 2), 0.0, rng.uniform(5, 140)])
+        d = rng.choice([-1, 1], 2)
+        inp = _inputs(paper_model, mpc, u, d, offset=rng.normal(0, [20, 20, 60]))  # far, even unreachable targets
+        r = mpc.step(**inp)
+        assert np.all(np.isfinite(r.u))
+        assert np.all(r.u >= np.minimum(lo, u) - 1e-9) and np.all(r.u <= np.maximum(hi, u) + 1e-9)
+        assert np.all(np.abs(r.u - u) <= mpc.limits.rate / RATE_HZ + 1e-9)
+
+
+def test_converges_on_the_model_itself(paper_model):
+    """The plant is the controller's model plus a constant offset (directions as from the straight
+    catheter, a static map): the tip must converge to the target, its error falling."""
+    mpc = _mpc(paper_model, keep_directions=False)
+    N = mpc.settings.horizon
+    u = np.array([0.5, 0.5, 0.0, 20.0])
+    bias = np.array([0.3, -0.2, 1.0])
+    target = _world(paper_model, np.array([0.9, 0.2, 0.0, 21.0]), [1, -1]) + bias
+    errs = []
+    for k in range(int(1.5 * RATE_HZ)):
+        d = np.where(u[:2] < 0, -1, 1)
+        y = _world(paper_model, u, d) + bias
+        errs.append(np.hypot(*(y[:2] - target[:2])))
+        r = mpc.step(y_est=y, u_meas=u, dirs=d, u_prev=u, ref_y=np.tile(target, (N, 1)), ref_u=np.tile(u, (N, 1)))
+        assert r.status == "solved"
+        u = r.u
+    errs = np.array(errs)
+    assert errs[-1] < 1e-3
+    assert errs[len(errs) // 4] < 0.5 * errs[0]

@@ -1,0 +1,194 @@
+"""Tasks and trajectory optimisation: path geometry, corridor, parsers, the planners, trajectory files."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.errors import DataError, DescriptionError
+from tdscr_ctrl.tasks import load_task
+from tdscr_ctrl.tasks.path import parse as parse_path
+from tdscr_ctrl.tasks.path import points_in_polygon, score_path
+from tdscr_ctrl.trajopt import (TrajoptSettings, direction_plan, min_jerk, path_time_law, plan_path, plan_task,
+                                read_trajectory, write_trajectory)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _path(segments, width=3.0, speed=8.0, start=(0.0, 80.0)):
+    return parse_path({"kind": "path", "name": "t", "corridor_width_mm": width, "speed_mm_s": speed,
+                       "start": {"x_mm": start[0], "z_mm": start[1]}, "segment": segments}, "<test>")
+
+
+@pytest.fixture(scope="module")
+def paper_path():
+    return load_task(ROOT / "planners" / "paper_path.toml")
+
+
+def test_paper_path_is_the_papers(paper_path):
+    kinds = [(e.kind, round(e.length_mm, 6)) for e in paper_path.elements]
+    assert kinds[:3] == [("line", 40.0), ("line", 35.0), ("line", 35.0)]
+    arc = paper_path.elements[3]
+    assert arc.kind == "arc" and abs(1.0 / arc.curvature_per_mm) == pytest.approx(53.0)
+    assert arc.length_mm == pytest.approx(53.0 * math.radians(135.0))
+    assert paper_path.length_mm == pytest.approx(235.0, abs=0.2)
+    assert paper_path.corridor_width_mm == 3.0
+    # continuous centre line: each element starts where the previous one ended
+    for a, b in zip(paper_path.elements[:-1], paper_path.elements[1:]):
+        x, z, _ = a.point(a.length_mm)
+        assert (float(x), float(z)) == pytest.approx((b.x0_mm, b.z0_mm), abs=1e-9)
+
+
+def test_arc_distance_is_exact():
+    t = _path([{"type": "arc", "radius_mm": 50.0, "turn_deg": 90.0, "start_heading_deg": 0.0}], start=(0.0, 0.0))
+    # the arc turns clockwise from heading 0 about the centre (50, 0)
+    c = np.array([50.0, 0.0])
+    pts = np.array([c + 47.0 * np.array([-np.cos(a), np.sin(a)]) for a in np.linspace(0.1, 1.4, 7)])
+    d, s = t.nearest(pts)
+    np.testing.assert_allclose(d, 3.0, atol=1e-12)
+    np.testing.assert_allclose(s, 50.0 * np.linspace(0.1, 1.4, 7), atol=1e-9)
+    x, z, h = t.point_at(np.array([0.0, t.length_mm]))
+    np.testing.assert_allclose([x[1], z[1], h[1]], [50.0, 50.0, 90.0], atol=1e-9)
+
+
+def test_ray_casting_agrees_with_the_distance(paper_path):
+    rng = np.random.default_rng(2)
+    c = paper_path.centre_line(1.0)
+    pts = c[rng.integers(0, len(c), 3000), :2] + rng.normal(0.0, 1.5, (3000, 2))
+    d, s = paper_path.nearest(pts)
+    inside = paper_path.inside_corridor(pts)
+    away = (s > 3.0) & (s < paper_path.length_mm - 3.0)  # the square end caps differ from the distance test
+    corner = np.zeros(len(pts), dtype=bool)
+    for s_c, _ in paper_path.corners():  # mitred corners reach a little further than 1.5 mm
+        corner |= np.abs(s - s_c) < 3.0
+    sel = away & ~corner & (np.abs(d - 1.5) > 1e-6)
+    np.testing.assert_array_equal(inside[sel], d[sel] < 1.5)
+    assert points_in_polygon(np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([[0, 0], [2, 0], [2, 2], [0, 2.0]]) - 0.5
+                             ).tolist() == [True, True]
+
+
+def test_score_path_counts_outside_samples(paper_path):
+    c = paper_path.centre_line(1.0)
+    c = c[np.concatenate([[True], np.linalg.norm(np.diff(c[:, :2], axis=0), axis=1) > 1e-9])]  # element joints
+    n = (c[1:-1, :2] - c[:-2, :2])
+    n = np.column_stack([-n[:, 1], n[:, 0]]) / np.linalg.norm(n, axis=1)[:, None]
+    pts = c[1:-1, :2] + 0.4 * n
+    pts[10] = c[11, :2] + 2.5 * n[10]  # one sample 1 mm beyond the edge
+    sc = score_path(paper_path, pts, c[1:-1, 2], 0.0)
+    assert sc.outside_samples == 1
+    assert sc.outside_max_mm == pytest.approx(1.0, abs=1e-6)
+    assert sc.centre_max_mm == pytest.approx(2.5, abs=1e-6)
+    assert sc.inside_pct == pytest.approx(100.0 * (len(pts) - 1) / len(pts))
+
+
+@pytest.mark.parametrize("bad, key", [
+    ({"corridor_width_mm": -1.0}, "corridor_width_mm"),
+    ({"segment": []}, "segment"),
+    ({"segment": [{"type": "spline"}]}, "segment[1].type"),
+    ({"segment": [{"type": "line", "length_mm": "40", "heading_deg": 0.0}]}, "segment[1].length_mm"),
+    ({"extra": 1}, "extra"),
+])
+def test_path_file_errors_name_the_key(bad, key):
+    data = {"kind": "path", "name": "t", "corridor_width_mm": 3.0, "speed_mm_s": 8.0,
+            "start": {"x_mm": 0.0, "z_mm": 80.0}, "segment": [{"type": "line", "length_mm": 40.0, "heading_deg": 0.0}]}
+    data.update(bad)
+    with pytest.raises(DescriptionError) as e:
+        parse_path(data, "<test>")
+    assert e.value.key == key
+
+
+def test_rings_and_arch_files_parse():
+    rings = load_task(ROOT / "planners" / "rings.toml")
+    assert len(rings.rings) == 4
+    assert [r.tilt_deg for r in rings.rings] == [0.0, 50.0, 30.0, 50.0]
+    assert np.diff([r.centre_mm[2] for r in rings.rings]) == pytest.approx([65.0] * 3)
+    for r in rings.rings:
+        assert np.linalg.norm(r.axis) == pytest.approx(1.0) and 2 * r.inner_radius_mm == 8.0
+        assert math.degrees(math.acos(r.axis[2])) == pytest.approx(r.tilt_deg)
+    arch = load_task(ROOT / "planners" / "aortic_arch.toml")
+    assert [(b.name, b.angle_to_arch_deg) for b in arch.branches] == [("LSA", 40.0), ("LCCA", 45.0), ("BCT", 60.0)]
+
+
+def test_time_law_and_min_jerk():
+    t, s = path_time_law(100.0, 10.0, 0.5, 0.05)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(100.0)
+    v = np.diff(s) / np.diff(t)
+    assert v.max() <= 10.0 + 1e-9 and np.all(np.diff(s) >= -1e-12)
+    m = min_jerk(np.zeros(2), np.ones(2), 20)
+    assert m[0].tolist() == [0, 0] and m[-1].tolist() == [1, 1] and np.all(np.diff(m[:, 0]) >= 0)
+
+
+def test_direction_plan_merges_short_runs():
+    d = np.array([[1, -1]] * 10 + [[-1, -1]] * 2 + [[1, -1]] * 10 + [[1, 1]] * 20)
+    s = np.arange(len(d), dtype=float)
+    out = direction_plan(d, s, 5.0)
+    assert np.all(out[:22, 0] == 1)  # the 2-knot flip of q1 is gone
+    assert np.all(out[22:, 1] == 1)  # the 20-knot run of q2 stays
+
+
+def _check_limits(traj, desc, st, follow_only=True):
+    sel = np.array([p == "follow" for p in traj.phase]) if follow_only else np.ones(len(traj.t_s), bool)
+    u, t = traj.u[sel], traj.t_s[sel]
+    dt = np.diff(t)[:, None]
+    lim = desc.limits
+    rates = np.array([lim.q_rate_mm_s, lim.q_rate_mm_s, lim.rot_rate_deg_s, lim.ins_rate_mm_s]) * st.rate_fraction
+    assert np.all(np.abs(np.diff(u, axis=0)) <= rates * dt + 1e-6)
+    qb = desc.q_bend_limit_mm() * st.limit_margin
+    assert np.all(np.abs(u[:, :2]) <= qb + 1e-6)
+    assert np.all(u[:, 3] >= lim.ins_mm[0]) and np.all(u[:, 3] <= lim.ins_mm[1])
+    # each tendon moves only in its planned direction
+    du = np.diff(u[:, :2], axis=0)
+    assert np.all(traj.dirs[sel][1:] * du >= -1e-6)
+
+
+def test_plan_short_path_converges_within_limits(paper_model, paper_desc):
+    task = _path([{"type": "line", "length_mm": 15.0, "heading_deg": 20.0},
+                  {"type": "arc", "radius_mm": 40.0, "turn_deg": -30.0}], start=(5.0, 75.0))
+    st = TrajoptSettings()
+    res = plan_path(task, paper_model, st)
+    assert res.status == "converged"
+    assert res.max_centre_distance_mm < 0.05
+    _check_limits(res.trajectory, paper_desc, st)
+    phases = set(res.trajectory.phase)
+    assert phases == {"approach", "settle", "follow", "hold"}
+
+
+def test_plan_paper_path(paper_model, paper_desc, paper_path, tmp_path):
+    st = TrajoptSettings()
+    res = plan_path(paper_path, paper_model, st)
+    assert res.status == "converged"
+    assert res.ik_unreachable == 0
+    assert res.max_centre_distance_mm < 1.5  # the plan (model's own tip) stays inside the corridor
+    _check_limits(res.trajectory, paper_desc, st)
+    out = write_trajectory(res.trajectory, tmp_path / "plan.csv")
+    back = read_trajectory(out)
+    np.testing.assert_allclose(back.u, res.trajectory.u, atol=1e-8)
+    np.testing.assert_allclose(back.ref, res.trajectory.ref, atol=1e-8)
+    np.testing.assert_array_equal(back.dirs, res.trajectory.dirs)
+    assert back.phase == res.trajectory.phase
+
+
+def test_plan_arch_targets_by_3d_ik(paper_model):
+    arch = load_task(ROOT / "planners" / "aortic_arch.toml")
+    res = plan_task(arch, paper_model)
+    assert res.ik_unreachable == 0 and res.max_position_error_mm < 1e-3
+    rots = {int(round(r)) for r in res.trajectory.u[:, 2]}
+    assert len(rots) > 3  # the branches need different rotations
+
+
+def test_rings_beyond_the_filed_insertion_stroke_are_reported(paper_model):
+    rings = load_task(ROOT / "planners" / "rings.toml")
+    res = plan_task(rings, paper_model)
+    assert res.ik_unreachable > 0 and any("beyond the model's reach" in n for n in res.notes)
+
+
+def test_bad_trajectory_files(tmp_path):
+    p = tmp_path / "x.csv"
+    p.write_text("t_s,q1_mm\n0,1\n")
+    with pytest.raises(DataError):
+        read_trajectory(p)
+    with pytest.raises(DataError):
+        read_trajectory(tmp_path / "missing.csv")
