@@ -179,9 +179,16 @@ def test_plan_arch_targets_by_3d_ik(paper_model):
     assert len(rots) > 3  # the branches need different rotations
 
 
-def test_rings_beyond_the_filed_insertion_stroke_are_reported(paper_model):
+def test_rings_beyond_the_insertion_stroke_are_reported(paper_model):
+    from dataclasses import replace
+
+    from tdscr_ctrl.model import build_model
+
     rings = load_task(ROOT / "planners" / "rings.toml")
-    res = plan_task(rings, paper_model)
+    assert plan_task(rings, paper_model).ik_unreachable == 0  # the filed 300 mm stroke reaches all four
+    short = paper_model.desc
+    short = replace(short, limits=replace(short.limits, ins_mm=(0.0, 150.0)))
+    res = plan_task(rings, build_model(short))
     assert res.ik_unreachable > 0 and any("beyond the model's reach" in n for n in res.notes)
 
 
