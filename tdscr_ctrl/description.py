@@ -260,18 +260,23 @@ def parse_effect(e: Mapping[str, Any], path: str, i: int, n_segments: int) -> Ef
     return Effect(name=name, segment=seg, params=params)
 
 
-def load_description(path: str | Path) -> Description:
-    """Load and validate ``models/<name>.toml``."""
+def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
+    """Parse a TOML file of the project (description, plant, sensors, task) or raise a
+    :class:`DescriptionError` that names the file and says why it cannot be read."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as exc:
-        raise DescriptionError(path, "-", f"cannot read the file: {exc.strerror or exc}") from None
+        raise DescriptionError(path, "-", f"cannot read the {what}: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise DescriptionError(path, "-", f"not valid TOML: {exc}") from None
-    return parse_description(data, str(path))
+
+
+def load_description(path: str | Path) -> Description:
+    """Load and validate ``models/<name>.toml``."""
+    return parse_description(read_toml(path), str(path))
 
 
 def description_to_toml(desc: Description, header: str = "") -> str:

@@ -27,7 +27,6 @@ a probability outside [0, 1] or a non-positive rate is a :class:`DescriptionErro
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -111,13 +110,9 @@ def parse_sensor_spec(
 
 def load_sensor_spec(path: str | Path) -> SensorSpec:
     """Read the ``[encoders]`` and ``[camera]`` tables of a sensor or plant file (other tables ignored)."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise DescriptionError(path, "-", f"cannot read the file: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DescriptionError(path, "-", f"not valid TOML: {exc}") from None
+    from .description import read_toml
+
+    data = read_toml(path)
     return parse_sensor_spec(data.get("encoders"), data.get("camera"), str(path))
 
 

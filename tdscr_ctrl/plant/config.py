@@ -36,12 +36,11 @@ filed is kept as ``nominal``: what a lab's controller believes before calibratio
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..description import Description, load_description, parse_effect
+from ..description import Description, load_description, parse_effect, read_toml
 from ..errors import DescriptionError
 from ..model.catheter import VARIANTS, Variant
 from ..sensor_spec import SensorSpec, parse_sensor_spec
@@ -169,12 +168,4 @@ def parse_plant(data: Mapping[str, Any], path: str | Path) -> PlantConfig:
 def load_plant_config(path: str | Path) -> PlantConfig:
     """Read and validate a plant file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise DescriptionError(path, "-", f"cannot read the plant file: {exc.strerror or exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise DescriptionError(path, "-", f"not valid TOML: {exc}") from None
-    return parse_plant(data, path)
+    return parse_plant(read_toml(path, "plant file"), path)

@@ -8,9 +8,9 @@ with a ``name``. Kinds: ``pose_set``, ``path``, ``rings``, ``aortic_arch``.
 from __future__ import annotations
 
 import importlib
-import tomllib
 from pathlib import Path
 
+from ..description import read_toml
 from ..errors import DescriptionError
 
 KINDS = ("pose_set", "path", "rings", "aortic_arch")
@@ -18,12 +18,7 @@ KINDS = ("pose_set", "path", "rings", "aortic_arch")
 
 def load_task(path: str | Path):
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise DescriptionError(path, "-", f"cannot read the file: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DescriptionError(path, "-", f"not valid TOML: {exc}") from None
+    data = read_toml(path, "task file")
     kind = data.get("kind")
     if kind not in KINDS:
         raise DescriptionError(path, "kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
