@@ -1,0 +1,93 @@
+"""``tdscr bench`` section "calibration": a 240-pose calibration with the effect search, timed.
+
+Data: ``tdscr simulate``'s excitation of a plant (240 settled poses, 200 Hz control; the
+simulation itself is not timed). Timed: ``calibration.calibrate`` from the measured data to
+the calibrated description (nominal fit, every round of the effect search, the final refit;
+not the report's plots). The first calibration in a process also builds the model's
+CasADi Functions (the super models, cached for later calibrations); it is reported as
+"cold", the following ones as "warm". Accuracy rows: held-out errors before/after and
+whether the plant's effects (and only those) were found. Budget (issue 6): under 60 s.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import Row, timing_row
+
+PLANTS_DIR = Path(__file__).resolve().parents[2] / "models" / "plants"
+MODEL = Path(__file__).resolve().parents[2] / "models" / "paper_prototype.toml"
+N_POSES = 240
+BUDGET_S = 60.0
+
+
+def _data(plant_name: str, seed: int):
+    from ..plant import load_plant, simulate_excitation
+
+    plant = load_plant(PLANTS_DIR / f"{plant_name}.toml", control_rate_hz=200.0)
+    return plant, simulate_excitation(plant, N_POSES, seed=seed)
+
+
+def _one(plant_name: str, desc, data):
+    from ..calibration import calibrate
+
+    t0 = time.perf_counter()
+    res = calibrate(data, desc)
+    return time.perf_counter() - t0, res
+
+
+def run(quick: bool) -> list[Row]:
+    os.environ.setdefault("RERUN_ANALYTICS", "false")
+    from ..description import load_description
+
+    desc = load_description(MODEL)
+    rows: list[Row] = []
+    plants = ("default",) if quick else ("default", "tip_load", "drift")
+    for k, name in enumerate(plants):
+        plant, data = _data(name, seed=1)
+        truth = {(e.name, e.segment) for e in plant.config.truth.effects}
+        times = []
+        res = None
+        for rep in range(1 if quick or k else 2):
+            dt, res = _one(name, desc, data)
+            times.append(dt)
+        found = {(e.name, e.segment) for e in res.effects if e.name != "unexplained"}
+        label = "cold: builds the model Functions" if k == 0 else "model Functions cached"
+        rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant ({label})", np.array(times[:1]), "s",
+                               note=f"budget {BUDGET_S:.0f} s; {len(res.search.rounds)} search rounds,"
+                                    f" {res.data_info['evaluations']} evaluations"))
+        if len(times) > 1:
+            rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant (warm)", np.array(times[1:]), "s"))
+        rows.append(Row("calibration", f"{name}: effects found == the plant's", float(found == truth), "bool",
+                        note=", ".join(sorted(f"{n}{'_' + str(s) if s else ''}" for n, s in found)) or "none"))
+        rows.append(Row("calibration", f"{name}: held-out position MAE before -> after", res.after.pos_mae_mm, "mm",
+                        note=f"before {res.before.pos_mae_mm:.3f} mm (the description as filed)"))
+        rows.append(Row("calibration", f"{name}: held-out heading MAE before -> after", res.after.ang_mae_deg, "deg",
+                        note=f"before {res.before.ang_mae_deg:.3f} deg"))
+    # the cost of one evaluation and one Jacobian of the 240 rows (all parameters of the library)
+    from ..calibration.candidates import initial_values
+    from ..calibration.evaluate import Evaluator
+
+    ev = Evaluator(desc, data)
+    values = initial_values(desc)
+    rows_all = np.arange(len(data))
+    names = tuple(n for n in ev.table if not n.startswith("tip_load"))
+
+    def evaluate():
+        ev._last = None  # noqa: SLF001 - time the work, not the cache
+        ev.predict(values, rows_all)
+
+    def jacobian():
+        ev._last = None  # noqa: SLF001
+        ev.predict(values, rows_all, names)
+
+    from . import time_calls
+
+    rows.append(timing_row("calibration", f"predict {N_POSES} rows (warm-started FK)", time_calls(evaluate, 5 if quick else 20), "ms"))
+    rows.append(timing_row("calibration", f"predict + Jacobian, {N_POSES} rows x {len(names)} parameters",
+                           time_calls(jacobian, 5 if quick else 20), "ms"))
+    return rows

@@ -1,0 +1,253 @@
+"""Predictions of the measured data and their Jacobians for any point of the parameter table.
+
+One evaluator serves every candidate (for the rows' sampling, see ``sampling.py``): it composes the project's own physics, never a copy
+of it: ``effects.drive_to_tendon`` (drift, backlash), ``directions_from_sequence`` (CONVENTIONS
+rule 8), the symbolic chain of ``model/catheter.py`` (friction, compliance, coupling, tip
+load as entries of ``p``) and ``effects.camera_from_base``. Its prediction is exactly
+``effects.predict_measured`` of the description the values stand for (a test checks it).
+
+Speed: the mechanical effects are all present in two "super models" built once per
+process (one without and one with a tip load, which is several times slower); a
+switched-off effect is its neutral value in ``p``, which the chain reduces to the nominal
+model exactly. Poses come from warm-started Newton steps (``fk_warm``, from the last
+solution of the same row, checked, cold ``fk`` where it did not converge). Jacobians with
+respect to ``q`` and ``p`` come from one CasADi Function per super model through the
+implicit function theorem at the converged tendon angle,
+``dpose/dp = d_p pose - d_tau pose (d_tau q)^-1 d_p q`` (exact without a tip load; with
+one, the chain's own load fixed point at that tendon angle, which agrees with ``fk`` to
+the fixed point's convergence). Drive-side parameters go through ``dpose/dq`` times
+one-sided finite differences of ``drive_to_tendon`` (a play operator is piecewise linear
+in its width); the camera's through central differences of ``camera_from_base``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..conventions import DEG_PER_RAD, MM_PER_M, directions_from_sequence
+from ..data import MeasuredData
+from ..description import Description, description_to_toml
+from ..model.catheter import CatheterModel, build_model
+from ..model.effects import camera_from_base, drive_to_tendon
+from .candidates import library, param_table
+from .sampling import Sampling, with_holds
+
+#: directions follow the tendon sequence with the deadband predict_measured uses
+DIRECTION_DEADBAND_MM = 1e-9
+WARM_TOLERANCE_M = 1e-11  #: a warm-started row whose q residual is above this is solved cold
+_POSE_SCALE = np.array([MM_PER_M, MM_PER_M, DEG_PER_RAD])  # m, m, rad -> mm, mm, deg
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Predicted camera pose (n, 3) in mm/deg and tension (n, nseg) in N at ``rows``.
+
+    ``J_pose`` (n, 3, k) and ``J_T`` (n, nseg, k) are the Jacobians with respect to the k
+    parameters ``names`` (file units), or None when none were asked for.
+    """
+
+    rows: np.ndarray
+    pose: np.ndarray
+    T_N: np.ndarray
+    q_tendon_mm: np.ndarray
+    dirs: np.ndarray
+    names: tuple[str, ...] = ()
+    J_pose: np.ndarray | None = None
+    J_T: np.ndarray | None = None
+
+
+class SuperModel:
+    """A built model with every mechanical effect of the library, and its mapped Functions."""
+
+    def __init__(self, desc: Description, variant: str):
+        self.model: CatheterModel = build_model(desc, variant)
+        m = self.model
+        nseg, npar = m.nseg, len(m.layout.names)
+        ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
+        out = m.chain(ts, ss, pp)
+        pose, q, tension = out[0], out[1], out[2]
+        Binv = ca.inv(ca.jacobian(q, ts))
+        Jq = ca.mtimes(ca.jacobian(pose, ts), Binv)
+        Jp = ca.jacobian(pose, pp) - ca.mtimes(Jq, ca.jacobian(q, pp))
+        JTq = ca.mtimes(ca.jacobian(tension, ts), Binv)
+        JTp = ca.jacobian(tension, pp) - ca.mtimes(JTq, ca.jacobian(q, pp))
+        self.jac = ca.Function("pose_jac", [ts, ss, pp], [Jq, Jp, JTq, JTp])
+        self._maps: dict[tuple[str, int], ca.Function] = {}
+
+    def mapped(self, which: str, n: int) -> ca.Function:
+        f = self._maps.get((which, n))
+        if f is None:
+            if which == "cold":
+                f = self.model.fk_batch(n)
+            else:
+                f = {"warm": self.model.fk_warm, "jac": self.jac}[which].map(n, "serial")
+            self._maps[(which, n)] = f
+        return f
+
+
+_SUPER: dict[tuple[str, str], SuperModel] = {}
+
+
+def super_model(desc: Description, variant: str) -> SuperModel:
+    """The super model of a description's geometry (built once per process and content)."""
+    key = (description_to_toml(desc), variant)
+    sm = _SUPER.get(key)
+    if sm is None:
+        sm = _SUPER[key] = SuperModel(desc, variant)
+    return sm
+
+
+def _key(values: dict[str, float], rows: np.ndarray) -> tuple:
+    return (tuple(values.values()), tuple(values), rows.tobytes())
+
+
+class Evaluator:
+    """Predicts what the camera (and tension sensors) of a description report on one data set.
+
+    ``desc`` supplies geometry, nominal friction/stiffness and the variant; its own effects
+    are not used here (they enter as values of the parameter table, see
+    ``candidates.initial_values``). Super models are built on first use (seconds) and kept.
+    """
+
+    def __init__(self, desc: Description, data: MeasuredData, variant: str = "improved",
+                 sampling: Sampling = "stream"):
+        self.desc = desc
+        self.sampling = sampling
+        self.variant = variant
+        self.base = desc.with_effects(())
+        self.nseg = desc.n_segments
+        self.table = param_table(desc)
+        self.library = library(desc)
+        self.t_s = np.asarray(data.t_s, dtype=float)
+        self.q_enc_mm = np.asarray(data.q_mm, dtype=float)[:, : self.nseg]
+        self.measured = data.pose()
+        self.T_measured = None if data.T_N is None else np.asarray(data.T_N, float)[:, : self.nseg]
+        self.n_rows = self.t_s.size
+        if sampling == "settled":
+            self._drive_q, self._drive_t = with_holds(self.q_enc_mm, self.t_s)
+            self._pick = slice(1, None, 2)
+        else:
+            self._drive_q, self._drive_t, self._pick = self.q_enc_mm, self.t_s, slice(None)
+        self._drive = [c for c in self.library if c.where == "drive"]
+        self._mech = [c for c in self.library if c.where == "mechanics"]
+        self._camera = next((c for c in self.library if c.where == "camera"), None)
+        self._tau: dict[bool, np.ndarray] = {}
+        self._last: tuple | None = None
+        self.evaluations = 0
+        self.jacobian_evaluations = 0
+
+    # ---- the pieces -------------------------------------------------------------------
+    def super_description(self, loaded: bool) -> Description:
+        neutral = {n: s.neutral for n, s in self.table.items()}
+        return self.base.with_effects(tuple(c.effect(neutral) for c in self._mech if loaded or c.name != "tip_load"))
+
+    def mechanics(self, loaded: bool) -> SuperModel:
+        return super_model(self.super_description(loaded), self.variant)
+
+    def needs_load(self, values: dict[str, float], names=()) -> bool:
+        load = [n for c in self._mech if c.name == "tip_load" for n in c.param_names]
+        return any(values[n] != self.table[n].neutral or n in names for n in load)
+
+    def drive_description(self, values: dict[str, float]) -> Description:
+        return self.base.with_effects(tuple(c.effect(values) for c in self._drive))
+
+    def tendon_mm(self, values: dict[str, float], with_dirs: bool = False):
+        """Tendon displacement at the catheter (N, nseg) through the drive effects of ``values``
+        (and, with ``with_dirs``, the motion directions), for the data's sampling."""
+        q = drive_to_tendon(self.drive_description(values), self._drive_q, self._drive_t)
+        if not with_dirs:
+            return q[self._pick]
+        dirs = directions_from_sequence(q, deadband_mm=DIRECTION_DEADBAND_MM)
+        return q[self._pick], dirs[self._pick]
+
+    def camera(self, values: dict[str, float]) -> tuple[float, ...]:
+        return () if self._camera is None else tuple(values[n] for n in self._camera.param_names)
+
+    def _solve(self, sm: SuperModel, loaded: bool, rows, q_m, s, p):
+        n = rows.size
+        P = p.reshape(-1, 1)
+        tau_all = self._tau.setdefault(loaded, np.full((self.nseg, self.n_rows), np.nan))
+        guess = tau_all[:, rows]
+        nseg = self.nseg
+        if np.all(np.isfinite(guess)):
+            pose, T, tau, _, res = (np.asarray(a) for a in sm.mapped("warm", n)(q_m, s, P, guess))
+            bad = np.any(~np.isfinite(res) | (np.abs(res) > WARM_TOLERANCE_M), axis=0)
+        else:
+            bad = np.ones(n, dtype=bool)
+            pose, T, tau = np.empty((3, n)), np.empty((nseg, n)), np.empty((nseg, n))
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            pc, Tc, tc, _, _ = sm.mapped("cold", idx.size)(q_m[:, idx], s[:, idx], P)
+            pose[:, idx], T[:, idx], tau[:, idx] = np.asarray(pc), np.asarray(Tc), np.asarray(tc)
+        tau_all[:, rows] = tau
+        return pose, T, tau
+
+    def _state(self, values: dict[str, float], rows: np.ndarray, loaded: bool):
+        key = (_key(values, rows), loaded)
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        self.evaluations += 1
+        sm = self.mechanics(loaded)
+        q_t, dirs = self.tendon_mm(values, with_dirs=True)
+        p = np.array([values[n] for n in sm.model.layout.names])
+        q_m = q_t[rows].T / MM_PER_M
+        s = dirs[rows].T.astype(float)
+        pose_si, T, tau = self._solve(sm, loaded, rows, q_m, s, p)
+        base = pose_si.T * _POSE_SCALE
+        cam = self.camera(values)
+        pose = np.column_stack(camera_from_base(base[:, 0], base[:, 1], base[:, 2], *cam))
+        state = dict(sm=sm, q_t=q_t, dirs=dirs, p=p, s=s, tau=tau, base=base, cam=cam, pose=pose, T=T.T)
+        self._last = (key, state)
+        return state
+
+    # ---- prediction -------------------------------------------------------------------
+    def predict(self, values: dict[str, float], rows=None, jac_names: tuple[str, ...] = ()) -> Prediction:
+        """Predicted camera pose at ``rows`` (all rows if None) and, for ``jac_names``, its Jacobian."""
+        rows = np.arange(self.n_rows) if rows is None else np.asarray(rows)
+        loaded = self.needs_load(values, jac_names)
+        st = self._state(values, rows, loaded)
+        q_t, base, cam = st["q_t"], st["base"], st["cam"]
+        if not jac_names:
+            return Prediction(rows, st["pose"], st["T"], q_t[rows], st["dirs"][rows])
+        self.jacobian_evaluations += 1
+        sm: SuperModel = st["sm"]
+        layout = sm.model.layout
+        n, k, nseg, npar = rows.size, len(jac_names), self.nseg, len(layout.names)
+        Jq, Jp, JTq, JTp = (np.asarray(a) for a in sm.mapped("jac", n)(st["tau"], st["s"], st["p"].reshape(-1, 1)))
+        # a mapped Function puts the per-row matrices side by side: (r, c*n) -> (n, r, c)
+        Jq = Jq.reshape(3, n, nseg).transpose(1, 0, 2) * _POSE_SCALE[None, :, None] / MM_PER_M
+        Jp = Jp.reshape(3, n, npar).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
+        JTq = JTq.reshape(nseg, n, nseg).transpose(1, 0, 2) / MM_PER_M
+        JTp = JTp.reshape(nseg, n, npar).transpose(1, 0, 2)
+        Jbase, JT, Jcam = np.zeros((n, 3, k)), np.zeros((n, nseg, k)), np.zeros((n, 3, k))
+        cam_of = lambda b, c: np.column_stack(camera_from_base(b[:, 0], b[:, 1], b[:, 2], *c))  # noqa: E731
+        for i, name in enumerate(jac_names):
+            spec = self.table[name]
+            if spec.where in ("nominal", "mechanics"):
+                j = layout.index(name)
+                Jbase[:, :, i], JT[:, :, i] = Jp[:, :, j], JTp[:, :, j]
+            elif spec.where == "drive":
+                h = 1e-4 * spec.typical  # forward: a play width stays >= 0
+                hi = dict(values)
+                hi[name] = values[name] + h
+                dq = (self.tendon_mm(hi)[rows] - q_t[rows]) / h  # (n, nseg), mm per unit
+                Jbase[:, :, i] = np.einsum("nij,nj->ni", Jq, dq)
+                JT[:, :, i] = np.einsum("nij,nj->ni", JTq, dq)
+            elif spec.where == "camera":
+                a = self._camera.param_names.index(name)
+                h = 1e-6 * spec.typical
+                up, dn = list(cam), list(cam)
+                up[a] += h
+                dn[a] -= h
+                Jcam[:, :, i] = (cam_of(base, up) - cam_of(base, dn)) / (2 * h)
+        D = np.zeros((n, 3, 3))  # d camera pose / d base pose
+        for a in range(3):
+            up, dn = base.copy(), base.copy()
+            up[:, a] += 1e-6
+            dn[:, a] -= 1e-6
+            D[:, :, a] = (cam_of(up, cam) - cam_of(dn, cam)) / 2e-6
+        J_pose = np.einsum("nab,nbk->nak", D, Jbase) + Jcam
+        return Prediction(rows, st["pose"], st["T"], q_t[rows], st["dirs"][rows], tuple(jac_names), J_pose, JT)

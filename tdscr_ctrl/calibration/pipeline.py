@@ -1,0 +1,383 @@
+"""``calibrate``: measured data + a description -> fitted, diagnosed, extended description.
+
+Steps (each reported through ``progress``):
+
+1. usable rows: rows with a camera pose (the rest stay in the sequence: their encoder
+   readings still set motion directions and the backlash state); too few -> DataError;
+2. held-out blocks of time (``holdout.py``);
+3. nominal fit of the identifiable parameters: ``mu_j`` always (separated by pull/release),
+   ``EI_j`` only with tension readings (under displacement control the shape does not
+   depend on EI), plus the parameters of effects the description already has; a
+   parameter the data does not determine (sd above its limit) is fixed at its filed value;
+4. effect search (``diagnose.py``) against the held-out residuals;
+5. left-over structure -> ``unexplained`` (``structure.py``);
+6. refit of the chosen structure on all usable rows -> the calibrated description, with
+   uncertainties, correlations and what could not be identified.
+
+``before`` is the description as given and ``after`` the chosen structure fitted on the
+training blocks only, both scored on the held-out blocks, without the rows that the final
+model marks as camera outliers (their count is reported).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..data import MeasuredData
+from ..description import Description
+from ..errors import DataError
+from .candidates import Candidate, candidate_of, description_with, initial_values
+from .diagnose import Progress, Search, SearchResult, SearchSettings, free_names, noise_of
+from .evaluate import Evaluator
+from .fit import FitResult, FitSettings, Noise, fit, residuals
+from .holdout import Split, time_blocks
+from .sampling import Sampling, detect_sampling
+from .metrics import Metrics, metrics
+from .structure import StructureTest
+
+MIN_ROWS = 60  #: usable rows (with a camera pose) a calibration needs at the least
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    variant: str = "improved"
+    min_rows: int = MIN_ROWS
+    max_rows: int = 600  #: more usable rows (e.g. camera frames) are thinned evenly in time for all fits
+    n_blocks: int = 12  #: time blocks; every ``holdout_every``-th is held out
+    holdout_every: int = 4
+    mu_sd_limit: float = 0.1  #: a friction coefficient known worse than this is not identified
+    outlier_z: float = 6.0  #: rows this many sigmas off the final model are camera outliers (metrics)
+    use_tension: bool = True  #: use T1_N, T2_N when the data has them
+    sampling: Sampling | None = None  #: rows as settled poses or a stream (None: detect, see sampling.py)
+    search: SearchSettings = field(default_factory=SearchSettings)
+
+
+@dataclass(frozen=True)
+class EffectReport:
+    """One entry of report.json's ``effects``."""
+
+    name: str
+    segment: int | None
+    params: dict[str, float]
+    uncertainty: dict[str, float]
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = {"name": self.name, "segment": self.segment, "params": self.params, "uncertainty": self.uncertainty}
+        d.update(self.extra)
+        return d
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    description: Description  # calibrated (all usable rows)
+    input_description: Description
+    effects: tuple[EffectReport, ...]
+    nominal: dict
+    identifiability: dict
+    before: Metrics
+    after: Metrics
+    stages: dict[str, Metrics]
+    search: SearchResult
+    final_fit: FitResult
+    split: Split
+    data_info: dict
+    residuals: dict[str, np.ndarray]  # per stage: (N, 3) predicted - measured, NaN where unusable
+    features: dict[str, np.ndarray]
+    outlier_rows: np.ndarray
+    seconds: float
+    timings: dict[str, float]
+    variant: str = "improved"
+    sampling: str = "stream"
+
+
+def _usable_rows(data: MeasuredData, settings: CalibrationSettings) -> tuple[np.ndarray, dict]:
+    pose_ok = np.all(np.isfinite(data.pose()), axis=1)
+    n = len(data)
+    n_nan = int((~pose_ok).sum())
+    info = {
+        "source": data.source,
+        "rows_read": n,
+        "rows_skipped_nan": int(data.skipped_rows) + n_nan,
+        "rows_nan_encoder_or_time": int(data.skipped_rows),
+        "rows_nan_pose": n_nan,
+        "rows_usable": int(pose_ok.sum()),
+        "notes": list(data.notes),
+    }
+    usable = pose_ok.copy()
+    if usable.sum() > settings.max_rows:
+        idx = np.flatnonzero(usable)
+        keep = idx[np.round(np.linspace(0, idx.size - 1, settings.max_rows)).astype(int)]
+        usable[:] = False
+        usable[keep] = True
+        info["notes"].append(f"{pose_ok.sum()} usable rows thinned evenly in time to {settings.max_rows}")
+    info["rows_used"] = int(usable.sum())
+    return usable, info
+
+
+def check_enough(data: MeasuredData, usable: np.ndarray, settings: CalibrationSettings) -> None:
+    n = int(usable.sum())
+    if n < settings.min_rows:
+        raise DataError(
+            f"{data.source or 'the data'}: {n} usable rows (with a camera pose) of {len(data)} read"
+            f" ({data.skipped_rows} skipped for NaN encoder/time values): a calibration needs at least"
+            f" {settings.min_rows} usable rows spread over the workspace, with both tendons pulled and"
+            f" released (about 240 poses make a good calibration)"
+        )
+    q = np.asarray(data.q_mm)[usable]
+    span = np.ptp(q, axis=0)
+    if np.all(span < 0.2):
+        raise DataError(
+            f"{data.source or 'the data'}: the tendons hardly move (range {np.round(span, 3)} mm): a calibration"
+            f" needs the tendons moved over their range (at least 0.2 mm, ideally the full stroke)"
+        )
+
+
+def _held_out_loss(ev: Evaluator, values, split: Split, noise: Noise, fs: FitSettings) -> float:
+    from .fit import robust_loss
+
+    z, _ = residuals(ev, values, split.held_out, noise, fs)
+    return float(robust_loss(z[:, :3], fs.f_scale, fs.loss).sum())
+
+
+def _metrics_of(ev: Evaluator, values, rows) -> Metrics:
+    pr = ev.predict(values, rows)
+    return metrics(pr.pose, ev.measured[rows])
+
+
+def _residual_all(ev: Evaluator, values, usable) -> np.ndarray:
+    rows = np.flatnonzero(usable)
+    out = np.full((ev.n_rows, 3), np.nan)
+    out[rows] = ev.predict(values, rows).pose - ev.measured[rows]
+    return out
+
+
+def calibrate(
+    data: MeasuredData,
+    desc: Description,
+    settings: CalibrationSettings = CalibrationSettings(),
+    progress: Progress | None = None,
+) -> CalibrationResult:
+    """Fit, diagnose and extend ``desc`` from ``data`` (see the module docstring)."""
+    say = progress or (lambda msg: None)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    usable, info = _usable_rows(data, settings)
+    check_enough(data, usable, settings)
+    say(f"data: {info['rows_read']} rows, {info['rows_usable']} with a camera pose"
+        f" ({info['rows_skipped_nan']} skipped: NaN)")
+    split = time_blocks(usable, settings.n_blocks, settings.holdout_every)
+    say(f"held out {split.held_out.size} rows in {sum(b[2] for b in split.blocks)} time blocks,"
+        f" training on {split.train.size}")
+    has_T = data.T_N is not None and settings.use_tension and bool(np.all(np.isfinite(np.asarray(data.T_N)[usable])))
+    if data.T_N is not None and settings.use_tension and not has_T:
+        info["notes"].append("tension columns have NaN values on usable rows: tensions not used")
+    info["tension_used"] = has_T
+    fs = settings.search.fit
+    fs = FitSettings(fs.loss, fs.f_scale, fs.max_nfev, fs.xtol, fs.ftol, has_T)
+    search_settings = SearchSettings(**{**settings.search.__dict__, "fit": fs})
+
+    t0 = time.perf_counter()
+    say("building the model's Functions ...")
+    sampling = settings.sampling or detect_sampling(data)
+    info["sampling"] = sampling
+    ev = Evaluator(desc, data, settings.variant, sampling)
+    values0 = initial_values(desc)
+    structure0: tuple[Candidate, ...] = tuple(candidate_of(e) for e in desc.effects)
+    ev.predict(values0, split.train)
+    timings["build_s"] = time.perf_counter() - t0
+
+    # -- 1. nominal fit of the identifiable parameters
+    t0 = time.perf_counter()
+    nseg = desc.n_segments
+    nominal_free = [f"mu_{j}" for j in range(1, nseg + 1)]
+    fixed: dict[str, str] = {}
+    if has_T:
+        nominal_free += [f"EI_{j}_Nm2" for j in range(1, nseg + 1)]
+    else:
+        for j in range(1, nseg + 1):
+            fixed[f"EI_{j}_Nm2"] = (
+                "not identifiable from tip poses under displacement control (the shape does not depend on EI);"
+                " tension readings (T1_N, T2_N) make it identifiable; kept at the filed value"
+            )
+    noise0 = noise_of(ev, values0, split.train, fs)
+    say(f"1. nominal fit of {', '.join(nominal_free)} ...")
+    fr = fit(ev, values0, free_names(tuple(nominal_free), structure0), split.train, noise0, fs)
+    fr = fit(ev, fr.values, fr.free, split.train, noise_of(ev, fr.values, split.train, fs), fs)
+    # fixed only when the data cannot determine it even with a right model (conditioning at the
+    # noise level); whether the data then did determine it is checked again after the search
+    for j in range(1, nseg + 1):
+        name = f"mu_{j}"
+        sd = fr.sd_conditioning.get(name, 0.0)
+        if not sd <= settings.mu_sd_limit:
+            fixed[name] = _mu_note(j, sd, settings.mu_sd_limit)
+            nominal_free.remove(name)
+    if any(n not in nominal_free for n in fr.free if n.startswith("mu_")):
+        v = dict(fr.values)
+        for n in fixed:
+            v[n] = values0[n]
+        fr = fit(ev, v, free_names(tuple(nominal_free), structure0), split.train, fr.noise, fs)
+    nominal_fit = fr
+    say("   " + ", ".join(f"{n} = {fr.values[n]:.4g} +- {fr.sd[n]:.2g}" for n in nominal_free))
+    timings["nominal_fit_s"] = time.perf_counter() - t0
+
+    # -- 2-4. effect search on the held-out residuals
+    t0 = time.perf_counter()
+    say("2-4. effect search (held-out blocks score every candidate) ...")
+    filed = {n: values0[n] for n in values0 if n.startswith("mu_")}
+    search = Search(ev, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal_fit)
+    if settings.sampling is None and sampling == "settled" and any(c.name == "drift" for c in search.structure):
+        # Whether a drifting tendon's friction follows its creep at a settled row is a question of
+        # the catheter (a Coulomb contact reverses on any motion; a real one after some pre-slide):
+        # the data decides, on the held-out blocks.
+        say("   a drift at settled rows: trying the rows as a stream too (friction not following the creep) ...")
+        ev2 = Evaluator(desc, data, settings.variant, "stream")
+        search2 = Search(ev2, split, tuple(nominal_free), search_settings, say, filed).run(
+            structure0, fit(ev2, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs))
+        common = search.noise
+        S1 = _held_out_loss(ev, search.fit.values, split, common, fs)
+        S2 = _held_out_loss(ev2, search2.fit.values, split, common, fs)
+        info["sampling_held_out_loss"] = {"settled": S1, "stream": S2}
+        if S2 < S1:
+            say(f"   rows read as a stream fit better (held-out loss {S2:.1f} < {S1:.1f})")
+            ev, search, sampling = ev2, search2, "stream"
+            info["sampling"] = sampling
+            info["notes"].append("rows look settled, but a stream reading fits the drift better:"
+                                 " predict with --rows stream (tdscr predict reads this from model.toml)")
+    timings["search_s"] = time.perf_counter() - t0
+    structure = search.structure
+
+    # -- 6. refit on all usable rows
+    t0 = time.perf_counter()
+    rows_all = np.flatnonzero(usable)
+    free = free_names(tuple(nominal_free), structure)
+    say(f"6. refit of {len(free)} parameters on all {rows_all.size} usable rows ...")
+    fs_final = FitSettings(fs.loss, fs.f_scale, min(fs.max_nfev, 15), fs.xtol, fs.ftol, fs.use_tension)
+    final = fit(ev, search.fit.values, free, rows_all, noise_of(ev, search.fit.values, rows_all, fs), fs_final)
+    unsure = [n for n in nominal_free if n.startswith("mu_") and not final.sd.get(n, 0.0) <= settings.mu_sd_limit]
+    if unsure:
+        v = dict(final.values)
+        for n in unsure:
+            fixed[n] = _mu_note(int(n[3:]), final.sd[n], settings.mu_sd_limit)
+            nominal_free.remove(n)
+            v[n] = values0[n]
+        free = free_names(tuple(nominal_free), structure)
+        say(f"   {', '.join(unsure)} not identified by the data: kept at the filed value, refit")
+        final = fit(ev, v, free, rows_all, final.noise, fs)
+    timings["final_fit_s"] = time.perf_counter() - t0
+    name = desc.name if desc.name.endswith("_calibrated") else f"{desc.name}_calibrated"
+    calibrated = description_with(desc, final.values, structure, name=name)
+    src = data.source or "measured data"
+    calibrated = replace(calibrated, text=f"{desc.text} - calibrated on {src}".strip(" -"))
+
+    # -- outliers (for the error figures), before/after on the held-out blocks
+    z_h, _ = residuals(ev, search.fit.values, split.held_out, search.noise, fs)
+    wild = np.any(np.abs(z_h[:, :3]) > settings.outlier_z, axis=1)
+    held_ok = split.held_out[~wild]
+    z_all, _ = residuals(ev, final.values, rows_all, final.noise, fs)
+    outlier_rows = rows_all[np.any(np.abs(z_all[:, :3]) > settings.outlier_z, axis=1)]
+    before = _metrics_of(ev, values0, held_ok)
+    after = _metrics_of(ev, search.fit.values, held_ok)
+    stages = {"as_given": before, "nominal_fit": _metrics_of(ev, nominal_fit.values, held_ok), "calibrated": after}
+    info["held_out_rows"] = int(split.held_out.size)
+    info["held_out_outliers_excluded"] = int(wild.sum())
+
+    effects = _effect_reports(structure, final, search.final_test, search.noise)
+    nominal = {
+        "params": {n: final.values[n] for n in ev.table if ev.table[n].where == "nominal"},
+        "uncertainty": {n: final.sd[n] for n in final.free if ev.table[n].where == "nominal"},
+        "fixed": fixed,
+        "filed": {n: values0[n] for n in ev.table if ev.table[n].where == "nominal"},
+    }
+    ident = _identifiability(final, structure, has_T, fixed)
+    features = {"t_s": ev.t_s, "q1_mm": ev.q_enc_mm[:, 0], "dirs": search_dirs(ev),
+                "meas_x_mm": ev.measured[:, 0], "meas_y_mm": ev.measured[:, 1]}
+    if nseg > 1:
+        features["q2_mm"] = ev.q_enc_mm[:, 1]
+    pr_final = ev.predict(final.values, rows_all)
+    T_pred = np.full((ev.n_rows, nseg), np.nan)
+    T_pred[rows_all] = pr_final.T_N
+    features["T_N"] = T_pred
+    res = {
+        "as_given": _residual_all(ev, values0, usable),
+        "nominal_fit": _residual_all(ev, nominal_fit.values, usable),
+        "calibrated": _residual_all(ev, search.fit.values, usable),
+    }
+    for c in structure:  # what each effect explains: the calibrated model with it switched off
+        v = dict(search.fit.values)
+        for n in c.param_names:
+            v[n] = ev.table[n].neutral
+        res[f"without_{c.key}"] = _residual_all(ev, v, usable)
+    timings["total_s"] = time.perf_counter() - t_start
+    info["evaluations"] = ev.evaluations
+    info["jacobian_evaluations"] = ev.jacobian_evaluations
+    say(f"done in {timings['total_s']:.1f} s: held-out position MAE {before.pos_mae_mm:.3f} -> {after.pos_mae_mm:.3f} mm,"
+        f" heading MAE {before.ang_mae_deg:.3f} -> {after.ang_mae_deg:.3f} deg")
+    return CalibrationResult(
+        calibrated, desc, effects, nominal, ident, before, after, stages, search, final, split, info, res, features,
+        outlier_rows, timings["total_s"], timings, settings.variant, sampling,
+    )
+
+
+def _mu_note(j: int, sd: float, limit: float) -> str:
+    return (f"not identified by this data (sd {sd:.3g} > {limit}): it needs tendon {j} pulled and released"
+            f" at several bends; kept at the filed value")
+
+
+def search_dirs(ev: Evaluator) -> np.ndarray:
+    from ..conventions import directions_from_sequence
+
+    return directions_from_sequence(ev.q_enc_mm, deadband_mm=1e-9)
+
+
+def _effect_reports(structure, final: FitResult, test: StructureTest, noise: Noise) -> tuple[EffectReport, ...]:
+    out = []
+    for c in structure:
+        params = {k: float(final.values[n]) for k, n in zip(c.param_keys, c.param_names)}
+        unc = {k: float(final.sd.get(n, math.nan)) for k, n in zip(c.param_keys, c.param_names)}
+        out.append(EffectReport(c.name, c.segment, params, unc))
+    if test is not None and test.all.significant:
+        corr = test.correlates_with() or ["q1", "q2", "t", "dir1", "dir2"]
+        out.append(EffectReport(
+            "unexplained", None,
+            {"pos_rms_mm": test.explained_rms["pos_mm"], "ang_rms_deg": test.explained_rms["ang_deg"]},
+            {},
+            {
+                "correlates_with": corr,
+                "held_out_gain": test.all.gain,
+                "held_out_share": test.all.relative,
+                "t_stat": test.all.t_stat,
+                "groups": {k: {"gain": g.gain, "share": g.relative, "t_stat": g.t_stat, "significant": g.significant}
+                           for k, g in test.groups.items()},
+                "channels": {k: v for k, v in test.all.per_channel.items()},
+                "note": "residual structure no effect of the library explains; see report.md",
+            },
+        ))
+    return tuple(out)
+
+
+def _identifiability(final: FitResult, structure, has_T: bool, fixed: dict) -> dict:
+    notes = []
+    if not has_T:
+        for c in structure:
+            if c.name in ("compliance", "coupling", "tip_load"):
+                seg = {"compliance": c.segment, "coupling": 2, "tip_load": None}[c.name]
+                on = f"EI_{seg}" if seg else "EI"
+                notes.append(
+                    f"{c.key}: without tension readings the chain sees its parameters only relative to {on}"
+                    f" (c*EI or F/EI); the value holds for the filed {on}"
+                )
+    pairs = [{"a": a, "b": b, "correlation": r} for a, b, r in final.strongly_correlated(0.95)]
+    for p in pairs:
+        notes.append(f"{p['a']} and {p['b']} are correlated {p['correlation']:+.3f}: the data separates them poorly")
+    return {
+        "fixed": fixed,
+        "condition_number": final.condition,
+        "strong_correlations": pairs,
+        "notes": notes,
+        "free": list(final.free),
+    }

@@ -1,0 +1,78 @@
+"""``tdscr calibrate DATA.csv|RUN.rrd --model MODEL.toml --out DIR``: fit, diagnose, extend, report.
+
+Writes DIR/model.toml (the calibrated description, with a provenance header naming the
+data), DIR/report.json (schema in docs/calibration.md), DIR/report.md and its PNG figures.
+Progress goes to stderr, the summary to stdout.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+DESCRIPTION = (
+    "Calibrate a description on measured data: fit its identifiable parameters (friction; stiffness "
+    "with tension readings), hold out blocks of time, test every effect of the library (backlash, "
+    "compliance, coupling, camera misalignment, tip load, drift) against the held-out residuals, add "
+    "what the evidence supports, report left-over structure as 'unexplained', and write the calibrated "
+    "description (DIR/model.toml) with a before/after report (DIR/report.json, DIR/report.md, plots)."
+)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
+    p.add_argument("--model", metavar="MODEL.toml", required=True, help="the description to calibrate")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder (created if missing)")
+    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
+                   help="tension propagation model (default: improved, the paper's eq. 8-12)")
+    p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
+                   help="how the rows were sampled (default: detect; matters only for drift, see docs/calibration.md)")
+    p.add_argument("--no-tension", action="store_true", help="ignore T1_N, T2_N columns even if present")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def run(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
+    from ..description import load_description
+
+    desc = load_description(args.model)
+    data = read_data(args.data)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(f"[calibrate {time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    settings = CalibrationSettings(variant=args.variant, use_tension=not args.no_tension,
+                                   sampling=None if args.rows == "auto" else args.rows)
+    res = calibrate(data, desc, settings, progress=say)
+    say("writing model.toml, report.json, report.md and figures ...")
+    out.mkdir(parents=True, exist_ok=True)
+    model_path = write_model(res, out / "model.toml", args.data, args.model)
+    write_report(res, out, args.data, args.model)
+    b, a = res.before, res.after
+    print(f"calibrated {desc.name} on {args.data}: {res.data_info['rows_used']} rows used,"
+          f" {res.data_info['rows_skipped_nan']} skipped (NaN), rows read as {res.data_info['sampling']}")
+    found = [e for e in res.effects if e.name != "unexplained"]
+    if found:
+        for e in found:
+            where = f" segment {e.segment}" if e.segment is not None else ""
+            ps = ", ".join(f"{k}={v:.4g}±{e.uncertainty.get(k, float('nan')):.2g}" for k, v in e.params.items())
+            print(f"  effect {e.name}{where}: {ps}")
+    else:
+        print("  no effect of the library is supported by the data")
+    for e in res.effects:
+        if e.name == "unexplained":
+            print(f"  unexplained structure, correlates with {', '.join(e.extra['correlates_with'])}"
+                  f" (held-out RMS {e.params['pos_rms_mm']:.3g} mm / {e.params['ang_rms_deg']:.3g} deg)")
+    for k, v in res.nominal["params"].items():
+        note = " (filed, not identified)" if k in res.nominal["fixed"] else f" ± {res.nominal['uncertainty'].get(k, 0):.2g}"
+        print(f"  {k} = {v:.5g}{note}")
+    print(f"  held-out position MAE {b.pos_mae_mm:.4f} -> {a.pos_mae_mm:.4f} mm, max {b.pos_max_mm:.4f} -> {a.pos_max_mm:.4f} mm")
+    print(f"  held-out heading MAE {b.ang_mae_deg:.4f} -> {a.ang_mae_deg:.4f} deg, max {b.ang_max_deg:.4f} -> {a.ang_max_deg:.4f} deg")
+    print(f"  wrote {model_path}, {out / 'report.json'}, {out / 'report.md'} ({res.seconds:.1f} s)")
+    return 0

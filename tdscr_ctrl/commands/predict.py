@@ -1,0 +1,57 @@
+"""``tdscr predict MODEL DATA.csv --out PRED.csv``: predicted tip poses of a description on a data file.
+
+One output row per input row (rows the reader had to skip for a NaN encoder or time value
+are counted and reported), directions from the row order, every effect of the description
+applied (``effects.predict_measured``: drive effects, mechanics, camera). PRED.csv is in the
+measured-data format, with the predicted camera pose in x_mm, y_mm, phi_deg; when the data
+has camera poses, the error figures of the prediction are printed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+DESCRIPTION = (
+    "Predict the tip poses (x_mm, y_mm, phi_deg, what the description's camera reports) of any "
+    "description on any measured-data file, one row per input row, motion directions from the row "
+    "order; prints the errors against the file's camera poses when it has them."
+)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("model", metavar="MODEL", help="a description, e.g. DIR/model.toml from tdscr calibrate")
+    p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
+    p.add_argument("--out", metavar="PRED.csv", required=True, help="predictions to write")
+    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
+                   help="tension propagation model (default: improved)")
+    p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
+                   help="how the rows were sampled: one per settled pose, or a stream of frames (default: detect;"
+                        " matters only for a drift effect, see docs/calibration.md)")
+
+
+def run(args) -> int:
+    from ..calibration.metrics import metrics
+    from ..calibration.predict import predict_rows, recorded_sampling
+    from ..calibration.sampling import detect_sampling
+    from ..calibration.source import read_data
+    from ..data import write_measured
+    from ..description import load_description
+
+    desc = load_description(args.model)
+    data = read_data(args.data)
+    sampling = None if args.rows == "auto" else args.rows
+    if sampling is None and detect_sampling(data) == "settled" and recorded_sampling(args.model) == "stream":
+        sampling = "stream"  # the calibration found the drift's friction does not follow the creep
+    pred, sampling = predict_rows(desc, data, args.variant, sampling)
+    write_measured(Path(args.out), pred)
+    print(f"predicted {len(pred)} rows of {args.data} with {args.model} ({args.variant}, {sampling} rows) -> {args.out}")
+    if data.skipped_rows:
+        print(f"  {data.skipped_rows} input rows skipped: NaN encoder or time value (no prediction possible)")
+    ok = np.all(np.isfinite(data.pose()), axis=1)
+    if ok.any():
+        m = metrics(pred.pose()[ok], data.pose()[ok])
+        print(f"  against the file's camera poses ({m.n_rows} rows): position MAE {m.pos_mae_mm:.4f} mm"
+              f" (max {m.pos_max_mm:.4f}), heading MAE {m.ang_mae_deg:.4f} deg (max {m.ang_max_deg:.4f})")
+    return 0
