@@ -17,8 +17,6 @@ DESCRIPTION = (
     "part of each dwell; printed next to the paper's measurements. Every run is recorded."
 )
 
-#: paper Table I, measured on the prototype: (position MAE mm, orientation MAE deg)
-PAPER_TABLE_I = {"pcc": (5.25, 15.51), "simplified": (2.69, 6.21), "improved": (1.44, 2.63)}
 
 
 def add_arguments(p) -> None:
@@ -156,9 +154,18 @@ def run(args) -> int:
     print(f"  {'':<40} {'pos MAE mm':>10} {'max':>7} {'ori MAE deg':>12} {'max':>7}   paper (prototype)")
     for name, (ex, ep, _) in rows.items():
         key = name.split(", ")[-1]
-        paper = PAPER_TABLE_I.get(key) if name.startswith("open") else None
+        paper = desc.accuracy.get(key) if name.startswith("open") else None  # [accuracy.<variant>]: paper Table I
         ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: < 0.2 mm / < 0.5 deg"
         print(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
+    from ..ik import solve_ik
+
+    reach = np.array([solve_ik(improved, float(x), float(ph)).reachable for x, ph in poses])
+    if not reach.all():
+        bad = ", ".join(f"(x = {x:g} mm, phi = {ph:g} deg)" for x, ph in poses[~reach])
+        print(f"  beyond the model's reach (bending/tendon limits): {bad}; on the {int(reach.sum())} reachable poses:")
+        for name, (ex, ep, _) in rows.items():
+            print(f"  {name:<40} {ex[reach].mean():>10.3f} {ex[reach].max():>7.3f} "
+                  f"{ep[reach].mean():>12.3f} {ep[reach].max():>7.3f}")
     for name, (ex, ep, _) in rows.items():
         k = int(np.argmax(ep / max(ep.mean(), 1e-9) + ex / max(ex.mean(), 1e-9)))
         print(f"  worst pose of {name}: x = {poses[k, 0]:g} mm, phi = {poses[k, 1]:g} deg "
