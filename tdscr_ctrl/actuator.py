@@ -11,7 +11,7 @@ enforces the limits of a description on every setpoint before the backend sees i
         ^ send(any Setpoint, NaN included)  | read(), now(), wait_until(t)
     loop / simulate
 
-Rules of the safety layer (docs/plant.md has the reasoning):
+Rules of the safety layer (README.md has the reasoning):
 
 1. A setpoint with a NaN or infinite field is *refused*: the backend is sent the last
    safe setpoint again (the catheter holds), ``last_report.refused`` says why.

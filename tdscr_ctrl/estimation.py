@@ -49,7 +49,7 @@ sample taken before the anchor (out of order) rolls back over the anchors instea
 the last anchor before its ``t_taken``, it and the later samples are re-applied in time
 order.
 
-Noise from the descriptions (:func:`filter_settings_for`, docs/estimation.md): ``R`` from
+Noise from the descriptions (:func:`filter_settings_for`, README.md): ``R`` from
 the camera's noise sigmas (rotated and scaled into the base frame by the description's
 calibrated camera frame), ``Q_e = J diag(res^2 / 12) J^T`` from the encoder resolution
 and the model Jacobian, the initial model error, its random walk and its renewal at
@@ -115,7 +115,7 @@ _H = np.hstack([_I3, _Z3])
 @dataclass(frozen=True)
 class FilterSettings:
     """Everything the filter uses, in user units (mm, deg, s). :func:`filter_settings_for`
-    derives each field from the sensor and model descriptions; docs/estimation.md gives
+    derives each field from the sensor and model descriptions; README.md gives
     the derivation."""
 
     control_rate_hz: float

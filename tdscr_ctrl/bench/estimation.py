@@ -203,7 +203,7 @@ def evaluate(quick: bool = False, plants: tuple[str, ...] = PLANTS, progress=Non
 
 
 def format_table(cases: list[EvaluationCase]) -> str:
-    """The evaluation as a Markdown table (docs/estimation.md)."""
+    """The evaluation as a Markdown table (README.md)."""
     head = (
         "| plant | model pos MAE / max (mm) | camera pos MAE / max (mm) | filter pos MAE / max (mm) "
         "| model phi MAE / max (deg) | camera phi MAE / max (deg) | filter phi MAE / max (deg) "

@@ -1,7 +1,7 @@
 """``tdscr calibrate DATA.csv|RUN.rrd --model MODEL.toml --out DIR``: fit, diagnose, extend, report.
 
 Writes DIR/model.toml (the calibrated description, with a provenance header naming the
-data), DIR/report.json (schema in docs/calibration.md), DIR/report.md and its PNG figures.
+data), DIR/report.json (schema in README.md), DIR/report.md and its PNG figures.
 Progress goes to stderr, the summary to stdout.
 """
 
@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
     p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
                    help="tension propagation model (default: improved, the paper's eq. 8-12)")
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
-                   help="how the rows were sampled (default: detect; matters only for drift, see docs/calibration.md)")
+                   help="how the rows were sampled (default: detect; matters only for drift, see README.md)")
     p.add_argument("--no-tension", action="store_true", help="ignore T1_N, T2_N columns even if present")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 

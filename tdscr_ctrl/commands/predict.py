@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
                    help="tension propagation model (default: improved)")
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
                    help="how the rows were sampled: one per settled pose, or a stream of frames (default: detect;"
-                        " matters only for a drift effect, see docs/calibration.md)")
+                        " matters only for a drift effect, see README.md)")
 
 
 def run(args) -> int:
