@@ -403,9 +403,11 @@ def build_model(desc: Description, variant: Variant = "improved") -> CatheterMod
     Models are cached by the description's content (its TOML form, name aside), so two
     loads of the same file, or a calibrated copy equal to the nominal, share one build.
     """
-    from ..description import description_to_toml, replace as _replace
+    from dataclasses import replace
 
-    key = (description_to_toml(_replace(desc, name="", text="", source="")), variant)
+    from ..description import description_to_toml
+
+    key = (description_to_toml(replace(desc, name="", text="", source="")), variant)
     m = _MODELS.get(key)
     if m is None:
         m = _MODELS[key] = CatheterModel(desc, variant)
