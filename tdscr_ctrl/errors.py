@@ -14,7 +14,8 @@ class DescriptionError(TdscrError):
 
     def __init__(self, path: str, key: str, problem: str):
         self.path, self.key, self.problem = str(path), key, problem
-        super().__init__(f"{path}: key '{key}': {problem}")
+        where = "" if key in ("", "-") else f" key '{key}':"  # "-": the file as a whole
+        super().__init__(f"{path}:{where} {problem}")
 
 
 class DataError(TdscrError):
