@@ -230,7 +230,6 @@ def _fmt(v: float, sd: float | None = None) -> str:
 
 
 def report_markdown(rep: dict, figures: dict[str, str]) -> str:
-    b, a = rep["before"], rep["after"]
     red = rep["held_out"]["reduction"]
     L = [f"# Calibration report: {Path(rep['data']['path']).name}", ""]
     L.append(f"Data `{rep['data']['path']}`: {rep['data']['rows_read']} rows read, {rep['data']['rows_used']} used,"

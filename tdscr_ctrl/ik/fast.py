@@ -34,10 +34,9 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M
-from ..errors import InputError
 from .compiled import compile_function
 from .guess import compiled_pcc_guess, pcc_guess_function
-from .problem import LimitBox, Problem, RawSolution, assemble, make_problem, solve_with_directions, start_directions
+from .problem import LimitBox, Problem, RawSolution, assemble, cold_segment_angles, make_problem, solve_with_directions, warm_start, start_directions
 from .result import IKResult
 from .settings import FastSettings, IKMode
 
@@ -230,19 +229,16 @@ class FastIK:
         if warm is None:
             tau0, cold = np.zeros(2), True
             s0 = self._cold_directions(prob)
-        elif isinstance(warm, IKResult):
-            tau0, cold = np.asarray(warm.tau, dtype=float), False
-            # far from the previous solution: the cold guess may be the better start (the loop keeps the better)
-            pick = (abs(warm.achieved[0] - prob.x_mm) > FAR_MM or abs(warm.achieved[2] - prob.phi_deg) > FAR_DEG
-                    or warm.mode != prob.mode)
-            if prob.dirs is None:
-                s0 = self._cold_directions(prob) if pick else np.asarray(warm.dirs, dtype=float)
-                if prob.mode == "II":
-                    s0[0] = prob.held_dir
         else:
-            tau0, cold = np.asarray(warm, dtype=float).ravel(), False
-            if tau0.shape != (2,) or not np.all(np.isfinite(tau0)):
-                raise InputError(f"warm start must be an IKResult or two finite first-cell angles (rad), got {warm!r}")
+            (tau0, s0), cold = warm_start(prob, warm), False
+            if isinstance(warm, IKResult):
+                # far from the previous solution: the cold guess may be the better start (the loop keeps the better)
+                pick = (abs(warm.achieved[0] - prob.x_mm) > FAR_MM or abs(warm.achieved[2] - prob.phi_deg) > FAR_DEG
+                        or warm.mode != prob.mode)
+                if pick and prob.dirs is None:
+                    s0 = np.array(self._cold_directions(prob), dtype=float)
+                    if prob.mode == "II":
+                        s0[0] = prob.held_dir
 
         first = True
 
@@ -258,10 +254,7 @@ class FastIK:
         """Directions of a cold start: those of the PCC guess (sign of its segment angles)."""
         if prob.dirs is not None:
             return prob.dirs.astype(float)
-        if prob.mode == "II":
-            th1 = prob.q_held_mm / self.model.desc.D0_mm
-            return start_directions(prob, [th1, np.radians(prob.phi_deg) - th1])
-        return start_directions(prob, self._pcc(prob.x_mm, prob.phi_deg))
+        return start_directions(prob, cold_segment_angles(prob, self.model.desc.D0_mm, self._pcc))
 
     def _pcc(self, x_mm, phi_deg) -> np.ndarray:
         return np.array(self._pcc_fn(x_mm, phi_deg)[0])

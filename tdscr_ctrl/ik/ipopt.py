@@ -18,9 +18,8 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M
-from ..errors import InputError
 from .guess import compiled_pcc_guess, first_cell_angles
-from .problem import LimitBox, Problem, RawSolution, assemble, make_problem, solve_with_directions
+from .problem import LimitBox, Problem, RawSolution, assemble, cold_segment_angles, make_problem, solve_with_directions, warm_start
 from .result import IKResult
 from .settings import IKMode, IpoptSettings
 
@@ -72,24 +71,11 @@ class IpoptIK:
         st = settings or self.settings
         prob = make_problem(self.model, x_mm, phi_deg, mode, q_held_mm, dirs, st)
         pp = self.model.p_nominal if p is None else np.asarray(p, dtype=float)
-        s0 = None
         if warm is None:
-            if prob.mode == "I":
-                theta = np.array(self.guess(prob.x_mm, prob.phi_deg)[0])
-            else:
-                th1 = prob.q_held_mm / self.model.desc.D0_mm
-                theta = np.array([th1, np.radians(prob.phi_deg) - th1])
-            tau0 = first_cell_angles(theta, self._cells)
-        elif isinstance(warm, IKResult):
-            tau0 = np.asarray(warm.tau, dtype=float)
-            if prob.dirs is None:
-                s0 = np.asarray(warm.dirs, dtype=float)
-                if prob.mode == "II":
-                    s0[0] = prob.held_dir
+            theta = cold_segment_angles(prob, self.model.desc.D0_mm, lambda x, ph: self.guess(x, ph)[0])
+            tau0, s0 = first_cell_angles(theta, self._cells), None
         else:
-            tau0 = np.asarray(warm, dtype=float).ravel()
-            if tau0.shape != (2,) or not np.all(np.isfinite(tau0)):
-                raise InputError(f"warm start must be an IKResult or two finite first-cell angles (rad), got {warm!r}")
+            tau0, s0 = warm_start(prob, warm)
         sol, s, ok = solve_with_directions(prob, tau0, lambda s, t: self._nlp_solve(prob, s, pp, t, st), s0=s0)
         return assemble(prob, sol, s, ok, self.limits, st, "ipopt", t0)
 

@@ -303,3 +303,29 @@ def assemble(problem: Problem, sol: RawSolution, s, consistent: bool, limits: Li
         tension_N=sol.tension,
         total_angle_deg=sol.total * DEG_PER_RAD,
     )
+
+
+def cold_segment_angles(prob: "Problem", D0_mm: float, pcc_theta: Callable[[float, float], object]) -> np.ndarray:
+    """Segment bending angles (rad) a cold solve starts from: mode I the PCC guess
+    ``pcc_theta(x_mm, phi_deg)`` (eq. 19); mode II the held proximal angle q_held / D0
+    (eq. 18) with the rest of the heading on the distal segment."""
+    if prob.mode == "II":
+        th1 = prob.q_held_mm / D0_mm
+        return np.array([th1, np.radians(prob.phi_deg) - th1])
+    return np.asarray(pcc_theta(prob.x_mm, prob.phi_deg), dtype=float).ravel()
+
+
+def warm_start(prob: "Problem", warm) -> tuple[np.ndarray, np.ndarray | None]:
+    """(tau0, directions or None) from a warm start: an IKResult (its directions unless the
+    problem fixes them; mode II keeps the held tendon's) or two finite first-cell angles (rad)."""
+    if isinstance(warm, IKResult):
+        s0 = None
+        if prob.dirs is None:
+            s0 = np.asarray(warm.dirs, dtype=float).copy()
+            if prob.mode == "II":
+                s0[0] = prob.held_dir
+        return np.asarray(warm.tau, dtype=float), s0
+    tau0 = np.asarray(warm, dtype=float).ravel()
+    if tau0.shape != (2,) or not np.all(np.isfinite(tau0)):
+        raise InputError(f"warm start must be an IKResult or two finite first-cell angles (rad), got {warm!r}")
+    return tau0, None
