@@ -11,15 +11,14 @@ the NLP, so one solver object serves every target.
 
 from __future__ import annotations
 
-import time
 import weakref
 
 import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M
-from .guess import compiled_pcc_guess, first_cell_angles
-from .problem import LimitBox, Problem, RawSolution, assemble, cold_segment_angles, make_problem, solve_with_directions, warm_start
+from .guess import compiled_pcc_guess
+from .problem import LimitBox, Problem, RawSolution, solve_from_start
 from .result import IKResult
 from .settings import IKMode, IpoptSettings
 
@@ -67,17 +66,7 @@ class IpoptIK:
 
     def solve(self, x_mm, phi_deg, *, warm=None, dirs=None, mode: IKMode = "I", q_held_mm=None, p=None,
               settings: IpoptSettings | None = None) -> IKResult:
-        t0 = time.perf_counter()
-        st = settings or self.settings
-        prob = make_problem(self.model, x_mm, phi_deg, mode, q_held_mm, dirs, st)
-        pp = self.model.p_nominal if p is None else np.asarray(p, dtype=float)
-        if warm is None:
-            theta = cold_segment_angles(prob, self.model.desc.D0_mm, lambda x, ph: self.guess(x, ph)[0])
-            tau0, s0 = first_cell_angles(theta, self._cells), None
-        else:
-            tau0, s0 = warm_start(prob, warm)
-        sol, s, ok = solve_with_directions(prob, tau0, lambda s, t: self._nlp_solve(prob, s, pp, t, st), s0=s0)
-        return assemble(prob, sol, s, ok, self.limits, st, "ipopt", t0)
+        return solve_from_start(self, x_mm, phi_deg, warm, dirs, mode, q_held_mm, p, settings, self._nlp_solve, "ipopt")
 
     def _nlp_solve(self, prob: Problem, s, p, tau0, st: IpoptSettings) -> RawSolution:
         lo, hi = self.limits.box(s, p)

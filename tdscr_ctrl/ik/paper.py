@@ -27,7 +27,6 @@ call for it.
 
 from __future__ import annotations
 
-import time
 import weakref
 
 import casadi as ca
@@ -36,7 +35,7 @@ import numpy as np
 from ..conventions import MM_PER_M, deg_to_rad
 from .compiled import compile_function
 from .guess import compiled_pcc_guess, first_cell_angles
-from .problem import LimitBox, Problem, RawSolution, assemble, cold_segment_angles, make_problem, solve_with_directions, warm_start
+from .problem import LimitBox, Problem, RawSolution, solve_from_start
 from .result import IKResult
 from .settings import IKMode, PaperSettings
 
@@ -72,17 +71,7 @@ class PaperIK:
 
     def solve(self, x_mm, phi_deg, *, warm=None, dirs=None, mode: IKMode = "I", q_held_mm=None, p=None,
               settings: PaperSettings | None = None) -> IKResult:
-        t0 = time.perf_counter()
-        st = settings or self.settings
-        prob = make_problem(self.model, x_mm, phi_deg, mode, q_held_mm, dirs, st)
-        pp = self.model.p_nominal if p is None else np.asarray(p, dtype=float)
-        if warm is None:
-            theta = cold_segment_angles(prob, self.model.desc.D0_mm, lambda x, ph: self.guess(x, ph)[0])
-            tau0, s0 = first_cell_angles(theta, self._cells), None
-        else:
-            tau0, s0 = warm_start(prob, warm)
-        sol, s, ok = solve_with_directions(prob, tau0, lambda s, t: self._newton(prob, s, pp, t, st), s0=s0)
-        return assemble(prob, sol, s, ok, self.limits, st, "paper", t0)
+        return solve_from_start(self, x_mm, phi_deg, warm, dirs, mode, q_held_mm, p, settings, self._newton, "paper")
 
     def _newton(self, prob: Problem, s, p, tau0, st: PaperSettings) -> RawSolution:
         lo, hi = self.limits.box(s, p)

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..conventions import DEG_PER_RAD, MM_PER_M, initial_direction
 from ..errors import InputError
+from .guess import first_cell_angles
 from .result import IKResult
 from .settings import HOLD_TOL_MM, MODES, POSE_METRIC_MM_PER_DEG, IKMode, IKSettings
 
@@ -329,3 +330,23 @@ def warm_start(prob: "Problem", warm) -> tuple[np.ndarray, np.ndarray | None]:
     if tau0.shape != (2,) or not np.all(np.isfinite(tau0)):
         raise InputError(f"warm start must be an IKResult or two finite first-cell angles (rad), got {warm!r}")
     return tau0, None
+
+
+def solve_from_start(solver, x_mm, phi_deg, warm, dirs, mode, q_held_mm, p, settings, inner, name: str) -> IKResult:
+    """The shared body of the ``paper`` and ``ipopt`` solvers' ``solve``: build the problem, start
+    cold from the PCC guess (:func:`cold_segment_angles`) or from ``warm``, run ``inner(prob, s,
+    p, tau0, settings)`` for consistent tendon directions, and assemble the result.
+
+    ``solver`` provides ``model``, ``settings``, ``guess`` (eq. 19), ``_cells`` and ``limits``.
+    """
+    t0 = time.perf_counter()
+    st = settings or solver.settings
+    prob = make_problem(solver.model, x_mm, phi_deg, mode, q_held_mm, dirs, st)
+    pp = solver.model.p_nominal if p is None else np.asarray(p, dtype=float)
+    if warm is None:
+        theta = cold_segment_angles(prob, solver.model.desc.D0_mm, lambda x, ph: solver.guess(x, ph)[0])
+        tau0, s0 = first_cell_angles(theta, solver._cells), None
+    else:
+        tau0, s0 = warm_start(prob, warm)
+    sol, s, ok = solve_with_directions(prob, tau0, lambda s, t: inner(prob, s, pp, t, st), s0=s0)
+    return assemble(prob, sol, s, ok, solver.limits, st, name, t0)
