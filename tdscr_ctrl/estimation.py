@@ -87,7 +87,7 @@ from .conventions import DEG_PER_RAD, MM_PER_M, planar_rotation, wrap_deg
 from .description import Description
 from .errors import InputError
 from .model.catheter import VARIANTS, CatheterModel
-from .model.effects import DriveEffects, camera_params, play_step
+from .model.effects import DriveEffects, base_from_camera, camera_params, play_step
 from .sensor_spec import SensorSpec
 from .signals import CameraSample, EncoderState, Estimate
 
@@ -596,10 +596,9 @@ class TipEstimator:
             # older than the history, or before a re-acquisition: it cannot be applied exactly
             self.rejected.append(Rejection(t, t_arr, "stale"))
             return "rejected"
-        rot, scale, ox, oy = self.settings.camera_frame
-        xy = planar_rotation(math.radians(rot)).T @ ((zc[:2] - np.array([ox, oy])) / scale)
+        z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
         m, C, Qe = self._at(t)
-        meas = _Meas(t, t_arr, np.array([xy[0], xy[1], zc[2] - rot]), self._R, m, C, Qe)
+        meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)
         if later:
             self.counts.out_of_order += 1
         new = self._update(self._anchors[k], meas, gate=True)
