@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export RERUN_ANALYTICS := false
 export MPLBACKEND := Agg
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo demo-calibrated test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +18,14 @@ setup: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/tdscr follow planners/paper_path.toml
+
+# The same path after closing the loop with data: excite the plant (its own noise seed),
+# calibrate the description on what was measured, follow with the calibrated description.
+demo-calibrated: $(STAMP)
+	mkdir -p logs/calibration
+	$(BIN)/tdscr simulate models/plants/default.toml --excite 240 --seed 11 --out logs/calibration/data.csv
+	$(BIN)/tdscr calibrate logs/calibration/data.csv --model models/paper_prototype.toml --out logs/calibration
+	$(BIN)/tdscr follow planners/paper_path.toml --model logs/calibration/model.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

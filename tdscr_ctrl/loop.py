@@ -196,6 +196,30 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
 
 
 # ---- a whole run: plant, safety layer, estimator, MPC, recorder --------------------------------
+def mpc_settings_for(task, **overrides):
+    """The MPC settings a task kind is followed with (``overrides``: any MPCSettings field).
+
+    A path is followed with the trade-off it was planned with (trajopt.TrajoptSettings,
+    one source): the heading is soft (1 deg counts as 0.01 mm), and the position error is
+    split into *across* the path (the corridor: full weight) and *along* it (the time law:
+    ``weight_tangential``), i.e. contouring. A tendon reversal makes the tip jump at once
+    (the model's friction, CONVENTIONS 8); the planner puts the reversal where that jump
+    runs along the path, and the contouring weight lets the controller take it as a change
+    of progress rather than pull the tip across the path to undo it. Other tasks (rings,
+    arch, poses) track the reference pose itself (MPCSettings defaults).
+    """
+    from .mpc import MPCSettings
+    from .tasks.path import PathTask
+    from .trajopt import TrajoptSettings
+
+    kw = {}
+    if isinstance(task, PathTask):
+        t = TrajoptSettings()
+        kw = dict(weight_heading=t.weight_heading, weight_tangential=t.weight_tangential)
+    kw.update(overrides)
+    return MPCSettings(**kw)
+
+
 @dataclass(frozen=True)
 class FollowConfig:
     """What ``tdscr follow`` (and ``tdscr poses``) run on: files, rate, seed, QP backend."""
@@ -204,7 +228,7 @@ class FollowConfig:
     control_rate_hz: float = 250.0
     seed: int | None = None
     logs_dir: str = "logs"
-    mpc: "object" = None  # MPCSettings (None: defaults)
+    mpc: "object" = None  # MPCSettings (None: mpc_settings_for(task))
     duration_s: float | None = None
     shape_every: int = 10
 
@@ -251,7 +275,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     """
     from .actuator import SafeActuator
     from .estimation import TipEstimator, filter_settings_for
-    from .mpc import MPC, MPCSettings
+    from .mpc import MPC
     from .plant import load_plant
     from .recording.sink import RunRecorder
 
@@ -263,7 +287,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     fs = filter_settings_for(model.desc, plant.sensors, control_rate_hz=rate, variant=model.variant)
     if estimator is None:
         estimator = TipEstimator(model, fs)
-    mpc_settings = config.mpc or MPCSettings()
+    mpc_settings = config.mpc or mpc_settings_for(task)
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every)
     with RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:

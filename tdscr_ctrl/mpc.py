@@ -75,6 +75,8 @@ class MPCSettings:
     weight_position: float = 1.0
     weight_heading: float = 0.01
     weight_axial: float | None = None  # weight of z (1/mm^2); None: as weight_position (0: z free)
+    weight_tangential: float | None = None  # contouring: weight (1/mm^2) of the error along the reference
+    #   heading's tangent (weight_position then weighs the normal error); None: x and z weighed as they are
     weight_feedforward: tuple[float, float, float] = (1e-3, 1.0, 1e-3)
     weight_rate: tuple[float, float, float] = (2e-5, 1e-6, 2e-6)
     terminal_factor: float = 2.0
@@ -88,6 +90,7 @@ class MPCSettings:
     eps_abs: float = 1e-5  # OSQP tolerances (the QP is in mm/deg: 10 nm)
     eps_rel: float = 1e-5
     max_iter: int = 1000
+    qpsolvers_max_iter: int = 20000  # a cold start (qpsolvers: a new problem each call) needs far more ADMM iterations
     polishing: bool = False
     compile: bool = True  # the linearisation as compiled C (cached; falls back to the CasADi VM)
 
@@ -98,6 +101,7 @@ class MPCSettings:
             "weight_position": self.weight_position > 0,
             "weight_heading": self.weight_heading >= 0,
             "weight_axial": self.weight_axial is None or self.weight_axial >= 0,
+            "weight_tangential": self.weight_tangential is None or self.weight_tangential >= 0,
             "weight_feedforward": len(self.weight_feedforward) == 3 and min(self.weight_feedforward) >= 0,
             "weight_rate": len(self.weight_rate) == 3 and min(self.weight_rate) >= 0,
             "terminal_factor": self.terminal_factor > 0,
@@ -107,6 +111,7 @@ class MPCSettings:
             "eps_abs": self.eps_abs > 0,
             "eps_rel": self.eps_rel >= 0,
             "max_iter": self.max_iter >= 1,
+            "qpsolvers_max_iter": self.qpsolvers_max_iter >= 1,
         }
         for name, good in ok.items():
             if not good:
@@ -389,7 +394,7 @@ def solve_with_qpsolvers(qp: QPData, settings: MPCSettings, initvals=None) -> QP
     problem = qpsolvers.Problem(P_full, qp.q, G, h)
     kw = {}
     if settings.qpsolvers_solver == "osqp":
-        kw = dict(eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, max_iter=settings.max_iter,
+        kw = dict(eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, max_iter=settings.qpsolvers_max_iter,
                   polishing=settings.polishing)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -597,9 +602,10 @@ class MPC:
         n = st.n
         P = np.zeros((n, n))
         qv = np.zeros(n)
+        Wy = self.tracking_weights(ref)
         for i in range(N):
             sl = slice(NU * i, NU * i + NU)
-            GW = G.T @ self._Wy[i]
+            GW = G.T @ Wy[i]
             H = GW @ G + self._Wf + self._Wd[i]
             if i + 1 < N:
                 H = H + self._Wd[i + 1]
@@ -643,6 +649,26 @@ class MPC:
                     r += 1
         qp = QPData(st.csc(P, "P"), qv, st.csc(A, "A"), lo, hi, st.row_kind, N)
         return qp, P, A
+
+    def tracking_weights(self, ref_y: np.ndarray) -> list[np.ndarray]:
+        """The 3x3 tracking weight of each horizon step. With ``weight_tangential`` (contouring),
+        the position block is ``w_n n n' + w_t t t'`` with ``t = (sin phi_ref, cos phi_ref)`` the
+        reference heading's direction in (x, z) and ``n`` its normal: an error *along* the path
+        (the tip ahead of or behind the time-indexed reference, e.g. after a friction jump) costs
+        little, an error *across* it (out of the corridor) the full position weight."""
+        wt = self.settings.weight_tangential
+        if wt is None:
+            return self._Wy
+        out = []
+        for i, W in enumerate(self._Wy):
+            f = self.settings.terminal_factor if i == len(self._Wy) - 1 else 1.0
+            a = math.radians(float(ref_y[i, 2]))
+            t = np.array([math.sin(a), math.cos(a)])
+            nrm = np.array([t[1], -t[0]])
+            Wi = W.copy()
+            Wi[:2, :2] = f * (self.settings.weight_position * np.outer(nrm, nrm) + wt * np.outer(t, t))
+            out.append(Wi)
+        return out
 
     def _solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
         if self.settings.backend == "osqp":

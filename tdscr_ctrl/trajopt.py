@@ -45,6 +45,7 @@ from .model.catheter import CatheterModel
 
 PHASES = ("approach", "settle", "follow", "hold")
 DIRECTION_DEADBAND_MM = 1e-6  #: planned motion below this does not change a tendon's planned direction
+REVERSAL_MIN_MOVE_MM = 0.005  #: a planned reversal moves the tendon back at least this much (> the loop's 1.5 um deadband)
 APPROACH_OVERSHOOT_MM = 0.3  #: the approach ends moving the way the path starts: past the start by this, then back
 
 
@@ -56,6 +57,7 @@ class TrajoptSettings:
     knot_dt_s: float = 0.1
     weight_position: float = 1.0  # 1/mm^2
     weight_heading: float = 1e-4  # 1/deg^2: 1 deg counts as 0.01 mm (the heading is soft, the corridor is not)
+    weight_tangential: float = 0.05  # 1/mm^2, paths only: error along the path tangent (weight_position: across it)
     weight_acceleration: float = 1e-6  # 1/(unit/s^2)^2 of q, rot, ins
     q_acc_mm_s2: float = 25.0  # ASSUMED
     rot_acc_deg_s2: float = 300.0  # ASSUMED
@@ -70,6 +72,9 @@ class TrajoptSettings:
     hold_s: float = 0.5  # dwell at the end
     trust_mm: float = 5.0  # trust region of one linearisation round (tendon mm; ins: 5 x)
     min_run_mm: float = 60.0  # a tendon keeps its direction for at least this much path (shorter runs are merged)
+    reversal_window_mm: float = 30.0  # a reversal may move this far along the path to where its jump is smallest
+    reversal_drop_mm: float = 1.0  # a reversal whose smallest jump across the path is larger is not made (tendon held)
+    reversal_refine: bool = True  # place the reversals again at the optimised plan (and optimise again if one moves)
     max_rounds: int = 6
     agree_tol_mm: float = 1e-3  # stop when the true model agrees with the linear prediction
     ipopt_max_iter: int = 300
@@ -304,7 +309,8 @@ class PlanResult:
 class _LinearisedProblem:
     """The Opti problem of one linearisation round, built once for K knots and re-solved with new parameters."""
 
-    def __init__(self, model: CatheterModel, K: int, dt_s: float, settings: TrajoptSettings, rot_free: bool):
+    def __init__(self, model: CatheterModel, K: int, dt_s: float, settings: TrajoptSettings, rot_free: bool,
+                 contour: bool = False):
         self.K, st = K, settings
         lim = model.desc.limits
         m = st.limit_margin
@@ -325,6 +331,8 @@ class _LinearisedProblem:
         self.P_trust_hi = o.parameter(4, K)
         self.P_w = o.parameter(1, K)  # per-knot tracking weight (1; 0 to drop a knot)
         self.P_dir = o.parameter(2, K)  # planned direction of each tendon's move into knot k
+        self.P_minmove = o.parameter(2, K)  # least move that way into knot k (a planned reversal must happen)
+        self.P_tan = o.parameter(2, K)  # unit path tangent (x, z) at each knot (contouring)
         dq = U[:2, :] - self.P_q0
         x = self.P_x0[0, :] + self.P_J[0, :] * dq[0, :] + self.P_J[3, :] * dq[1, :]
         y = self.P_x0[1, :] + self.P_J[1, :] * dq[0, :] + self.P_J[4, :] * dq[1, :]
@@ -332,7 +340,12 @@ class _LinearisedProblem:
         z = y + U[3, :]
         self.pred = ca.vertcat(x, z, phi)
         e = self.pred - self.P_ref
-        cost = st.weight_position * ca.sum2(self.P_w * (e[0, :] ** 2 + e[1, :] ** 2))
+        if contour:  # across the path: the corridor; along it: the time law, which may give a little
+            e_t = self.P_tan[0, :] * e[0, :] + self.P_tan[1, :] * e[1, :]
+            e_n = self.P_tan[1, :] * e[0, :] - self.P_tan[0, :] * e[1, :]
+            cost = ca.sum2(self.P_w * (st.weight_position * e_n**2 + st.weight_tangential * e_t**2))
+        else:
+            cost = st.weight_position * ca.sum2(self.P_w * (e[0, :] ** 2 + e[1, :] ** 2))
         cost += st.weight_heading * ca.sum2(self.P_w * e[2, :] ** 2)
         Uext = ca.horzcat(self.P_start, self.P_start, U)  # at rest before the first knot
         acc = (Uext[:, 2:] - 2 * Uext[:, 1:-1] + Uext[:, :-2]) / dt_s**2
@@ -354,7 +367,7 @@ class _LinearisedProblem:
             if rot_free or i != 2:
                 o.subject_to(o.bounded(-rate[i], vel[i, :], rate[i]))
                 o.subject_to(o.bounded(-accl[i], acc[i, :], accl[i]))
-        o.subject_to(ca.vec(self.P_dir * vel[:2, :]) >= 0)  # the tendons move only the planned way
+        o.subject_to(ca.vec(self.P_dir * vel[:2, :] - self.P_minmove) >= 0)  # the tendons move only the planned way
         T = self.P_T0 + ca.vertcat(self.P_JT[0, :] * dq[0, :] + self.P_JT[2, :] * dq[1, :],
                                    self.P_JT[1, :] * dq[0, :] + self.P_JT[3, :] * dq[1, :])
         Tl = np.asarray(lim.tension_N[:2], dtype=float)[:, None] * m
@@ -371,9 +384,11 @@ class _LinearisedProblem:
         self.opti = o
 
     def solve(self, lin: dict, ref: np.ndarray, rot: np.ndarray, u0: np.ndarray, start: np.ndarray,
-              trust: np.ndarray, weights: np.ndarray, dirs: np.ndarray):
+              trust: np.ndarray, weights: np.ndarray, dirs: np.ndarray, tangent: np.ndarray | None = None):
         o = self.opti
+        o.set_value(self.P_tan, np.zeros((2, self.K)) if tangent is None else np.asarray(tangent, dtype=float).T)
         o.set_value(self.P_dir, np.asarray(dirs, dtype=float).T)
+        o.set_value(self.P_minmove, reversal_moves(dirs).T)
         o.set_value(self.P_x0, lin["pose"].T)
         o.set_value(self.P_J, np.stack([lin["J"][:, 0, 0], lin["J"][:, 1, 0], lin["J"][:, 2, 0],
                               lin["J"][:, 0, 1], lin["J"][:, 1, 1], lin["J"][:, 2, 1]]))
@@ -401,6 +416,17 @@ class _LinearisedProblem:
         return U, pred, status, int(stats.get("iter_count", 0))
 
 
+def reversal_moves(dirs: np.ndarray) -> np.ndarray:
+    """(K, 2) least tendon move into each knot: REVERSAL_MIN_MOVE_MM where the planned direction
+    changes (the model's friction flips only when the tendon really moves back, so a plan that
+    reverses a tendon on paper but holds it would be scored with a direction it does not have),
+    0 elsewhere."""
+    d = np.asarray(dirs)
+    out = np.zeros(d.shape)
+    out[1:] = np.where(d[1:] != d[:-1], REVERSAL_MIN_MOVE_MM, 0.0)
+    return out
+
+
 def _linearise_all(lin_fn, u: np.ndarray, dirs: np.ndarray, p) -> dict:
     """Model linearisation (mpc.Linearizer, SI Jacobians converted) at every knot: SI angles (rad) for the planner."""
     K = len(u)
@@ -418,11 +444,17 @@ def _linearise_all(lin_fn, u: np.ndarray, dirs: np.ndarray, p) -> dict:
     return out
 
 
-def direction_plan(dirs: np.ndarray, s_mm: np.ndarray, min_run_mm: float) -> np.ndarray:
+def direction_plan(dirs: np.ndarray, s_mm: np.ndarray, min_run_mm: float, reversal_at: float = 1.0) -> np.ndarray:
     """The tendon directions the plan keeps: runs of one direction shorter than ``min_run_mm``
     of path (the IK flips back and forth where the friction gap makes neither direction
-    consistent) are merged into the run before them."""
-    out = np.asarray(dirs, dtype=int).copy()
+    consistent) are merged into the run before them.
+
+    A reversal that survives sits at the start of the long run it leads into; the knots
+    before it where the IK already went the new way off and on (the *ambiguous stretch*)
+    are where the tendon turns round in fact. ``reversal_at`` places the reversal in that
+    stretch: 0 at its start, 1 at its end (the start of the long run)."""
+    d0 = np.asarray(dirs, dtype=int)
+    out = d0.copy()
     for j in range(out.shape[1]):
         changed = True
         while changed:
@@ -435,7 +467,77 @@ def direction_plan(dirs: np.ndarray, s_mm: np.ndarray, min_run_mm: float) -> np.
                     out[a:b, j] = out[a - 1, j]
                     changed = True
                     break
+        if reversal_at >= 1.0:
+            continue
+        orig = d0[:, j]
+        o_starts = np.flatnonzero(np.concatenate([[True], orig[1:] != orig[:-1]]))
+        o_ends = np.concatenate([o_starts[1:], [len(orig)]])
+        for b in np.flatnonzero(out[1:, j] != out[:-1, j]) + 1:
+            new = out[b, j]
+            a0 = b
+            for a, e in reversed(list(zip(o_starts, o_ends))):
+                if a >= b:
+                    continue
+                if s_mm[min(e, len(s_mm)) - 1] - s_mm[a] >= min_run_mm:
+                    break  # a long run: the stretch ends here
+                if orig[a] == new:
+                    a0 = a
+            r = int(round(a0 + reversal_at * (b - a0)))
+            out[r:b, j] = new
     return out
+
+
+def reversal_jumps(model: CatheterModel, u: np.ndarray, dirs: np.ndarray, tendon: int, p=None) -> np.ndarray:
+    """(K, 2) jump (x_mm, z_mm) of the model's tip if ``tendon`` (0-based) reversed at each knot:
+    tip with that tendon's direction flipped minus tip as planned, at the same inputs (the
+    friction of CONVENTIONS 8 flips at once, so this is what the tip does in no time)."""
+    flipped = np.array(dirs, dtype=int)
+    flipped[:, tendon] *= -1
+    a = model_reference(model, u, dirs, p)
+    b = model_reference(model, u, flipped, p)
+    return b[:, :2] - a[:, :2]
+
+
+def place_reversals(model: CatheterModel, u: np.ndarray, dirs: np.ndarray, s_mm: np.ndarray, tangent: np.ndarray,
+                    window_mm: float, drop_mm: float = math.inf,
+                    p=None) -> tuple[np.ndarray, list[tuple[int, float, float, float]]]:
+    """Move each planned reversal within ``window_mm`` of path to the knot where the model's
+    tip jump has the smallest component *across* the path (``tangent`` (K, 2) unit path
+    tangents): a jump along the path only changes the progress, one across it leaves the
+    corridor's centre. Reversals of one tendon keep their order. A reversal whose smallest
+    jump across the path exceeds ``drop_mm`` is not made: the tendon keeps its direction (and
+    the other inputs follow the path alone). Returns the new directions and, per reversal,
+    (tendon, s before, s after (NaN: dropped), |jump across| there) in mm."""
+    out = np.array(dirs, dtype=int)
+    moved = []
+    nrm = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    for j in range(out.shape[1]):
+        revs = list(np.flatnonzero(out[1:, j] != out[:-1, j]) + 1)
+        for n, b in enumerate(revs):
+            lo_k = revs[n - 1] + 1 if n > 0 else 1
+            hi_k = revs[n + 1] - 1 if n + 1 < len(revs) else len(s_mm) - 1
+            cand = np.flatnonzero((np.abs(s_mm - s_mm[b]) <= window_mm) & (np.arange(len(s_mm)) >= lo_k)
+                                  & (np.arange(len(s_mm)) <= hi_k))
+            if cand.size == 0 or out[b, j] == out[b - 1, j]:  # (no longer a reversal: an earlier one was dropped)
+                continue
+            d_new = out.copy()
+            d_new[:, j] = out[b, j]  # the new direction at every candidate knot: the jump is new minus old
+            jump = -reversal_jumps(model, u[cand], d_new[cand], j, p)
+            across = np.abs(np.sum(jump * nrm[cand], axis=1))
+            best = int(cand[np.argmin(across + 1e-9 * np.abs(cand - b))])
+            new, old = out[b, j], out[b - 1, j]
+            if across.min() > drop_mm:
+                end = revs[n + 1] if n + 1 < len(revs) else len(s_mm)
+                out[b:end, j] = old
+                moved.append((j + 1, float(s_mm[b]), math.nan, float(across.min())))
+                continue
+            if best < b:
+                out[best:b, j] = new
+            elif best > b:
+                out[b:best, j] = old
+            revs[n] = best
+            moved.append((j + 1, float(s_mm[b]), float(s_mm[best]), float(across.min())))
+    return out, moved
 
 
 def monotone_projection(q: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -452,13 +554,15 @@ def monotone_projection(q: np.ndarray, dirs: np.ndarray) -> np.ndarray:
 
 def optimise_knots(model: CatheterModel, ref: np.ndarray, u_warm: np.ndarray, start_u: np.ndarray, dirs: np.ndarray,
                    *, dt_s: float, settings: TrajoptSettings, rot_free: bool = False, p=None,
-                   progress: Callable[[str], None] | None = None):
+                   tangent: np.ndarray | None = None, progress: Callable[[str], None] | None = None):
     """Sequentially linearised trajectory optimisation over K knots (module docstring).
 
     ``ref`` (K, 3) world-plane reference, ``u_warm`` (K, 4) warm start (rot column: the
     rotation to hold when not ``rot_free``), ``start_u`` (4,) the inputs at rest before the
     first knot, ``dirs`` (K, 2) the direction each tendon moves into each knot: the plan
     moves the tendons only that way, and the model is linearised with those directions.
+    ``tangent`` (K, 2): unit path tangents (x, z) for contouring (``weight_tangential``
+    along them, ``weight_position`` across); None weighs x and z alike.
     Returns (u (K, 4), status, rounds, ipopt iterations).
     """
     from .mpc import Linearizer
@@ -466,7 +570,7 @@ def optimise_knots(model: CatheterModel, ref: np.ndarray, u_warm: np.ndarray, st
     st = settings
     K = len(ref)
     lin_fn = Linearizer(model, newton_max_mm=0.0, compile=False)  # exact: a full solve at every knot
-    prob = _LinearisedProblem(model, K, dt_s, st, rot_free)
+    prob = _LinearisedProblem(model, K, dt_s, st, rot_free, contour=tangent is not None)
     u = u_warm.copy()
     u[:, :2] = monotone_projection(u[:, :2], dirs)
     trust = np.array([st.trust_mm, st.trust_mm, 360.0, 5.0 * st.trust_mm])
@@ -474,7 +578,7 @@ def optimise_knots(model: CatheterModel, ref: np.ndarray, u_warm: np.ndarray, st
     pp = model.p_nominal if p is None else p
     for rounds in range(1, st.max_rounds + 1):
         lin = _linearise_all(lin_fn, u, dirs, pp)
-        u_new, pred, status, it = prob.solve(lin, ref, u_warm[:, 2], u, start_u, trust, np.ones(K), dirs)
+        u_new, pred, status, it = prob.solve(lin, ref, u_warm[:, 2], u, start_u, trust, np.ones(K), dirs, tangent)
         iters += it
         if status != "solved":
             raise SolverError(f"trajectory optimisation: Ipopt did not solve round {rounds} ({status})",
@@ -556,11 +660,37 @@ def plan_path(task, model: CatheterModel, settings: TrajoptSettings | None = Non
                      f"{max(g for _, _, g in reversals):.3f} mm)")
     if progress:
         progress(f"IK warm start: {K} knots in {ik_time:.2f} s ({unreachable} unreachable, {len(reversals)} reversals)")
-    # 3. optimisation (the first knot starts at rest), keeping the planned tendon directions
+    # 3. optimisation (the first knot starts at rest), keeping the planned tendon directions; each
+    #    reversal placed where the model's tip jump is smallest across the path (at the warm start,
+    #    then once more at the optimised plan when that moves it)
     t0 = time.perf_counter()
+    tan = np.radians(task.point_at(s_f)[2])
+    tangent = np.column_stack([np.sin(tan), np.cos(tan)])
     dirs = direction_plan(dirs_w, s_f, st.min_run_mm)
+    u_p = u_w.copy()
+    u_p[:, :2] = monotone_projection(u_w[:, :2], dirs)
+    dirs, moved = place_reversals(model, u_p, dirs, s_f, tangent, st.reversal_window_mm, st.reversal_drop_mm, p)
     u, status, rounds, iters = optimise_knots(model, ref, u_w, u_w[0], dirs, dt_s=st.knot_dt_s, settings=st, p=p,
-                                              progress=progress)
+                                              tangent=tangent, progress=progress)
+    dirs2, moved2 = dirs, moved
+    if st.reversal_refine:
+        dirs2, moved2 = place_reversals(model, u, dirs, s_f, tangent, st.reversal_window_mm / 3.0, st.reversal_drop_mm, p)
+    if np.any(dirs2 != dirs):
+        if progress:
+            progress("  reversal moved at the optimised plan: optimising again")
+        u, status, r2, it2 = optimise_knots(model, ref, u, u_w[0], dirs2, dt_s=st.knot_dt_s, settings=st, p=p,
+                                            tangent=tangent, progress=progress)
+        kept = [m for m in moved if not math.isnan(m[2])]
+        if len(kept) == len(moved2):  # where each reversal the IK had ended up
+            moved = [m for m in moved if math.isnan(m[2])] + [(b[0], a[1], b[2], b[3]) for a, b in zip(kept, moved2)]
+        dirs, rounds, iters = dirs2, rounds + r2, iters + it2
+    for j, s_a, s_b, jn in moved:
+        if math.isnan(s_b):
+            notes.append(f"tendon {j}: the IK's reversal at s = {s_a:.1f} mm is not made (its tip jump across the "
+                         f"path is {jn:.3f} mm or more within {st.reversal_window_mm:g} mm); the tendon is held")
+        else:
+            notes.append(f"tendon {j} reverses at s = {s_b:.1f} mm (IK: {s_a:.1f} mm), where the model's tip jumps "
+                         f"{jn:.3f} mm across the path")
     opt_time = time.perf_counter() - t0
     n_rev = int(np.sum(np.abs(np.diff(dirs, axis=0)) > 0))
     if n_rev:

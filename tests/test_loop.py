@@ -49,8 +49,7 @@ def _setup(model, plant=None, **mpc_kw):
 def run_short_path(model, logs_dir) -> dict:
     """The seeded short path run behind the golden metrics (also the regenerate command's)."""
     from tdscr_ctrl.commands.follow import PathScorer
-    from tdscr_ctrl.loop import FollowConfig, follow
-    from tdscr_ctrl.mpc import MPCSettings
+    from tdscr_ctrl.loop import FollowConfig, follow, mpc_settings_for
     from tdscr_ctrl.tasks.path import score_path
     from tdscr_ctrl.trajopt import TrajoptSettings, plan_path
 
@@ -59,7 +58,7 @@ def run_short_path(model, logs_dir) -> dict:
     sc = PathScorer(task)
     res = follow(task, plan.trajectory, model,
                  FollowConfig(plant_path=str(PLANT), control_rate_hz=RATE_HZ, seed=SEED, logs_dir=str(logs_dir),
-                              mpc=MPCSettings(compile=False)),
+                              mpc=mpc_settings_for(task, compile=False)),
                  score=sc.step, static=sc.static())
     fol = np.array([p == "follow" for p in res.run.phase])
     tw = res.run.truth_world[fol]

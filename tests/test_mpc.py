@@ -11,6 +11,15 @@ RATE_HZ = 250.0
 
 
 @pytest.fixture(scope="module")
+def paper_path_task():
+    from pathlib import Path
+
+    from tdscr_ctrl.tasks import load_task
+
+    return load_task(Path(__file__).resolve().parents[1] / "planners" / "paper_path.toml")
+
+
+@pytest.fixture(scope="module")
 def lin(paper_model):
     return Linearizer(paper_model, compile=False)
 
@@ -103,6 +112,50 @@ def test_qp_dimensions_limits_and_fixed_pattern(paper_model, paper_desc):
     qp2 = mpc.last_qp
     for a, b in zip(pat, (qp2.P.indptr, qp2.P.indices, qp2.A.indptr, qp2.A.indices)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_contouring_weights_split_along_and_across_the_reference_heading(paper_model):
+    plain = _mpc(paper_model)
+    mpc = _mpc(paper_model, weight_tangential=0.05)
+    N = mpc.settings.horizon
+    ref = np.zeros((N, 3))
+    ref[:, 2] = np.linspace(-120.0, 60.0, N)
+    assert all(np.array_equal(a, b) for a, b in zip(plain.tracking_weights(ref), plain._Wy))
+    for i, W in enumerate(mpc.tracking_weights(ref)):
+        f = mpc.settings.terminal_factor if i == N - 1 else 1.0
+        a = np.radians(ref[i, 2])
+        t, n = np.array([np.sin(a), np.cos(a), 0.0]), np.array([np.cos(a), -np.sin(a), 0.0])
+        assert t @ W @ t == pytest.approx(0.05 * f) and n @ W @ n == pytest.approx(1.0 * f)
+        assert t @ W @ n == pytest.approx(0.0, abs=1e-12)
+        assert W[2, 2] == pytest.approx(mpc.settings.weight_heading * f)
+    # in the QP: against a pull towards the planned inputs, the controller closes an error across
+    # the path much more than the same error along it; without contouring, both alike
+    u = np.array([1.0, 0.5, 0.0, 20.0])
+    y = _world(paper_model, u, [1, 1])
+    h = np.radians(y[2])
+    moved = {}
+    for wt in (None, 0.05):
+        for name, e in (("along", np.array([np.sin(h), np.cos(h), 0.0])), ("across", np.array([np.cos(h), -np.sin(h), 0.0]))):
+            m = _mpc(paper_model, weight_tangential=wt, weight_feedforward=(0.5, 1.0, 0.5))
+            r = m.step(y_est=y, u_meas=u, dirs=[1, 1], u_prev=u, ref_y=np.tile(y + 0.5 * e, (N, 1)),
+                       ref_u=np.tile(u, (N, 1)))
+            assert r.status == "solved"
+            moved[wt, name] = float((r.predicted[-1] - y) @ e)
+    assert moved[None, "along"] == pytest.approx(moved[None, "across"], rel=0.3)
+    assert 0 < moved[0.05, "along"] < 0.5 * moved[0.05, "across"]
+    assert moved[0.05, "across"] == pytest.approx(moved[None, "across"], rel=0.3)
+
+
+def test_path_tasks_are_followed_with_the_planned_trade_off(paper_path_task):
+    from tdscr_ctrl.loop import mpc_settings_for
+    from tdscr_ctrl.tasks import load_task
+    from tdscr_ctrl.trajopt import TrajoptSettings
+
+    st = mpc_settings_for(paper_path_task, compile=False)
+    assert st.weight_tangential == TrajoptSettings().weight_tangential
+    assert st.weight_heading == TrajoptSettings().weight_heading and st.compile is False
+    rings = load_task(paper_path_task.source.replace("paper_path", "rings"))
+    assert mpc_settings_for(rings) == MPCSettings()
 
 
 def test_persistent_osqp_is_set_up_once_and_warm_started(paper_model):

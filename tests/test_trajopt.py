@@ -12,8 +12,9 @@ from tdscr_ctrl.errors import DataError, DescriptionError
 from tdscr_ctrl.tasks import load_task
 from tdscr_ctrl.tasks.path import parse as parse_path
 from tdscr_ctrl.tasks.path import points_in_polygon, score_path
-from tdscr_ctrl.trajopt import (TrajoptSettings, direction_plan, min_jerk, path_time_law, plan_path, plan_task,
-                                read_trajectory, write_trajectory)
+from tdscr_ctrl.trajopt import (REVERSAL_MIN_MOVE_MM, TrajoptSettings, direction_plan, min_jerk, path_time_law,
+                                place_reversals, plan_path, plan_task, read_trajectory, reversal_jumps,
+                                write_trajectory)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,6 +130,34 @@ def test_direction_plan_merges_short_runs():
     assert np.all(out[22:, 1] == 1)  # the 20-knot run of q2 stays
 
 
+def test_place_reversals_picks_the_smallest_jump_across_the_path(paper_model):
+    # q1 pulled up, then released from knot 6; the tip's jump at a reversal depends on where it happens
+    K = 25
+    u = np.zeros((K, 4))
+    u[:, 0] = np.concatenate([np.linspace(0.5, 2.0, 12), np.linspace(1.95, 1.4, K - 12)])
+    u[:, 1] = np.linspace(-1.0, -2.5, K)
+    dirs = np.tile([1, -1], (K, 1))
+    dirs[6:, 0] = -1
+    s = np.arange(K, dtype=float)
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-np.pi, np.pi, K)  # arbitrary path tangents: the choice must follow them
+    tangent = np.column_stack([np.sin(a), np.cos(a)])
+    out, moved = place_reversals(paper_model, u, dirs, s, tangent, window_mm=100.0)
+    k = int(np.flatnonzero(out[1:, 0] != out[:-1, 0])[0]) + 1
+    assert np.all(out[:k, 0] == 1) and np.all(out[k:, 0] == -1) and np.all(out[:, 1] == -1)
+    # brute force: the jump of a reversal at every knot, across the path
+    d_new = dirs.copy()
+    d_new[:, 0] = -1
+    jump = -reversal_jumps(paper_model, u, d_new, 0)
+    across = np.abs(jump[:, 0] * tangent[:, 1] - jump[:, 1] * tangent[:, 0])
+    assert k == int(np.argmin(across[1:])) + 1
+    assert moved == [(1, 6.0, float(k), pytest.approx(across[k]))]
+    assert np.hypot(*jump[k]) > 10 * across[k]  # a real jump, along the path there
+    # a reversal whose every jump crosses the path by more than drop_mm is not made
+    out2, moved2 = place_reversals(paper_model, u, dirs, s, tangent, window_mm=100.0, drop_mm=0.5 * across.min())
+    assert np.all(out2[:, 0] == 1) and np.isnan(moved2[0][2])
+
+
 def _check_limits(traj, desc, st, follow_only=True):
     sel = np.array([p == "follow" for p in traj.phase]) if follow_only else np.ones(len(traj.t_s), bool)
     u, t = traj.u[sel], traj.t_s[sel]
@@ -161,8 +190,17 @@ def test_plan_paper_path(paper_model, paper_desc, paper_path, tmp_path):
     res = plan_path(paper_path, paper_model, st)
     assert res.status == "converged"
     assert res.ik_unreachable == 0
-    assert res.max_centre_distance_mm < 1.5  # the plan (model's own tip) stays inside the corridor
+    assert res.max_centre_distance_mm < 0.25  # the plan (model's own tip): reversal placed, contouring
     _check_limits(res.trajectory, paper_desc, st)
+    # a reversal the plan makes really moves the tendon back (the friction flips only then)
+    tr = res.trajectory
+    fol = np.flatnonzero([p == "follow" for p in tr.phase])
+    d, du = tr.dirs[fol], np.diff(tr.u[fol, :2], axis=0)
+    rev = np.argwhere(d[1:] != d[:-1])
+    assert len(rev) >= 1
+    for k, j in rev:
+        assert d[k + 1, j] * du[k, j] >= REVERSAL_MIN_MOVE_MM - 1e-6
+    assert any("reverses at s" in n for n in res.notes)
     out = write_trajectory(res.trajectory, tmp_path / "plan.csv")
     back = read_trajectory(out)
     np.testing.assert_allclose(back.u, res.trajectory.u, atol=1e-8)

@@ -46,7 +46,8 @@ def _states(model, plan, n: int, horizon_s, lead_s: float, rng):
 def run(quick: bool) -> list[Row]:
     from ..description import load_description
     from ..model import build_model
-    from ..mpc import MPC, Linearizer, MPCSettings, solve_with_qpsolvers
+    from ..loop import mpc_settings_for
+    from ..mpc import MPC, Linearizer, solve_with_qpsolvers
     from ..tasks import load_task
     from ..trajopt import TrajoptSettings, plan_path
 
@@ -68,7 +69,7 @@ def run(quick: bool) -> list[Row]:
                            note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, target < 5 s"))
 
     # the MPC step at 1 kHz settings, persistent OSQP
-    mpc = MPC(model, MPCSettings(), control_rate_hz=1000.0)
+    mpc = MPC(model, mpc_settings_for(task), control_rate_hz=1000.0)
     n_states = 60 if quick else 300
     states = _states(model, plan, n_states, mpc.horizon_s, mpc.settings.lead_s, rng)
     step_t, qp_t, iters = [], [], []
@@ -107,30 +108,37 @@ def run(quick: bool) -> list[Row]:
                            ratio=float(np.median(t_vm) / np.median(t_c)), baseline="CasADi VM"))
     rows.append(timing_row(SECTION, "linearisation, CasADi VM", t_vm, "ms"))
 
-    # persistent OSQP vs qpsolvers (a new problem per call) on the same QPs
+    # persistent OSQP vs qpsolvers (a new problem per call) on the same QPs (the path's, as followed)
     qps = []
-    mpc2 = MPC(model, MPCSettings(), control_rate_hz=1000.0)
+    mpc2 = MPC(model, mpc_settings_for(task), control_rate_hz=1000.0)
     for y, u, d, up, ry, ru, rd in states[: (30 if quick else 120)]:
         lin = mpc2.lin(u[:2], d, mpc2.p)
         qps.append(mpc2.build_qp(lin, y, u, up, ry, ru, rd))
     t_p, t_q, diff = [], [], []
+    n_p = n_q = 0
     for qp, P, A in qps:
         a = mpc2.osqp.solve(qp, P, A)
         t_p.append(a.qp_time_s)
+        n_p += a.x is not None
+    answers = []
     for qp, P, A in qps:
         b = solve_with_qpsolvers(qp, mpc2.settings)
         t_q.append(b.qp_time_s)
-    # agreement of the two answers on the last QPs (the persistent one is warm-started along the sequence)
-    for qp, P, A in qps[-5:]:
+        n_q += b.x is not None
+        answers.append(b.x)
+    # agreement of the two answers where both solved (the persistent one warm-started along the sequence)
+    mpc2.osqp.reset_warm_start()
+    for (qp, P, A), bx in zip(qps, answers):
         a = mpc2.osqp.solve(qp, P, A)
-        b = solve_with_qpsolvers(qp, mpc2.settings)
-        if a.x is not None and b.x is not None:
-            diff.append(float(np.max(np.abs(a.x[:4] - b.x[:4]))))
+        if a.x is not None and bx is not None:
+            diff.append(float(np.max(np.abs(a.x[:4] - bx[:4]))))
     t_p, t_q = np.array(t_p[1:]), np.array(t_q[1:])
+    agree = f"first moves agree within {max(diff):.2e} mm/deg where both solved" if diff else "no QP solved by both"
     rows.append(timing_row(SECTION, "QP: persistent OSQP (update + warm start)", t_p, "ms",
-                           ratio=float(np.median(t_q) / np.median(t_p)), baseline="qpsolvers (new problem per call)"))
+                           ratio=float(np.median(t_q) / np.median(t_p)), baseline="qpsolvers (new problem per call)",
+                           note=f"solved {n_p} of {len(qps)}"))
     rows.append(timing_row(SECTION, "QP: qpsolvers -> OSQP, set up every call", t_q, "ms",
-                           note=f"first moves agree within {max(diff) if diff else float('nan'):.2e} mm/deg"))
+                           note=f"solved {n_q} of {len(qps)} (cold start: max_iter {mpc2.settings.qpsolvers_max_iter}); {agree}"))
     return rows
 
 

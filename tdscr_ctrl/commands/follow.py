@@ -58,9 +58,8 @@ def with_ins_stroke(desc, stroke_mm):
 
 def run(args) -> int:
     from ..description import load_description
-    from ..loop import FollowConfig, follow
+    from ..loop import FollowConfig, follow, mpc_settings_for
     from ..model import build_model
-    from ..mpc import MPCSettings
     from ..tasks import load_task
     from ..trajopt import plan_task, read_trajectory
 
@@ -84,7 +83,7 @@ def run(args) -> int:
             say(f"  note: {n}")
     scorer = task_scorer(task)
     config = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate, seed=args.seed, logs_dir=args.logs,
-                          mpc=MPCSettings(backend=args.qp, compile=not args.no_compile), duration_s=args.duration)
+                          mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile), duration_s=args.duration)
     say(f"closed loop at {args.rate:g} Hz for {traj.duration_s if args.duration is None else args.duration:.1f} s "
         f"of simulated time ...")
     res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say)
