@@ -3,6 +3,8 @@
 Data flow, one control step (:meth:`TipEstimator.step`)::
 
     EncoderState ──drive effects, rule-8 directions──> tendon q, s ──model.fk_warm──> model pose m_k
+                 (a reversal whose drive play is unknown: the tendon sits in its play until the camera
+                  shows it moving back, see "Reversals" below)
                                                                                         │
     CameraSample(s) ──camera frame -> base frame──> z at t_taken ──Mahalanobis gate──┐  │
                                                                                      ▼  ▼
@@ -64,6 +66,18 @@ the reading, or a non-finite filter give ``Estimate(ok=False)`` (the fields repe
 last good estimate) and never raise: the loop holds. Camera samples that arrive during
 a bad step are kept and applied at the next good one.
 
+Reversals with an unknown drive play (``reversal_play_max_mm`` > 0 for a tendon whose
+description has no calibrated backlash): from the turn, the model takes the tendon to sit
+in its play (old friction direction, the tendon where it turned). Each camera sample is
+tested against "it left the play at a fraction FLIP_FRACTIONS of the way since the previous
+sample, moving back with the flipped friction since"; the likeliest flip, if it beats "still
+in the play" by ``reversal_confirm_d2``, is made there: the buffered model poses from then
+on are recomputed and the reversal's model-error renewal applied. The drive travel at the
+flip is the play, measured online (:attr:`TipEstimator.play_mm`, :attr:`TipEstimator.reversals`);
+the tendon's next reversal flips after that much travel unless the camera shows it sooner,
+and without confirmation after ``reversal_play_max_mm``. (Rule 8 alone would flip the model
+at the first encoder counts, a play's travel before a real drive does.)
+
 What the filter cannot do: tell a camera-frame error from a model error (both are the
 same residual); the camera frame must come calibrated (a ``camera_misalignment`` effect
 in the model's description, as calibration writes it). Where the model is exact (no
@@ -104,6 +118,11 @@ GATE_PROBABILITY = 1.0 - 1e-4
 #: A run of rejected samples is a jump of the model error, not outliers, when its chance
 #: as outliers (outlier_prob ** n) is below this.
 REACQUIRE_FALSE_ALARM = 1e-6
+#: ASSUMED bound on the unknown play of a tendon drive (a lead screw and a sheath): a reversal the
+#: camera has not confirmed after this much travel back is taken as made
+REVERSAL_PLAY_MAX_MM = 0.3
+#: where between two camera samples a confirmed flip is placed: the likeliest of these fractions
+FLIP_FRACTIONS = (0.0, 0.25, 0.5, 0.75)
 
 _Z3 = np.zeros((3, 3))
 _I3 = np.eye(3)
@@ -137,6 +156,10 @@ class FilterSettings:
     adapt_updates: int  # memory (camera updates) of the noise adaptation; 0: no adaptation
     adapt_range: tuple[float, float]  # bounds of the adapted scale of the model-error random walk
     adapt_prior_travel_mm: float  # the derived noise counts as one update after this much tendon travel
+    reversal_play_max_mm: tuple[float, ...] = ()  # per tendon: 0 (or absent) = the model flips its friction
+    #   when the encoders reverse; > 0 = the drive's play is unknown: the model keeps the old direction until
+    #   the camera confirms the flip, or the tendon has moved back this much (see TipEstimator)
+    reversal_confirm_d2: float = 2.0 * math.log(100.0)  # log-likelihood margin (x2) of that confirmation
 
     def __post_init__(self) -> None:
         try:
@@ -165,6 +188,8 @@ class FilterSettings:
             "adapt_updates": self.adapt_updates >= 0,
             "adapt_range": len(self.adapt_range) == 2 and 0 < self.adapt_range[0] <= 1.0 <= self.adapt_range[1],
             "adapt_prior_travel_mm": self.adapt_prior_travel_mm > 0,
+            "reversal_play_max_mm": all(v >= 0 for v in self.reversal_play_max_mm),
+            "reversal_confirm_d2": self.reversal_confirm_d2 > 0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -193,21 +218,22 @@ class FilterSettings:
     @classmethod
     def from_dict(cls, d) -> "FilterSettings":
         names = {f.name for f in fields(cls)}
+        optional = {"reversal_play_max_mm", "reversal_confirm_d2"}  # added later: older recordings lack them
         unknown = set(d) - names
-        missing = names - set(d)
+        missing = names - set(d) - optional
         if unknown or missing:
             raise InputError(
                 f"filter settings: unknown keys {sorted(unknown)}, missing keys {sorted(missing)}"
             )
         kw = dict(d)
-        tuples = {"camera_sigma", "camera_frame", "bias_sigma", "reversal_sigma", "adapt_range"}
+        tuples = {"camera_sigma", "camera_frame", "bias_sigma", "reversal_sigma", "adapt_range", "reversal_play_max_mm"}
         ints = {"reacquire_after", "adapt_updates"}
-        for k in tuples:
+        for k in tuples & set(kw):
             kw[k] = tuple(float(v) for v in kw[k])
         for k in ints:
             kw[k] = int(kw[k])
         kw["variant"] = str(kw["variant"])
-        for k in names - tuples - ints - {"variant"}:
+        for k in (names - tuples - ints - {"variant"}) & set(kw):
             kw[k] = float(kw[k])
         return cls(**kw)
 
@@ -250,6 +276,11 @@ def filter_settings_for(
       a tendon reversal renews its uncertainty by the same sigma (friction and play change
       sides) and keeps its estimate (``reversal_keep = 1``: compliance, coupling, a tip load,
       drift or a friction-coefficient error persist through a reversal);
+    - reversal confirmation: a tendon whose drive play the description does not know (no
+      calibrated ``backlash`` effect) flips the model's friction only when the camera
+      favours the flipped model by ``reversal_confirm_d2`` (a likelihood ratio of 100), or
+      after :data:`REVERSAL_PLAY_MAX_MM` of travel back; with a calibrated play the play
+      operator times the flip and the model flips at once;
     - noise adaptation: 1 s of camera frames of memory, the random walk scaled within
       :data:`ADAPT_RANGE`; the derived value weighs as one frame at the drive's rate limit;
     - gate: chi-square at :data:`GATE_PROBABILITY`; re-acquisition after the smallest
@@ -288,6 +319,7 @@ def filter_settings_for(
         adapt_updates=max(1, round(ADAPT_MEMORY_S * cam.rate_hz)),
         adapt_range=ADAPT_RANGE,
         adapt_prior_travel_mm=desc.limits.q_rate_mm_s / cam.rate_hz,
+        reversal_play_max_mm=tuple(0.0 if w > 0 else REVERSAL_PLAY_MAX_MM for w in DriveEffects.of(desc).backlash_mm),
     )
 
 
@@ -299,6 +331,20 @@ class Rejection:
     t_arrival_s: float
     reason: Literal["gate", "stale", "non-finite"]
     mahalanobis2: float = float("nan")
+
+
+@dataclass(frozen=True)
+class ReversalEvent:
+    """A tendon reversal whose drive play is unknown: the encoders reversed at ``t_detected_s``,
+    the model's friction flipped at ``t_made_s`` after ``travel_mm`` of travel back (an
+    online measurement of the play), ``how``: "camera" (the camera favoured the flipped
+    model), "travel" (REVERSAL_PLAY_MAX_MM reached) or "back" (the tendon turned back first)."""
+
+    tendon: int
+    t_detected_s: float
+    t_made_s: float
+    travel_mm: float
+    how: Literal["camera", "travel", "back"]
 
 
 @dataclass
@@ -424,6 +470,19 @@ class TipEstimator:
         self._Qe: list[np.ndarray] = []
         self._pending: list[CameraSample] = []
         self._tracker = DirectionTracker(model.nseg, settings.direction_deadband_mm)
+        pm = np.asarray(settings.reversal_play_max_mm, dtype=float)
+        if pm.size not in (0, model.nseg):
+            raise InputError(f"FilterSettings.reversal_play_max_mm needs 0 or {model.nseg} values, got {pm.size}")
+        self._play_max = pm if pm.size else np.zeros(model.nseg)
+        self._committed: np.ndarray | None = None  # the directions the model uses (rule 8, confirmed)
+        self._offset = np.zeros(model.nseg)  # tendon = drive + offset (the play taken up at made reversals)
+        self._rev_q0 = np.full(model.nseg, np.nan)  # tendon where an unconfirmed reversal began (it sits there)
+        self._rev_d0 = np.full(model.nseg, np.nan)  # drive position there
+        self._rev_t0 = np.full(model.nseg, np.nan)
+        self.play_mm = np.full(model.nseg, np.nan)  # the play of each drive as measured at its last made reversal
+        self._q: list[np.ndarray] = []  # drive-side tendon position per buffered step
+        self._qt: list[np.ndarray] = []  # tendon position the model used per buffered step
+        self.reversals: list[ReversalEvent] = []
         self._tendon_prev: np.ndarray | None = None
         self._tau_prev: np.ndarray | None = None
         self._fk_key: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (q_t, s, pose) of the last fk
@@ -469,6 +528,7 @@ class TipEstimator:
         self.counts.camera_used += used
         self.counts.camera_rejected += rejected
         self.counts.camera_dropouts += dropouts
+        m, C, Qe = self._m[-1], self._C[-1], self._Qe[-1]  # (a confirmed reversal rewrites them)
         x, P = _transition(self._anchors[-1], m, C, Qe, self._keep)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
             self.counts.resets += 1
@@ -514,7 +574,10 @@ class TipEstimator:
         if np.any(self._drive.backlash_mm > 0):
             prev = np.zeros_like(q_t) if self._tendon_prev is None else self._tendon_prev
             q_t = play_step(prev, q_t, self._drive.backlash_mm)
-        s = self._tracker.peek(q_t)
+        q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
+        s_enc = self._tracker.peek(q_drv)
+        s = self._used_directions(s_enc, q_drv, t)
+        q_t = np.where(s != s_enc, self._rev_q0, q_drv + self._offset)  # in its unknown play: where it turned
         q_m = q_t / MM_PER_M
         pose_si = tau = None
         if self._fk_key is not None and np.array_equal(self._fk_key[0], q_t) and np.array_equal(self._fk_key[1], s):
@@ -533,7 +596,7 @@ class TipEstimator:
         if not (np.all(np.isfinite(pose_si)) and np.all(np.isfinite(tau))):
             return None
         self._fk_key = (q_t.copy(), s.copy(), pose_si)
-        self._tracker.update(q_t)
+        self._tracker.update(q_drv)
         m = np.array([pose_si[0] * MM_PER_M, pose_si[1] * MM_PER_M, pose_si[2] * DEG_PER_RAD])
         # Jacobian (mm/mm, deg/mm) for the quantisation noise, refreshed every jacobian_period_s
         if self._J is None or t - self._t_J >= self.settings.jacobian_period_s:
@@ -559,6 +622,8 @@ class TipEstimator:
         self._s_prev = s.copy()
         self._t.append(t)
         self._m.append(m)
+        self._q.append(q_drv)
+        self._qt.append(q_t.copy())
         self._C.append(C)
         self._Qe.append(Qe)
         self._tendon_prev = q_t
@@ -566,6 +631,118 @@ class TipEstimator:
         if not self._anchors:  # first good reading: the prior is anchored here
             self._anchors = [self._prior_anchor(t, m, C, Qe)]
         return m, C, Qe
+
+    def _used_directions(self, s_enc: np.ndarray, q_drv: np.ndarray, t: float) -> np.ndarray:
+        """The directions the model uses: the encoders' (rule 8), except that a tendon with an
+        unknown drive play (``reversal_play_max_mm`` > 0) is taken to sit in its play after a
+        reversal (old direction, where it turned: the tip does not move) until the camera
+        shows it moving back with the flipped friction (:meth:`_apply`), or the drive has
+        moved back the play measured at its last reversal (or ``reversal_play_max_mm``)."""
+        if self._committed is None:
+            self._committed = s_enc.copy()
+        for j in range(s_enc.size):
+            if s_enc[j] == self._committed[j]:
+                if not math.isnan(self._rev_q0[j]):  # turned back inside the play
+                    self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), t,
+                                                        abs(float(q_drv[j] - self._rev_d0[j])), "back"))
+                    self._offset[j] = self._rev_q0[j] - q_drv[j]
+                    self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
+                continue
+            if self._play_max[j] <= 0:
+                self._committed[j] = s_enc[j]
+                continue
+            if math.isnan(self._rev_q0[j]):
+                d0 = self._tracker.ref_mm[j]  # where the drive last moved the old way
+                self._rev_d0[j], self._rev_q0[j], self._rev_t0[j] = d0, d0 + self._offset[j], t
+            limit = self.play_mm[j] if math.isfinite(self.play_mm[j]) else self._play_max[j]
+            if abs(q_drv[j] - self._rev_d0[j]) >= min(limit, self._play_max[j]):
+                self._made(j, t, float(q_drv[j]), "travel", s_enc[j])
+        return self._committed.copy()
+
+    def _made(self, j: int, t: float, q_drv_j: float, how: str, direction: float | None = None) -> None:
+        """Tendon ``j`` leaves its play at ``t`` with the drive at ``q_drv_j``: the model's friction
+        flips, the tendon moves on from where it sat, the play travelled is measured."""
+        back = float(self._rev_d0[j]) - q_drv_j  # signed travel of the drive since the turn
+        travel = abs(back)
+        if how == "travel" and math.isfinite(self.play_mm[j]):  # the measured play, not the detection lag
+            back = math.copysign(min(travel, float(self.play_mm[j])), back)
+        self._committed[j] = self._tracker.dirs[j] if direction is None else direction
+        self._offset[j] = self._rev_q0[j] - self._rev_d0[j] + back  # the tendon moves on from where it sat
+        if how == "camera":
+            self.play_mm[j] = travel
+        self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how))  # type: ignore[arg-type]
+        self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
+
+    def _pose(self, q_mm: np.ndarray, s: np.ndarray) -> np.ndarray | None:
+        """Model pose (mm, deg) at tendon positions ``q_mm`` with directions ``s`` (None: not placed)."""
+        q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
+        out = None
+        if self._tau_prev is not None:
+            out = self.model.fk_warm(q_m, s, self.p, self._tau_prev)
+            if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
+                out = None
+        if out is None:
+            out = self.model.fk(q_m, s, self.p)
+            if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
+                return None
+        pose = np.asarray(out[0]).ravel()
+        if not np.all(np.isfinite(pose)):
+            return None
+        return np.array([pose[0] * MM_PER_M, pose[1] * MM_PER_M, pose[2] * DEG_PER_RAD])
+
+    def _lerp_q(self, buf: list, t: float) -> np.ndarray:
+        i = bisect_right(self._t, t) - 1
+        if i < 0:
+            return buf[0]
+        if i >= len(self._t) - 1:
+            return buf[-1]
+        w = (t - self._t[i]) / (self._t[i + 1] - self._t[i])
+        return buf[i] + w * (buf[i + 1] - buf[i])
+
+    def _flip_hypothesis(self, t: float, t_prev: float, frac: float):
+        """The waiting tendons taken to have left their play at the fraction ``frac`` of the way
+        from the previous camera sample ``t_prev`` (or the turn, if later) to ``t``: the model
+        pose at ``t`` (flipped friction, each tendon moved on from where it sat) and, per tendon,
+        (t_flip, drive at t_flip). None if the model cannot place it."""
+        pend = np.flatnonzero(~np.isnan(self._rev_q0))
+        q = self._lerp_q(self._qt, t).copy()
+        q_now = self._lerp_q(self._q, t)
+        s = self._committed.copy()
+        flips = {}
+        for j in pend:
+            a = max(t_prev, float(self._rev_t0[j]))
+            t_f = a + frac * (t - a)
+            d_f = float(self._lerp_q(self._q, t_f)[j]) if t_f > self._rev_t0[j] else float(self._rev_d0[j])
+            q[j] = self._rev_q0[j] + (q_now[j] - d_f)
+            s[j] = self._tracker.dirs[j]
+            flips[int(j)] = (t_f, d_f)
+        pose = self._pose(q, s)
+        return (pose, flips) if pose is not None else None
+
+    def _confirm(self, flips: dict) -> None:
+        """The camera saw the waiting tendons moving back: each left its play at its ``t_flip``;
+        the buffered model poses from then on are recomputed (flipped friction, the tendon moving
+        on from where it sat), with the model-error renewal of a reversal."""
+        t0 = min(t_f for t_f, _ in flips.values())
+        for j, (t_f, d_f) in flips.items():
+            self._made(j, t_f, d_f, "camera")
+        s = self._committed.copy()
+        i0 = bisect_right(self._t, t0)
+        for i in range(i0, len(self._t)):
+            q = self._qt[i].copy()
+            for j in flips:
+                q[j] = self._q[i][j] + self._offset[j]
+            pose = self._pose(q, s)
+            if pose is not None:
+                self._m[i], self._qt[i] = pose, q
+            C = self._C[i].copy()
+            for _ in flips:
+                C[:6] *= self._keep2
+                C[3:6] += self._rev2
+                C[6] += 1.0
+            self._C[i] = C
+        self._s_prev = s
+        self._fk_key = None
 
     def _at(self, t: float):
         """Model pose, cumulative C and Q_e at time t, linear between the buffered steps."""
@@ -599,6 +776,21 @@ class TipEstimator:
         z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
         m, C, Qe = self._at(t)
         meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)
+        if not later and np.any(~np.isnan(self._rev_q0)):  # a tendon sits in its play: still?
+            a = self._anchors[k]
+            x, P = _transition(a, m, C, Qe, self._keep)
+            best = (_innovation(x, P, meas)[2] - self.settings.reversal_confirm_d2, None)
+            for frac in FLIP_FRACTIONS:  # when did it leave the play, if it did?
+                hyp = self._flip_hypothesis(t, a.t_s, frac)
+                if hyp is not None:
+                    x, P = _transition(a, hyp[0], C, Qe, self._keep)
+                    d2 = _innovation(x, P, _Meas(t, t_arr, z_base, self._R, hyp[0], C, Qe))[2]
+                    if d2 < best[0]:
+                        best = (d2, hyp[1])
+            if best[1] is not None:
+                self._confirm(best[1])
+                m, C, Qe = self._at(t)
+                meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)
         if later:
             self.counts.out_of_order += 1
         new = self._update(self._anchors[k], meas, gate=True)
@@ -675,7 +867,7 @@ class TipEstimator:
         t_min = self._t[-1] - self.settings.history_s
         n = bisect_right(self._t, t_min) - 1
         if n > 64:  # drop in blocks (amortised O(1))
-            del self._t[:n], self._m[:n], self._C[:n], self._Qe[:n]
+            del self._t[:n], self._m[:n], self._C[:n], self._Qe[:n], self._q[:n], self._qt[:n]
         k = bisect_right([a.t_s for a in self._anchors], t_min) - 1
         if k > 0:
             del self._anchors[:k]

@@ -32,7 +32,11 @@ RES = 1e-3
 
 @pytest.fixture(scope="module")
 def settings(paper_desc):
-    return filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE)
+    """The derived settings with the model's directions taken from the encoders (rule 8): the
+    exact-filter tests compare against references that do so. Reversal confirmation (on by
+    default for a description without a calibrated play) is tested on its own below."""
+    return dataclasses.replace(filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE),
+                               reversal_play_max_mm=())
 
 
 def sinus_q(n, rate=RATE, amp=(2.0, 1.5), f=(0.5, 0.8)):
@@ -90,6 +94,9 @@ def test_settings_derivation_and_round_trip(paper_desc, settings):
     assert FilterSettings.from_dict(settings.to_dict()) == settings
     with pytest.raises(InputError):
         FilterSettings.from_dict({**settings.to_dict(), "bogus": 1})
+    # a recording made before reversal confirmation existed still loads (confirmation off)
+    old = {k: v for k, v in settings.to_dict().items() if k not in ("reversal_play_max_mm", "reversal_confirm_d2")}
+    assert FilterSettings.from_dict(old).reversal_play_max_mm == ()
     with pytest.raises(InputError):
         dataclasses.replace(settings, camera_sigma=(0.1, -1.0, 0.5))
     with pytest.raises(InputError):
@@ -99,7 +106,8 @@ def test_settings_derivation_and_round_trip(paper_desc, settings):
 def test_camera_frame_from_a_calibrated_description(paper_desc, paper_model):
     cam = effect("camera_misalignment", rotation_deg=3.0, scale=1.02, offset_x_mm=0.8, offset_y_mm=-0.5)
     desc = paper_desc.with_effects((cam,))
-    st = filter_settings_for(desc, SensorSpec(), control_rate_hz=RATE)
+    # (the truth here has no drive play: the model's directions from the encoders are exact)
+    st = dataclasses.replace(filter_settings_for(desc, SensorSpec(), control_rate_hz=RATE), reversal_play_max_mm=())
     assert st.camera_frame == (3.0, 1.02, 0.8, -0.5)
     t, q = sinus_q(200)
     truth = model_poses(paper_model, q, st.direction_deadband_mm) + np.array([0.4, -0.3, 1.0])
@@ -154,6 +162,62 @@ def test_linear_case_matches_hand_computed_kalman_steps(paper_model, settings):
     # and the very first step, by hand: b1 = Sb (Sb + Qe + R)^-1 (z - m)
     e1 = TipEstimator(paper_model, st).step(EncoderState(0.0, tuple(q)), [CameraSample(0.0, 0.0, *zs[0])])
     np.testing.assert_allclose(e1.bias, Sb @ np.linalg.solve(Sb + Qe + R, zs[0] - m), atol=1e-12)
+
+
+# ---- reversals with an unknown drive play ------------------------------------------------
+def test_reversal_confirmation_is_on_where_the_play_is_unknown(paper_desc):
+    from tdscr_ctrl.estimation import REVERSAL_PLAY_MAX_MM
+    from tdscr_ctrl.model.effects import effect
+
+    st = filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE)
+    assert st.reversal_play_max_mm == (REVERSAL_PLAY_MAX_MM, REVERSAL_PLAY_MAX_MM)
+    cal = dataclasses.replace(paper_desc, effects=(effect("backlash", 1, width_mm=0.05),))
+    assert filter_settings_for(cal, SensorSpec(), control_rate_hz=RATE).reversal_play_max_mm == (0.0, REVERSAL_PLAY_MAX_MM)
+
+
+def _play_run(paper_model, play_mm, play_max):
+    """q1 pulled up, then released; the 'plant' tendon lags by a play of ``play_mm`` (its
+    friction flips only when the play is taken up). Camera every 8 steps, 12 steps late."""
+    from tdscr_ctrl.model.effects import backlash_sequence
+
+    n = 500
+    t = np.arange(n) / RATE
+    q1 = np.where(t < 1.0, 1.0 + 1.5 * t, 2.5 - 0.6 * (t - 1.0))
+    q = np.round(np.c_[q1, np.full(n, -1.0)] / RES) * RES
+    q_plant = backlash_sequence(q, np.array([play_mm, 0.0]), q_tendon0_mm=q[0])
+    truth = model_poses(paper_model, q_plant, 1e-9)
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3)
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=play_max)
+    est = TipEstimator(paper_model, st)
+    got = run(est, t, q, stream)
+    err = np.array([np.hypot(*(e.pose[:2] - truth[k, :2])) for k, e in enumerate(got)])
+    return est, err, t, truth
+
+
+def test_a_reversal_waits_for_the_camera_when_the_play_is_unknown(paper_model):
+    play = 0.06
+    est, err, t, truth = _play_run(paper_model, play, (0.3, 0.3))
+    jump = np.hypot(*(truth[299, :2] - truth[230, :2]))  # (the plant's flip lies in between)
+    ev = [e for e in est.reversals if e.tendon == 1]
+    assert len(ev) == 1 and ev[0].how == "camera"
+    assert ev[0].t_detected_s == pytest.approx(1.0, abs=0.02)
+    # the play it measured: the flip is placed halfway between the camera frame that shows it and
+    # the one before, so within half a frame period of travel (0.6 mm/s x 4 steps / 250 Hz = 9.6 um)
+    assert abs(ev[0].travel_mm - play) <= 0.0096 + 1e-3
+    assert est.play_mm[0] == pytest.approx(ev[0].travel_mm) and np.isnan(est.play_mm[1])
+    # without confirmation the model flips at the first encoder counts: the estimate is off by
+    # about the jump while the play is taken up; with it, it is right until the plant flips and
+    # off only until the camera shows the flip (one frame + latency)
+    _, err_off, _, _ = _play_run(paper_model, play, ())
+    win = (t > 1.0) & (t < 1.4)
+    assert jump > 0.5
+    assert err_off[win].max() > 0.5 * jump
+    assert err[win].mean() < 0.5 * err_off[win].mean()
+    assert np.count_nonzero(err[win] > 0.5) < 0.5 * np.count_nonzero(err_off[win] > 0.5)
+    # a play beyond what the camera can confirm: the travel bound makes the flip
+    est2, _, _, _ = _play_run(paper_model, 0.25, (0.1, 0.1))
+    assert [e.how for e in est2.reversals if e.tendon == 1] == ["travel"]
 
 
 # ---- latency ---------------------------------------------------------------------------

@@ -6,7 +6,9 @@ sinusoidal path in q (both tendons, both directions, over most of their range, a
 80 % of the rate limit) and three tip estimates are compared with the plant's truth at
 every control step:
 
-- ``model``: the model alone, from the encoders (the filter's own input, ``Estimate.model_pose``);
+- ``model``: the model alone, from the encoders with the directions of CONVENTIONS rule 8
+  (an estimator fed no camera sample, reversal confirmation off: its ``Estimate.model_pose``;
+  the filter's own input differs from it at reversals, where it waits for the camera);
 - ``camera``: the camera alone, the last valid sample held until the next one arrives
   (mapped to the base frame with the same camera calibration as the filter);
 - ``filter``: the :class:`~tdscr_ctrl.estimation.TipEstimator`.
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +135,7 @@ def evaluate_plant(
     model = plant.nominal_model
     settings = filter_settings_for(filter_desc, plant.sensors, control_rate_hz=control_rate_hz, variant=model.variant)
     est = TipEstimator(model, settings)
+    alone = TipEstimator(model, replace(settings, reversal_play_max_mm=()))  # the model alone (no camera)
     safe = SafeActuator(plant.actuator, nominal, model=model)
 
     n = int(round(duration_s * control_rate_hz))
@@ -154,7 +157,7 @@ def evaluate_plant(
         e = est.step(enc, samples)
         times[k] = time.perf_counter() - t0
         truth[k] = plant.truth_pose()
-        E[k], M[k], T[k], Sd[k] = e.pose, e.model_pose, enc.t_s, e.std
+        E[k], M[k], T[k], Sd[k] = e.pose, alone.step(enc, ()).model_pose, enc.t_s, e.std
         for smp in samples:
             if smp.valid:
                 x, y, phi = base_from_camera(smp.x_mm, smp.y_mm, smp.phi_deg, *frame)
