@@ -102,11 +102,31 @@ class PlantTruth:
         return self.plant.truth_shape_mm()
 
 
+def path_reference(task, trajectory) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Reference sampler of a path task: as ``trajectory.sample``, but where the trajectory has an
+    arc length (settle, follow, hold) the reference point is the path's own point at that arc
+    length, not the chord between two knots (which cuts a corner by ~0.2 mm at 0.8 mm knots)."""
+    def sample(t_s):
+        ref, u = trajectory.sample(t_s)
+        s = np.interp(np.clip(np.atleast_1d(np.asarray(t_s, dtype=float)), trajectory.t_s[0], trajectory.t_s[-1]),
+                      trajectory.t_s, trajectory.s_mm)
+        on = np.isfinite(s)
+        if on.any():
+            x, z, _ = task.point_at(s[on])
+            ref[on, 0], ref[on, 1] = x, z
+        return ref, u
+    return sample
+
+
 def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: LoopSettings, recorder=None,
              truth: PlantTruth | None = None,
              score: Callable[[float, np.ndarray], tuple[float | None, float | None, bool | None]] | None = None,
-             duration_s: float | None = None, progress: Callable[[str], None] | None = None) -> LoopRun:
+             duration_s: float | None = None, progress: Callable[[str], None] | None = None,
+             reference: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> LoopRun:
     """Run the closed loop along ``trajectory`` for its duration (or ``duration_s``).
+
+    ``reference(t) -> (ref (n, 3), u (n, 4))`` samples the reference (default
+    ``trajectory.sample``; :func:`path_reference` for a path).
 
     ``actuator``: the SafeActuator in front of the backend; ``camera``: a Camera;
     ``estimator``: a TipEstimator; ``truth``: the simulation's truth (None on hardware);
@@ -123,10 +143,11 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     t0 = actuator.now() + dt
     actuator.wait_until(t0)
     look = mpc.horizon_s + mpc.settings.lead_s
+    sample = reference or trajectory.sample
     n_rejected = len(getattr(estimator, "rejected", ()))
     for k in range(n_steps):
         t = k * dt  # time since the start of the run
-        ref_y, ref_u = trajectory.sample(t + look)  # reference over the horizon
+        ref_y, ref_u = sample(t + look)  # reference over the horizon
         ref_d = trajectory.dirs_at(t + look)
         enc = actuator.read()  # sense
         samples = camera.poll(t0 + t)
@@ -144,7 +165,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
-                rejected, settings)  # record
+                rejected, settings, sample)  # record
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             progress(f"  t = {t:6.1f} s / {T:.1f} s  ({run.phase[-1]})  wall {time.perf_counter() - wall0:.1f} s")
         actuator.wait_until(t0 + t + dt)  # time runs on to the next step
@@ -153,7 +174,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
 
 
 def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, rep, truth, score, rejected,
-            settings: LoopSettings) -> None:
+            settings: LoopSettings, sample) -> None:
     """Score the truth (simulation only), append to the run, hand the step to the recorder."""
     u_meas = enc.as_array()
     tb = drive = tension = None
@@ -164,7 +185,7 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
         tw = world_from_base(tb, drive[3])
         if score is not None:
             err, head, inside = score(t, tw)
-    ref_now = trajectory.sample(t)[0][0]
+    ref_now = sample(t)[0][0]
     run.t_s.append(t)
     run.phase.append(trajectory.phase_at(t))
     run.ref_world.append(ref_now)
@@ -277,6 +298,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     from .estimation import TipEstimator, filter_settings_for
     from .mpc import MPC
     from .plant import load_plant
+    from .tasks.path import PathTask
     from .recording.sink import RunRecorder
 
     rate = float(config.control_rate_hz)
@@ -301,7 +323,8 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         )
         run = run_loop(actuator=actuator, camera=plant.camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
                        settings=loop_settings, recorder=rec, truth=PlantTruth(plant), score=score,
-                       duration_s=config.duration_s, progress=progress)
+                       duration_s=config.duration_s, progress=progress,
+                       reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
         path = str(rec.path)
     run.recording = path
     return FollowResult(run, path, dict(mpc.counts), dict(mpc.hold_reasons), actuator.summary(),

@@ -203,3 +203,27 @@ if __name__ == "__main__":
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
     GOLDEN.write_text(json.dumps(g, indent=2) + "\n")
     print(f"wrote {GOLDEN}: {g}")
+
+
+def test_path_reference_lies_on_the_path_between_knots():
+    from tdscr_ctrl.loop import path_reference
+    from tdscr_ctrl.tasks.path import parse
+    from tdscr_ctrl.trajopt import make_trajectory
+
+    task = parse({"kind": "path", "name": "corner", "corridor_width_mm": 3.0, "speed_mm_s": 8.0,
+                  "start": {"x_mm": 0.0, "z_mm": 80.0},
+                  "segment": [{"type": "line", "length_mm": 10.0, "heading_deg": 0.0},
+                              {"type": "line", "length_mm": 10.0, "heading_deg": 75.0}]}, "<corner>")
+    s = np.arange(0.0, 20.0 + 1e-9, 0.8)
+    x, z, h = task.point_at(s)
+    t = s / 8.0
+    traj = make_trajectory("corner", t, np.zeros((len(t), 4)), np.column_stack([x, z, h]), s, ["follow"] * len(t))
+    tq = 0.5 * (t[1:] + t[:-1])  # between the knots
+    chord, _ = traj.sample(tq)
+    exact, u = path_reference(task, traj)(tq)
+    d_chord, _ = task.nearest(chord[:, :2])
+    d_exact, _ = task.nearest(exact[:, :2])
+    assert d_chord.max() > 0.1  # the chord across the corner knot cuts it
+    assert d_exact.max() < 1e-9
+    np.testing.assert_array_equal(exact[:, 2], chord[:, 2])  # the heading reference is the trajectory's
+    np.testing.assert_array_equal(u, traj.sample(tq)[1])
