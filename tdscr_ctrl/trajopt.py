@@ -66,6 +66,8 @@ class TrajoptSettings:
     limit_margin: float = 0.95  # of the description's tendon stroke, bending and tension limits
     stroke_margin: float = 1.0  # mm (ins) / deg (rot) kept from the ends of the insertion and rotation strokes
     corner_blend_mm: float = 6.0  # the heading reference ramps over this length at a corner
+    corner_slow_per_90deg: float = 0.5  # speed lowered by this fraction per 90 deg of corner (0: constant speed)
+    corner_slow_width_mm: float = 6.0  # ... recovering over about this length of path either side
     ramp_s: float = 0.5  # speed ramps at the start and end of the path
     approach_rate_fraction: float = 0.4  # mean speed of the approach, as a fraction of the rates
     settle_s: float = 1.5  # dwell at the path's start before following (the filter converges)
@@ -268,6 +270,32 @@ def rates_of(model: CatheterModel) -> np.ndarray:
 
 
 # ---- path time law ------------------------------------------------------------------------
+def corner_time_law(length_mm: float, speed_mm_s: float, ramp_s: float, dt_s: float,
+                    corners: list[tuple[float, float]], slow_fraction_per_90deg: float,
+                    slow_width_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Knot times and arc lengths of :func:`path_time_law` with the speed lowered at each
+    corner (arc length mm, heading jump deg): by ``slow_fraction_per_90deg`` x |jump| / 90 deg
+    (at most 90 %) at the corner, recovering in a Gaussian of half-width ``slow_width_mm``.
+    A tip turns fastest at a corner (the tendons move most per mm of path there), where the
+    filter's model error changes fastest too."""
+    if not corners or slow_fraction_per_90deg <= 0:
+        return path_time_law(length_mm, speed_mm_s, ramp_s, dt_s)
+    s = np.linspace(0.0, length_mm, max(2000, int(length_mm / 0.01)) + 1)
+    a = speed_mm_s / ramp_s if ramp_s > 0 else math.inf
+    v = np.minimum(speed_mm_s, np.sqrt(2.0 * a * np.minimum(s, length_mm - s)))  # the ramps of path_time_law
+    f = np.ones_like(s)
+    for s_c, jump in corners:
+        depth = min(0.9, slow_fraction_per_90deg * abs(jump) / 90.0)
+        f = np.minimum(f, 1.0 - depth * np.exp(-(((s - s_c) / slow_width_mm) ** 2)))
+    v = v * f
+    vm = 0.5 * (v[1:] + v[:-1])
+    dt_seg = np.diff(s) / np.maximum(vm, 1e-9)
+    t = np.concatenate([[0.0], np.cumsum(dt_seg)])
+    n = max(2, int(math.ceil(t[-1] / dt_s)))
+    tk = np.linspace(0.0, t[-1], n + 1)
+    return tk, np.clip(np.interp(tk, t, s), 0.0, length_mm)
+
+
 def path_time_law(length_mm: float, speed_mm_s: float, ramp_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Knot times (from 0) and arc lengths: constant speed with linear speed ramps of ``ramp_s`` at both ends."""
     ramp = min(ramp_s, length_mm / speed_mm_s)  # a short path: ramps take the whole time
@@ -643,7 +671,8 @@ def plan_path(task, model: CatheterModel, settings: TrajoptSettings | None = Non
     t_start = time.perf_counter()
     notes = []
     # 1. time law and reference at the knots
-    t_f, s_f = path_time_law(task.length_mm, task.speed_mm_s, st.ramp_s, st.knot_dt_s)
+    t_f, s_f = corner_time_law(task.length_mm, task.speed_mm_s, st.ramp_s, st.knot_dt_s, task.corners(),
+                               st.corner_slow_per_90deg, st.corner_slow_width_mm)
     x, z, _ = task.point_at(s_f)
     h = task.heading_reference(s_f, st.corner_blend_mm)
     ref = np.column_stack([x, z, h])

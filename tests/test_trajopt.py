@@ -12,7 +12,8 @@ from tdscr_ctrl.errors import DataError, DescriptionError
 from tdscr_ctrl.tasks import load_task
 from tdscr_ctrl.tasks.path import parse as parse_path
 from tdscr_ctrl.tasks.path import points_in_polygon, score_path
-from tdscr_ctrl.trajopt import (REVERSAL_MIN_MOVE_MM, TrajoptSettings, direction_plan, min_jerk, path_time_law,
+from tdscr_ctrl.trajopt import (REVERSAL_MIN_MOVE_MM, TrajoptSettings, corner_time_law, direction_plan, min_jerk,
+                                path_time_law,
                                 place_reversals, plan_path, plan_task, read_trajectory, reversal_jumps,
                                 write_trajectory)
 
@@ -120,6 +121,22 @@ def test_time_law_and_min_jerk():
     assert v.max() <= 10.0 + 1e-9 and np.all(np.diff(s) >= -1e-12)
     m = min_jerk(np.zeros(2), np.ones(2), 20)
     assert m[0].tolist() == [0, 0] and m[-1].tolist() == [1, 1] and np.all(np.diff(m[:, 0]) >= 0)
+
+
+def test_corner_time_law_slows_down_at_corners():
+    t0, s0 = path_time_law(100.0, 10.0, 0.5, 0.05)
+    t, s = corner_time_law(100.0, 10.0, 0.5, 0.05, [(40.0, 90.0), (70.0, -45.0)], 0.5, 5.0)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(100.0) and np.all(np.diff(s) >= -1e-12)
+    v = np.diff(s) / np.diff(t)
+    sm = 0.5 * (s[1:] + s[:-1])
+    at = lambda c: v[np.argmin(np.abs(sm - c))]  # noqa: E731
+    assert at(40.0) == pytest.approx(5.0, rel=0.05)  # half speed at the 90 deg corner
+    assert at(70.0) == pytest.approx(7.5, rel=0.05)  # a quarter less at the 45 deg one
+    assert at(20.0) == pytest.approx(10.0, rel=0.01) and v.max() <= 10.0 + 1e-6
+    assert t[-1] > t0[-1]  # slower in all
+    t2, s2 = corner_time_law(100.0, 10.0, 0.5, 0.05, [], 0.5, 5.0)  # no corner: the plain law
+    np.testing.assert_allclose(t2, t0)
+    np.testing.assert_allclose(s2, s0)
 
 
 def test_direction_plan_merges_short_runs():
