@@ -88,7 +88,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Literal, Sequence
 
 import numpy as np
@@ -218,7 +218,7 @@ class FilterSettings:
     @classmethod
     def from_dict(cls, d) -> "FilterSettings":
         names = {f.name for f in fields(cls)}
-        optional = {"reversal_play_max_mm", "reversal_confirm_d2"}  # added later: older recordings lack them
+        optional = {f.name for f in fields(cls) if f.default is not MISSING}  # added later: older recordings lack them
         unknown = set(d) - names
         missing = names - set(d) - optional
         if unknown or missing:
@@ -579,22 +579,13 @@ class TipEstimator:
         s = self._used_directions(s_enc, q_drv, t)
         q_t = np.where(s != s_enc, self._rev_q0, q_drv + self._offset)  # in its unknown play: where it turned
         q_m = q_t / MM_PER_M
-        pose_si = tau = None
         if self._fk_key is not None and np.array_equal(self._fk_key[0], q_t) and np.array_equal(self._fk_key[1], s):
             pose_si, tau = self._fk_key[2], self._tau_prev  # nothing moved (a hold): the same pose
-        elif self._tau_prev is not None:
-            out = self.model.fk_warm(q_m, s, self.p, self._tau_prev)
-            if np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
-                pose_si, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
-            else:
-                self.counts.fk_fallbacks += 1
-        if pose_si is None:
-            out = self.model.fk(q_m, s, self.p)
-            if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
+        else:
+            got = self._fk(q_m, s)
+            if got is None:
                 return None
-            pose_si, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
-        if not (np.all(np.isfinite(pose_si)) and np.all(np.isfinite(tau))):
-            return None
+            pose_si, tau = got
         self._fk_key = (q_t.copy(), s.copy(), pose_si)
         self._tracker.update(q_drv)
         m = np.array([pose_si[0] * MM_PER_M, pose_si[1] * MM_PER_M, pose_si[2] * DEG_PER_RAD])
@@ -610,12 +601,7 @@ class TipEstimator:
         if self._t:
             travel = float(np.sum(np.abs(q_t - self._tendon_prev)))
             dt = t - self._t[-1]
-            C = self._C[-1].copy()
-            # a reversed tendon renews its share of the model error: kept by reversal_keep, renewed by reversal_sigma^2
-            for _ in range(int(np.count_nonzero(s != self._s_prev))):
-                C[:6] *= self._keep2
-                C[3:6] += self._rev2
-                C[6] += 1.0
+            C = self._renewed(self._C[-1], int(np.count_nonzero(s != self._s_prev)))
             C[:3] += self._sb2 * (travel / self.settings.bias_travel_mm + dt / self.settings.bias_time_s)
         else:
             C = np.zeros(7)
@@ -673,21 +659,38 @@ class TipEstimator:
         self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how))  # type: ignore[arg-type]
         self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
 
-    def _pose(self, q_mm: np.ndarray, s: np.ndarray) -> np.ndarray | None:
-        """Model pose (mm, deg) at tendon positions ``q_mm`` with directions ``s`` (None: not placed)."""
-        q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
-        out = None
+    def _fk(self, q_m: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(pose (SI), first-cell angles) of the model at tendon positions ``q_m`` (m) with directions
+        ``s``: warm-started from the last step's angles, cold when that does not converge; None
+        when the model cannot place the reading."""
         if self._tau_prev is not None:
             out = self.model.fk_warm(q_m, s, self.p, self._tau_prev)
-            if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
-                out = None
-        if out is None:
-            out = self.model.fk(q_m, s, self.p)
-            if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
-                return None
-        pose = np.asarray(out[0]).ravel()
-        if not np.all(np.isfinite(pose)):
+            if np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
+                pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
+                return (pose, tau) if np.all(np.isfinite(pose)) and np.all(np.isfinite(tau)) else None
+            self.counts.fk_fallbacks += 1
+        out = self.model.fk(q_m, s, self.p)
+        if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
             return None
+        pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
+        return (pose, tau) if np.all(np.isfinite(pose)) and np.all(np.isfinite(tau)) else None
+
+    def _renewed(self, C: np.ndarray, reversals: int) -> np.ndarray:
+        """Cumulative model-error variance C after ``reversals`` tendon reversals: each keeps the
+        share ``reversal_keep`` of the model error and renews it by ``reversal_sigma^2``."""
+        C = C.copy()
+        for _ in range(reversals):
+            C[:6] *= self._keep2
+            C[3:6] += self._rev2
+            C[6] += 1.0
+        return C
+
+    def _pose(self, q_mm: np.ndarray, s: np.ndarray) -> np.ndarray | None:
+        """Model pose (mm, deg) at tendon positions ``q_mm`` with directions ``s`` (None: not placed)."""
+        got = self._fk(np.asarray(q_mm, dtype=float) / MM_PER_M, s)
+        if got is None:
+            return None
+        pose = got[0]
         return np.array([pose[0] * MM_PER_M, pose[1] * MM_PER_M, pose[2] * DEG_PER_RAD])
 
     def _lerp_q(self, buf: list, t: float) -> np.ndarray:
@@ -735,12 +738,7 @@ class TipEstimator:
             pose = self._pose(q, s)
             if pose is not None:
                 self._m[i], self._qt[i] = pose, q
-            C = self._C[i].copy()
-            for _ in flips:
-                C[:6] *= self._keep2
-                C[3:6] += self._rev2
-                C[6] += 1.0
-            self._C[i] = C
+            self._C[i] = self._renewed(self._C[i], len(flips))
         self._s_prev = s
         self._fk_key = None
 

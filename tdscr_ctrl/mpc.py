@@ -489,7 +489,8 @@ class MPC:
         s = self.settings
         wz = s.weight_position if s.weight_axial is None else s.weight_axial
         wy = np.array([s.weight_position, wz, s.weight_heading])
-        self._Wy = [np.diag(wy * (s.terminal_factor if i == N - 1 else 1.0)) for i in range(N)]
+        self._step_factor = np.where(np.arange(N) == N - 1, s.terminal_factor, 1.0)  # tracking weight per step
+        self._Wy = [np.diag(wy * f) for f in self._step_factor]
         wf = np.array([s.weight_feedforward[0], s.weight_feedforward[0], s.weight_feedforward[1], s.weight_feedforward[2]])
         self._Wf = np.diag(wf)
         wr = np.array([s.weight_rate[0], s.weight_rate[0], s.weight_rate[1], s.weight_rate[2]])
@@ -660,8 +661,7 @@ class MPC:
         if wt is None:
             return self._Wy
         out = []
-        for i, W in enumerate(self._Wy):
-            f = self.settings.terminal_factor if i == len(self._Wy) - 1 else 1.0
+        for i, (W, f) in enumerate(zip(self._Wy, self._step_factor)):
             a = math.radians(float(ref_y[i, 2]))
             t = np.array([math.sin(a), math.cos(a)])
             nrm = np.array([t[1], -t[0]])

@@ -472,17 +472,11 @@ def _linearise_all(lin_fn, u: np.ndarray, dirs: np.ndarray, p) -> dict:
     return out
 
 
-def direction_plan(dirs: np.ndarray, s_mm: np.ndarray, min_run_mm: float, reversal_at: float = 1.0) -> np.ndarray:
+def direction_plan(dirs: np.ndarray, s_mm: np.ndarray, min_run_mm: float) -> np.ndarray:
     """The tendon directions the plan keeps: runs of one direction shorter than ``min_run_mm``
     of path (the IK flips back and forth where the friction gap makes neither direction
-    consistent) are merged into the run before them.
-
-    A reversal that survives sits at the start of the long run it leads into; the knots
-    before it where the IK already went the new way off and on (the *ambiguous stretch*)
-    are where the tendon turns round in fact. ``reversal_at`` places the reversal in that
-    stretch: 0 at its start, 1 at its end (the start of the long run)."""
-    d0 = np.asarray(dirs, dtype=int)
-    out = d0.copy()
+    consistent) are merged into the run before them."""
+    out = np.asarray(dirs, dtype=int).copy()
     for j in range(out.shape[1]):
         changed = True
         while changed:
@@ -495,23 +489,6 @@ def direction_plan(dirs: np.ndarray, s_mm: np.ndarray, min_run_mm: float, revers
                     out[a:b, j] = out[a - 1, j]
                     changed = True
                     break
-        if reversal_at >= 1.0:
-            continue
-        orig = d0[:, j]
-        o_starts = np.flatnonzero(np.concatenate([[True], orig[1:] != orig[:-1]]))
-        o_ends = np.concatenate([o_starts[1:], [len(orig)]])
-        for b in np.flatnonzero(out[1:, j] != out[:-1, j]) + 1:
-            new = out[b, j]
-            a0 = b
-            for a, e in reversed(list(zip(o_starts, o_ends))):
-                if a >= b:
-                    continue
-                if s_mm[min(e, len(s_mm)) - 1] - s_mm[a] >= min_run_mm:
-                    break  # a long run: the stretch ends here
-                if orig[a] == new:
-                    a0 = a
-            r = int(round(a0 + reversal_at * (b - a0)))
-            out[r:b, j] = new
     return out
 
 
@@ -673,7 +650,7 @@ def plan_path(task, model: CatheterModel, settings: TrajoptSettings | None = Non
     # 1. time law and reference at the knots
     t_f, s_f = corner_time_law(task.length_mm, task.speed_mm_s, st.ramp_s, st.knot_dt_s, task.corners(),
                                st.corner_slow_per_90deg, st.corner_slow_width_mm)
-    x, z, _ = task.point_at(s_f)
+    x, z, tangent_deg = task.point_at(s_f)
     h = task.heading_reference(s_f, st.corner_blend_mm)
     ref = np.column_stack([x, z, h])
     K = len(t_f)
@@ -693,8 +670,7 @@ def plan_path(task, model: CatheterModel, settings: TrajoptSettings | None = Non
     #    reversal placed where the model's tip jump is smallest across the path (at the warm start,
     #    then once more at the optimised plan when that moves it)
     t0 = time.perf_counter()
-    tan = np.radians(task.point_at(s_f)[2])
-    tangent = np.column_stack([np.sin(tan), np.cos(tan)])
+    tangent = np.column_stack([np.sin(np.radians(tangent_deg)), np.cos(np.radians(tangent_deg))])
     dirs = direction_plan(dirs_w, s_f, st.min_run_mm)
     u_p = u_w.copy()
     u_p[:, :2] = monotone_projection(u_w[:, :2], dirs)

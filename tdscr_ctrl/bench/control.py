@@ -114,25 +114,15 @@ def run(quick: bool) -> list[Row]:
     for y, u, d, up, ry, ru, rd in states[: (30 if quick else 120)]:
         lin = mpc2.lin(u[:2], d, mpc2.p)
         qps.append(mpc2.build_qp(lin, y, u, up, ry, ru, rd))
-    t_p, t_q, diff = [], [], []
-    n_p = n_q = 0
-    for qp, P, A in qps:
-        a = mpc2.osqp.solve(qp, P, A)
-        t_p.append(a.qp_time_s)
-        n_p += a.x is not None
-    answers = []
-    for qp, P, A in qps:
-        b = solve_with_qpsolvers(qp, mpc2.settings)
-        t_q.append(b.qp_time_s)
-        n_q += b.x is not None
-        answers.append(b.x)
-    # agreement of the two answers where both solved (the persistent one warm-started along the sequence)
-    mpc2.osqp.reset_warm_start()
-    for (qp, P, A), bx in zip(qps, answers):
-        a = mpc2.osqp.solve(qp, P, A)
-        if a.x is not None and bx is not None:
-            diff.append(float(np.max(np.abs(a.x[:4] - bx[:4]))))
-    t_p, t_q = np.array(t_p[1:]), np.array(t_q[1:])
+    persistent = [mpc2.osqp.solve(qp, P, A) for qp, P, A in qps]  # warm-started along the sequence
+    cold = [solve_with_qpsolvers(qp, mpc2.settings) for qp, _, _ in qps]
+    n_p = sum(a.x is not None for a in persistent)
+    n_q = sum(b.x is not None for b in cold)
+    # agreement of the two answers where both solved
+    diff = [float(np.max(np.abs(a.x[:4] - b.x[:4]))) for a, b in zip(persistent, cold)
+            if a.x is not None and b.x is not None]
+    t_p = np.array([a.qp_time_s for a in persistent[1:]])
+    t_q = np.array([b.qp_time_s for b in cold[1:]])
     agree = f"first moves agree within {max(diff):.2e} mm/deg where both solved" if diff else "no QP solved by both"
     rows.append(timing_row(SECTION, "QP: persistent OSQP (update + warm start)", t_p, "ms",
                            ratio=float(np.median(t_q) / np.median(t_p)), baseline="qpsolvers (new problem per call)",
