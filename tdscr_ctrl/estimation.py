@@ -76,7 +76,15 @@ on are recomputed and the reversal's model-error renewal applied. The drive trav
 flip is the play, measured online (:attr:`TipEstimator.play_mm`, :attr:`TipEstimator.reversals`);
 the tendon's next reversal flips after that much travel unless the camera shows it sooner,
 and without confirmation after ``reversal_play_max_mm``. (Rule 8 alone would flip the model
-at the first encoder counts, a play's travel before a real drive does.)
+at the first encoder counts, a play's travel before a real drive does.) A first motion from
+rest only bounds the play from below; it stands in until a real reversal measures it. A
+hypothesis must pass the gate itself (an outlier confirms nothing).
+
+Turns inside the direction deadband (``turn_window_s`` > 0, a drive without calibrated or
+measured play): a smooth turn flips the friction before the encoders have come back the
+deadband; while they stand still (for less than ``turn_window_s``), each camera sample is
+also tested against "turned: friction flipped, nothing moved" and a confirmed turn flips
+the model at once (``ReversalEvent.how == "turn"``).
 
 What the filter cannot do: tell a camera-frame error from a model error (both are the
 same residual); the camera frame must come calibrated (a ``camera_misalignment`` effect
@@ -121,6 +129,11 @@ REACQUIRE_FALSE_ALARM = 1e-6
 #: ASSUMED bound on the unknown play of a tendon drive (a lead screw and a sheath): a reversal the
 #: camera has not confirmed after this much travel back is taken as made
 REVERSAL_PLAY_MAX_MM = 0.3
+#: ASSUMED: a drive that turns inside the encoders' direction deadband moves on out of it within this
+#: time (a reversal continues the other way); one that stands still longer is held, not turning
+TURN_WINDOW_S = 0.5
+#: a drive whose measured play exceeds this many direction deadbands cannot turn inside the deadband
+TURN_PLAY_SEEN = 3.0
 #: where between two camera samples a confirmed flip is placed: the likeliest of these fractions
 FLIP_FRACTIONS = (0.0, 0.25, 0.5, 0.75)
 
@@ -160,6 +173,8 @@ class FilterSettings:
     #   when the encoders reverse; > 0 = the drive's play is unknown: the model keeps the old direction until
     #   the camera confirms the flip, or the tendon has moved back this much (see TipEstimator)
     reversal_confirm_d2: float = 2.0 * math.log(100.0)  # log-likelihood margin (x2) of that confirmation
+    turn_window_s: float = TURN_WINDOW_S  # a drive without calibrated play whose encoders stopped within this
+    #   time may have turned inside the direction deadband: the camera may show the flip first (0: off)
 
     def __post_init__(self) -> None:
         try:
@@ -190,6 +205,7 @@ class FilterSettings:
             "adapt_prior_travel_mm": self.adapt_prior_travel_mm > 0,
             "reversal_play_max_mm": all(v >= 0 for v in self.reversal_play_max_mm),
             "reversal_confirm_d2": self.reversal_confirm_d2 > 0,
+            "turn_window_s": self.turn_window_s >= 0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -338,13 +354,19 @@ class ReversalEvent:
     """A tendon reversal whose drive play is unknown: the encoders reversed at ``t_detected_s``,
     the model's friction flipped at ``t_made_s`` after ``travel_mm`` of travel back (an
     online measurement of the play), ``how``: "camera" (the camera favoured the flipped
-    model), "travel" (REVERSAL_PLAY_MAX_MM reached) or "back" (the tendon turned back first)."""
+    model), "travel" (REVERSAL_PLAY_MAX_MM reached), "back" (the tendon turned back first) or
+    "turn" (the camera showed the friction flipped while the encoders still stood at the turn:
+    a drive without play that turned inside the direction deadband; ``t_detected_s`` is then
+    the encoders' last recorded motion).
+    ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
+    somewhere inside its play: its travel is not the play and is not learned as such."""
 
     tendon: int
     t_detected_s: float
     t_made_s: float
     travel_mm: float
-    how: Literal["camera", "travel", "back"]
+    how: Literal["camera", "travel", "back", "turn"]
+    from_rest: bool = False
 
 
 @dataclass
@@ -479,7 +501,13 @@ class TipEstimator:
         self._rev_q0 = np.full(model.nseg, np.nan)  # tendon where an unconfirmed reversal began (it sits there)
         self._rev_d0 = np.full(model.nseg, np.nan)  # drive position there
         self._rev_t0 = np.full(model.nseg, np.nan)
-        self.play_mm = np.full(model.nseg, np.nan)  # the play of each drive as measured at its last made reversal
+        self.play_mm = np.full(model.nseg, np.nan)  # the play of each drive: mean of the camera-measured reversals
+        self._plays: list[list[float]] = [[] for _ in range(model.nseg)]
+        self._moved = np.zeros(model.nseg, dtype=bool)  # the drive has left the straight catheter
+        self._rev_rest = np.zeros(model.nseg, dtype=bool)  # the waiting reversal is the first motion from rest
+        self._t_moved = np.full(model.nseg, -math.inf)  # each drive's last motion the rule-8 tracker recorded
+        self._early = np.zeros(model.nseg, dtype=bool)  # flipped by the camera, the encoders still at the turn
+        self._turn_ok = (self._drive.backlash_mm <= 0) & (settings.turn_window_s > 0)
         self._q: list[np.ndarray] = []  # drive-side tendon position per buffered step
         self._qt: list[np.ndarray] = []  # tendon position the model used per buffered step
         self.reversals: list[ReversalEvent] = []
@@ -577,7 +605,7 @@ class TipEstimator:
         q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
         s_enc = self._tracker.peek(q_drv)
         s = self._used_directions(s_enc, q_drv, t)
-        q_t = np.where(s != s_enc, self._rev_q0, q_drv + self._offset)  # in its unknown play: where it turned
+        q_t = np.where(~np.isnan(self._rev_q0), self._rev_q0, q_drv + self._offset)  # in its unknown play: where it turned
         q_m = q_t / MM_PER_M
         if self._fk_key is not None and np.array_equal(self._fk_key[0], q_t) and np.array_equal(self._fk_key[1], s):
             pose_si, tau = self._fk_key[2], self._tau_prev  # nothing moved (a hold): the same pose
@@ -587,7 +615,10 @@ class TipEstimator:
                 return None
             pose_si, tau = got
         self._fk_key = (q_t.copy(), s.copy(), pose_si)
+        ref = self._tracker.ref_mm.copy()
         self._tracker.update(q_drv)
+        self._t_moved[self._tracker.ref_mm != ref] = t
+        self._moved |= np.abs(q_drv) > self._tracker.deadband_mm
         m = np.array([pose_si[0] * MM_PER_M, pose_si[1] * MM_PER_M, pose_si[2] * DEG_PER_RAD])
         # Jacobian (mm/mm, deg/mm) for the quantisation noise, refreshed every jacobian_period_s
         if self._J is None or t - self._t_J >= self.settings.jacobian_period_s:
@@ -627,10 +658,18 @@ class TipEstimator:
         if self._committed is None:
             self._committed = s_enc.copy()
         for j in range(s_enc.size):
+            if self._early[j]:  # flipped by the camera at a turn inside the deadband (:meth:`_turned`)
+                if s_enc[j] == self._committed[j]:  # the drive now moves the new way, as the camera said
+                    self._early[j] = False
+                elif abs(q_drv[j] - self._tracker.ref_mm[j]) > self._tracker.deadband_mm:  # it moved on the old way
+                    self._early[j] = False
+                    self._committed[j] = s_enc[j]
+                continue
             if s_enc[j] == self._committed[j]:
                 if not math.isnan(self._rev_q0[j]):  # turned back inside the play
                     self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), t,
-                                                        abs(float(q_drv[j] - self._rev_d0[j])), "back"))
+                                                        abs(float(q_drv[j] - self._rev_d0[j])), "back",
+                                                        bool(self._rev_rest[j])))
                     self._offset[j] = self._rev_q0[j] - q_drv[j]
                     self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
                 continue
@@ -640,6 +679,7 @@ class TipEstimator:
             if math.isnan(self._rev_q0[j]):
                 d0 = self._tracker.ref_mm[j]  # where the drive last moved the old way
                 self._rev_d0[j], self._rev_q0[j], self._rev_t0[j] = d0, d0 + self._offset[j], t
+                self._rev_rest[j] = not self._moved[j]
             limit = self.play_mm[j] if math.isfinite(self.play_mm[j]) else self._play_max[j]
             if abs(q_drv[j] - self._rev_d0[j]) >= min(limit, self._play_max[j]):
                 self._made(j, t, float(q_drv[j]), "travel", s_enc[j])
@@ -654,9 +694,16 @@ class TipEstimator:
             back = math.copysign(min(travel, float(self.play_mm[j])), back)
         self._committed[j] = self._tracker.dirs[j] if direction is None else direction
         self._offset[j] = self._rev_q0[j] - self._rev_d0[j] + back  # the tendon moves on from where it sat
+        rest = bool(self._rev_rest[j])
         if how == "camera":
-            self.play_mm[j] = travel
-        self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how))  # type: ignore[arg-type]
+            # a real reversal measures the play (averaged over them); the first motion from rest only
+            # bounds it from below (the drive started inside it) and stands in until a real one
+            if not rest:
+                self._plays[j].append(travel)
+                self.play_mm[j] = float(np.mean(self._plays[j]))
+            elif not self._plays[j]:
+                self.play_mm[j] = travel
+        self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how, rest))  # type: ignore[arg-type]
         self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
 
     def _fk(self, q_m: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -729,16 +776,51 @@ class TipEstimator:
         t0 = min(t_f for t_f, _ in flips.values())
         for j, (t_f, d_f) in flips.items():
             self._made(j, t_f, d_f, "camera")
+        self._recompute(t0, list(flips), moved_on=True)
+
+    def _turn_candidates(self, t: float) -> np.ndarray:
+        """Tendons that may have turned inside the direction deadband by ``t``: no calibrated play
+        and none measured (:attr:`play_mm` at most TURN_PLAY_SEEN deadbands), moved before, not
+        waiting in a play, and stopped (no recorded motion since) less than ``turn_window_s`` before ``t``."""
+        since = t - self._t_moved
+        play_seen = np.nan_to_num(self.play_mm, nan=0.0) > TURN_PLAY_SEEN * self._tracker.deadband_mm
+        ok = self._turn_ok & ~play_seen & self._moved & ~self._early & np.isnan(self._rev_q0) & (since > 0)
+        return np.flatnonzero(ok & (since <= self.settings.turn_window_s))
+
+    def _turn_hypothesis(self, t: float, js) -> np.ndarray | None:
+        """Model pose at ``t`` with the tendons ``js`` turned (friction flipped), none of them moved."""
         s = self._committed.copy()
-        i0 = bisect_right(self._t, t0)
-        for i in range(i0, len(self._t)):
+        s[list(js)] *= -1.0
+        return self._pose(self._lerp_q(self._qt, t), s)
+
+    def _turned(self, js, t: float, t_prev: float) -> None:
+        """The camera saw the tendons ``js`` turned while their encoders stand at the turn: their
+        friction flips halfway between the later of (last recorded motion, previous sample) and
+        ``t``; the buffered model poses from then on are recomputed (:meth:`_recompute`)."""
+        t0 = math.inf
+        for j in js:
+            a = max(t_prev, float(self._t_moved[j]))
+            t_f = a + 0.5 * (t - a)
+            t0 = min(t0, t_f)
+            self._committed[j] = -self._committed[j]
+            self._early[j] = True
+            self.reversals.append(ReversalEvent(int(j) + 1, float(self._t_moved[j]), t_f, 0.0, "turn"))
+        self._recompute(t0, list(js), moved_on=False)
+
+    def _recompute(self, t0: float, js: list, moved_on: bool) -> None:
+        """Buffered model poses after ``t0`` with the committed directions (tendons ``js`` just
+        flipped; ``moved_on``: they left a play and move on with the drive from where they sat),
+        with the model-error renewal of their reversals."""
+        s = self._committed.copy()
+        for i in range(bisect_right(self._t, t0), len(self._t)):
             q = self._qt[i].copy()
-            for j in flips:
-                q[j] = self._q[i][j] + self._offset[j]
+            if moved_on:
+                for j in js:
+                    q[j] = self._q[i][j] + self._offset[j]
             pose = self._pose(q, s)
             if pose is not None:
                 self._m[i], self._qt[i] = pose, q
-            self._C[i] = self._renewed(self._C[i], len(flips))
+            self._C[i] = self._renewed(self._C[i], len(js))
         self._s_prev = s
         self._fk_key = None
 
@@ -774,19 +856,35 @@ class TipEstimator:
         z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
         m, C, Qe = self._at(t)
         meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)
-        if not later and np.any(~np.isnan(self._rev_q0)):  # a tendon sits in its play: still?
+        turning = self._turn_candidates(t) if not later else ()
+        if not later and (np.any(~np.isnan(self._rev_q0)) or len(turning)):  # a flip the encoders do not show?
             a = self._anchors[k]
             x, P = _transition(a, m, C, Qe, self._keep)
-            best = (_innovation(x, P, meas)[2] - self.settings.reversal_confirm_d2, None)
-            for frac in FLIP_FRACTIONS:  # when did it leave the play, if it did?
-                hyp = self._flip_hypothesis(t, a.t_s, frac)
-                if hyp is not None:
-                    x, P = _transition(a, hyp[0], C, Qe, self._keep)
-                    d2 = _innovation(x, P, _Meas(t, t_arr, z_base, self._R, hyp[0], C, Qe))[2]
-                    if d2 < best[0]:
-                        best = (d2, hyp[1])
+            # a hypothesis must beat "no flip" by the margin and pass the gate itself (an outlier confirms nothing)
+            d2_none = _innovation(x, P, meas)[2]
+            best = (min(d2_none - self.settings.reversal_confirm_d2, self._gate_d2), None, None)
+
+            def score(pose, flips: int):  # with the model-error renewal the flips would bring
+                Ch = self._renewed(C, flips)
+                xh, Ph = _transition(a, pose, Ch, Qe, self._keep)
+                return _innovation(xh, Ph, _Meas(t, t_arr, z_base, self._R, pose, Ch, Qe))[2]
+
+            if np.any(~np.isnan(self._rev_q0)):  # a tendon sits in its play: still?
+                for frac in FLIP_FRACTIONS:  # when did it leave the play, if it did?
+                    hyp = self._flip_hypothesis(t, a.t_s, frac)
+                    if hyp is not None and (d2 := score(hyp[0], len(hyp[1]))) < best[0]:
+                        best = (d2, "play", hyp[1])
+            if d2_none <= self._gate_d2:  # a turn is looked for only where the model cannot explain the sample
+                turning = ()
+            for js in ([[j] for j in turning] + ([list(turning)] if len(turning) > 1 else [])):
+                pose = self._turn_hypothesis(t, js)  # turned inside the deadband, the encoders do not show it yet
+                if pose is not None and (d2 := score(pose, len(js))) < best[0]:
+                    best = (d2, "turn", js)
+            if best[1] == "play":
+                self._confirm(best[2])
+            elif best[1] == "turn":
+                self._turned(best[2], t, a.t_s)
             if best[1] is not None:
-                self._confirm(best[1])
                 m, C, Qe = self._at(t)
                 meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)
         if later:

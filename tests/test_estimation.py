@@ -220,6 +220,66 @@ def test_a_reversal_waits_for_the_camera_when_the_play_is_unknown(paper_model):
     assert [e.how for e in est2.reversals if e.tendon == 1] == ["travel"]
 
 
+def _turn_run(paper_model, play_mm, play_max, turn_window_s=None, outliers=()):
+    """q1 pulled up to a smooth turn at t = 1 s (zero speed there: the 1 um encoders stand still
+    for ~0.2 s either side of it), then released; q2 held. The 'plant' is the exact model on the true
+    (unquantised) q, its friction flipping at the true turn (or after a play of ``play_mm``).
+    Camera every 8 steps, 12 steps late."""
+    from tdscr_ctrl.model.effects import backlash_sequence
+
+    n = 400
+    t = np.arange(n) / RATE
+    q_true = np.c_[2.5 - 0.05 * (t - 1.0) ** 2, np.full(n, -1.0)]
+    q = np.round(q_true / RES) * RES
+    q_plant = backlash_sequence(q_true, np.array([play_mm, 0.0]), q_tendon0_mm=q_true[0]) if play_mm else q_true
+    truth = model_poses(paper_model, q_plant, 1e-12)
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=5, outliers=outliers)
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=play_max)
+    if turn_window_s is not None:
+        st = dataclasses.replace(st, turn_window_s=turn_window_s)
+    est = TipEstimator(paper_model, st)
+    got = run(est, t, q, stream)
+    err = np.array([np.hypot(*(e.pose[:2] - truth[k, :2])) for k, e in enumerate(got)])
+    return est, err, t, q
+
+
+@pytest.mark.parametrize("play_max", [(), (0.3, 0.3)])
+def test_the_camera_shows_a_turn_inside_the_encoder_deadband(paper_model, play_max):
+    est, err, t, q = _turn_run(paper_model, 0.0, play_max)
+    # the encoders show the reversal only once q1 has dropped two counts below its highest reading
+    t_enc = t[np.flatnonzero((t > 1.0) & (q[:, 0] <= q[:, 0].max() - 2 * RES))[0]]
+    assert t_enc > 1.15
+    ev = [e for e in est.reversals if e.tendon == 1]
+    assert [e.how for e in ev] == ["turn"]
+    assert 1.0 <= ev[0].t_made_s < t_enc and ev[0].travel_mm == 0.0
+    # after the turn the model's friction is right before the encoders say so: the estimate is
+    # back within 0.5 mm once the first frame taken after the turn is in (one frame period of
+    # 8 steps plus the latency of 12), while the model flipping at the encoders is off until then
+    _, err_off, _, _ = _turn_run(paper_model, 0.0, play_max, turn_window_s=0.0)
+
+    def back_at(e):  # first time from which the error stays below 0.5 mm
+        return t[np.flatnonzero(e > 0.5)[-1] + 1]
+
+    assert err_off[(t > 1.0) & (t < t_enc)].min() > 0.5
+    assert back_at(err_off) >= t_enc
+    assert back_at(err) <= 1.0 + (8 + 12) / RATE + 1e-9
+    # and once the encoders move the new way, the flip stands (no second reversal of the model)
+    assert not est._early[0] and est._committed[0] == -1.0
+
+
+def test_no_turn_where_the_drive_has_play(paper_model):
+    """With a play the tendon does not turn at the drive's turn: the camera must not be read as
+    showing one (no "turn" event); the reversal is made when the play is taken up."""
+    est, _, _, _ = _turn_run(paper_model, 0.03, (0.3, 0.3))  # taken up at t = 1.77 s
+    assert [e.how for e in est.reversals if e.tendon == 1] == ["camera"]
+    # wild samples (30 sigma) right after the drive's turn: neither hypothesis explains them,
+    # so they confirm nothing (they are rejected by the gate)
+    est, _, _, _ = _turn_run(paper_model, 0.03, (0.3, 0.3), outliers=(26, 27, 28))
+    assert [e.how for e in est.reversals if e.tendon == 1] == ["camera"]
+    assert len(est.rejected) >= 3
+
+
 # ---- latency ---------------------------------------------------------------------------
 def brute_force_rollback(settings, t, q, m, stream):
     """Reference for latency: a 6-state KF stepped at every control step; a delayed sample
