@@ -77,14 +77,16 @@ flip is the play, measured online (:attr:`TipEstimator.play_mm`, :attr:`TipEstim
 the tendon's next reversal flips after that much travel unless the camera shows it sooner,
 and without confirmation after ``reversal_play_max_mm``. (Rule 8 alone would flip the model
 at the first encoder counts, a play's travel before a real drive does.) A first motion from
-rest only bounds the play from below; it stands in until a real reversal measures it. A
-hypothesis must pass the gate itself (an outlier confirms nothing).
+rest only bounds the play from below (:attr:`TipEstimator.play_lower_mm`); it stands in for
+the play until a real reversal is measured (README: why not twice it). A flip must also
+pass the gate under the flipped model (an outlier confirms nothing).
 
-Turns inside the direction deadband (``turn_window_s`` > 0, a drive without calibrated or
-measured play): a smooth turn flips the friction before the encoders have come back the
-deadband; while they stand still (for less than ``turn_window_s``), each camera sample is
-also tested against "turned: friction flipped, nothing moved" and a confirmed turn flips
-the model at once (``ReversalEvent.how == "turn"``).
+Turns inside the direction deadband (``turn_window_s`` > 0, a drive whose play the camera
+measured as zero, or the settings say is): a smooth turn flips the friction before the
+encoders have come back the deadband; while they stand still (for less than
+``turn_window_s``), a sample the model cannot explain is also tested against "turned:
+friction flipped, nothing moved" and a confirmed turn flips the model at once
+(``ReversalEvent.how == "turn"``; the camera may take it back: "unturn").
 
 What the filter cannot do: tell a camera-frame error from a model error (both are the
 same residual); the camera frame must come calibrated (a ``camera_misalignment`` effect
@@ -132,8 +134,9 @@ REVERSAL_PLAY_MAX_MM = 0.3
 #: ASSUMED: a drive that turns inside the encoders' direction deadband moves on out of it within this
 #: time (a reversal continues the other way); one that stands still longer is held, not turning
 TURN_WINDOW_S = 0.5
-#: a drive whose measured play exceeds this many direction deadbands cannot turn inside the deadband
-TURN_PLAY_SEEN = 3.0
+#: a drive whose play, measured at its real reversals, is at most this many direction deadbands
+#: may turn inside the deadband (one whose play is unknown or larger is not tested for that)
+TURN_PLAY_FREE = 3.0
 #: where between two camera samples a confirmed flip is placed: the likeliest of these fractions
 FLIP_FRACTIONS = (0.0, 0.25, 0.5, 0.75)
 
@@ -357,7 +360,7 @@ class ReversalEvent:
     model), "travel" (REVERSAL_PLAY_MAX_MM reached), "back" (the tendon turned back first) or
     "turn" (the camera showed the friction flipped while the encoders still stood at the turn:
     a drive without play that turned inside the direction deadband; ``t_detected_s`` is then
-    the encoders' last recorded motion).
+    the encoders' last recorded motion) or "unturn" (the camera took such a turn back).
     ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
     somewhere inside its play: its travel is not the play and is not learned as such."""
 
@@ -365,7 +368,7 @@ class ReversalEvent:
     t_detected_s: float
     t_made_s: float
     travel_mm: float
-    how: Literal["camera", "travel", "back", "turn"]
+    how: Literal["camera", "travel", "back", "turn", "unturn"]
     from_rest: bool = False
 
 
@@ -502,6 +505,7 @@ class TipEstimator:
         self._rev_d0 = np.full(model.nseg, np.nan)  # drive position there
         self._rev_t0 = np.full(model.nseg, np.nan)
         self.play_mm = np.full(model.nseg, np.nan)  # the play of each drive: mean of the camera-measured reversals
+        self.play_lower_mm = np.full(model.nseg, np.nan)  # the first engagement from rest: a lower bound
         self._plays: list[list[float]] = [[] for _ in range(model.nseg)]
         self._moved = np.zeros(model.nseg, dtype=bool)  # the drive has left the straight catheter
         self._rev_rest = np.zeros(model.nseg, dtype=bool)  # the waiting reversal is the first motion from rest
@@ -680,8 +684,7 @@ class TipEstimator:
                 d0 = self._tracker.ref_mm[j]  # where the drive last moved the old way
                 self._rev_d0[j], self._rev_q0[j], self._rev_t0[j] = d0, d0 + self._offset[j], t
                 self._rev_rest[j] = not self._moved[j]
-            limit = self.play_mm[j] if math.isfinite(self.play_mm[j]) else self._play_max[j]
-            if abs(q_drv[j] - self._rev_d0[j]) >= min(limit, self._play_max[j]):
+            if abs(q_drv[j] - self._rev_d0[j]) >= self._play_limit(j):
                 self._made(j, t, float(q_drv[j]), "travel", s_enc[j])
         return self._committed.copy()
 
@@ -690,8 +693,8 @@ class TipEstimator:
         flips, the tendon moves on from where it sat, the play travelled is measured."""
         back = float(self._rev_d0[j]) - q_drv_j  # signed travel of the drive since the turn
         travel = abs(back)
-        if how == "travel" and math.isfinite(self.play_mm[j]):  # the measured play, not the detection lag
-            back = math.copysign(min(travel, float(self.play_mm[j])), back)
+        if how == "travel" and self._play_limit(j) < self._play_max[j]:  # the expected play, not the detection lag
+            back = math.copysign(min(travel, self._play_limit(j)), back)
         self._committed[j] = self._tracker.dirs[j] if direction is None else direction
         self._offset[j] = self._rev_q0[j] - self._rev_d0[j] + back  # the tendon moves on from where it sat
         rest = bool(self._rev_rest[j])
@@ -701,10 +704,20 @@ class TipEstimator:
             if not rest:
                 self._plays[j].append(travel)
                 self.play_mm[j] = float(np.mean(self._plays[j]))
-            elif not self._plays[j]:
-                self.play_mm[j] = travel
+            else:
+                self.play_lower_mm[j] = travel
+                if not self._plays[j]:
+                    self.play_mm[j] = travel  # stands in for the play until a real reversal measures it
         self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how, rest))  # type: ignore[arg-type]
         self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
+
+    def _play_limit(self, j: int) -> float:
+        """Drive travel after which an unconfirmed reversal of tendon ``j`` is made (mm): the
+        measured play (the mean over real reversals; before any, the first engagement from
+        rest stands in), else the bound ``reversal_play_max_mm``."""
+        if math.isfinite(self.play_mm[j]):
+            return min(float(self.play_mm[j]), float(self._play_max[j]))
+        return float(self._play_max[j])
 
     def _fk(self, q_m: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(pose (SI), first-cell angles) of the model at tendon positions ``q_m`` (m) with directions
@@ -779,13 +792,16 @@ class TipEstimator:
         self._recompute(t0, list(flips), moved_on=True)
 
     def _turn_candidates(self, t: float) -> np.ndarray:
-        """Tendons that may have turned inside the direction deadband by ``t``: no calibrated play
-        and none measured (:attr:`play_mm` at most TURN_PLAY_SEEN deadbands), moved before, not
-        waiting in a play, and stopped (no recorded motion since) less than ``turn_window_s`` before ``t``."""
+        """Tendons that may have turned inside the direction deadband by ``t``: no calibrated play,
+        and a play measured by the camera at real reversals of at most TURN_PLAY_FREE deadbands
+        (a drive of unknown play may well have one: a turn there is not looked for), not
+        waiting in a play, and stopped (no recorded motion since) less than ``turn_window_s``
+        before ``t``; or turned by the camera already (then the camera may turn it back)."""
         since = t - self._t_moved
-        play_seen = np.nan_to_num(self.play_mm, nan=0.0) > TURN_PLAY_SEEN * self._tracker.deadband_mm
-        ok = self._turn_ok & ~play_seen & self._moved & ~self._early & np.isnan(self._rev_q0) & (since > 0)
-        return np.flatnonzero(ok & (since <= self.settings.turn_window_s))
+        free = np.array([pm <= 0 or (bool(p) and float(np.mean(p)) <= TURN_PLAY_FREE * self._tracker.deadband_mm)
+                         for pm, p in zip(self._play_max, self._plays)])  # (play_max 0: the settings say none)
+        ok = self._turn_ok & free & self._moved & np.isnan(self._rev_q0) & (since > 0)
+        return np.flatnonzero(ok & ((since <= self.settings.turn_window_s) | self._early))
 
     def _turn_hypothesis(self, t: float, js) -> np.ndarray | None:
         """Model pose at ``t`` with the tendons ``js`` turned (friction flipped), none of them moved."""
@@ -803,8 +819,9 @@ class TipEstimator:
             t_f = a + 0.5 * (t - a)
             t0 = min(t0, t_f)
             self._committed[j] = -self._committed[j]
-            self._early[j] = True
-            self.reversals.append(ReversalEvent(int(j) + 1, float(self._t_moved[j]), t_f, 0.0, "turn"))
+            self._early[j] = not self._early[j]  # (a turn the camera takes back: the encoders' direction again)
+            self.reversals.append(ReversalEvent(int(j) + 1, float(self._t_moved[j]), t_f, 0.0,
+                                                "turn" if self._early[j] else "unturn"))
         self._recompute(t0, list(js), moved_on=False)
 
     def _recompute(self, t0: float, js: list, moved_on: bool) -> None:
@@ -859,31 +876,37 @@ class TipEstimator:
         turning = self._turn_candidates(t) if not later else ()
         if not later and (np.any(~np.isnan(self._rev_q0)) or len(turning)):  # a flip the encoders do not show?
             a = self._anchors[k]
-            x, P = _transition(a, m, C, Qe, self._keep)
-            # a hypothesis must beat "no flip" by the margin and pass the gate itself (an outlier confirms nothing)
-            d2_none = _innovation(x, P, meas)[2]
-            best = (min(d2_none - self.settings.reversal_confirm_d2, self._gate_d2), None, None)
 
-            def score(pose, flips: int):  # with the model-error renewal the flips would bring
-                Ch = self._renewed(C, flips)
+            def score(pose, Ch):  # squared Mahalanobis distance of the sample from a model pose
                 xh, Ph = _transition(a, pose, Ch, Qe, self._keep)
                 return _innovation(xh, Ph, _Meas(t, t_arr, z_base, self._R, pose, Ch, Qe))[2]
+
+            # a flip is made where it explains the sample better than "no flip" by the margin (the
+            # same covariance: a likelihood ratio), and the sample passes the gate under the
+            # flipped model with the renewal the flip brings (an outlier confirms nothing)
+            d2_none = score(m, C)
+            best = (d2_none - self.settings.reversal_confirm_d2, None, None)
+
+            def consider(pose, flips, kind, what):
+                nonlocal best
+                if pose is None:
+                    return
+                d2 = score(pose, C)
+                if d2 < best[0] and score(pose, self._renewed(C, flips)) <= self._gate_d2:
+                    best = (d2, kind, what)
 
             if np.any(~np.isnan(self._rev_q0)):  # a tendon sits in its play: still?
                 for frac in FLIP_FRACTIONS:  # when did it leave the play, if it did?
                     hyp = self._flip_hypothesis(t, a.t_s, frac)
-                    if hyp is not None and (d2 := score(hyp[0], len(hyp[1]))) < best[0]:
-                        best = (d2, "play", hyp[1])
-            if d2_none <= self._gate_d2:  # a turn is looked for only where the model cannot explain the sample
-                turning = ()
-            for js in ([[j] for j in turning] + ([list(turning)] if len(turning) > 1 else [])):
-                pose = self._turn_hypothesis(t, js)  # turned inside the deadband, the encoders do not show it yet
-                if pose is not None and (d2 := score(pose, len(js))) < best[0]:
-                    best = (d2, "turn", js)
-            if best[1] == "play":
-                self._confirm(best[2])
-            elif best[1] == "turn":
+                    if hyp is not None:
+                        consider(hyp[0], len(hyp[1]), "play", hyp[1])
+            if d2_none > self._gate_d2:  # a turn is looked for only where the model cannot explain the sample
+                for js in ([[j] for j in turning] + ([list(turning)] if len(turning) > 1 else [])):
+                    consider(self._turn_hypothesis(t, js), len(js), "turn", js)  # the encoders do not show it yet
+            if best[1] == "turn":
                 self._turned(best[2], t, a.t_s)
+            elif best[1] == "play":
+                self._confirm(best[2])
             if best[1] is not None:
                 m, C, Qe = self._at(t)
                 meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)

@@ -220,6 +220,36 @@ def test_a_reversal_waits_for_the_camera_when_the_play_is_unknown(paper_model):
     assert [e.how for e in est2.reversals if e.tendon == 1] == ["travel"]
 
 
+def test_a_first_motion_from_rest_does_not_count_as_the_play(paper_model):
+    """Released from the straight catheter, the drive starts centred in its play of 60 um: the
+    first engagement comes after ~30 um, a lower bound of the play (``play_lower_mm``). It
+    stands in for the play: the first real reversal flips after that travel unless the camera
+    shows it sooner (it cannot: the play is at least that), and is not counted as a measurement."""
+    from tdscr_ctrl.model.effects import backlash_sequence
+
+    n = 500
+    t = np.arange(n) / RATE
+    q1 = np.where(t < 1.0, -2.0 * t, -2.0 + 0.6 * (t - 1.0))
+    q = np.round(np.c_[q1, np.full(n, 0.0)] / RES) * RES
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=(0.3, 0.3))
+
+    def go(play_mm):
+        truth = model_poses(paper_model, backlash_sequence(q, np.array([play_mm, 0.0])), 1e-9)
+        est = TipEstimator(paper_model, st)
+        run(est, t, q, camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3))
+        ev = [e for e in est.reversals if e.tendon == 1]
+        assert ev[0].from_rest and ev[0].t_detected_s < 0.05
+        assert abs(ev[0].travel_mm - play_mm / 2) <= 0.0096 + 1e-3 and est.play_lower_mm[0] == ev[0].travel_mm
+        real = [e for e in ev if not e.from_rest]
+        assert len(real) == 1 and real[0].t_detected_s == pytest.approx(1.0, abs=0.02)
+        return est, ev[0], real[0]
+
+    est, rest, real = go(0.06)  # the camera cannot show the flip before the stand-in: made after it
+    assert real.how == "travel" and real.travel_mm == pytest.approx(rest.travel_mm, abs=0.6 / RATE + RES)  # (a step)
+    assert est.play_mm[0] == rest.travel_mm
+
+
 def _turn_run(paper_model, play_mm, play_max, turn_window_s=None, outliers=()):
     """q1 pulled up to a smooth turn at t = 1 s (zero speed there: the 1 um encoders stand still
     for ~0.2 s either side of it), then released; q2 held. The 'plant' is the exact model on the true
@@ -244,9 +274,9 @@ def _turn_run(paper_model, play_mm, play_max, turn_window_s=None, outliers=()):
     return est, err, t, q
 
 
-@pytest.mark.parametrize("play_max", [(), (0.3, 0.3)])
-def test_the_camera_shows_a_turn_inside_the_encoder_deadband(paper_model, play_max):
-    est, err, t, q = _turn_run(paper_model, 0.0, play_max)
+def test_the_camera_shows_a_turn_inside_the_encoder_deadband(paper_model):
+    """Drives known to be free of play (reversal_play_max_mm 0: rule 8)."""
+    est, err, t, q = _turn_run(paper_model, 0.0, ())
     # the encoders show the reversal only once q1 has dropped two counts below its highest reading
     t_enc = t[np.flatnonzero((t > 1.0) & (q[:, 0] <= q[:, 0].max() - 2 * RES))[0]]
     assert t_enc > 1.15
@@ -256,7 +286,7 @@ def test_the_camera_shows_a_turn_inside_the_encoder_deadband(paper_model, play_m
     # after the turn the model's friction is right before the encoders say so: the estimate is
     # back within 0.5 mm once the first frame taken after the turn is in (one frame period of
     # 8 steps plus the latency of 12), while the model flipping at the encoders is off until then
-    _, err_off, _, _ = _turn_run(paper_model, 0.0, play_max, turn_window_s=0.0)
+    _, err_off, _, _ = _turn_run(paper_model, 0.0, (), turn_window_s=0.0)
 
     def back_at(e):  # first time from which the error stays below 0.5 mm
         return t[np.flatnonzero(e > 0.5)[-1] + 1]
@@ -266,6 +296,28 @@ def test_the_camera_shows_a_turn_inside_the_encoder_deadband(paper_model, play_m
     assert back_at(err) <= 1.0 + (8 + 12) / RATE + 1e-9
     # and once the encoders move the new way, the flip stands (no second reversal of the model)
     assert not est._early[0] and est._committed[0] == -1.0
+
+
+def test_a_turn_is_looked_for_once_the_camera_has_measured_no_play(paper_model):
+    """A drive of unknown play: its first reversal waits for the camera, which measures (almost)
+    no play; from then on its turns are looked for. Turns at t = 1.5 s and 3 s (zero speed; the
+    encoders stand still ~0.2 s around each)."""
+    n = 720
+    t = np.arange(n) / RATE
+    q_true = np.c_[2.4 + 0.023 * np.cos(2.0 * np.pi * t / 3.0), np.full(n, -1.0)]
+    q = np.round(q_true / RES) * RES
+    truth = model_poses(paper_model, q_true, 1e-12)
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=5)
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=(0.3, 0.3))
+    est = TipEstimator(paper_model, st)
+    run(est, t, q, stream)
+    ev = [e for e in est.reversals if e.tendon == 1]
+    assert ev[0].how == "camera" and ev[0].travel_mm <= 2 * RES  # the first reversal: no play seen
+    turns = [e for e in ev[1:] if e.how == "turn"]
+    assert len(turns) == 2 and len(ev) == 3
+    for e, t_turn in zip(turns, (1.5, 3.0)):
+        assert t_turn <= e.t_made_s <= t_turn + 0.1
 
 
 def test_no_turn_where_the_drive_has_play(paper_model):
