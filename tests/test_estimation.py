@@ -320,16 +320,53 @@ def test_a_turn_is_looked_for_once_the_camera_has_measured_no_play(paper_model):
         assert t_turn <= e.t_made_s <= t_turn + 0.1
 
 
-def test_no_turn_where_the_drive_has_play(paper_model):
-    """With a play the tendon does not turn at the drive's turn: the camera must not be read as
-    showing one (no "turn" event); the reversal is made when the play is taken up."""
-    est, _, _, _ = _turn_run(paper_model, 0.03, (0.3, 0.3))  # taken up at t = 1.77 s
+def test_wild_samples_at_a_stop_confirm_no_turn(paper_model):
+    """A drive free of play (settings: rule 8) pulled up and stopped at t = 1 s: the encoders
+    stand still, turns are looked for, and three wild samples (30 sigma) right after the stop
+    are rejected without being read as a turn."""
+    n = 300
+    t = np.arange(n) / RATE
+    q = np.round(np.c_[2.0 + 0.5 * np.minimum(t, 1.0), np.full(n, -1.0)] / RES) * RES
+    truth = model_poses(paper_model, q, 1e-12)
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=())
+    for outliers in ((), (26, 27, 28)):
+        est = TipEstimator(paper_model, st)
+        run(est, t, q, camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=5, outliers=outliers))
+        assert not est.reversals
+        assert len(est.rejected) >= len(outliers)
+    # the worst case (camera seed 5 of the default plant had one): a wild sample on the side a
+    # turn would move the tip to, 7 mm beyond it across. "Turned" explains it far better than "not
+    # turned", yet it fails the gate even with a turn's model-error renewal: no turn
+    k = 26 * 8
+    flipped = paper_model.tip_pose(q[k:k + 1], np.array([[-1, -1]]))  # q1 turned (q2 was released already)
+    m1 = np.array([flipped["x_mm"][0], flipped["y_mm"][0], flipped["phi_deg"][0]])
+    jump = m1 - truth[k]
+    across = np.array([-jump[1], jump[0]]) / np.hypot(jump[0], jump[1])
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=5)
+    wild = dataclasses.replace(stream[k + 12][0], x_mm=m1[0] + 7.0 * across[0], y_mm=m1[1] + 7.0 * across[1], phi_deg=m1[2])
+    stream[k + 12] = [wild]
+    assert np.hypot(*jump[:2]) > 2.0
+    est = TipEstimator(paper_model, st)
+    run(est, t, q, stream)
+    assert not est.reversals and est.rejected[0].t_taken_s == pytest.approx(t[k])
+
+
+def test_no_turn_where_the_play_is_unknown(paper_model):
+    """A drive of unknown play is not tested for turns (it may well have a play): its reversal
+    waits for the camera and is made when the play is taken up."""
+    est, _, _, _ = _turn_run(paper_model, 0.03, (0.3, 0.3), outliers=(26, 27, 28))  # taken up at t = 1.77 s
     assert [e.how for e in est.reversals if e.tendon == 1] == ["camera"]
-    # wild samples (30 sigma) right after the drive's turn: neither hypothesis explains them,
-    # so they confirm nothing (they are rejected by the gate)
-    est, _, _, _ = _turn_run(paper_model, 0.03, (0.3, 0.3), outliers=(26, 27, 28))
-    assert [e.how for e in est.reversals if e.tendon == 1] == ["camera"]
-    assert len(est.rejected) >= 3
+    # directly: a drive that moved and stopped is a turn candidate only if its play is known to be nil
+    q = (2.0, -1.0)
+    for play_max, expect in (((0.3, 0.3), []), ((), [0, 1])):
+        st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                                 reversal_play_max_mm=play_max)
+        est = TipEstimator(paper_model, st)
+        est.step(EncoderState(0.0, (0.0, 0.0)), [])
+        for k in range(1, 20):
+            est.step(EncoderState(k / RATE, q), [])
+        assert list(est._turn_candidates(10 / RATE)) == expect
 
 
 # ---- latency ---------------------------------------------------------------------------
