@@ -557,3 +557,17 @@ def test_filter_beats_model_and_camera_on_a_short_simulated_run(plant):
     assert c.filter.phi_mae_deg < min(c.model.phi_mae_deg, c.camera.phi_mae_deg)
     assert c.camera_used > 50
     assert 0.0 < c.nees_inside_95 <= 1.0
+
+
+def test_the_bench_calibrates_the_camera_frame_it_gives_the_filter():
+    """The calibrated-camera case of the estimation bench uses the camera frame the calibration
+    pipeline finds on simulated excitation data, not the plant's truth."""
+    from tdscr_ctrl.bench.estimation import PLANTS_DIR, calibrated_camera_effects
+    from tdscr_ctrl.plant import load_plant
+
+    path = PLANTS_DIR / "camera_misalignment.toml"
+    (found,) = calibrated_camera_effects(path)
+    (truth,) = [e for e in load_plant(path).truth.effects if e.name == "camera_misalignment"]
+    assert found is not truth
+    for k, tol in (("rotation_deg", 0.02), ("scale", 1e-3), ("offset_x_mm", 0.01), ("offset_y_mm", 0.01)):
+        assert found.params[k] == pytest.approx(truth.params[k], abs=tol)

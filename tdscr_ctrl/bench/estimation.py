@@ -21,7 +21,8 @@ two-sided 95 % chi-square bounds. The cost of one filter step is timed in the sa
 The filter is given the controller's knowledge only: the nominal description's model
 and the plant file's sensor description. For the camera-misalignment plant it is run
 twice: with the camera frame as filed (identity: uncalibrated) and with the camera frame
-a calibration would find (the plant's misalignment, taken as a perfect calibration).
+that :func:`~tdscr_ctrl.calibration.calibrate` finds on :data:`CAMERA_CALIBRATION_POSES`
+excitation poses of the same plant (:func:`calibrated_camera_effects`; the run prints it).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ from . import Row
 PLANTS_DIR = Path(__file__).resolve().parents[2] / "models" / "plants"
 #: plants in print order; camera_misalignment is also run with a calibrated camera frame
 PLANTS = ("ideal", "default", "backlash", "compliance", "coupling", "tip_load", "drift", "camera_misalignment")
+#: excitation poses (and their seed) the camera frame of the calibrated-camera case is calibrated on
+CAMERA_CALIBRATION_POSES, CAMERA_CALIBRATION_SEED = 120, 11
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,7 @@ class EvaluationCase:
     not_ok: int  # steps whose estimate was not usable
     step_time_s: np.ndarray  # wall time of each filter step
     series: dict | None = None  # t_s, truth, model, camera, filter, std (each (n, 3)) when kept
+    camera_frame: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 0.0)  # the filter's: rot, scale, offsets
 
     @property
     def label(self) -> str:
@@ -130,8 +134,7 @@ def evaluate_plant(
     nominal = plant.nominal
     filter_desc = nominal
     if calibrated_camera:
-        cam = tuple(e for e in plant.truth.effects if e.name == "camera_misalignment")
-        filter_desc = nominal.with_effects(nominal.effects + cam)
+        filter_desc = nominal.with_effects(nominal.effects + calibrated_camera_effects(path))
     model = plant.nominal_model
     settings = filter_settings_for(filter_desc, plant.sensors, control_rate_hz=control_rate_hz, variant=model.variant)
     est = TipEstimator(model, settings)
@@ -190,7 +193,23 @@ def evaluate_plant(
         not_ok=c.not_ok,
         step_time_s=times,
         series=dict(t_s=T, truth=truth, model=M, camera=Cam, filter=E, std=Sd) if keep_series else None,
+        camera_frame=tuple(float(v) for v in frame),
     )
+
+
+def calibrated_camera_effects(plant_path) -> tuple:
+    """The ``camera_misalignment`` effect :func:`~tdscr_ctrl.calibration.calibrate` finds on
+    CAMERA_CALIBRATION_POSES excitation poses of the plant (its nominal description to start
+    from): what a lab would put into the description before running the filter. Empty if the
+    calibration finds none."""
+    from ..calibration import CalibrationSettings, calibrate
+    from ..plant import load_plant
+    from ..plant.excitation import simulate_excitation
+
+    plant = load_plant(plant_path, seed=CAMERA_CALIBRATION_SEED, control_rate_hz=200.0)
+    data = simulate_excitation(plant, CAMERA_CALIBRATION_POSES, seed=CAMERA_CALIBRATION_SEED)
+    res = calibrate(data, plant.nominal, CalibrationSettings())
+    return tuple(e for e in res.description.effects if e.name == "camera_misalignment")
 
 
 def evaluate(quick: bool = False, plants: tuple[str, ...] = PLANTS, progress=None) -> list[EvaluationCase]:
@@ -242,6 +261,11 @@ def run(quick: bool) -> list[Row]:
                             extra={"model": mv, "camera": cv}))
         rows.append(Row(sec, f"{c.label}: filter pos max / phi max", c.filter.pos_max_mm, "mm",
                         note=f"phi max {c.filter.phi_max_deg:.3g} deg; model {c.model.pos_max_mm:.3g} mm, camera {c.camera.pos_max_mm:.3g} mm"))
+        if c.camera_calibrated:
+            rot, scale, ox, oy = c.camera_frame
+            rows.append(Row(sec, f"{c.label}: camera frame found by calibration", rot, "deg",
+                            note=f"scale {scale:.5f}, offset ({ox:.4f}, {oy:.4f}) mm; {CAMERA_CALIBRATION_POSES} "
+                                 f"excitation poses, seed {CAMERA_CALIBRATION_SEED}"))
         rows.append(Row(sec, f"{c.label}: NEES inside 95 % bounds", 100.0 * c.nees_inside_95, "%",
                         note=f"mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
                              f"{c.camera_rejected}, dropouts {c.camera_dropouts}, re-acquired {c.reacquisitions}"))
