@@ -531,6 +531,13 @@ class TipEstimator:
         return tuple(r.t_taken_s for r in self.rejected)
 
     @property
+    def model_directions(self) -> np.ndarray | None:
+        """The friction directions the model uses now (+1 pulled, -1 released): the encoders'
+        (rule 8), except a tendon still sitting in an unknown play or turned by the camera
+        (None before the first reading)."""
+        return None if self._committed is None else self._committed.copy()
+
+    @property
     def noise_scale(self) -> np.ndarray:
         """Current adapted scale of the model-error random walk (x, y, phi); 1 = as derived."""
         return self._anchors[-1].lam.copy() if self._anchors else np.ones(3)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace, dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -39,6 +39,7 @@ class LoopSettings:
     control_rate_hz: float = 250.0
     shape_every: int = 10  # record the true catheter shape every n steps (0: never)
     progress_every_s: float = 5.0  # print progress every this much simulated time (0: silent)
+    feedforward_reversals: bool = False  # follow the plan through its tendon reversals (through_planned_reversal)
 
 
 @dataclass
@@ -118,6 +119,25 @@ def path_reference(task, trajectory) -> Callable[[np.ndarray], tuple[np.ndarray,
     return sample
 
 
+def through_planned_reversal(ctrl, mpc, estimator, trajectory, t: float, u_prev):
+    """The plan's inputs instead of the QP's while the plan reverses a tendon (now or within
+    the horizon) whose model friction is still the old one (the drive has not turned yet, or
+    is taking up its play): the linear model cannot see the friction flip the reversal is
+    about to cause, and would chase the reference's jump with the other inputs (measured on
+    the pose grid: the MPC pushed q1 4 mm past the target while q2 was being reversed). The
+    move stays inside the MPC's first-move box (rate and direction limits)."""
+    model_dirs = getattr(estimator, "model_directions", None)
+    if model_dirs is None:
+        return ctrl
+    look = np.concatenate([[t], t + np.asarray(mpc.horizon_s) + mpc.settings.lead_s])
+    if not np.any(trajectory.dirs_at(look) != np.asarray(model_dirs)[None, :]):
+        return ctrl
+    _, u_plan = trajectory.sample(np.array([t]))
+    lo, hi = mpc.first_move_box(u_prev, trajectory.dirs_at(np.array([t])))
+    mpc.counts["feedforward"] = mpc.counts.get("feedforward", 0) + 1
+    return replace(ctrl, u=np.clip(u_plan[0], lo, hi))
+
+
 def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: LoopSettings, recorder=None,
              truth: PlantTruth | None = None,
              score: Callable[[float, np.ndarray], tuple[float | None, float | None, bool | None]] | None = None,
@@ -160,6 +180,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
                                          ref_u=ref_u, ref_dirs=ref_d)
         else:
             ctrl = mpc.hold(u_prev, "estimate not usable")
+        if settings.feedforward_reversals and ctrl.status == "solved":
+            ctrl = through_planned_reversal(ctrl, mpc, estimator, trajectory, t, u_prev)
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
         u_prev = actuator.last_report.sent.as_array()
         rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
@@ -252,6 +274,7 @@ class FollowConfig:
     mpc: "object" = None  # MPCSettings (None: mpc_settings_for(task))
     duration_s: float | None = None
     shape_every: int = 10
+    feedforward_reversals: bool = False  # LoopSettings.feedforward_reversals (tdscr poses: its approach moves)
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,7 +298,9 @@ class FollowResult:
         it = np.asarray(r.iterations)[solved]
         lines = [
             f"MPC: {len(r.status)} steps at {self.control_rate_hz:g} Hz, {int(solved.sum())} solved, "
-            f"{int((~solved).sum())} holds, {self.mpc_counts.get('fallback', 0)} fallbacks to qpsolvers",
+            f"{int((~solved).sum())} holds, {self.mpc_counts.get('fallback', 0)} fallbacks to qpsolvers"
+            + (f", {self.mpc_counts['feedforward']} on the plan's inputs through its tendon reversals"
+               if self.mpc_counts.get("feedforward") else ""),
             f"MPC step (linearisation + QP): median {np.median(st[solved]) if solved.any() else float('nan'):.3f} ms, "
             f"p95 {np.percentile(st[solved], 95) if solved.any() else float('nan'):.3f} ms, max {st.max():.3f} ms; "
             f"QP alone median {np.median(qp[solved]) if solved.any() else float('nan'):.3f} ms; "
@@ -311,7 +336,8 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         estimator = TipEstimator(model, fs)
     mpc_settings = config.mpc or mpc_settings_for(task)
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
-    loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every)
+    loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every,
+                                 feedforward_reversals=config.feedforward_reversals)
     with RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:
         st = dict(static or {})
         rec.log_static(

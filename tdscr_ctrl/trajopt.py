@@ -258,6 +258,62 @@ def move_duration_s(du: np.ndarray, rates: np.ndarray, fraction: float, minimum_
     return max(minimum_s, float(np.max(t)))
 
 
+def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dirs_to, margin: float,
+                 play_mm=None, dirs_from=None) -> np.ndarray | None:
+    """The point a move from ``u_from`` to ``u_to`` (4,) must pass for each tendon to arrive
+    with the direction ``dirs_to`` (2,) (CONVENTIONS 8: that of its last motion; an IK
+    solution may need the other one, :func:`tdscr_ctrl.ik.solve_ik_any_directions`), or None
+    if the straight move gives them (a tendon that does not move keeps ``dirs_from``, by default
+    the straight catheter's at ``u_from``). A tendon whose move runs the other way goes past its
+    target and comes back by ``play_mm`` (per tendon; default: the description's calibrated
+    backlash, else :data:`tdscr_ctrl.estimation.REVERSAL_PLAY_MAX_MM`, the assumed bound on an
+    unknown drive play, so that the friction really flips), or as much of it as lies inside
+    ``margin`` of the stroke, bending and tension limits. Raises InputError if no room is left."""
+    from .conventions import PULL, RELEASE, initial_direction
+    from .errors import InputError
+    from .estimation import REVERSAL_PLAY_MAX_MM
+    from .model.effects import DriveEffects
+
+    u_from, u_to = np.asarray(u_from, dtype=float), np.asarray(u_to, dtype=float)
+    want = np.asarray(dirs_to, dtype=float)
+    step = u_to[:2] - u_from[:2]
+    has = initial_direction(u_from[:2]) if dirs_from is None else np.asarray(dirs_from, dtype=float)
+    comes = np.where(step > 0, PULL, np.where(step < 0, RELEASE, has))
+    wrong = comes != want
+    if not wrong.any():
+        return None
+    desc = model.desc
+    if play_mm is None:
+        b = DriveEffects.of(desc).backlash_mm
+        play_mm = np.where(b > 0, b, REVERSAL_PLAY_MAX_MM)
+    full = np.where(wrong, np.asarray(play_mm, dtype=float) + 2e-3, 0.0)  # (+ 2 encoder counts of deadband)
+    lo, hi = (np.array([desc.limits.q_mm[0], desc.limits.q_mm[0]]) * margin,
+              np.array([desc.limits.q_mm[1], desc.limits.q_mm[1]]) * margin)
+    arrive = np.where(wrong, -want, want)  # the point past the target is reached moving the other way
+
+    def point(f: float) -> np.ndarray:
+        u = u_to.copy()
+        u[:2] = u_to[:2] - want * full * f
+        return u
+
+    def inside(u: np.ndarray) -> bool:
+        out = model.tip_pose(u[:2], arrive)
+        return bool(np.all((u[:2] >= lo) & (u[:2] <= hi))
+                    and np.all(np.abs(out["total_angle_deg"]) <= desc.bending_limit_deg * margin)
+                    and np.all(np.abs(out["T_N"]) <= np.asarray(desc.limits.tension_N[:2]) * margin))
+
+    if inside(point(1.0)):
+        return point(1.0)
+    a, b = 0.0, 1.0  # the largest share of the play that fits: bisection
+    for _ in range(14):
+        c = 0.5 * (a + b)
+        a, b = (c, b) if inside(point(c)) else (a, c)
+    if np.any(full[wrong] * a <= 2e-3):
+        raise InputError(f"cannot arrive at q = {u_to[:2]} mm with directions {want}: no room to go past it within "
+                         f"{margin:.0%} of the limits")
+    return point(a)
+
+
 def model_reference(model: CatheterModel, u: np.ndarray, dirs: np.ndarray, p=None) -> np.ndarray:
     """The controller model's tip (K, 3) x_mm, z_mm = y + ins, phi_deg for inputs u (K, 4)."""
     out = model.tip_pose(u[:, :2], dirs, p)

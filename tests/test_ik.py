@@ -297,3 +297,55 @@ def test_pose_grid_task_and_bad_pose_sets(tmp_path):
         with pytest.raises(DescriptionError, match=key.replace("[", r"\[").replace("]", r"\]")) as e:
             load_task(p)
         assert str(p) in str(e.value)
+
+
+# ---- directions other than the straight catheter's ------------------------------------------
+def test_a_pose_out_of_reach_from_the_straight_catheter_is_reached_with_the_other_friction(paper_model, paper_desc):
+    """(40 mm, -45 deg) needs the distal segment beyond 150 deg when its tendon arrives released
+    (from the straight catheter); arriving pulled (past the target and back) it bends more per
+    mm of tendon, and the pose is reached within the limits."""
+    from tdscr_ctrl.ik import solve_ik_any_directions
+
+    first = solve_ik(paper_model, 40.0, -45.0)
+    assert not first.reachable and list(first.dirs) == list(initial_direction(first.q_mm))
+    r = solve_ik_any_directions(paper_model, 40.0, -45.0)
+    assert r.reachable and r.pos_error_mm < 1e-4 and r.ang_error_deg < 1e-4
+    assert list(r.dirs) != list(initial_direction(r.q_mm))  # q2 < 0 reached pulled
+    assert np.all(np.abs(r.total_angle_deg) <= paper_desc.bending_limit_deg + 1e-9)
+    out = paper_model.tip_pose(r.q_mm, r.dirs)  # the model agrees at those directions
+    assert out["x_mm"] == pytest.approx(40.0, abs=1e-4) and out["phi_deg"] == pytest.approx(-45.0, abs=1e-4)
+    # a pose in reach from the straight catheter: the same solution as solve_ik
+    a, b = solve_ik_any_directions(paper_model, 20.0, 45.0), solve_ik(paper_model, 20.0, 45.0)
+    np.testing.assert_array_equal(a.q_mm, b.q_mm)
+    np.testing.assert_array_equal(a.dirs, b.dirs)
+    # out of reach with every direction: the closest pose of all, flagged
+    far, far0 = solve_ik_any_directions(paper_model, 70.0, -90.0), solve_ik(paper_model, 70.0, -90.0)
+
+    def cost(res):
+        return res.pos_error_mm + POSE_METRIC_MM_PER_DEG * res.ang_error_deg
+
+    assert not far.reachable and cost(far) <= cost(far0)
+
+
+def test_approach_via_goes_past_and_back_within_the_limits(paper_model, paper_desc):
+    from tdscr_ctrl.conventions import directions_from_sequence
+    from tdscr_ctrl.ik import solve_ik_any_directions
+    from tdscr_ctrl.trajopt import approach_via
+
+    rest = np.zeros(4)
+    r = solve_ik_any_directions(paper_model, 40.0, -45.0)
+    u_t = np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0])
+    via = approach_via(paper_model, rest, u_t, r.dirs, 0.95)
+    assert via is not None and via[0] == u_t[0] and via[1] < u_t[1]  # q2 goes further out, q1 straight there
+    seq = np.linspace(rest[:2], via[:2], 50)
+    seq = np.vstack([seq, np.linspace(via[:2], u_t[:2], 50)[1:]])
+    assert list(directions_from_sequence(seq, 1e-9)[-1]) == list(r.dirs)  # it arrives as the solution needs
+    out = paper_model.tip_pose(via[:2], (1, -1))  # the point past it is reached released: inside the margin
+    assert np.all(np.abs(out["total_angle_deg"]) <= 0.95 * paper_desc.bending_limit_deg + 1e-9)
+    # directions the straight move gives (a tendon that does not move keeps its own): no detour
+    assert approach_via(paper_model, rest, np.array([1.0, -1.0, 0, 0]), (1, -1), 0.95) is None
+    assert approach_via(paper_model, rest, rest, (1, 1), 0.95) is None
+    # no room: a target at the bending limit (released) that must arrive pulled, from beyond it
+    lim = solve_ik(paper_model, 40.0, -45.0)  # q2 exactly at its 150 deg limit, released
+    with pytest.raises(InputError, match="no room"):
+        approach_via(paper_model, rest, np.array([lim.q_mm[0], lim.q_mm[1], 0.0, 0.0]), (1, 1), 1.0)

@@ -227,3 +227,36 @@ def test_path_reference_lies_on_the_path_between_knots():
     assert d_exact.max() < 1e-9
     np.testing.assert_array_equal(exact[:, 2], chord[:, 2])  # the heading reference is the trajectory's
     np.testing.assert_array_equal(u, traj.sample(tq)[1])
+
+
+def test_the_loop_follows_the_plan_through_a_planned_reversal(paper_model, tmp_path):
+    """Pose (40 mm, -45 deg) of the grid, reached with the distal tendon arriving pulled (past the
+    target and back, ``approach_via``) on the default plant: with the plan's inputs through the
+    reversal the closed loop ends on the pose; the QP alone, whose linear model does not see the
+    friction flip, chases the reference's jump with the proximal tendon and ends ~2 mm and
+    ~10 deg off."""
+    from tdscr_ctrl.commands.poses import _fixed_axially, pose_trajectory
+    from tdscr_ctrl.ik import solve_ik_any_directions
+    from tdscr_ctrl.loop import FollowConfig, follow
+    from tdscr_ctrl.model import build_model
+    from tdscr_ctrl.mpc import MPCSettings
+    from tdscr_ctrl.tasks import load_task
+    from tdscr_ctrl.trajopt import TrajoptSettings
+
+    model = build_model(_fixed_axially(paper_model.desc))
+    r = solve_ik_any_directions(model, 40.0, -45.0)
+    traj, dwells = pose_trajectory(model, [(np.array([*r.q_mm, 0.0, 0.0]), np.array([40.0, r.y_mm, -45.0]), r.dirs)],
+                                   2.0, TrajoptSettings())
+    task = load_task(str(ROOT / "planners" / "pose_grid.toml"))
+    errs = {}
+    for ff in (True, False):
+        res = follow(task, traj, model, FollowConfig(plant_path=str(ROOT / "models/plants/default.toml"),
+                                                     logs_dir=str(tmp_path), duration_s=dwells[0][1],
+                                                     mpc=MPCSettings(weight_axial=0.0, weight_heading=0.1),
+                                                     feedforward_reversals=ff))
+        t, tw = np.asarray(res.run.t_s), np.asarray(res.run.truth_world)
+        end = tw[t >= dwells[0][1] - 0.5].mean(axis=0)
+        errs[ff] = (abs(end[0] - 40.0), abs(end[2] + 45.0))
+        assert (res.mpc_counts.get("feedforward", 0) > 0) == ff
+    assert errs[True][0] < 0.4 and errs[True][1] < 1.0
+    assert errs[False][0] > 1.0 and errs[False][1] > 5.0

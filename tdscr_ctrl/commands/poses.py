@@ -37,18 +37,22 @@ def _fixed_axially(desc):
 
 
 def pose_trajectory(model, targets, settle_s: float, st):
-    """One trajectory over all poses: from rest to each IK solution (arriving as from the straight
-    catheter), dwell, back to rest. Returns the trajectory and the (start, end) time of each dwell."""
+    """One trajectory over all poses: from rest to each IK solution, dwell, back to rest. A target
+    is (u (4,), reference (3,), tendon directions (2,)); a solution whose directions are not those
+    of the straight catheter is reached by going past it and back (:func:`trajopt.approach_via`).
+    Returns the trajectory and the (start, end) time of each dwell."""
     from ..conventions import directions_from_sequence
-    from ..trajopt import make_trajectory, min_jerk, model_reference, move_duration_s, rates_of
+    from ..trajopt import approach_via, make_trajectory, min_jerk, model_reference, move_duration_s, rates_of
 
     rest = np.zeros(4)
     rows_u, rows_ref, rows_t, phases, segs, dwells = [], [], [], [], [], []
     t = 0.0
     rates = rates_of(model)
     dt = st.knot_dt_s
-    for i, (u_t, ref_t) in enumerate(targets):
-        for a, b, label in ((rest, u_t, "move"), (u_t, u_t, "dwell"), (u_t, rest, "back")):
+    for i, (u_t, ref_t, dirs_t) in enumerate(targets):
+        via = approach_via(model, rest, u_t, dirs_t, st.limit_margin)
+        legs = [(rest, u_t, "move")] if via is None else [(rest, via, "move past"), (via, u_t, "move back")]
+        for a, b, label in legs + [(u_t, u_t, "dwell"), (u_t, rest, "back")]:
             if label == "dwell":
                 n = max(1, int(round(settle_s / dt)))
                 dwells.append((t, t + n * dt))
@@ -60,6 +64,8 @@ def pose_trajectory(model, targets, settle_s: float, st):
                 n = max(2, int(math.ceil(T / dt)))
                 u = min_jerk(a, b, n)[:-1]
                 d = directions_from_sequence(np.vstack([a[None, :2], u[:, :2]]), deadband_mm=1e-9)[1:]
+                if label == "move back":  # a tendon that does not move here keeps the direction it came with
+                    d = np.where(np.abs(b[:2] - a[:2]) > 0, d, np.asarray(dirs_t, dtype=int))
                 ref = model_reference(model, u, d)
             rows_u.append(u)
             rows_ref.append(ref)
@@ -79,7 +85,7 @@ def pose_trajectory(model, targets, settle_s: float, st):
 def run(args) -> int:
     from ..actuator import SafeActuator
     from ..description import load_description
-    from ..ik import solve_ik
+    from ..ik import solve_ik_any_directions
     from ..loop import FollowConfig, follow
     from ..model import build_model
     from ..mpc import MPCSettings
@@ -120,8 +126,9 @@ def run(args) -> int:
             model = build_model(desc, variant)
             targets = []
             for x, phi in poses:
-                r = solve_ik(model, float(x), float(phi))
-                targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([r.x_mm, r.y_mm, r.phi_deg])))
+                r = solve_ik_any_directions(model, float(x), float(phi))
+                targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([r.x_mm, r.y_mm, r.phi_deg]),
+                                r.dirs))
             traj, dwells = pose_trajectory(model, targets, args.settle, st)
             plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate)
             safe = SafeActuator(plant.actuator, desc, model=improved)
@@ -133,12 +140,13 @@ def run(args) -> int:
     if args.only != "open":
         targets = []
         for x, phi in poses:
-            r = solve_ik(improved, float(x), float(phi))
-            targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([float(x), r.y_mm, float(phi)])))
+            r = solve_ik_any_directions(improved, float(x), float(phi))
+            targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([float(x), r.y_mm, float(phi)]),
+                            r.dirs))
         traj, dwells = pose_trajectory(improved, targets, args.settle, st)
         mpc = MPCSettings(weight_axial=0.0, weight_heading=0.1)  # axially fixed: x and phi are the pose
         cfg = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate, seed=args.seed, logs_dir=args.logs,
-                           mpc=mpc)
+                           mpc=mpc, feedforward_reversals=True)  # an approach past a pose and back, as planned
         res = follow(task, traj, improved, cfg, static={"task": {"kind": "pose_set", "name": task.name,
                                                                  "source": task.source}})
         ex, ep = score(res.run, dwells, poses)
@@ -157,9 +165,7 @@ def run(args) -> int:
         paper = desc.accuracy.get(key) if name.startswith("open") else None  # [accuracy.<variant>]: paper Table I
         ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: < 0.2 mm / < 0.5 deg"
         print(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
-    from ..ik import solve_ik
-
-    reach = np.array([solve_ik(improved, float(x), float(ph)).reachable for x, ph in poses])
+    reach = np.array([solve_ik_any_directions(improved, float(x), float(ph)).reachable for x, ph in poses])
     if not reach.all():
         bad = ", ".join(f"(x = {x:g} mm, phi = {ph:g} deg)" for x, ph in poses[~reach])
         print(f"  beyond the model's reach (bending/tendon limits): {bad}; on the {int(reach.sum())} reachable poses:")

@@ -19,6 +19,8 @@ cannot be met return the closest pose within the limits with ``reachable=False``
 
 from __future__ import annotations
 
+import numpy as np
+
 from .fast import FastIK, fast_ik
 from .ipopt import IpoptIK, ipopt_ik
 from .paper import PaperIK, paper_ik
@@ -66,8 +68,39 @@ def solve_ik(model, x_mm, phi_deg, *, solver: IKSolverName = "fast", mode: IKMod
                                            p=p, settings=st)
 
 
+def solve_ik_any_directions(model, x_mm, phi_deg, *, solver: IKSolverName = "fast", mode: IKMode = "I",
+                            q_held_mm=None, p=None, settings: IKSettings | None = None) -> IKResult:
+    """As :func:`solve_ik` from the straight catheter, and where that target is out of reach,
+    with each other pair of tendon motion directions too.
+
+    Friction makes a segment whose tendon arrives pulled bend more than one whose tendon
+    arrives released at the same q (the paper's hysteresis), so a pose beyond the reach
+    from the straight catheter (direction sign(q), CONVENTIONS 8) may be reached by a tendon
+    that goes past its q and comes back: its last motion, hence its direction, is then the
+    other one. Returns the straight-catheter solution if it is reachable; else the reachable
+    solution of the least total |q| among the other directions; else the closest pose of all.
+    ``result.dirs`` says which; :func:`tdscr_ctrl.trajopt.approach_via` builds the motion
+    that arrives with them.
+    """
+    first = solve_ik(model, x_mm, phi_deg, solver=solver, mode=mode, q_held_mm=q_held_mm, p=p, settings=settings)
+    if first.reachable:
+        return first
+    tried = [first]
+    held = () if mode == "I" else (int(first.dirs[0]),)  # mode II: the held tendon keeps its direction
+    for d1 in (held or (1, -1)):
+        for d2 in (1, -1):
+            if (d1, d2) == tuple(int(v) for v in first.dirs):
+                continue
+            tried.append(solve_ik(model, x_mm, phi_deg, solver=solver, mode=mode, dirs=(d1, d2), q_held_mm=q_held_mm,
+                                  p=p, settings=settings))
+    ok = [r for r in tried if r.reachable]
+    if ok:
+        return min(ok, key=lambda r: float(np.sum(np.abs(r.q_mm))))
+    return min(tried, key=lambda r: r.pos_error_mm + POSE_METRIC_MM_PER_DEG * r.ang_error_deg)
+
+
 __all__ = [
     "FastIK", "FastSettings", "IK3DResult", "IKMode", "IKResult", "IKSettings", "IKSolverName", "IpoptIK",
     "IpoptSettings", "MODES", "POSE_METRIC_MM_PER_DEG", "PaperIK", "PaperSettings", "SOLVERS", "solve_ik",
-    "solve_ik_3d", "solver_for",
+    "solve_ik_3d", "solve_ik_any_directions", "solver_for",
 ]
