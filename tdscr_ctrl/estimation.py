@@ -131,6 +131,10 @@ REACQUIRE_FALSE_ALARM = 1e-6
 #: ASSUMED bound on the unknown play of a tendon drive (a lead screw and a sheath): a reversal the
 #: camera has not confirmed after this much travel back is taken as made
 REVERSAL_PLAY_MAX_MM = 0.3
+#: readings a moving encoder's sub-count position is fitted over (a line, clipped to its count),
+#: when the sub-count fit is on (``FilterSettings.encoder_fit_steps``; off by default, README:
+#: it beats the model's heading where the model is exact, and moved the paper path's peak)
+ENCODER_FIT_STEPS = 8
 #: ASSUMED: a drive that turns inside the encoders' direction deadband moves on out of it within this
 #: time (a reversal continues the other way); one that stands still longer is held, not turning
 TURN_WINDOW_S = 0.5
@@ -176,6 +180,7 @@ class FilterSettings:
     #   when the encoders reverse; > 0 = the drive's play is unknown: the model keeps the old direction until
     #   the camera confirms the flip, or the tendon has moved back this much (see TipEstimator)
     reversal_confirm_d2: float = 2.0 * math.log(100.0)  # log-likelihood margin (x2) of that confirmation
+    encoder_fit_steps: int = 0  # sub-count reading: a line through this many readings (< 3: off; ENCODER_FIT_STEPS)
     turn_window_s: float = TURN_WINDOW_S  # a drive without calibrated play whose encoders stopped within this
     #   time may have turned inside the direction deadband: the camera may show the flip first (0: off)
 
@@ -209,6 +214,7 @@ class FilterSettings:
             "reversal_play_max_mm": all(v >= 0 for v in self.reversal_play_max_mm),
             "reversal_confirm_d2": self.reversal_confirm_d2 > 0,
             "turn_window_s": self.turn_window_s >= 0,
+            "encoder_fit_steps": self.encoder_fit_steps >= 0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -246,10 +252,10 @@ class FilterSettings:
             )
         kw = dict(d)
         tuples = {"camera_sigma", "camera_frame", "bias_sigma", "reversal_sigma", "adapt_range", "reversal_play_max_mm"}
-        ints = {"reacquire_after", "adapt_updates"}
+        ints = {"reacquire_after", "adapt_updates", "encoder_fit_steps"}
         for k in tuples & set(kw):
             kw[k] = tuple(float(v) for v in kw[k])
-        for k in ints:
+        for k in ints & set(kw):
             kw[k] = int(kw[k])
         kw["variant"] = str(kw["variant"])
         for k in (names - tuples - ints - {"variant"}) & set(kw):
@@ -512,6 +518,8 @@ class TipEstimator:
         self._t_moved = np.full(model.nseg, -math.inf)  # each drive's last motion the rule-8 tracker recorded
         self._early = np.zeros(model.nseg, dtype=bool)  # flipped by the camera, the encoders still at the turn
         self._turn_ok = (self._drive.backlash_mm <= 0) & (settings.turn_window_s > 0)
+        self._enc_hist: list[tuple[float, np.ndarray]] = []  # (t, raw reading) for the sub-count fit
+        self._res = settings.encoder_sigma_mm * math.sqrt(12.0)  # the encoder count (mm)
         self._q: list[np.ndarray] = []  # drive-side tendon position per buffered step
         self._qt: list[np.ndarray] = []  # tendon position the model used per buffered step
         self.reversals: list[ReversalEvent] = []
@@ -616,7 +624,8 @@ class TipEstimator:
         q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
         s_enc = self._tracker.peek(q_drv)
         s = self._used_directions(s_enc, q_drv, t)
-        q_t = np.where(~np.isnan(self._rev_q0), self._rev_q0, q_drv + self._offset)  # in its unknown play: where it turned
+        sub, qvar = self._subcount(q_enc, t)
+        q_t = np.where(~np.isnan(self._rev_q0), self._rev_q0, q_drv + self._offset + sub)
         q_m = q_t / MM_PER_M
         if self._fk_key is not None and np.array_equal(self._fk_key[0], q_t) and np.array_equal(self._fk_key[1], s):
             pose_si, tau = self._fk_key[2], self._tau_prev  # nothing moved (a hold): the same pose
@@ -638,7 +647,12 @@ class TipEstimator:
             J[2] *= DEG_PER_RAD / MM_PER_M
             if np.all(np.isfinite(J)):
                 self._J, self._t_J = J, t
-        Qe = self._enc_var * (self._J @ self._J.T) if self._J is not None else np.zeros((3, 3))
+        if self._J is None:
+            Qe = np.zeros((3, 3))
+        elif np.all(qvar == 1.0):
+            Qe = self._enc_var * (self._J @ self._J.T)
+        else:  # the sub-count fit of a moving encoder leaves a share of its quantisation variance
+            Qe = (self._J * (self._enc_var * qvar)) @ self._J.T
         # model-error random walk: bias_sigma^2 per bias_travel_mm of tendon travel and per bias_time_s
         if self._t:
             travel = float(np.sum(np.abs(q_t - self._tendon_prev)))
@@ -717,6 +731,35 @@ class TipEstimator:
                     self.play_mm[j] = travel  # stands in for the play until a real reversal measures it
         self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how, rest))  # type: ignore[arg-type]
         self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
+
+    def _subcount(self, q_enc: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where inside its count each encoder is now (mm, within +-half a count), and the share
+        of the quantisation variance left: a least-squares line through the last
+        ``encoder_fit_steps`` readings, evaluated now and clipped to the count the encoder shows.
+        A drive at rest (or creeping, less than a count per step) gets 0 and the full variance:
+        its count errors are one and the same. A moving one gets the ramp the staircase of counts
+        samples; with independent count errors the line's end point keeps
+        1/n + (n-1)^2/4 / sum((i - mean)^2) of the variance (0.42 for n = 8). (The model's heading
+        is (q1 + q2) / D0: where the model is exact, quantisation is its only heading error.)"""
+        n = self.settings.encoder_fit_steps
+        zero, full = np.zeros_like(q_enc), np.ones_like(q_enc)
+        if n < 3:
+            return zero, full
+        self._enc_hist.append((t, q_enc.copy()))
+        if len(self._enc_hist) > n:
+            del self._enc_hist[0]
+        if len(self._enc_hist) < n:
+            return zero, full
+        ts = np.array([h[0] for h in self._enc_hist]) - t
+        qs = np.array([h[1] for h in self._enc_hist]) - q_enc
+        A = np.column_stack([np.ones_like(ts), ts])
+        (c0, slope) = np.linalg.lstsq(A, qs, rcond=None)[0]
+        dt = (ts[-1] - ts[0]) / (n - 1)
+        moving = np.abs(slope) * dt >= self._res
+        i = np.arange(n)
+        share = 1.0 / n + ((n - 1) / 2.0) ** 2 / float(np.sum((i - i.mean()) ** 2))
+        half = 0.5 * self._res
+        return np.where(moving, np.clip(c0, -half, half), 0.0), np.where(moving, share, 1.0)
 
     def _play_limit(self, j: int) -> float:
         """Drive travel after which an unconfirmed reversal of tendon ``j`` is made (mm): the

@@ -571,3 +571,29 @@ def test_the_bench_calibrates_the_camera_frame_it_gives_the_filter():
     assert found is not truth
     for k, tol in (("rotation_deg", 0.02), ("scale", 1e-3), ("offset_x_mm", 0.01), ("offset_y_mm", 0.01)):
         assert found.params[k] == pytest.approx(truth.params[k], abs=tol)
+
+
+def test_the_sub_count_fit_reads_a_moving_encoder_between_its_counts(paper_model, paper_desc):
+    """A ramp at 1 mm/s (5 counts of 1 um per step at 200 Hz, a count-fraction offset that
+    wanders): the model pose from the fitted reading is closer to the model at the true q than
+    the one from the raw counts (heading: only quantisation); at rest the fit is the reading."""
+    n = 200
+    t = np.arange(n) / RATE
+    q_true = np.c_[1.0 + 1.0 * t, -0.5 - 0.37 * t]
+    q = np.round(q_true / RES) * RES
+    truth = model_poses(paper_model, q_true, 1e-9)
+    errs = {}
+    for steps in (8, 0):
+        st = dataclasses.replace(filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE),
+                                 reversal_play_max_mm=(), encoder_fit_steps=steps)
+        est = TipEstimator(paper_model, st)
+        got = run(est, t, q, {})
+        errs[steps] = np.mean([abs(e.model_pose[2] - truth[k, 2]) for k, e in enumerate(got) if k >= 10])
+    assert errs[8] < 0.8 * errs[0]
+    # at rest: no count moves, the fit is the reading itself
+    st = dataclasses.replace(filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=(), encoder_fit_steps=8)
+    est = TipEstimator(paper_model, st)
+    got = run(est, t, np.repeat(q[:1], n, axis=0), {})
+    raw = model_poses(paper_model, q[:1], 1.5 * RES)[0]
+    np.testing.assert_allclose(got[-1].model_pose, raw, atol=1e-9)

@@ -6,12 +6,17 @@ sinusoidal path in q (both tendons, both directions, over most of their range, a
 80 % of the rate limit) and three tip estimates are compared with the plant's truth at
 every control step:
 
-- ``model``: the model alone, from the encoders with the directions of CONVENTIONS rule 8
-  (an estimator fed no camera sample, reversal confirmation off: its ``Estimate.model_pose``;
-  the filter's own input differs from it at reversals, where it waits for the camera);
+- ``model``: the model alone, at the raw encoder readings with the directions of CONVENTIONS
+  rule 8 (an estimator fed no camera sample, reversal confirmation off: its
+  ``Estimate.model_pose``; the filter's own input differs from it at reversals, where it
+  waits for the camera);
 - ``camera``: the camera alone, the last valid sample held until the next one arrives
   (mapped to the base frame with the same camera calibration as the filter);
-- ``filter``: the :class:`~tdscr_ctrl.estimation.TipEstimator`.
+- ``filter``: the :class:`~tdscr_ctrl.estimation.TipEstimator` as :func:`filter_settings_for`
+  sets it up;
+- ``filter_fit`` (printed with the filter): the same with the sub-count fit of the encoder
+  readings on (``encoder_fit_steps`` = ENCODER_FIT_STEPS; off by default), and ``model_fit``
+  the model alone with it, so that what of that gain the camera brings shows.
 
 Errors: position = Euclidean distance in the bending plane (mm), heading = |delta phi|
 (deg); MAE and max over the steps after ``warmup_s``. Consistency: the normalised
@@ -36,7 +41,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..actuator import SafeActuator
-from ..estimation import TipEstimator, filter_settings_for
+from ..estimation import ENCODER_FIT_STEPS, TipEstimator, filter_settings_for
 from ..signals import Setpoint
 from . import Row
 
@@ -71,6 +76,8 @@ class EvaluationCase:
     plant: str
     camera_calibrated: bool
     model: ErrorStats
+    model_fit: ErrorStats  # the model alone with the sub-count fit of the encoders (ablation)
+    filter_fit: ErrorStats  # the filter with the sub-count fit (ablation)
     camera: ErrorStats
     filter: ErrorStats
     nees_inside_95: float  # share of steps whose NEES lies inside the two-sided 95 % chi-square(3) bounds
@@ -138,7 +145,10 @@ def evaluate_plant(
     model = plant.nominal_model
     settings = filter_settings_for(filter_desc, plant.sensors, control_rate_hz=control_rate_hz, variant=model.variant)
     est = TipEstimator(model, settings)
-    alone = TipEstimator(model, replace(settings, reversal_play_max_mm=()))  # the model alone (no camera)
+    # the model alone: at the raw encoder readings with rule 8 (no camera, no sub-count fit)
+    alone = TipEstimator(model, replace(settings, reversal_play_max_mm=(), encoder_fit_steps=0))
+    alone_fit = TipEstimator(model, replace(settings, reversal_play_max_mm=(), encoder_fit_steps=ENCODER_FIT_STEPS))
+    est_fit = TipEstimator(model, replace(settings, encoder_fit_steps=ENCODER_FIT_STEPS))
     safe = SafeActuator(plant.actuator, nominal, model=model)
 
     n = int(round(duration_s * control_rate_hz))
@@ -146,6 +156,8 @@ def evaluate_plant(
     truth = np.empty((n, 3))
     E = np.empty((n, 3))
     M = np.empty((n, 3))
+    MF = np.empty((n, 3))
+    EF = np.empty((n, 3))
     Cam = np.full((n, 3), np.nan)
     nees = np.empty(n)
     times = np.empty(n)
@@ -161,6 +173,8 @@ def evaluate_plant(
         times[k] = time.perf_counter() - t0
         truth[k] = plant.truth_pose()
         E[k], M[k], T[k], Sd[k] = e.pose, alone.step(enc, ()).model_pose, enc.t_s, e.std
+        MF[k] = alone_fit.step(enc, ()).model_pose
+        EF[k] = est_fit.step(enc, samples).pose
         for smp in samples:
             if smp.valid:
                 x, y, phi = base_from_camera(smp.x_mm, smp.y_mm, smp.phi_deg, *frame)
@@ -179,6 +193,8 @@ def evaluate_plant(
         plant=plant.name,
         camera_calibrated=calibrated_camera,
         model=ErrorStats.of(M[sl], truth[sl]),
+        model_fit=ErrorStats.of(MF[sl], truth[sl]),
+        filter_fit=ErrorStats.of(EF[sl], truth[sl]),
         camera=ErrorStats.of(Cam[sl], truth[sl]),
         filter=ErrorStats.of(E[sl], truth[sl]),
         nees_inside_95=float(np.mean((ne > lo) & (ne < hi))),
@@ -229,7 +245,8 @@ def format_table(cases: list[EvaluationCase]) -> str:
     head = (
         "| plant | model pos MAE / max (mm) | camera pos MAE / max (mm) | filter pos MAE / max (mm) "
         "| model phi MAE / max (deg) | camera phi MAE / max (deg) | filter phi MAE / max (deg) "
-        "| NEES in 95 % | NEES mean | filter beats both |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        "| sub-count fit on: filter / model phi MAE (deg) | NEES in 95 % | NEES mean | filter beats both |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for c in cases:
@@ -237,6 +254,7 @@ def format_table(cases: list[EvaluationCase]) -> str:
         g = lambda s: f"{s.phi_mae_deg:.4f} / {s.phi_max_deg:.2f}"  # noqa: E731
         lines.append(
             f"| {c.label} | {f(c.model)} | {f(c.camera)} | {f(c.filter)} | {g(c.model)} | {g(c.camera)} | {g(c.filter)} "
+            f"| {c.filter_fit.phi_mae_deg:.4f} / {c.model_fit.phi_mae_deg:.4f} "
             f"| {100 * c.nees_inside_95:.0f} % | {c.nees_mean:.3g} | {'yes' if c.filter_beats_both else 'NO'} |"
         )
     return head + "\n".join(lines)
@@ -255,10 +273,12 @@ def run(quick: bool) -> list[Row]:
     for c in cases:
         for what, unit in (("pos_mae_mm", "mm"), ("phi_mae_deg", "deg")):
             fv, mv, cv = getattr(c.filter, what), getattr(c.model, what), getattr(c.camera, what)
+            mf, ff = getattr(c.model_fit, what), getattr(c.filter_fit, what)
             short = "pos MAE" if what.startswith("pos") else "phi MAE"
             rows.append(Row(sec, f"{c.label}: filter {short}", fv, unit,
-                            note=f"model {mv:.3g}, camera {cv:.3g}{'' if fv < min(mv, cv) else '  NOT BEATEN'}",
-                            extra={"model": mv, "camera": cv}))
+                            note=f"model {mv:.3g}, camera {cv:.3g}{'' if fv < min(mv, cv) else '  NOT BEATEN'}; "
+                                 f"sub-count fit on: filter {ff:.3g}, model {mf:.3g}",
+                            extra={"model": mv, "camera": cv, "filter_fit": ff, "model_fit": mf}))
         rows.append(Row(sec, f"{c.label}: filter pos max / phi max", c.filter.pos_max_mm, "mm",
                         note=f"phi max {c.filter.phi_max_deg:.3g} deg; model {c.model.pos_max_mm:.3g} mm, camera {c.camera.pos_max_mm:.3g} mm"))
         if c.camera_calibrated:
