@@ -124,8 +124,9 @@ def through_planned_reversal(ctrl, mpc, estimator, trajectory, t: float, u_prev)
     the horizon) whose model friction is still the old one (the drive has not turned yet, or
     is taking up its play): the linear model cannot see the friction flip the reversal is
     about to cause, and would chase the reference's jump with the other inputs (measured on
-    the pose grid: the MPC pushed q1 4 mm past the target while q2 was being reversed). The
-    move stays inside the MPC's first-move box (rate and direction limits)."""
+    the pose grid: while q2 was being reversed the MPC pushed q1 0.42 mm past the plan and the
+    tip 5.6 mm past the target). The move stays inside the MPC's first-move box (rate,
+    direction and margin-scaled limits); the safety layer checks it as every command."""
     model_dirs = getattr(estimator, "model_directions", None)
     if model_dirs is None:
         return ctrl

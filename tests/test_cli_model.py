@@ -68,6 +68,16 @@ def test_ik_one_target_and_unreachable_flag(capsys):
     assert " NO " in out and "NOT reachable" in out
 
 
+def test_ik_any_dirs_reaches_the_grid_pose_out_of_reach_from_the_straight_catheter(capsys):
+    assert main(["ik", MODEL, "--x", "40", "--phi", "-45"]) == 0
+    assert " NO " in capsys.readouterr().out
+    assert main(["ik", MODEL, "--x", "40", "--phi", "-45", "--any-dirs"]) == 0
+    row = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("fast")]
+    assert len(row) == 1 and " yes " in row[0] and row[0].split()[5:7] == ["1", "1"]  # q2 < 0 arriving pulled
+    assert main(["ik", MODEL, "--x", "40", "--phi", "-45", "--any-dirs", "--dirs", "1", "1"]) == 2
+    assert "give one of the two" in capsys.readouterr().err
+
+
 def test_ik_task_table_and_csv(tmp_path, capsys):
     out_csv = tmp_path / "ik.csv"
     task = str(ROOT / "planners" / "pose_grid.toml")

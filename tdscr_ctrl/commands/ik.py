@@ -31,6 +31,9 @@ def add_arguments(p) -> None:
     p.add_argument("--mode", choices=("I", "II"), default="I", help="I: both segments; II: distal only")
     p.add_argument("--q-held", type=float, metavar="MM", help="mode II: held proximal tendon displacement (mm)")
     p.add_argument("--dirs", type=int, nargs=2, metavar=("D1", "D2"), help="fixed tendon motion directions (+1/-1)")
+    p.add_argument("--any-dirs", action="store_true",
+                   help="where a target is out of reach from the straight catheter, try the other tendon directions "
+                        "(a tendon arriving pulled bends its segment more: it goes past its q and comes back)")
     p.add_argument("--warm", action="store_true", help="task: warm-start each pose from the previous solution")
     p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved")
     p.add_argument("--rot-hint", type=float, metavar="DEG", help="3-D: preferred rotation between equal solutions")
@@ -74,13 +77,15 @@ def _targets(args):
 def run(args) -> int:
     from ..description import load_description
     from ..errors import InputError
-    from ..ik import SOLVERS, solve_ik, solve_ik_3d, solver_for
+    from ..ik import SOLVERS, solve_ik, solve_ik_3d, solve_ik_any_directions, solver_for
 
     kind, targets, name = _targets(args)
     if args.mode == "II" and args.q_held is None:
         raise InputError("--mode II needs --q-held MM (the held proximal tendon)")
-    if kind == "3d" and (args.mode != "I" or args.dirs):
+    if kind == "3d" and (args.mode != "I" or args.dirs or args.any_dirs):
         raise InputError("3-D targets are solved in mode I with directions from sign(q)")
+    if args.dirs and args.any_dirs:
+        raise InputError("--dirs fixes the directions, --any-dirs searches them: give one of the two")
     desc = load_description(args.model)
     from ..model import build_model
 
@@ -96,8 +101,11 @@ def run(args) -> int:
         for s in solvers:
             prev = None
             for x, phi in targets:
-                r = solve_ik(model, x, phi, solver=s, mode=args.mode, q_held_mm=args.q_held, dirs=args.dirs,
-                             warm=prev if args.warm else None)
+                if args.any_dirs:
+                    r = solve_ik_any_directions(model, x, phi, solver=s, mode=args.mode, q_held_mm=args.q_held)
+                else:
+                    r = solve_ik(model, x, phi, solver=s, mode=args.mode, q_held_mm=args.q_held, dirs=args.dirs,
+                                 warm=prev if args.warm else None)
                 prev = r
                 rows.append([s, x, phi, r.q_mm[0], r.q_mm[1], int(r.dirs[0]), int(r.dirs[1]), r.x_mm, r.y_mm,
                              r.phi_deg, r.pos_error_mm, r.ang_error_deg, r.iterations, r.solve_time_s * 1e3,

@@ -19,6 +19,8 @@ cannot be met return the closest pose within the limits with ``reachable=False``
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from .fast import FastIK, fast_ik
@@ -80,7 +82,7 @@ def solve_ik_any_directions(model, x_mm, phi_deg, *, solver: IKSolverName = "fas
     other one. Returns the straight-catheter solution if it is reachable; else the reachable
     solution of the least total |q| among the other directions; else the closest pose of all.
     ``result.dirs`` says which; :func:`tdscr_ctrl.trajopt.approach_via` builds the motion
-    that arrives with them.
+    that arrives with them. ``solve_time_s`` is that of all the solves made.
     """
     first = solve_ik(model, x_mm, phi_deg, solver=solver, mode=mode, q_held_mm=q_held_mm, p=p, settings=settings)
     if first.reachable:
@@ -95,8 +97,10 @@ def solve_ik_any_directions(model, x_mm, phi_deg, *, solver: IKSolverName = "fas
                                   p=p, settings=settings))
     ok = [r for r in tried if r.reachable]
     if ok:
-        return min(ok, key=lambda r: float(np.sum(np.abs(r.q_mm))))
-    return min(tried, key=lambda r: r.pos_error_mm + POSE_METRIC_MM_PER_DEG * r.ang_error_deg)
+        best = min(ok, key=lambda r: float(np.sum(np.abs(r.q_mm))))
+    else:
+        best = min(tried, key=lambda r: r.pos_error_mm + POSE_METRIC_MM_PER_DEG * r.ang_error_deg)
+    return replace(best, solve_time_s=float(sum(r.solve_time_s for r in tried)))  # the time of all the solves
 
 
 __all__ = [
