@@ -88,6 +88,11 @@ encoders have come back the deadband; while they stand still (for less than
 friction flipped, nothing moved" and a confirmed turn flips the model at once
 (``ReversalEvent.how == "turn"``; the camera may take it back: "unturn").
 
+Optional sub-count encoder reading (``encoder_fit_steps`` >= 3, off by default): a moving
+encoder is read between its counts by a line through its last readings, clipped to the
+count it shows, and its quantisation variance shrinks accordingly (README: measured effect,
+and why it is off).
+
 What the filter cannot do: tell a camera-frame error from a model error (both are the
 same residual); the camera frame must come calibrated (a ``camera_misalignment`` effect
 in the model's description, as calibration writes it). Where the model is exact (no
