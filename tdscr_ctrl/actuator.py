@@ -152,7 +152,7 @@ class SafeActuator:
         self._lo_name, self._hi_name = ["", ""], ["", ""]
         for j in range(2):
             if j < self.nseg:
-                lo[j], hi[j] = max(lim.q_mm[0], -qb), min(lim.q_mm[1], qb)
+                lo[j], hi[j] = description.q_range_mm()
                 self._lo_name[j] = f"q{j + 1}_bend" if -qb > lim.q_mm[0] else f"q{j + 1}_stroke"
                 self._hi_name[j] = f"q{j + 1}_bend" if qb < lim.q_mm[1] else f"q{j + 1}_stroke"
             else:  # a one-segment catheter has no second tendon: q2 stays 0

@@ -68,13 +68,17 @@ class DirectionTracker:
         self.ref_mm = q0.copy()
         self.dirs = (initial_direction(q0) if dirs0 is None else np.asarray(dirs0)).astype(float)
 
+    def moving(self, q_mm) -> np.ndarray:
+        """Which tendons are more than the deadband away from their last recorded motion."""
+        return np.abs(np.asarray(q_mm, dtype=float) - self.ref_mm) > self.deadband_mm
+
     def peek(self, q_mm) -> np.ndarray:
         dq = np.asarray(q_mm, dtype=float) - self.ref_mm
-        return np.where(np.abs(dq) > self.deadband_mm, np.where(dq > 0, PULL, RELEASE), self.dirs).astype(float)
+        return np.where(self.moving(q_mm), np.where(dq > 0, PULL, RELEASE), self.dirs).astype(float)
 
     def update(self, q_mm) -> np.ndarray:
         q = np.asarray(q_mm, dtype=float)
-        moved = np.abs(q - self.ref_mm) > self.deadband_mm
+        moved = self.moving(q)
         self.dirs = self.peek(q)
         self.ref_mm = np.where(moved, q, self.ref_mm)
         return self.dirs

@@ -108,6 +108,11 @@ class Description:
         """Tendon displacement at the bending limit: q = D0 * theta (eq. 18)."""
         return self.D0_mm * math.radians(self.bending_limit_deg)
 
+    def q_range_mm(self) -> tuple[float, float]:
+        """The admissible tendon displacement (mm): the stroke, within the bending limit."""
+        qb = self.q_bend_limit_mm()
+        return max(self.limits.q_mm[0], -qb), min(self.limits.q_mm[1], qb)
+
     def with_effects(self, effects: tuple[Effect, ...], name: str | None = None) -> "Description":
         return replace(self, effects=tuple(effects), name=name or self.name)
 

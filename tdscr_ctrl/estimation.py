@@ -103,6 +103,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
+from collections import deque
 from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Literal, Sequence
 
@@ -523,7 +524,10 @@ class TipEstimator:
         self._t_moved = np.full(model.nseg, -math.inf)  # each drive's last motion the rule-8 tracker recorded
         self._early = np.zeros(model.nseg, dtype=bool)  # flipped by the camera, the encoders still at the turn
         self._turn_ok = (self._drive.backlash_mm <= 0) & (settings.turn_window_s > 0)
-        self._enc_hist: list[tuple[float, np.ndarray]] = []  # (t, raw reading) for the sub-count fit
+        nf = settings.encoder_fit_steps
+        self._enc_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=max(nf, 1))  # (t, raw reading): sub-count fit
+        i = np.arange(max(nf, 3))  # with independent count errors, the share of their variance the fit keeps
+        self._fit_share = 1.0 / i.size + ((i.size - 1) / 2.0) ** 2 / float(np.sum((i - i.mean()) ** 2))
         self._res = settings.encoder_sigma_mm * math.sqrt(12.0)  # the encoder count (mm)
         self._q: list[np.ndarray] = []  # drive-side tendon position per buffered step
         self._qt: list[np.ndarray] = []  # tendon position the model used per buffered step
@@ -640,9 +644,8 @@ class TipEstimator:
                 return None
             pose_si, tau = got
         self._fk_key = (q_t.copy(), s.copy(), pose_si)
-        ref = self._tracker.ref_mm.copy()
+        self._t_moved[self._tracker.moving(q_drv)] = t  # (the motion update() records)
         self._tracker.update(q_drv)
-        self._t_moved[self._tracker.ref_mm != ref] = t
         self._moved |= np.abs(q_drv) > self._tracker.deadband_mm
         m = np.array([pose_si[0] * MM_PER_M, pose_si[1] * MM_PER_M, pose_si[2] * DEG_PER_RAD])
         # Jacobian (mm/mm, deg/mm) for the quantisation noise, refreshed every jacobian_period_s
@@ -687,11 +690,12 @@ class TipEstimator:
         moved back the play measured at its last reversal (or ``reversal_play_max_mm``)."""
         if self._committed is None:
             self._committed = s_enc.copy()
+        moving = self._tracker.moving(q_drv)
         for j in range(s_enc.size):
             if self._early[j]:  # flipped by the camera at a turn inside the deadband (:meth:`_turned`)
                 if s_enc[j] == self._committed[j]:  # the drive now moves the new way, as the camera said
                     self._early[j] = False
-                elif abs(q_drv[j] - self._tracker.ref_mm[j]) > self._tracker.deadband_mm:  # it moved on the old way
+                elif moving[j]:  # it moved on the old way
                     self._early[j] = False
                     self._committed[j] = s_enc[j]
                 continue
@@ -751,8 +755,6 @@ class TipEstimator:
         if n < 3:
             return zero, full
         self._enc_hist.append((t, q_enc.copy()))
-        if len(self._enc_hist) > n:
-            del self._enc_hist[0]
         if len(self._enc_hist) < n:
             return zero, full
         ts = np.array([h[0] for h in self._enc_hist]) - t
@@ -761,10 +763,8 @@ class TipEstimator:
         (c0, slope) = np.linalg.lstsq(A, qs, rcond=None)[0]
         dt = (ts[-1] - ts[0]) / (n - 1)
         moving = np.abs(slope) * dt >= self._res
-        i = np.arange(n)
-        share = 1.0 / n + ((n - 1) / 2.0) ** 2 / float(np.sum((i - i.mean()) ** 2))
         half = 0.5 * self._res
-        return np.where(moving, np.clip(c0, -half, half), 0.0), np.where(moving, share, 1.0)
+        return np.where(moving, np.clip(c0, -half, half), 0.0), np.where(moving, self._fit_share, 1.0)
 
     def _play_limit(self, j: int) -> float:
         """Drive travel after which an unconfirmed reversal of tendon ``j`` is made (mm): the

@@ -444,9 +444,7 @@ class InputLimits:
     @classmethod
     def of(cls, desc: Description, margin: float, stroke_margin: float = 0.5) -> "InputLimits":
         lim = desc.limits
-        qb = desc.q_bend_limit_mm()
-        qlo = max(lim.q_mm[0], -qb) * margin
-        qhi = min(lim.q_mm[1], qb) * margin
+        qlo, qhi = (v * margin for v in desc.q_range_mm())
 
         def shrink(lo, hi):
             c, h = 0.5 * (lo + hi), max(0.0, 0.5 * (hi - lo) - stroke_margin)

@@ -287,8 +287,8 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
         b = DriveEffects.of(desc).backlash_mm
         play_mm = np.where(b > 0, b, REVERSAL_PLAY_MAX_MM)
     full = np.where(wrong, np.asarray(play_mm, dtype=float) + 2e-3, 0.0)  # (+ 2 encoder counts of deadband)
-    lo, hi = (np.array([desc.limits.q_mm[0], desc.limits.q_mm[0]]) * margin,
-              np.array([desc.limits.q_mm[1], desc.limits.q_mm[1]]) * margin)
+    qlo, qhi = desc.q_range_mm()
+    lo, hi = np.full(2, qlo * margin), np.full(2, qhi * margin)
     arrive = np.where(wrong, -want, want)  # the point past the target is reached moving the other way
 
     def point(f: float) -> np.ndarray:

@@ -105,6 +105,7 @@ def run(args) -> int:
     print(f"tdscr poses {args.task}: {len(poses)} poses; plant {args.plant}; catheter fixed axially (ins = 0)",
           flush=True)
     improved = build_model(desc, "improved")
+    ik_improved = [solve_ik_any_directions(improved, float(x), float(phi)) for x, phi in poses]  # closed loop, reach
     rows = {}
 
     def score(run, dwells, targets):
@@ -139,8 +140,7 @@ def run(args) -> int:
                   f"({run.recording})", flush=True)
     if args.only != "open":
         targets = []
-        for x, phi in poses:
-            r = solve_ik_any_directions(improved, float(x), float(phi))
+        for (x, phi), r in zip(poses, ik_improved):
             targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([float(x), r.y_mm, float(phi)]),
                             r.dirs))
         traj, dwells = pose_trajectory(improved, targets, args.settle, st)
@@ -165,7 +165,7 @@ def run(args) -> int:
         paper = desc.accuracy.get(key) if name.startswith("open") else None  # [accuracy.<variant>]: paper Table I
         ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: < 0.2 mm / < 0.5 deg"
         print(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
-    reach = np.array([solve_ik_any_directions(improved, float(x), float(ph)).reachable for x, ph in poses])
+    reach = np.array([r.reachable for r in ik_improved])
     if not reach.all():
         bad = ", ".join(f"(x = {x:g} mm, phi = {ph:g} deg)" for x, ph in poses[~reach])
         print(f"  beyond the model's reach (bending/tendon limits): {bad}; on the {int(reach.sum())} reachable poses:")

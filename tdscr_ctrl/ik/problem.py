@@ -97,12 +97,11 @@ def make_problem(model, x_mm, phi_deg, mode: IKMode, q_held_mm, dirs, settings: 
         if q_held_mm is None:
             raise InputError("mode II holds the proximal tendon: give q_held_mm")
         qh = _finite("q_held_mm", q_held_mm)
-        lo, hi = model.desc.limits.q_mm
-        qb = model.desc.q_bend_limit_mm()
-        if not (max(lo, -qb) <= qh <= min(hi, qb)):
+        lo, hi = model.desc.q_range_mm()
+        if not (lo <= qh <= hi):
             raise InputError(
                 f"held proximal tendon q_held_mm = {qh} mm is outside its limits "
-                f"[{max(lo, -qb):.4g}, {min(hi, qb):.4g}] mm (stroke and bending limit)"
+                f"[{lo:.4g}, {hi:.4g}] mm (stroke and bending limit)"
             )
         A[0, 3] = HOLD_WEIGHT * MM_PER_M
         b[0] = HOLD_WEIGHT * qh

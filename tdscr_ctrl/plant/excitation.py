@@ -124,10 +124,8 @@ def excitation_targets(
     if safety is not None:
         lo, hi = safety.lo[:2], safety.hi[:2]
     else:
-        qb = desc.q_bend_limit_mm()
-        lim = desc.limits.q_mm
-        lo = np.array([max(lim[0], -qb)] * 2)
-        hi = np.array([min(lim[1], qb)] * 2)
+        qlo, qhi = desc.q_range_mm()
+        lo, hi = np.array([qlo, qlo]), np.array([qhi, qhi])
         if desc.n_segments < 2:
             lo[1] = hi[1] = 0.0
     u = excitation_phases(int(n_poses), s.cycles)
