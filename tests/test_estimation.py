@@ -568,7 +568,7 @@ def test_the_bench_calibrates_the_camera_frame_it_gives_the_filter():
     path = PLANTS_DIR / "camera_misalignment.toml"
     (found,) = calibrated_camera_effects(path)
     (truth,) = [e for e in load_plant(path).truth.effects if e.name == "camera_misalignment"]
-    assert found is not truth
+    assert found.params != truth.params  # fitted on noisy data: close to the truth, never the truth itself
     for k, tol in (("rotation_deg", 0.02), ("scale", 1e-3), ("offset_x_mm", 0.01), ("offset_y_mm", 0.01)):
         assert found.params[k] == pytest.approx(truth.params[k], abs=tol)
 
