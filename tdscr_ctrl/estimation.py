@@ -853,8 +853,9 @@ class TipEstimator:
         waiting in a play, and stopped (no recorded motion since) less than ``turn_window_s``
         before ``t``; or turned by the camera already (then the camera may turn it back)."""
         since = t - self._t_moved
-        free = np.array([pm <= 0 or (bool(p) and float(np.mean(p)) <= TURN_PLAY_FREE * self._tracker.deadband_mm)
-                         for pm, p in zip(self._play_max, self._plays)])  # (play_max 0: the settings say none)
+        # (play_max 0: the settings say none; play_mm is the mean over the real reversals in _plays)
+        free = np.array([pm <= 0 or (bool(p) and float(play) <= TURN_PLAY_FREE * self._tracker.deadband_mm)
+                         for pm, p, play in zip(self._play_max, self._plays, self.play_mm)])
         ok = self._turn_ok & free & self._moved & np.isnan(self._rev_q0) & (since > 0)
         return np.flatnonzero(ok & ((since <= self.settings.turn_window_s) | self._early))
 

@@ -326,6 +326,17 @@ def rates_of(model: CatheterModel) -> np.ndarray:
 
 
 # ---- path time law ------------------------------------------------------------------------
+def _ramp_duration_s(length_mm: float, speed_mm_s: float, ramp_s: float) -> float:
+    """Duration of each speed ramp (s): ``ramp_s``, or less on a path too short for two."""
+    return min(ramp_s, length_mm / speed_mm_s)
+
+
+def _ramp_acceleration(length_mm: float, speed_mm_s: float, ramp_s: float) -> float:
+    """Acceleration of the speed ramps (mm/s^2; inf without ramps), shared by both time laws."""
+    ramp = _ramp_duration_s(length_mm, speed_mm_s, ramp_s)
+    return speed_mm_s / ramp if ramp > 0 else math.inf
+
+
 def corner_time_law(length_mm: float, speed_mm_s: float, ramp_s: float, dt_s: float,
                     corners: list[tuple[float, float]], slow_fraction_per_90deg: float,
                     slow_width_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -337,7 +348,7 @@ def corner_time_law(length_mm: float, speed_mm_s: float, ramp_s: float, dt_s: fl
     if not corners or slow_fraction_per_90deg <= 0:
         return path_time_law(length_mm, speed_mm_s, ramp_s, dt_s)
     s = np.linspace(0.0, length_mm, max(2000, int(length_mm / 0.01)) + 1)
-    a = speed_mm_s / ramp_s if ramp_s > 0 else math.inf
+    a = _ramp_acceleration(length_mm, speed_mm_s, ramp_s)
     v = np.minimum(speed_mm_s, np.sqrt(2.0 * a * np.minimum(s, length_mm - s)))  # the ramps of path_time_law
     f = np.ones_like(s)
     for s_c, jump in corners:
@@ -354,12 +365,12 @@ def corner_time_law(length_mm: float, speed_mm_s: float, ramp_s: float, dt_s: fl
 
 def path_time_law(length_mm: float, speed_mm_s: float, ramp_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Knot times (from 0) and arc lengths: constant speed with linear speed ramps of ``ramp_s`` at both ends."""
-    ramp = min(ramp_s, length_mm / speed_mm_s)  # a short path: ramps take the whole time
+    ramp = _ramp_duration_s(length_mm, speed_mm_s, ramp_s)
     T = length_mm / speed_mm_s + ramp  # each ramp costs half its duration at full speed
     n = max(2, int(math.ceil(T / dt_s)))
     t = np.linspace(0.0, T, n + 1)
     s = np.empty_like(t)
-    a = speed_mm_s / ramp if ramp > 0 else math.inf
+    a = _ramp_acceleration(length_mm, speed_mm_s, ramp_s)
     for i, ti in enumerate(t):
         if ti < ramp:
             s[i] = 0.5 * a * ti**2
@@ -435,8 +446,8 @@ class _LinearisedProblem:
         acc = (Uext[:, 2:] - 2 * Uext[:, 1:-1] + Uext[:, :-2]) / dt_s**2
         cost += st.weight_acceleration * ca.sumsqr(acc)
         o.minimize(cost)
-        qb = min(-lim.q_mm[0], lim.q_mm[1], model.desc.q_bend_limit_mm()) * m
-        o.subject_to(o.bounded(-qb, U[:2, :], qb))
+        qlo, qhi = (v * m for v in model.desc.q_range_mm())
+        o.subject_to(o.bounded(qlo, U[:2, :], qhi))
         ilo, ihi = lim.ins_mm
         o.subject_to(o.bounded(ilo + st.stroke_margin, U[3, :], ihi - st.stroke_margin))
         if rot_free:

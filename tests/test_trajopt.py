@@ -139,6 +139,14 @@ def test_corner_time_law_slows_down_at_corners():
     np.testing.assert_allclose(s2, s0)
 
 
+def test_corner_time_law_keeps_the_plain_ramps_on_a_short_path():
+    # 2 mm at 10 mm/s is too short for two 0.5 s ramps: both laws shorten them alike
+    t0, _ = path_time_law(2.0, 10.0, 0.5, 0.001)
+    t, s = corner_time_law(2.0, 10.0, 0.5, 0.001, [(1.0, 1e-9)], 1e-9, 0.5)  # a corner that slows nothing
+    assert s[-1] == pytest.approx(2.0)
+    assert t[-1] == pytest.approx(t0[-1], rel=0.01)
+
+
 def test_direction_plan_merges_short_runs():
     d = np.array([[1, -1]] * 10 + [[-1, -1]] * 2 + [[1, -1]] * 10 + [[1, 1]] * 20)
     s = np.arange(len(d), dtype=float)
