@@ -557,6 +557,8 @@ def test_filter_beats_model_and_camera_on_a_short_simulated_run(plant):
     assert c.filter.phi_mae_deg < min(c.model.phi_mae_deg, c.camera.phi_mae_deg)
     assert c.camera_used > 50
     assert 0.0 < c.nees_inside_95 <= 1.0
+    # the three shares of the two-sided test partition the usable steps
+    assert c.nees_inside_95 + c.nees_below_95 + c.nees_above_95 == pytest.approx(1.0, abs=1e-12)
 
 
 def test_the_bench_calibrates_the_camera_frame_it_gives_the_filter():

@@ -80,8 +80,10 @@ class EvaluationCase:
     filter_fit: ErrorStats  # the filter with the sub-count fit (ablation)
     camera: ErrorStats
     filter: ErrorStats
-    nees_inside_95: float  # share of steps whose NEES lies inside the two-sided 95 % chi-square(3) bounds
+    nees_inside_95: float  # share of usable steps whose NEES lies inside the two-sided 95 % chi-square(3) bounds
     nees_mean: float  # 3 for a consistent filter
+    nees_below_95: float  # share below the lower bound: the covariance too large (conservative)
+    nees_above_95: float  # share above the upper bound: the covariance too small (overconfident)
     steps: int
     duration_s: float
     control_rate_hz: float
@@ -188,6 +190,7 @@ def evaluate_plant(
     sl = slice(int(round(warmup_s * control_rate_hz)), n)
     lo, hi = chi2.ppf([0.025, 0.975], 3)
     ne = nees[sl]
+    nf = ne[np.isfinite(ne)]  # the steps with a usable estimate (the others are counted in not_ok)
     c = est.counts
     return EvaluationCase(
         plant=plant.name,
@@ -197,8 +200,10 @@ def evaluate_plant(
         filter_fit=ErrorStats.of(EF[sl], truth[sl]),
         camera=ErrorStats.of(Cam[sl], truth[sl]),
         filter=ErrorStats.of(E[sl], truth[sl]),
-        nees_inside_95=float(np.mean((ne > lo) & (ne < hi))),
-        nees_mean=float(np.nanmean(ne)),
+        nees_inside_95=float(np.mean((nf > lo) & (nf < hi))),
+        nees_mean=float(np.mean(nf)),
+        nees_below_95=float(np.mean(nf <= lo)),
+        nees_above_95=float(np.mean(nf >= hi)),
         steps=n,
         duration_s=float(duration_s),
         control_rate_hz=float(control_rate_hz),
@@ -245,7 +250,8 @@ def format_table(cases: list[EvaluationCase]) -> str:
     head = (
         "| plant | model pos MAE / max (mm) | camera pos MAE / max (mm) | filter pos MAE / max (mm) "
         "| model phi MAE / max (deg) | camera phi MAE / max (deg) | filter phi MAE / max (deg) "
-        "| sub-count fit on: filter / model phi MAE (deg) | NEES in 95 % | NEES mean | filter beats both |\n"
+        "| sub-count fit on: filter / model phi MAE (deg) | NEES in 95 % (below / above) | NEES mean "
+        "| filter beats both |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
@@ -255,7 +261,8 @@ def format_table(cases: list[EvaluationCase]) -> str:
         lines.append(
             f"| {c.label} | {f(c.model)} | {f(c.camera)} | {f(c.filter)} | {g(c.model)} | {g(c.camera)} | {g(c.filter)} "
             f"| {c.filter_fit.phi_mae_deg:.4f} / {c.model_fit.phi_mae_deg:.4f} "
-            f"| {100 * c.nees_inside_95:.0f} % | {c.nees_mean:.3g} | {'yes' if c.filter_beats_both else 'NO'} |"
+            f"| {100 * c.nees_inside_95:.0f} % ({100 * c.nees_below_95:.0f} / {100 * c.nees_above_95:.0f}) "
+            f"| {c.nees_mean:.3g} | {'yes' if c.filter_beats_both else 'NO'} |"
         )
     return head + "\n".join(lines)
 
@@ -287,7 +294,8 @@ def run(quick: bool) -> list[Row]:
                             note=f"scale {scale:.5f}, offset ({ox:.4f}, {oy:.4f}) mm; {CAMERA_CALIBRATION_POSES} "
                                  f"excitation poses, seed {CAMERA_CALIBRATION_SEED}"))
         rows.append(Row(sec, f"{c.label}: NEES inside 95 % bounds", 100.0 * c.nees_inside_95, "%",
-                        note=f"mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
+                        note=f"below {100 * c.nees_below_95:.1f} % (conservative), above {100 * c.nees_above_95:.1f} % "
+                             f"(overconfident); mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
                              f"{c.camera_rejected}, dropouts {c.camera_dropouts}, re-acquired {c.reacquisitions}"))
     return rows
 
