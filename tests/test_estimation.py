@@ -559,6 +559,20 @@ def test_filter_beats_model_and_camera_on_a_short_simulated_run(plant):
     assert 0.0 < c.nees_inside_95 <= 1.0
     # the three shares of the two-sided test partition the usable steps
     assert c.nees_inside_95 + c.nees_below_95 + c.nees_above_95 == pytest.approx(1.0, abs=1e-12)
+    # the sinusoid turns both drives within 2.5 s; near and away recombine into the whole
+    assert 0.0 < c.near_turns_share < 1.0
+    f = c.near_turns_share
+    assert f * c.nees_inside_near_turns + (1 - f) * c.nees_inside_away == pytest.approx(c.nees_inside_95, abs=1e-12)
+
+
+def test_turn_window_marks_the_steps_around_a_drive_turn():
+    from tdscr_ctrl.bench.estimation import NEES_TURN_WINDOW_S, _near_turns
+
+    t = np.arange(0.0, 1.0, 0.01)
+    q = np.column_stack([np.where(t < 0.5, t, 1.0 - t), np.zeros_like(t)])  # tendon 1 turns at 0.5 s
+    near = _near_turns(t, q, 1e-6)
+    assert near[(t > 0.51 - NEES_TURN_WINDOW_S[0] + 1e-9) & (t < 0.51 + NEES_TURN_WINDOW_S[1] - 1e-9)].all()
+    assert not near[t < 0.4].any() and not near[t > 0.8].any()
 
 
 def test_the_bench_calibrates_the_camera_frame_it_gives_the_filter():

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..actuator import SafeActuator
+from ..conventions import directions_from_sequence
 from ..estimation import ENCODER_FIT_STEPS, TipEstimator, filter_settings_for
 from ..signals import Setpoint
 from . import Row
@@ -84,6 +85,9 @@ class EvaluationCase:
     nees_mean: float  # 3 for a consistent filter
     nees_below_95: float  # share below the lower bound: the covariance too large (conservative)
     nees_above_95: float  # share above the upper bound: the covariance too small (overconfident)
+    nees_inside_near_turns: float  # share inside, over the steps from 0.05 s before to 0.25 s after a drive turns
+    nees_inside_away: float  # share inside, over the other steps
+    near_turns_share: float  # share of the usable steps that are near a turn
     steps: int
     duration_s: float
     control_rate_hz: float
@@ -120,6 +124,21 @@ def sinusoid_setpoint(desc, t_s: float, amplitude_fraction: float = 0.8, rate_fr
     q1 = amp * math.sin(2.0 * math.pi * f1 * t_s)
     q2 = 0.75 * amp * math.sin(2.0 * math.pi * 1.5 * f1 * t_s) if desc.n_segments > 1 else 0.0
     return Setpoint((q1, q2))
+
+
+#: the window around a drive turn (s before, s after) that the NEES is also reported over
+NEES_TURN_WINDOW_S = (0.05, 0.25)
+
+
+def _near_turns(t_s: np.ndarray, q_mm: np.ndarray, deadband_mm: float) -> np.ndarray:
+    """Which steps lie within NEES_TURN_WINDOW_S of a turn of either drive (CONVENTIONS rule 8 on the
+    encoder readings, with the filter's direction deadband)."""
+    dirs = directions_from_sequence(q_mm, deadband_mm)
+    turns = t_s[1:][np.any(dirs[1:] != dirs[:-1], axis=1)]
+    near = np.zeros(t_s.shape, dtype=bool)
+    for tt in turns:
+        near |= (t_s > tt - NEES_TURN_WINDOW_S[0]) & (t_s < tt + NEES_TURN_WINDOW_S[1])
+    return near
 
 
 def evaluate_plant(
@@ -165,6 +184,7 @@ def evaluate_plant(
     times = np.empty(n)
     T = np.empty(n)
     Sd = np.empty((n, 3))
+    Q = np.empty((n, 2))
     held = None
     frame = settings.camera_frame
     for k in range(n):
@@ -175,6 +195,7 @@ def evaluate_plant(
         times[k] = time.perf_counter() - t0
         truth[k] = plant.truth_pose()
         E[k], M[k], T[k], Sd[k] = e.pose, alone.step(enc, ()).model_pose, enc.t_s, e.std
+        Q[k] = enc.q_mm
         MF[k] = alone_fit.step(enc, ()).model_pose
         EF[k] = est_fit.step(enc, samples).pose
         for smp in samples:
@@ -190,7 +211,10 @@ def evaluate_plant(
     sl = slice(int(round(warmup_s * control_rate_hz)), n)
     lo, hi = chi2.ppf([0.025, 0.975], 3)
     ne = nees[sl]
-    nf = ne[np.isfinite(ne)]  # the steps with a usable estimate (the others are counted in not_ok)
+    ok = np.isfinite(ne)
+    nf = ne[ok]  # the steps with a usable estimate (the others are counted in not_ok)
+    near = _near_turns(T, Q, settings.direction_deadband_mm)[sl][ok]
+    inside = (nf > lo) & (nf < hi)
     c = est.counts
     return EvaluationCase(
         plant=plant.name,
@@ -200,7 +224,10 @@ def evaluate_plant(
         filter_fit=ErrorStats.of(EF[sl], truth[sl]),
         camera=ErrorStats.of(Cam[sl], truth[sl]),
         filter=ErrorStats.of(E[sl], truth[sl]),
-        nees_inside_95=float(np.mean((nf > lo) & (nf < hi))),
+        nees_inside_95=float(np.mean(inside)),
+        nees_inside_near_turns=float(np.mean(inside[near])) if near.any() else math.nan,
+        nees_inside_away=float(np.mean(inside[~near])) if (~near).any() else math.nan,
+        near_turns_share=float(np.mean(near)),
         nees_mean=float(np.mean(nf)),
         nees_below_95=float(np.mean(nf <= lo)),
         nees_above_95=float(np.mean(nf >= hi)),
@@ -295,7 +322,8 @@ def run(quick: bool) -> list[Row]:
                                  f"excitation poses, seed {CAMERA_CALIBRATION_SEED}"))
         rows.append(Row(sec, f"{c.label}: NEES inside 95 % bounds", 100.0 * c.nees_inside_95, "%",
                         note=f"below {100 * c.nees_below_95:.1f} % (conservative), above {100 * c.nees_above_95:.1f} % "
-                             f"(overconfident); mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
+                             f"(overconfident); inside {100 * c.nees_inside_near_turns:.0f} % near drive turns "
+                             f"({100 * c.near_turns_share:.0f} % of the steps), {100 * c.nees_inside_away:.0f} % away; mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
                              f"{c.camera_rejected}, dropouts {c.camera_dropouts}, re-acquired {c.reacquisitions}"))
     return rows
 
