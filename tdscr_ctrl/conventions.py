@@ -72,14 +72,17 @@ class DirectionTracker:
         """Which tendons are more than the deadband away from their last recorded motion."""
         return np.abs(np.asarray(q_mm, dtype=float) - self.ref_mm) > self.deadband_mm
 
+    def _directions(self, q: np.ndarray, moved: np.ndarray) -> np.ndarray:
+        return np.where(moved, np.where(q - self.ref_mm > 0, PULL, RELEASE), self.dirs).astype(float)
+
     def peek(self, q_mm) -> np.ndarray:
-        dq = np.asarray(q_mm, dtype=float) - self.ref_mm
-        return np.where(self.moving(q_mm), np.where(dq > 0, PULL, RELEASE), self.dirs).astype(float)
+        q = np.asarray(q_mm, dtype=float)
+        return self._directions(q, self.moving(q))
 
     def update(self, q_mm) -> np.ndarray:
         q = np.asarray(q_mm, dtype=float)
         moved = self.moving(q)
-        self.dirs = self.peek(q)
+        self.dirs = self._directions(q, moved)
         self.ref_mm = np.where(moved, q, self.ref_mm)
         return self.dirs
 

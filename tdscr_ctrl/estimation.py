@@ -631,8 +631,9 @@ class TipEstimator:
             prev = np.zeros_like(q_t) if self._tendon_prev is None else self._tendon_prev
             q_t = play_step(prev, q_t, self._drive.backlash_mm)
         q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
+        moving = self._tracker.moving(q_drv)  # (the tracker does not change before its update below)
         s_enc = self._tracker.peek(q_drv)
-        s = self._used_directions(s_enc, q_drv, t)
+        s = self._used_directions(s_enc, q_drv, t, moving)
         sub, qvar = self._subcount(q_enc, t)
         q_t = np.where(~np.isnan(self._rev_q0), self._rev_q0, q_drv + self._offset + sub)
         q_m = q_t / MM_PER_M
@@ -644,7 +645,7 @@ class TipEstimator:
                 return None
             pose_si, tau = got
         self._fk_key = (q_t.copy(), s.copy(), pose_si)
-        self._t_moved[self._tracker.moving(q_drv)] = t  # (the motion update() records)
+        self._t_moved[moving] = t  # (the motion update() records)
         self._tracker.update(q_drv)
         self._moved |= np.abs(q_drv) > self._tracker.deadband_mm
         m = np.array([pose_si[0] * MM_PER_M, pose_si[1] * MM_PER_M, pose_si[2] * DEG_PER_RAD])
@@ -682,15 +683,15 @@ class TipEstimator:
             self._anchors = [self._prior_anchor(t, m, C, Qe)]
         return m, C, Qe
 
-    def _used_directions(self, s_enc: np.ndarray, q_drv: np.ndarray, t: float) -> np.ndarray:
+    def _used_directions(self, s_enc: np.ndarray, q_drv: np.ndarray, t: float, moving: np.ndarray) -> np.ndarray:
         """The directions the model uses: the encoders' (rule 8), except that a tendon with an
         unknown drive play (``reversal_play_max_mm`` > 0) is taken to sit in its play after a
         reversal (old direction, where it turned: the tip does not move) until the camera
         shows it moving back with the flipped friction (:meth:`_apply`), or the drive has
-        moved back the play measured at its last reversal (or ``reversal_play_max_mm``)."""
+        moved back the play measured at its last reversal (or ``reversal_play_max_mm``).
+        ``moving``: the tracker's motion test of ``q_drv``."""
         if self._committed is None:
             self._committed = s_enc.copy()
-        moving = self._tracker.moving(q_drv)
         for j in range(s_enc.size):
             if self._early[j]:  # flipped by the camera at a turn inside the deadband (:meth:`_turned`)
                 if s_enc[j] == self._committed[j]:  # the drive now moves the new way, as the camera said
@@ -705,7 +706,7 @@ class TipEstimator:
                                                         abs(float(q_drv[j] - self._rev_d0[j])), "back",
                                                         bool(self._rev_rest[j])))
                     self._offset[j] = self._rev_q0[j] - q_drv[j]
-                    self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
+                    self._end_wait(j)
                 continue
             if self._play_max[j] <= 0:
                 self._committed[j] = s_enc[j]
@@ -739,6 +740,10 @@ class TipEstimator:
                 if not self._plays[j]:
                     self.play_mm[j] = travel  # stands in for the play until a real reversal measures it
         self.reversals.append(ReversalEvent(j + 1, float(self._rev_t0[j]), float(t), travel, how, rest))  # type: ignore[arg-type]
+        self._end_wait(j)
+
+    def _end_wait(self, j: int) -> None:
+        """Tendon ``j`` no longer waits in its play."""
         self._rev_q0[j] = self._rev_d0[j] = self._rev_t0[j] = np.nan
 
     def _subcount(self, q_enc: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -778,17 +783,17 @@ class TipEstimator:
         """(pose (SI), first-cell angles) of the model at tendon positions ``q_m`` (m) with directions
         ``s``: warm-started from the last step's angles, cold when that does not converge; None
         when the model cannot place the reading."""
+        def placed(out):
+            pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
+            return (pose, tau) if np.all(np.isfinite(pose)) and np.all(np.isfinite(tau)) else None
+
         if self._tau_prev is not None:
             out = self.model.fk_warm(q_m, s, self.p, self._tau_prev)
             if np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
-                pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
-                return (pose, tau) if np.all(np.isfinite(pose)) and np.all(np.isfinite(tau)) else None
+                return placed(out)
             self.counts.fk_fallbacks += 1
         out = self.model.fk(q_m, s, self.p)
-        if not np.all(np.abs(np.asarray(out[4])) <= self._tol_m):
-            return None
-        pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
-        return (pose, tau) if np.all(np.isfinite(pose)) and np.all(np.isfinite(tau)) else None
+        return placed(out) if np.all(np.abs(np.asarray(out[4])) <= self._tol_m) else None
 
     def _renewed(self, C: np.ndarray, reversals: int) -> np.ndarray:
         """Cumulative model-error variance C after ``reversals`` tendon reversals: each keeps the

@@ -273,6 +273,7 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
     from .errors import InputError
     from .estimation import REVERSAL_PLAY_MAX_MM
     from .model.effects import DriveEffects
+    from .mpc import InputLimits
 
     u_from, u_to = np.asarray(u_from, dtype=float), np.asarray(u_to, dtype=float)
     want = np.asarray(dirs_to, dtype=float)
@@ -287,8 +288,8 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
         b = DriveEffects.of(desc).backlash_mm
         play_mm = np.where(b > 0, b, REVERSAL_PLAY_MAX_MM)
     full = np.where(wrong, np.asarray(play_mm, dtype=float) + 2e-3, 0.0)  # (+ 2 encoder counts of deadband)
-    qlo, qhi = desc.q_range_mm()
-    lo, hi = np.full(2, qlo * margin), np.full(2, qhi * margin)
+    lim = InputLimits.of(desc, margin)  # stroke and bending (q), tension and bending (model), scaled by the margin
+    lo, hi = lim.lo[:2], lim.hi[:2]
     arrive = np.where(wrong, -want, want)  # the point past the target is reached moving the other way
 
     def point(f: float) -> np.ndarray:
@@ -299,8 +300,8 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
     def inside(u: np.ndarray) -> bool:
         out = model.tip_pose(u[:2], arrive)
         return bool(np.all((u[:2] >= lo) & (u[:2] <= hi))
-                    and np.all(np.abs(out["total_angle_deg"]) <= desc.bending_limit_deg * margin)
-                    and np.all(np.abs(out["T_N"]) <= np.asarray(desc.limits.tension_N[:2]) * margin))
+                    and np.all(np.abs(out["total_angle_deg"]) <= lim.bend_deg)
+                    and np.all(np.abs(out["T_N"]) <= lim.tension_N))
 
     if inside(point(1.0)):
         return point(1.0)

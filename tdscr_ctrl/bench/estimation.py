@@ -323,7 +323,8 @@ def run(quick: bool) -> list[Row]:
         rows.append(Row(sec, f"{c.label}: NEES inside 95 % bounds", 100.0 * c.nees_inside_95, "%",
                         note=f"below {100 * c.nees_below_95:.1f} % (conservative), above {100 * c.nees_above_95:.1f} % "
                              f"(overconfident); inside {100 * c.nees_inside_near_turns:.0f} % near drive turns "
-                             f"({100 * c.near_turns_share:.0f} % of the steps), {100 * c.nees_inside_away:.0f} % away; mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
+                             f"({100 * c.near_turns_share:.0f} % of the steps), {100 * c.nees_inside_away:.0f} % away; "
+                             f"mean NEES {c.nees_mean:.3g} (3 if consistent); used {c.camera_used}, rejected "
                              f"{c.camera_rejected}, dropouts {c.camera_dropouts}, re-acquired {c.reacquisitions}"))
     return rows
 
