@@ -11,7 +11,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "false")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("TDSCR_SHARED", ROOT.parent / "shared"))  # CI lays shared/ beside the clone
+DATA = ROOT / "tests" / "data"  # vendored test data (provenance in tests/data/README.md)
 MODELS = ROOT / "models"
 
 
@@ -31,7 +31,8 @@ def paper_model(paper_desc):
 
 @pytest.fixture(scope="session")
 def reference_csv():
-    p = SHARED / "reference" / "paper_prototype_improved_poses.csv"
+    """The independent reference table (computed from the paper's equations; see tests/data/README.md)."""
+    p = DATA / "paper_prototype_improved_poses.csv"
     if not p.exists():
-        pytest.fail(f"reference file missing: {p} (shared/ must sit beside the repository, or set TDSCR_SHARED)")
+        pytest.fail(f"reference file missing: {p} (it is part of the repository; see tests/data/README.md)")
     return p
