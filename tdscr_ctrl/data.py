@@ -146,7 +146,7 @@ def write_measured(path: str | Path, data: MeasuredData, float_format: str = "%.
     if data.T_N is not None:
         cols["T1_N"], cols["T2_N"] = data.T_N[:, 0], data.T_N[:, 1]
     with open(path, "w", newline="") as f:
-        w = csv.writer(f)
+        w = csv.writer(f, lineterminator="\n")
         w.writerow(cols)
         for i in range(len(data.t_s)):
             w.writerow(["" if not np.isfinite(v[i]) else float_format % v[i] for v in cols.values()])

@@ -163,7 +163,7 @@ def write_trajectory(traj: Trajectory, path: str | Path) -> Path:
         f.write(f"# name: {traj.name}\n")
         for k, v in traj.meta.items():
             f.write(f"# {k}: {v}\n")
-        w = csv.writer(f)
+        w = csv.writer(f, lineterminator="\n")
         w.writerow(_COLUMNS)
         for i in range(len(traj.t_s)):
             w.writerow([f"{traj.t_s[i]:.6f}", traj.phase[i], int(traj.segment[i]), f"{traj.s_mm[i]:.6f}",

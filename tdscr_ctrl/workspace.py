@@ -269,7 +269,7 @@ def intervals_deg(ws: Workspace, i: int) -> list[tuple[float, float]]:
 
 def write_csv(ws: Workspace, path: Path) -> None:
     with open(path, "w", newline="") as f:
-        w = csv.writer(f)
+        w = csv.writer(f, lineterminator="\n")
         w.writerow(["offset_mm", "range_deg", "dexterity", "intervals_deg"])
         for i, x in enumerate(ws.offsets_mm):
             iv = ";".join(f"{a:.1f}..{b:.1f}" for a, b in intervals_deg(ws, i))

@@ -130,7 +130,7 @@ def run(args) -> int:
         if not out.parent.exists():
             raise InputError(f"--csv: the directory {out.parent} does not exist")
         with open(out, "w", newline="") as f:
-            w = csv.writer(f)
+            w = csv.writer(f, lineterminator="\n")
             w.writerow(header)
             w.writerows([[_fmt(v, 9, sci=True) for v in r] for r in rows])
         print(f"table written to {out}")
