@@ -25,6 +25,12 @@ A plant file describes a simulated catheter the way a lab would describe its ben
     rot_rate_deg_s = 180.0
     ins_rate_mm_s = 40.0
 
+    [[unmodelled]]                      # effects outside the calibration library (plant/unmodelled.py)
+    name = "transmission_error"
+    segment = 1
+    amplitude_mm = 0.015
+    period_mm = 1.0
+
     [encoders]                          # sensor_spec.py
     [camera]
 
@@ -44,8 +50,9 @@ from ..description import Description, load_description, parse_effect, read_toml
 from ..errors import DescriptionError
 from ..model.catheter import VARIANTS, Variant
 from ..sensor_spec import SensorSpec, parse_sensor_spec
+from .unmodelled import Unmodelled, parse_unmodelled_list
 
-_TOP = {"name", "description", "truth", "variant", "seed", "overrides", "effect", "servo", "encoders", "camera"}
+_TOP = {"name", "description", "truth", "variant", "seed", "overrides", "effect", "servo", "encoders", "camera", "unmodelled"}
 _OVERRIDES = {"mu", "EI_Nm2"}
 
 
@@ -74,6 +81,7 @@ class PlantConfig:
     servo: ServoSettings = field(default_factory=ServoSettings)
     sensors: SensorSpec = field(default_factory=SensorSpec)
     text: str = ""
+    unmodelled: tuple[Unmodelled, ...] = ()  # effects only the plant knows (plant/unmodelled.py)
 
     def with_seed(self, seed: int) -> "PlantConfig":
         return replace(self, seed=int(seed))
@@ -162,6 +170,7 @@ def parse_plant(data: Mapping[str, Any], path: str | Path) -> PlantConfig:
         servo=_servo(path, data.get("servo")),
         sensors=sensors,
         text=str(data.get("description", "")),
+        unmodelled=parse_unmodelled_list(data.get("unmodelled"), str(path), truth.n_segments),
     )
 
 

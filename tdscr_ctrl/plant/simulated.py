@@ -6,6 +6,8 @@ One integration step (``1 / control_rate_hz`` or less), in the order the physics
    first-order lag);
 2. drive effects (``model/effects.py``): the tendon at the catheter is the drive position
    plus ``drift`` (rate x time), through the ``backlash`` play operator (``play_step``);
+   with the plant's unmodelled effects (``unmodelled.py``), a periodic transmission error
+   of the drive is added before the play and the sheath hysteresis acts after it;
 3. motion direction of each tendon from its actual motion (CONVENTIONS rule 8);
 4. catheter: the truth model's quasi-static shape for that tendon displacement and
    direction (``fk_warm`` from the previous tau, ``fk`` when the warm start has not
@@ -16,7 +18,8 @@ is evaluated lazily, only when something asks (a camera frame, ``truth_pose()``)
 tendons moved by more than ``SHAPE_TOL_MM`` since the last evaluation. Encoders read
 the drive (quantised), never the tendon at the catheter: backlash, drift and compliance
 are invisible to them, as on a real bench. Camera frames are exposed at ``k / rate_hz``
-of the plant's clock and see the true tip through ``camera_from_base``.
+of the plant's clock and see the true tip through ``camera_from_base`` (and an
+unmodelled ``lens_distortion`` of the camera image, if the plant has one).
 """
 
 from __future__ import annotations
@@ -31,13 +34,14 @@ from ..description import Description, description_to_toml
 from ..errors import InputError, SolverError
 from ..model import build_model
 from ..model.catheter import MECHANICAL_EFFECTS, CatheterModel
-from ..model.effects import DriveEffects, camera_params, play_step
+from ..model.effects import DriveEffects, base_from_camera, camera_from_base, camera_params, play_step
 from ..sensor_spec import SensorSpec
 from ..signals import EncoderState, Setpoint
 from ..conventions import DirectionTracker
 from .config import PlantConfig
 from .sensors import SimCamera, encoder_resolutions, quantise
 from .servo import servo_step
+from .unmodelled import UnmodelledSet, distort, hysteresis_step
 
 SHAPE_TOL_MM = 1e-9  #: tendon motion below which the catheter shape is not re-evaluated
 DIRECTION_DEADBAND_MM = 1e-9  #: as effects.predict_measured: any real tendon motion sets the direction
@@ -115,6 +119,7 @@ class SimulatedPlant:
         self.backlash_mm = eff.backlash_mm
         self.drift_mm_s = eff.drift_mm_s
         self.misalignment = camera_params(self.truth)
+        self.unmodelled = UnmodelledSet.of(config.unmodelled, self.nseg)
         self._res = encoder_resolutions(self.sensors.encoder)
         sv = config.servo
         self._tau_s = sv.time_constant_s
@@ -140,6 +145,8 @@ class SimulatedPlant:
         self._drive = np.zeros(4)  # q1, q2 (mm), rot (deg), ins (mm): the true drive positions
         self._setpoint = np.zeros(4)
         self._q_tendon = np.zeros(self.nseg)  # tendon displacement at the catheter (mm)
+        self._q_play = np.zeros(self.nseg)  # after the backlash play, before the sheath hysteresis (mm)
+        self._sheath_lag = np.zeros(self.nseg)  # lag of the sheath hysteresis (mm)
         self._dirs = DirectionTracker(self.nseg, DIRECTION_DEADBAND_MM)
         self._tau = None
         self._eval_key = None  # (q_tendon, dirs) of the cached evaluation
@@ -182,7 +189,7 @@ class SimulatedPlant:
                 break
             self._integrate(t_frame)
             pose, T = self._evaluate()
-            self.camera.take(t_frame, pose)
+            self.camera.take(t_frame, self._camera_view(pose))
             self.frame_truth.append((t_frame, pose.copy(), T.copy()))
             self._frame_k += 1
         self._integrate(t_s)
@@ -192,9 +199,29 @@ class SimulatedPlant:
             dt = min(self.dt_s, t_s - self.t_s)
             self._drive = servo_step(self._drive, self._setpoint, dt, self._tau_s, self._vmax)
             self.t_s = t_s if t_s - self.t_s - dt < 1e-12 else self.t_s + dt
-            q_in = self._drive[: self.nseg] + self.drift_mm_s * self.t_s
-            self._q_tendon = play_step(self._q_tendon, q_in, self.backlash_mm)
+            q_drive = self._drive[: self.nseg]
+            q_in = q_drive + self.unmodelled.transmission_mm(q_drive) + self.drift_mm_s * self.t_s
+            q_prev = self._q_play
+            self._q_play = play_step(q_prev, q_in, self.backlash_mm)
+            if self.unmodelled.has_hysteresis:
+                u = self.unmodelled
+                self._sheath_lag = hysteresis_step(self._sheath_lag, q_prev, self._q_play, u.hyst_lag_mm, u.hyst_length_mm)
+            self._q_tendon = self._q_play - self._sheath_lag
             self._dirs.update(self._q_tendon)
+
+    def _camera_view(self, pose_base: np.ndarray) -> np.ndarray:
+        """The base-frame pose to expose so that the camera reports its distorted image.
+
+        The camera maps through its misalignment (``camera_from_base``); a lens distortion
+        acts on the image, after it: the pose is mapped to the image, distorted, and mapped
+        back, so that the camera's own map lands on the distorted image.
+        """
+        lens = self.unmodelled.lens
+        if lens is None:
+            return pose_base
+        cam = camera_from_base(pose_base[0], pose_base[1], pose_base[2], *self.misalignment)
+        img = distort(lens, *cam)
+        return np.array([float(v) for v in base_from_camera(*img, *self.misalignment)])
 
     # ---- the catheter (quasi-static, lazily evaluated) ----------------------------------
     def _key(self):
