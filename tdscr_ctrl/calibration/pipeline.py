@@ -37,7 +37,9 @@ from .fit import FitResult, FitSettings, Noise, fit, residuals
 from .holdout import Split, time_blocks
 from .sampling import Sampling, detect_sampling
 from .metrics import Metrics, metrics
+from .noise_floor import NoiseFloor, noise_floor, verdict
 from .structure import StructureTest
+from ..sensor_spec import SensorSpec
 
 MIN_ROWS = 60  #: usable rows (with a camera pose) a calibration needs at the least
 
@@ -54,6 +56,8 @@ class CalibrationSettings:
     use_tension: bool = True  #: use T1_N, T2_N when the data has them
     sampling: Sampling | None = None  #: rows as settled poses or a stream (None: detect, see sampling.py)
     search: SearchSettings = field(default_factory=SearchSettings)
+    sensors: SensorSpec | None = None  #: the camera's described noise (``--sensors FILE``), or None
+    sensors_source: str = ""  #: where ``sensors`` came from (reported)
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,8 @@ class CalibrationResult:
     timings: dict[str, float]
     variant: str = "improved"
     sampling: str = "stream"
+    noise_floor: NoiseFloor | None = None  #: the camera noise from the sensors and the data
+    residual_vs_noise: dict = field(default_factory=dict)  #: held-out residual against the floor (noise_floor.verdict)
 
 
 def _usable_rows(data: MeasuredData, settings: CalibrationSettings) -> tuple[np.ndarray, dict]:
@@ -168,6 +174,7 @@ def calibrate(
     timings: dict[str, float] = {}
     usable, info = _usable_rows(data, settings)
     check_enough(data, usable, settings)
+    floor = noise_floor(data, settings.sensors, settings.sensors_source)
     say(f"data: {info['rows_read']} rows, {info['rows_usable']} with a camera pose"
         f" ({info['rows_skipped_nan']} skipped: NaN)")
     split = time_blocks(usable, settings.n_blocks, settings.holdout_every)
@@ -312,6 +319,8 @@ def calibrate(
         for n in c.param_names:
             v[n] = ev.table[n].neutral
         res[f"without_{c.key}"] = _residual_all(ev, v, usable)
+    vs_noise = verdict(res["calibrated"][held_ok], floor.floor, (final.noise.pos_mm, final.noise.ang_deg))
+    say("   " + vs_noise["text"])
     timings["total_s"] = time.perf_counter() - t_start
     info["evaluations"] = ev.evaluations
     info["jacobian_evaluations"] = ev.jacobian_evaluations
@@ -319,7 +328,7 @@ def calibrate(
         f" heading MAE {before.ang_mae_deg:.3f} -> {after.ang_mae_deg:.3f} deg")
     return CalibrationResult(
         calibrated, desc, effects, nominal, ident, before, after, stages, search, final, split, info, res, features,
-        outlier_rows, timings["total_s"], timings, settings.variant, sampling,
+        outlier_rows, timings["total_s"], timings, settings.variant, sampling, floor, vs_noise,
     )
 
 

@@ -77,6 +77,8 @@ def report_dict(res: CalibrationResult, data_path: str, model_path: str, out_mod
         "identifiability": res.identifiability,
         "noise": {"pos_mm": res.final_fit.noise.pos_mm, "ang_deg": res.final_fit.noise.ang_deg,
                   "T_N": res.final_fit.noise.T_N},
+        "noise_floor": None if res.noise_floor is None else res.noise_floor.as_dict(),
+        "residual_vs_noise": res.residual_vs_noise,
         "search": rounds,
         "dropped_by_backward_check": list(res.search.dropped),
         "timing_s": res.timings,
@@ -229,6 +231,25 @@ def _fmt(v: float, sd: float | None = None) -> str:
     return s
 
 
+def _noise_lines(rep: dict) -> list[str]:
+    nf, vs = rep.get("noise_floor"), rep.get("residual_vs_noise") or {}
+    if nf is None:
+        return []
+    L = ["## Noise floor", "", "| estimate | position (mm, 1 sd per axis) | heading (deg) | from |", "|---|---|---|---|"]
+    for k in ("sensor", "repeated_rows", "differences"):
+        e = nf.get(k)
+        if e is None:
+            L.append(f"| {k.replace('_', ' ')} | - | - | not available from this data |" if k != "sensor"
+                     else "| sensor | - | - | no sensor description given (--sensors FILE) |")
+        else:
+            L.append(f"| {k.replace('_', ' ')} | {_fmt(e['pos_mm'])} | {_fmt(e['ang_deg'])} | {e['note']} |")
+    L.append("")
+    if vs.get("text"):
+        L.append(f"**Held-out residual against the noise floor:** {vs['text']}.")
+        L.append("")
+    return L
+
+
 def report_markdown(rep: dict, figures: dict[str, str]) -> str:
     red = rep["held_out"]["reduction"]
     L = [f"# Calibration report: {Path(rep['data']['path']).name}", ""]
@@ -247,6 +268,7 @@ def report_markdown(rep: dict, figures: dict[str, str]) -> str:
     L.append("")
     L.append("`before` in report.json is *as given*, `after` is *calibrated* (fitted on the training blocks only).")
     L.append("")
+    L.extend(_noise_lines(rep))
     L.append("## Effects found")
     L.append("")
     found = [e for e in rep["effects"] if e["name"] != "unexplained"]
