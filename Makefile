@@ -26,8 +26,8 @@ demo: $(STAMP)
 # calibrate the description on what was measured, follow with the calibrated description.
 demo-calibrated: $(STAMP)
 	mkdir -p logs/calibration
-	$(BIN)/tdscr simulate models/plants/default.toml --excite 240 --seed 11 --out logs/calibration/data.csv
-	$(BIN)/tdscr calibrate logs/calibration/data.csv --model models/paper_prototype.toml --out logs/calibration
+	$(BIN)/tdscr simulate --plant models/plants/default.toml --excite 240 --seed 11 --out logs/calibration/data.csv
+	$(BIN)/tdscr calibrate logs/calibration/data.csv --model models/paper_prototype.toml --out-dir logs/calibration
 	$(BIN)/tdscr follow planners/paper_path.toml --model logs/calibration/model.toml
 
 # The fast suite (slow-marked tests skipped); test-all runs every test.

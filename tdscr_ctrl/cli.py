@@ -33,23 +33,45 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def version() -> str:
+    """The installed package's version (``unknown`` when run from a tree that is not installed)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as _version
+
+    try:
+        return _version("tdscr-ctrl")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def build_parser(name: str):
+    """The argument parser of one verb (``tdscr <name>``); tests/test_cli_convention.py walks every verb's."""
+    module_name, help_ = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    cmd = argparse.ArgumentParser(prog=f"tdscr {name}", description=getattr(module, "DESCRIPTION", help_))
+    module.add_arguments(cmd)
+    return module, cmd
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RERUN_ANALYTICS", "false")  # the project never sends rerun analytics
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="tdscr", description="tdscr-ctrl: model, control and calibration of a TDSCR")
+    parser.add_argument("--version", action="version", version=f"tdscr {version()}",
+                        help="print the version of tdscr-ctrl and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, add_help=False)
     if not argv or argv[0] in ("-h", "--help"):
         parser.print_help()
         return 0
+    if argv[0] == "--version":
+        print(f"tdscr {version()}")
+        return 0
     name = argv[0]
     if name not in COMMANDS:
         parser.error(f"unknown command {name!r}; see 'tdscr --help'")
-    module_name, help_ = COMMANDS[name]
-    module = importlib.import_module(module_name)
-    cmd = argparse.ArgumentParser(prog=f"tdscr {name}", description=getattr(module, "DESCRIPTION", help_))
-    module.add_arguments(cmd)
+    module, cmd = build_parser(name)
     args = cmd.parse_args(argv[1:])
     try:
         return int(module.run(args) or 0)

@@ -21,7 +21,7 @@ def _read(path):
 
 def test_fk_reproduces_the_reference_csv(reference_csv, tmp_path):
     out = tmp_path / "fk.csv"
-    assert main(["fk", MODEL, "--in", str(reference_csv), "--out", str(out)]) == 0
+    assert main(["fk", "--model", MODEL, "--in", str(reference_csv), "--out", str(out)]) == 0
     ref, got = _read(reference_csv), _read(out)
     assert len(got) == len(ref)
     for r, g in zip(ref, got):
@@ -34,7 +34,7 @@ def test_fk_adds_columns_and_keeps_others(tmp_path):
     inp = tmp_path / "in.csv"
     inp.write_text("t_s,q1_mm,q2_mm,dir1,dir2\n0.0,1.0,-0.5,1,-1\n0.1,1.2,-0.4,1,1\n")
     out = tmp_path / "out.csv"
-    assert main(["fk", MODEL, "--in", str(inp), "--out", str(out), "--variant", "pcc"]) == 0
+    assert main(["fk", "--model", MODEL, "--in", str(inp), "--out", str(out), "--variant", "pcc"]) == 0
     rows = _read(out)
     assert list(rows[0]) == ["t_s", "q1_mm", "q2_mm", "dir1", "dir2", "x_mm", "y_mm", "phi_deg", "T1_N", "T2_N"]
     assert rows[1]["t_s"] == "0.1"
@@ -52,36 +52,36 @@ def test_fk_adds_columns_and_keeps_others(tmp_path):
 def test_fk_bad_input_is_a_clear_error(tmp_path, capsys, text, message):
     inp = tmp_path / "bad.csv"
     inp.write_text(text)
-    assert main(["fk", MODEL, "--in", str(inp), "--out", str(tmp_path / "o.csv")]) == 2
+    assert main(["fk", "--model", MODEL, "--in", str(inp), "--out", str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert message in err and "bad.csv" in err
     assert not (tmp_path / "o.csv").exists()
 
 
 def test_ik_one_target_and_unreachable_flag(capsys):
-    assert main(["ik", MODEL, "--x", "20", "--phi", "45"]) == 0
+    assert main(["ik", "--model", MODEL, "--x", "20", "--phi", "45"]) == 0
     out = capsys.readouterr().out
     row = [ln for ln in out.splitlines() if ln.strip().startswith("fast")]
     assert len(row) == 1 and " yes " in row[0] and "converged" in row[0]
-    assert main(["ik", MODEL, "--x", "80", "--phi", "0", "--solver", "paper"]) == 0
+    assert main(["ik", "--model", MODEL, "--x", "80", "--phi", "0", "--solver", "paper"]) == 0
     out = capsys.readouterr().out
     assert " NO " in out and "NOT reachable" in out
 
 
 def test_ik_any_dirs_reaches_the_grid_pose_out_of_reach_from_the_straight_catheter(capsys):
-    assert main(["ik", MODEL, "--x", "40", "--phi", "-45"]) == 0
+    assert main(["ik", "--model", MODEL, "--x", "40", "--phi", "-45"]) == 0
     assert " NO " in capsys.readouterr().out
-    assert main(["ik", MODEL, "--x", "40", "--phi", "-45", "--any-dirs"]) == 0
+    assert main(["ik", "--model", MODEL, "--x", "40", "--phi", "-45", "--any-dirs"]) == 0
     row = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("fast")]
     assert len(row) == 1 and " yes " in row[0] and row[0].split()[5:7] == ["1", "1"]  # q2 < 0 arriving pulled
-    assert main(["ik", MODEL, "--x", "40", "--phi", "-45", "--any-dirs", "--dirs", "1", "1"]) == 2
+    assert main(["ik", "--model", MODEL, "--x", "40", "--phi", "-45", "--any-dirs", "--dirs", "1", "1"]) == 2
     assert "give one of the two" in capsys.readouterr().err
 
 
 def test_ik_task_table_and_csv(tmp_path, capsys):
     out_csv = tmp_path / "ik.csv"
     task = str(ROOT / "planners" / "pose_grid.toml")
-    assert main(["ik", MODEL, "--task", task, "--warm", "--csv", str(out_csv)]) == 0
+    assert main(["ik", "--model", MODEL, "--task", task, "--warm", "--out", str(out_csv)]) == 0
     out = capsys.readouterr().out
     assert "pose_grid" in out
     rows = _read(out_csv)
@@ -94,10 +94,10 @@ def test_ik_task_table_and_csv(tmp_path, capsys):
 
 
 def test_ik_3d_and_mode_II(capsys):
-    assert main(["ik", MODEL, "--position", "20", "10", "80", "--direction", "0.3", "0.15", "1"]) == 0
+    assert main(["ik", "--model", MODEL, "--position", "20", "10", "80", "--direction", "0.3", "0.15", "1"]) == 0
     out = capsys.readouterr().out
     assert "rot_deg" in out and "out_of_plane_deg" in out
-    assert main(["ik", MODEL, "--x", "30", "--phi", "20", "--mode", "II", "--q-held", "1.2"]) == 0
+    assert main(["ik", "--model", MODEL, "--x", "30", "--phi", "20", "--mode", "II", "--q-held", "1.2"]) == 0
     out = capsys.readouterr().out
     assert "1.2000" in out and "mode II" in out
 
@@ -109,13 +109,13 @@ def test_ik_3d_and_mode_II(capsys):
     (["--x", "10", "--phi", "0", "--task", "planners/pose_grid.toml"], "exactly one target"),
 ])
 def test_ik_bad_input(capsys, argv, message):
-    assert main(["ik", MODEL, *argv]) == 2
+    assert main(["ik", "--model", MODEL, *argv]) == 2
     assert message in capsys.readouterr().err
 
 
 def test_workspace_command_writes_png_and_csv(tmp_path, capsys):
     d = tmp_path / "ws"
-    assert main(["workspace", MODEL, "--out", str(d), "--heading-step", "3", "--samples", "21", "--no-compile",
+    assert main(["workspace", "--model", MODEL, "--out-dir", str(d), "--heading-step", "3", "--samples", "21", "--no-compile",
                  "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "paper" in out and "dexterity > 0.5" in out and "[-60, 60]" in out

@@ -34,7 +34,7 @@ def test_predict_writes_one_row_per_input_row(tmp_path, capsys):
 
     write_description(truth, model, "truth of the test data")
     out = tmp_path / "pred.csv"
-    assert cli.main(["predict", str(model), str(src), "--out", str(out)]) == 0
+    assert cli.main(["predict", str(src), "--model", str(model), "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "1 input rows skipped" in text and "position MAE" in text
     pred = read_measured(out)
@@ -75,7 +75,7 @@ def test_predict_rejects_a_bad_model_file(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\n')
     data = write_measured(tmp_path / "d.csv", synthesize(load_description(MODEL), 10, seed=1))
-    assert cli.main(["predict", str(bad), str(data), "--out", str(tmp_path / "p.csv")]) == 2
+    assert cli.main(["predict", str(data), "--model", str(bad), "--out", str(tmp_path / "p.csv")]) == 2
     assert "missing" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["predict", str(bad)])

@@ -448,7 +448,7 @@ def test_inspect_command_prints_summary_and_writes_csv_and_plot(tmp_path, paper_
     from tdscr_ctrl.cli import main
 
     path = _small_run(tmp_path, paper_desc)
-    assert main(["inspect", str(path), "--csv", str(tmp_path / "m.csv"), "--plot", str(tmp_path / "p.png")]) == 0
+    assert main(["inspect", str(path), "--out", str(tmp_path / "m.csv"), "--plot", str(tmp_path / "p.png")]) == 0
     out = capsys.readouterr().out
     assert "tip error" in out and "inside corridor" in out and "dropouts" in out
     assert len(read_measured(tmp_path / "m.csv")) > 0 and (tmp_path / "p.png").stat().st_size > 10_000

@@ -115,8 +115,8 @@ def test_tdscr_simulate_writes_a_conventions_file_and_a_recording(tmp_path, caps
     out = tmp_path / "data.csv"
     logs = tmp_path / "logs"
     rc = cli.main([
-        "simulate", str(PLANTS / "default.toml"), "--excite", "3", "--out", str(out),
-        "--rate-hz", "100", "--seed", "3", "--quiet", "--logs-dir", str(logs),
+        "simulate", "--plant", str(PLANTS / "default.toml"), "--excite", "3", "--out", str(out),
+        "--rate-hz", "100", "--seed", "3", "--quiet", "--logs", str(logs),
     ])
     assert rc == 0
     text = capsys.readouterr().out
@@ -129,6 +129,6 @@ def test_tdscr_simulate_writes_a_conventions_file_and_a_recording(tmp_path, caps
     rrd = list(logs.glob("*_simulate_default.rrd"))
     assert len(rrd) == 1 and rrd[0].stat().st_size > 0
     # bad input: a clear error, exit 2, nothing written
-    rc = cli.main(["simulate", str(PLANTS / "default.toml"), "--excite", "0", "--out", str(tmp_path / "x.csv")])
+    rc = cli.main(["simulate", "--plant", str(PLANTS / "default.toml"), "--excite", "0", "--out", str(tmp_path / "x.csv")])
     assert rc == 2 and not (tmp_path / "x.csv").exists()
     assert "--excite" in capsys.readouterr().err

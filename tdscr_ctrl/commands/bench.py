@@ -17,9 +17,16 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--only", nargs="+", choices=list(SECTIONS), help="run only these sections")
+    from ._options import add_out, add_quiet
+
+    p.add_argument("--only", nargs="+", choices=list(SECTIONS), metavar="SECTION",
+                   help=f"run only these sections ({', '.join(SECTIONS)})")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, noisier figures)")
-    p.add_argument("--json", metavar="OUT", help="also write all rows as JSON to OUT ('-' for stdout only)")
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE.json",
+                   help="print all rows as JSON on stdout, the table on stderr (the old '--json FILE.json' writes "
+                        "FILE.json: use --out)")
+    add_out(p, "FILE.json", "also write all rows as JSON to FILE.json")
+    add_quiet(p)
 
 
 def machine() -> dict:
@@ -57,12 +64,11 @@ def run(args) -> int:
             note = f"  [{r.note}]" if r.note else ""
             print(f"  {r.name:<58} {_fmt(r.median):>10} {r.unit:<6}{p95}{n}{ratio}{note}", file=log)
         rows.extend(section_rows)
-    if args.json:
-        payload = {"machine": info, "rows": [r.as_dict() for r in rows]}
-        text = json.dumps(payload, indent=2)
-        if to_stdout_json:
-            print(text)
-        else:
-            with open(args.json, "w") as f:
-                f.write(text)
+    payload = {"machine": info, "rows": [r.as_dict() for r in rows]}
+    text = json.dumps(payload, indent=2)
+    if to_stdout_json:
+        print(text)
+    for out in {args.out, None if to_stdout_json else args.json} - {None}:
+        with open(out, "w") as f:
+            f.write(text + "\n")
     return 0

@@ -1,4 +1,4 @@
-"""``tdscr fk MODEL --in FILE.csv --out OUT.csv``: forward kinematics on a CSV of tendon inputs.
+"""``tdscr fk --model MODEL --in FILE.csv --out OUT.csv``: forward kinematics on a CSV of tendon inputs.
 
 Input columns ``q1_mm, q2_mm, dir1, dir2`` (as in shared/reference/*.csv; other columns are
 kept). Output: the same rows and columns plus ``x_mm, y_mm, phi_deg, T1_N, T2_N`` (replaced
@@ -20,11 +20,13 @@ OUT_COLUMNS = ("x_mm", "y_mm", "phi_deg", "T1_N", "T2_N")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("model", metavar="MODEL", help="catheter description, e.g. models/paper_prototype.toml")
-    p.add_argument("--in", dest="inp", metavar="FILE.csv", required=True, help="input CSV (q1_mm,q2_mm,dir1,dir2)")
-    p.add_argument("--out", metavar="OUT.csv", required=True, help="output CSV")
-    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
-                   help="tension propagation model (default improved)")
+    from ._options import add_model, add_out, add_variant
+
+    add_model(p, default=None, positional_alias=True)
+    p.add_argument("--in", dest="inp", metavar="FILE.csv", required=True,
+                   help="input CSV with columns q1_mm, q2_mm, dir1, dir2 (other columns are kept)")
+    add_out(p, "OUT.csv", "output CSV: the input rows with x_mm, y_mm, phi_deg, T1_N, T2_N", required=True)
+    add_variant(p)
 
 
 def read_inputs(path: Path):
@@ -79,7 +81,9 @@ def run(args) -> int:
     out = Path(args.out)
     if not out.parent.exists():
         raise InputError(f"--out: the directory {out.parent} does not exist")
-    desc = load_description(args.model)
+    from ._options import model_path
+
+    desc = load_description(model_path(args))
     header, rows, q, d = read_inputs(Path(args.inp))
     model = build_model(desc, args.variant)
     if model.nseg != 2:
@@ -97,7 +101,7 @@ def run(args) -> int:
     values = {"x_mm": res["x_mm"], "y_mm": res["y_mm"], "phi_deg": res["phi_deg"],
               "T1_N": res["T_N"][:, 0], "T2_N": res["T_N"][:, 1]}
     with open(out, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
         w.writeheader()
         for i, r in enumerate(rows):
             row = dict(r)

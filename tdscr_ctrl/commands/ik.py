@@ -1,4 +1,4 @@
-"""``tdscr ik MODEL``: inverse kinematics of one target or a task file, printed as a table.
+"""``tdscr ik --model MODEL``: inverse kinematics of one target or a task file, printed as a table.
 
 Targets: ``--x MM --phi DEG`` (in-plane), ``--task planners/pose_grid.toml`` (a pose set),
 or ``--position X Y Z --direction DX DY DZ`` (3-D: q1, q2, rot, ins). Every row says
@@ -20,24 +20,29 @@ SOLVER_CHOICES = ("fast", "paper", "ipopt", "all")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("model", metavar="MODEL", help="catheter description, e.g. models/paper_prototype.toml")
+    from ._options import add_model, add_out, add_variant
+
+    add_model(p, default=None, positional_alias=True)
     g = p.add_argument_group("target (one of)")
-    g.add_argument("--x", type=float, metavar="MM", help="lateral tip offset x (mm), with --phi")
-    g.add_argument("--phi", type=float, metavar="DEG", help="tip heading phi (deg), with --x")
+    g.add_argument("--x", type=float, metavar="MM", help="lateral tip offset x, with --phi [mm]")
+    g.add_argument("--phi", type=float, metavar="DEG", help="tip heading phi, with --x [deg]")
     g.add_argument("--task", metavar="FILE.toml", help="a pose_set task, e.g. planners/pose_grid.toml")
-    g.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"), help="3-D tip position (mm)")
-    g.add_argument("--direction", type=float, nargs=3, metavar=("DX", "DY", "DZ"), help="3-D approach direction")
-    p.add_argument("--solver", choices=SOLVER_CHOICES, default="fast", help="IK solver (default fast; all = each)")
-    p.add_argument("--mode", choices=("I", "II"), default="I", help="I: both segments; II: distal only")
-    p.add_argument("--q-held", type=float, metavar="MM", help="mode II: held proximal tendon displacement (mm)")
-    p.add_argument("--dirs", type=int, nargs=2, metavar=("D1", "D2"), help="fixed tendon motion directions (+1/-1)")
+    g.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"), help="3-D tip position [mm]")
+    g.add_argument("--direction", type=float, nargs=3, metavar=("DX", "DY", "DZ"),
+                   help="3-D approach direction (any length) [dimensionless]")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, default="fast",
+                   help="IK solver (default: %(default)s; all = each in turn)")
+    p.add_argument("--mode", choices=("I", "II"), default="I", help="I: both segments; II: distal only (default: I)")
+    p.add_argument("--q-held", type=float, metavar="MM", help="mode II: held proximal tendon displacement [mm]")
+    p.add_argument("--dirs", type=int, nargs=2, metavar=("D1", "D2"),
+                   help="fixed tendon motion directions, +1 pulled / -1 released [dimensionless]")
     p.add_argument("--any-dirs", action="store_true",
                    help="where a target is out of reach from the straight catheter, try the other tendon directions "
                         "(a tendon arriving pulled bends its segment more: it goes past its q and comes back)")
     p.add_argument("--warm", action="store_true", help="task: warm-start each pose from the previous solution")
-    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved")
-    p.add_argument("--rot-hint", type=float, metavar="DEG", help="3-D: preferred rotation between equal solutions")
-    p.add_argument("--csv", metavar="OUT.csv", help="also write the table as CSV")
+    add_variant(p)
+    p.add_argument("--rot-hint", type=float, metavar="DEG", help="3-D: preferred rotation between equal solutions [deg]")
+    add_out(p, "OUT.csv", "also write the table as CSV", aliases=("--csv",))
 
 
 def _targets(args):
@@ -86,7 +91,9 @@ def run(args) -> int:
         raise InputError("3-D targets are solved in mode I with directions from sign(q)")
     if args.dirs and args.any_dirs:
         raise InputError("--dirs fixes the directions, --any-dirs searches them: give one of the two")
-    desc = load_description(args.model)
+    from ._options import model_path
+
+    desc = load_description(model_path(args))
     from ..model import build_model
 
     model = build_model(desc, args.variant)
@@ -111,7 +118,7 @@ def run(args) -> int:
                              r.phi_deg, r.pos_error_mm, r.ang_error_deg, r.iterations, r.solve_time_s * 1e3,
                              "yes" if r.reachable else "NO", r.status])
     else:
-        header = ["solver", "X_t", "Y_t", "Z_t", "q1_mm", "q2_mm", "rot_deg", "ins_mm", "X_mm", "Y_mm", "Z_mm",
+        header = ["solver", "X_t_mm", "Y_t_mm", "Z_t_mm", "q1_mm", "q2_mm", "rot_deg", "ins_mm", "X_mm", "Y_mm", "Z_mm",
                   "pos_err_mm", "ang_err_deg", "out_of_plane_deg", "time_ms", "reachable", "status"]
         (pos, d), = targets
         for s in solvers:
@@ -125,10 +132,10 @@ def run(args) -> int:
     bad = sum(1 for r in rows if r[-2] == "NO")
     if bad:
         print(f"{bad} of {len(rows)} row(s) NOT reachable: the closest pose within the limits is shown, with its error")
-    if args.csv:
-        out = Path(args.csv)
+    if args.out:
+        out = Path(args.out)
         if not out.parent.exists():
-            raise InputError(f"--csv: the directory {out.parent} does not exist")
+            raise InputError(f"--out: the directory {out.parent} does not exist")
         with open(out, "w", newline="") as f:
             w = csv.writer(f, lineterminator="\n")
             w.writerow(header)

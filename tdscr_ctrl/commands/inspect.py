@@ -6,15 +6,18 @@ DESCRIPTION = (
     "Read a recorded run back through rerun's own API and print its summary: tracking error "
     "(MAE, max, p95 of the tip and heading errors), time inside the corridor, estimation error "
     "against the simulated truth, solver timings and statuses, camera samples, dropouts and "
-    "rejected outliers, safety clips and refusals. --csv writes the run's encoder and camera "
+    "rejected outliers, safety clips and refusals. --out writes the run's encoder and camera "
     "data as measured data (shared CONVENTIONS format), ready for `tdscr calibrate`."
 )
 
 
 def add_arguments(p) -> None:
+    from ._options import add_json, add_out, add_plot
+
     p.add_argument("run", metavar="RUN.rrd", help="the recording (logs/<UTC time>_<task>.rrd)")
-    p.add_argument("--csv", metavar="OUT.csv", help="write the measured data (CONVENTIONS format) here")
-    p.add_argument("--plot", metavar="OUT.png", help="also draw tip pose, errors and solver time over the run")
+    add_out(p, "OUT.csv", "write the run's measured data (CONVENTIONS format) to OUT.csv", aliases=("--csv",))
+    add_plot(p, "tip pose, errors and solver time over the run")
+    add_json(p, "the task report, the verdict and the summary")
 
 
 def run(args) -> int:
@@ -23,9 +26,9 @@ def run(args) -> int:
 
     rec = read_run(args.run)
     print(summarize(rec).format())
-    if args.csv:
+    if args.out:
         data = measured_data(rec)
-        out = export_csv(rec, args.csv)
+        out = export_csv(rec, args.out)
         print(f"wrote {len(data)} camera samples as measured data to {out}"
               + "".join(f"\n  ({n})" for n in data.notes))
     if args.plot:

@@ -15,14 +15,18 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("task", help="task file, e.g. planners/paper_path.toml")
-    p.add_argument("--model", default="models/paper_prototype.toml", help="catheter description")
+    from ._options import add_model, add_out, add_quiet, add_variant
+
+    p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
+    add_model(p)
     p.add_argument("--ins-stroke", type=float, metavar="MM",
-                   help="insertion stroke of the controller's description [0, MM] mm instead of the file's "
-                        "(the filed 150 mm is ASSUMED; the rings need more)")
-    p.add_argument("--variant", default="improved", choices=("improved", "simplified", "pcc"))
-    p.add_argument("--out", help="trajectory file (default: logs/<task>_trajectory.csv; the plot beside it)")
-    p.add_argument("--knot-dt", type=float, default=0.1, help="time between knots, s (default: %(default)s)")
+                   help="insertion stroke of the controller's description, [0, MM] instead of the file's "
+                        "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
+    add_variant(p)
+    add_out(p, "FILE.csv", "trajectory file (default: logs/<task>_trajectory.csv; the plot beside it, .png)")
+    p.add_argument("--knot-dt", type=float, default=0.1, metavar="S",
+                   help="time between knots [s] (default: %(default)s)")
+    add_quiet(p)
 
 
 def run(args) -> int:
@@ -32,8 +36,10 @@ def run(args) -> int:
     from ..trajopt import TrajoptSettings, plan_task, plot_plan, write_trajectory
     from .follow import with_ins_stroke
 
+    from ._options import model_path
+
     task = load_task(args.task)
-    model = build_model(with_ins_stroke(load_description(args.model), args.ins_stroke), args.variant)
+    model = build_model(with_ins_stroke(load_description(model_path(args)), args.ins_stroke), args.variant)
     st = TrajoptSettings(knot_dt_s=args.knot_dt)
     print(f"tdscr plan {args.task}: {task.name!r} on {model.desc.name} ({args.variant})", flush=True)
     res = plan_task(task, model, st, progress=lambda m: print(m, flush=True))

@@ -1,4 +1,4 @@
-"""``tdscr predict MODEL DATA.csv --out PRED.csv``: predicted tip poses of a description on a data file.
+"""``tdscr predict DATA.csv --model MODEL --out PRED.csv``: predicted tip poses of a description on a data file.
 
 One output row per input row (rows the reader had to skip for a NaN encoder or time value
 are counted and reported), directions from the row order, every effect of the description
@@ -21,11 +21,13 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("model", metavar="MODEL", help="a description, e.g. DIR/model.toml from tdscr calibrate")
+    from ._options import add_model, add_out, add_variant
+
+    add_model(p, default=None, help_="a description, e.g. DIR/model.toml from tdscr calibrate",
+              positional_alias=True)  # the old 'tdscr predict MODEL DATA' (before DATA: argparse fills it first)
     p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
-    p.add_argument("--out", metavar="PRED.csv", required=True, help="predictions to write")
-    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
-                   help="tension propagation model (default: improved)")
+    add_out(p, "PRED.csv", "predictions to write", required=True)
+    add_variant(p)
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
                    help="how the rows were sampled: one per settled pose, or a stream of frames (default: detect;"
                         " matters only for a drift effect, see README.md)")
@@ -39,6 +41,9 @@ def run(args) -> int:
     from ..data import write_measured
     from ..description import load_description
 
+    from ._options import model_path
+
+    args.model = model_path(args)
     desc = load_description(args.model)
     data = read_data(args.data)
     sampling = None if args.rows == "auto" else args.rows

@@ -18,13 +18,15 @@ def add_arguments(p) -> None:
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    help="override one filter setting (TOML value); repeatable")
     p.add_argument("--no-write", action="store_true", help="only compare, write no recording")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
 def run(args) -> int:
     from ..recording.replay import parse_override, replay_run
 
     overrides = dict(parse_override(s) for s in args.set)
-    result = replay_run(args.run, out=args.out, overrides=overrides, write=not args.no_write, progress=True)
+    result = replay_run(args.run, out=args.out, overrides=overrides, write=not args.no_write,
+                         progress=not args.quiet)
     print(result.format())
     if not overrides and result.compared and not result.identical:
         print("replay does NOT reproduce the recorded estimates with the recorded settings")

@@ -1,4 +1,4 @@
-"""``tdscr simulate PLANT --excite N --out DATA.csv``: measured data from a simulated plant.
+"""``tdscr simulate --plant PLANT --excite N --out DATA.csv``: measured data from a simulated plant.
 
 Drives the plant through the safety layer with a quasi-static excitation of N poses
 (both tendons, both directions, reversals, the full admissible range), writes the
@@ -11,6 +11,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ._options import SUPPRESS
+
 DESCRIPTION = (
     "Drive a simulated plant (models/plants/*.toml) through a quasi-static excitation of N poses "
     "through the safety layer and write the measured data (encoders + camera, CONVENTIONS format). "
@@ -19,19 +21,23 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("plant", metavar="PLANT", help="plant file, e.g. models/plants/default.toml")
-    p.add_argument("--excite", metavar="N", type=int, required=True, help="number of excitation poses")
-    p.add_argument("--out", metavar="DATA.csv", required=True, help="measured-data CSV to write")
-    p.add_argument("--seed", metavar="S", type=int, default=None, help="seed of the sensor noise (default: the file's)")
-    p.add_argument("--rate-hz", type=float, default=200.0, help="control (setpoint and encoder) rate, default 200 Hz")
+    from ._options import add_logs, add_model, add_out, add_plant, add_quiet, add_rate_hz, add_seed
+
+    add_plant(p, positional_alias=True)
+    p.add_argument("--excite", metavar="N", type=int, required=True, help="number of excitation poses [poses]")
+    add_out(p, "DATA.csv", "measured-data CSV to write", required=True)
+    add_seed(p)
+    add_rate_hz(p, default=200.0)
     p.add_argument("--sample", choices=("settled", "frames"), default="settled",
                    help="one row per settled pose (default) or one row per camera frame")
-    p.add_argument("--speed-mm-s", type=float, default=None, help="tendon setpoint speed between poses (default 2)")
-    p.add_argument("--description", metavar="DESC.toml", default=None,
-                   help="description whose limits the safety layer enforces (default: the plant's nominal one)")
+    p.add_argument("--speed-mm-s", type=float, default=None, metavar="MM_S",
+                   help="tendon setpoint speed between poses [mm/s] (default: 2)")
+    add_model(p, default=None, help_="description whose limits the safety layer enforces "
+                                     "(default: the plant's nominal one)")
+    p.add_argument("--description", dest="model", help=SUPPRESS)
     p.add_argument("--no-tension", action="store_true", help="leave out the T1_N, T2_N columns")
-    p.add_argument("--logs-dir", default="logs", help="where the run's recording goes (default logs/)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_logs(p)
+    add_quiet(p)
 
 
 def run(args) -> int:
@@ -48,8 +54,11 @@ def run(args) -> int:
     out = Path(args.out)
     if not out.parent.exists():
         raise InputError(f"--out: the directory {out.parent} does not exist")
+    from ._options import plant_path
+
+    args.plant = plant_path(args)
     plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
-    desc = load_description(args.description) if args.description else plant.nominal
+    desc = load_description(args.model) if args.model else plant.nominal
     settings = ExcitationSettings(sample=args.sample, with_tension=not args.no_tension)
     if args.speed_mm_s is not None:
         settings = replace(settings, speed_mm_s=args.speed_mm_s)
@@ -64,7 +73,7 @@ def run(args) -> int:
         result = run_excitation(plant, args.excite, settings=settings, description=desc, progress=not args.quiet)
         rec_path = None
     else:
-        with recorder_cls(f"simulate_{plant.name}", logs_dir=args.logs_dir) as rec:
+        with recorder_cls(f"simulate_{plant.name}", logs_dir=args.logs) as rec:
             rec.log_static(desc, plant=_plant_facts(plant, args), task={
                 "kind": "excitation", "poses": args.excite, "sample": args.sample,
                 "speed_mm_s": settings.speed_mm_s, "rate_hz": args.rate_hz, "out": str(out),

@@ -1,4 +1,4 @@
-"""``tdscr workspace MODEL --out DIR``: workspace and dexterity (paper Fig. 6), PNG + CSV + summary."""
+"""``tdscr workspace --model MODEL --out-dir DIR``: workspace and dexterity (paper Fig. 6), PNG + CSV + summary."""
 
 from __future__ import annotations
 
@@ -13,15 +13,19 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("model", metavar="MODEL", help="catheter description, e.g. models/paper_prototype.toml")
-    p.add_argument("--out", metavar="DIR", required=True, help="directory for the PNG and the CSV (created)")
-    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved")
+    from ._options import add_model, add_no_compile, add_out_dir, add_quiet, add_variant
+
+    add_model(p, default=None, positional_alias=True)
+    add_out_dir(p, "folder for the PNG and the CSV", required=True, old_out=True)
+    add_variant(p)
     p.add_argument("--heading-step", type=float, default=0.5, metavar="DEG",
-                   help="heading resolution (deg; divides 360), default 0.5")
-    p.add_argument("--samples", type=int, default=61, help="samples per heading line (default 61)")
-    p.add_argument("--offset-step", type=float, default=1.0, metavar="MM", help="offset bin width (default 1 mm)")
-    p.add_argument("--no-compile", action="store_true", help="evaluate in the CasADi VM (no C compiler needed)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+                   help="heading resolution, divides 360 [deg] (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=61, metavar="N",
+                   help="samples per heading line [samples] (default: %(default)s)")
+    p.add_argument("--offset-step", type=float, default=1.0, metavar="MM",
+                   help="offset bin width [mm] (default: %(default)s)")
+    add_no_compile(p)
+    add_quiet(p)
 
 
 def run(args) -> int:
@@ -42,12 +46,14 @@ def run(args) -> int:
         write_csv,
     )
 
-    out = Path(args.out)
+    from ._options import model_path, out_dir
+
+    out = Path(out_dir(args))
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise InputError(f"--out: cannot create {out}: {exc.strerror or exc}") from None
-    desc = load_description(args.model)
+        raise InputError(f"--out-dir: cannot create {out}: {exc.strerror or exc}") from None
+    desc = load_description(model_path(args))
     model = build_model(desc, args.variant)
     t0 = time.perf_counter()
     bar = tqdm(total=100, desc="workspace", unit="%", file=sys.stderr, disable=args.quiet, leave=False)
