@@ -1,4 +1,4 @@
-"""``tdscr calibrate DATA.csv|RUN.rrd --model MODEL.toml --out DIR``: fit, diagnose, extend, report.
+"""``tdscr calibrate DATA.csv|RUN.rrd --model MODEL.toml --out-dir DIR``: fit, diagnose, extend, report.
 
 Writes DIR/model.toml (the calibrated description, with a provenance header naming the
 data), DIR/report.json (schema in README.md), DIR/report.md and its PNG figures.
@@ -22,15 +22,16 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
+    from ._options import add_model, add_out_dir, add_quiet, add_variant
+
     p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
-    p.add_argument("--model", metavar="MODEL.toml", required=True, help="the description to calibrate")
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (created if missing)")
-    p.add_argument("--variant", choices=("improved", "simplified", "pcc"), default="improved",
-                   help="tension propagation model (default: improved, the paper's eq. 8-12)")
+    add_model(p, default=None, help_="the description to calibrate")
+    add_out_dir(p, "output folder for model.toml, report.json, report.md and figures", required=True, old_out=True)
+    add_variant(p)
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
                    help="how the rows were sampled (default: detect; matters only for drift, see README.md)")
     p.add_argument("--no-tension", action="store_true", help="ignore T1_N, T2_N columns even if present")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    add_quiet(p)
 
 
 def run(args) -> int:
@@ -38,9 +39,12 @@ def run(args) -> int:
     from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
     from ..description import load_description
 
+    from . import _options
+
+    args.model = _options.model_path(args)
     desc = load_description(args.model)
     data = read_data(args.data)
-    out = Path(args.out)
+    out = Path(_options.out_dir(args))
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:

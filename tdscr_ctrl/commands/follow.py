@@ -19,23 +19,26 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("task", help="task file, e.g. planners/paper_path.toml")
-    p.add_argument("--plant", default="models/plants/default.toml", help="simulated plant (default: %(default)s)")
-    p.add_argument("--model", default="models/paper_prototype.toml", help="the controller's catheter description")
+    from ._options import (add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz, add_seed,
+                           add_variant)
+
+    p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
+    add_plant(p)
+    add_model(p, help_="the controller's catheter description")
     p.add_argument("--ins-stroke", type=float, metavar="MM",
-                   help="insertion stroke of the controller's description [0, MM] mm instead of the file's "
-                        "(the filed 150 mm is ASSUMED; the rings need more)")
-    p.add_argument("--variant", default="improved", choices=("improved", "simplified", "pcc"),
-                   help="the controller's model variant (default: %(default)s)")
-    p.add_argument("--trajectory", help="a trajectory written by 'tdscr plan' (default: plan now)")
-    p.add_argument("--rate", type=float, default=250.0, help="control rate in Hz (default: %(default)s)")
-    p.add_argument("--seed", type=int, help="seed of the plant's sensor noise (default: the plant file's)")
+                   help="insertion stroke of the controller's description, [0, MM] instead of the file's "
+                        "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
+    add_variant(p, what="the controller's model")
+    p.add_argument("--trajectory", metavar="FILE.csv", help="a trajectory written by 'tdscr plan' (default: plan now)")
+    add_rate_hz(p)
+    add_seed(p)
     p.add_argument("--qp", choices=("osqp", "qpsolvers"), default="osqp",
                    help="QP backend: one persistent OSQP problem, or qpsolvers (a new problem every step)")
-    p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
-    p.add_argument("--logs", default="logs", help="directory of the recordings (default: %(default)s)")
-    p.add_argument("--no-compile", action="store_true", help="evaluate the MPC linearisation in the CasADi VM")
-    p.add_argument("--plot", metavar="PNG", help="also plot the run (path tasks: the true tip in the corridor)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after this much simulated time [s]")
+    add_logs(p)
+    add_no_compile(p)
+    add_plot(p, "the run (path tasks: the true tip in the corridor)")
+    add_quiet(p)
 
 
 def say(msg: str) -> None:
@@ -63,8 +66,11 @@ def run(args) -> int:
     from ..tasks import load_task
     from ..trajopt import plan_task, read_trajectory
 
-    if not args.rate > 0:
-        raise InputError(f"--rate must be > 0, got {args.rate}")
+    from ._options import model_path, plant_path
+
+    if not args.rate_hz > 0:
+        raise InputError(f"--rate-hz must be > 0, got {args.rate_hz}")
+    args.model, args.plant = model_path(args), plant_path(args)
     task = load_task(args.task)
     desc = with_ins_stroke(load_description(args.model), args.ins_stroke)
     t0 = time.perf_counter()
@@ -82,9 +88,9 @@ def run(args) -> int:
         for n in plan.notes:
             say(f"  note: {n}")
     scorer = task_scorer(task)
-    config = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate, seed=args.seed, logs_dir=args.logs,
+    config = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate_hz, seed=args.seed, logs_dir=args.logs,
                           mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile), duration_s=args.duration)
-    say(f"closed loop at {args.rate:g} Hz for {traj.duration_s if args.duration is None else args.duration:.1f} s "
+    say(f"closed loop at {args.rate_hz:g} Hz for {traj.duration_s if args.duration is None else args.duration:.1f} s "
         f"of simulated time ...")
     res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say)
     wall = res.run.wall_s

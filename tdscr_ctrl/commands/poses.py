@@ -20,15 +20,22 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("task", nargs="?", default="planners/pose_grid.toml", help="pose set (default: %(default)s)")
-    p.add_argument("--plant", default="models/plants/default.toml", help="simulated plant (default: %(default)s)")
-    p.add_argument("--model", default="models/paper_prototype.toml", help="catheter description of the models")
-    p.add_argument("--rate", type=float, default=250.0, help="control rate in Hz (default: %(default)s)")
-    p.add_argument("--seed", type=int, help="seed of the plant's sensor noise (default: the plant file's)")
-    p.add_argument("--settle", type=float, default=2.0, help="dwell at each pose, s (default: %(default)s)")
-    p.add_argument("--average", type=float, default=0.5, help="the tip is averaged over the last this many s")
-    p.add_argument("--logs", default="logs", help="directory of the recordings (default: %(default)s)")
+    from ._options import add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed
+
+    p.add_argument("task", nargs="?", metavar="TASK", default="planners/pose_grid.toml",
+                   help="pose set (default: %(default)s)")
+    add_plant(p)
+    add_model(p, help_="catheter description of the models")
+    add_rate_hz(p)
+    add_seed(p)
+    p.add_argument("--settle", type=float, default=2.0, metavar="S", help="dwell at each pose [s] (default: %(default)s)")
+    p.add_argument("--average", type=float, default=0.5, metavar="S",
+                   help="the tip is averaged over the last this much of each dwell [s] (default: %(default)s)")
+    add_logs(p)
     p.add_argument("--only", choices=("open", "closed"), help="run only the open- or the closed-loop part")
+    add_no_compile(p)
+    add_quiet(p)
+
 
 
 def _fixed_axially(desc):
@@ -95,6 +102,9 @@ def run(args) -> int:
     from ..errors import InputError
     from ..trajopt import TrajoptSettings
 
+    from ._options import model_path, plant_path
+
+    args.model, args.plant = model_path(args), plant_path(args)
     task = load_task(args.task)
     if not isinstance(task, PoseSet):
         raise InputError(f"{args.task}: tdscr poses takes a pose_set task, this one is {type(task).__name__}")
@@ -131,9 +141,9 @@ def run(args) -> int:
                 targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([r.x_mm, r.y_mm, r.phi_deg]),
                                 r.dirs))
             traj, dwells = pose_trajectory(model, targets, args.settle, st)
-            plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate)
+            plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
             safe = SafeActuator(plant.actuator, desc, model=improved)
-            run = open_loop(safe, plant, traj, args.rate, f"pose_grid_open_{variant}", args.logs, desc)
+            run = open_loop(safe, plant, traj, args.rate_hz, f"pose_grid_open_{variant}", args.logs, desc)
             ex, ep = score(run, dwells, poses)
             rows[f"open loop, {variant}"] = (ex, ep, run.recording)
             print(f"  open loop {variant:<10}: position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
@@ -144,8 +154,9 @@ def run(args) -> int:
             targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([float(x), r.y_mm, float(phi)]),
                             r.dirs))
         traj, dwells = pose_trajectory(improved, targets, args.settle, st)
-        mpc = MPCSettings(weight_axial=0.0, weight_heading=0.1)  # axially fixed: x and phi are the pose
-        cfg = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate, seed=args.seed, logs_dir=args.logs,
+        mpc = MPCSettings(weight_axial=0.0, weight_heading=0.1, compile=not args.no_compile)
+        # axially fixed: x and phi are the pose
+        cfg = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate_hz, seed=args.seed, logs_dir=args.logs,
                            mpc=mpc, feedforward_reversals=True)  # an approach past a pose and back, as planned
         res = follow(task, traj, improved, cfg, static={"task": {"kind": "pose_set", "name": task.name,
                                                                  "source": task.source}})
