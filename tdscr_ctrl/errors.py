@@ -40,3 +40,7 @@ class UnreachableError(TdscrError):
     def __init__(self, message: str, closest: Any = None):
         self.closest = closest
         super().__init__(message)
+
+
+class ActuatorError(TdscrError):
+    """The actuator's backend failed (its ``send``/``read`` raised): the safety layer stops commanding it."""

@@ -301,3 +301,131 @@ def test_limits_hold_through_a_coupled_model(coupled, start, cmds):
     out = model.tip_pose(qs, directions_from_sequence(qs, deadband_mm=1e-9))
     assert np.all(np.abs(out["T_N"]) <= np.array(desc.limits.tension_N) * (1 + 1e-9))
     assert np.all(np.abs(out["total_angle_deg"]) <= desc.bending_limit_deg + 1e-6)
+
+
+# ---- backends that lie: glitching encoders, broken clocks, a send that raises ----------------
+class FaultyBackend(FakeBackend):
+    """A backend whose drives follow the setpoint with a lag, and whose sensors and clock fail
+    as a schedule says: per step, (glitch the encoder read by this many mm, clock fault
+    "nan"/"back"/"", raise on send). It keeps every setpoint it accepted with the TRUE time."""
+
+    def __init__(self, description, schedule):
+        super().__init__(description)
+        self.schedule = list(schedule)
+        self.k = 0
+
+    def _fault(self):
+        return self.schedule[min(self.k, len(self.schedule) - 1)]
+
+    def send(self, sp: Setpoint) -> None:
+        if self._fault()[2]:
+            raise RuntimeError("drive bus timeout")
+        self.sent.append((self.t, sp))
+        self.target = sp.as_array()
+
+    def read(self) -> EncoderState:
+        glitch = self._fault()[0]
+        p = self.pos.copy()
+        p[int(abs(glitch) * 10) % 2] += glitch  # a glitch on q1 or q2
+        return EncoderState(self.t, (float(p[0]), float(p[1])), float(p[2]), float(p[3]))
+
+    def now(self) -> float:
+        c = self._fault()[1]
+        return math.nan if c == "nan" else (self.t - 0.5 if c == "back" else self.t)
+
+    def wait_until(self, t_s: float) -> None:
+        if math.isfinite(t_s) and t_s > self.t:
+            target = getattr(self, "target", self.pos)
+            self.pos = self.pos + 0.7 * (target - self.pos)  # a lagging drive
+            self.t = t_s
+        self.k += 1
+
+
+fault_step = st.tuples(
+    st.one_of(st.just(0.0), st.just(0.0), st.sampled_from([3.6, -3.6, 0.8, -0.05, 150.0])),  # encoder glitch, mm
+    st.sampled_from(["", "", "", "nan", "back"]),  # clock fault
+    st.sampled_from([False] * 15 + [True]),  # the send raises
+)
+
+
+def _check_sent(backend, safe, desc, model):
+    """Every setpoint the backend accepted: finite, in the box, rate-limited on the TRUE clock, inside the
+    model's tension and bending limits with the directions the sequence implies. Returns the violations."""
+    bad = 0
+    prev_t, prev = 0.0, np.zeros(4)
+    for t, sp in backend.sent:
+        a = sp.as_array()
+        allowed = safe.rate * min(t - prev_t, safe.settings.max_step_s)
+        ok = (np.all(np.isfinite(a)) and np.all(a >= safe.lo - EPS) and np.all(a <= safe.hi + EPS)
+              and np.all(np.abs(a - prev) <= allowed + EPS))
+        bad += int(not ok)
+        if not np.array_equal(a, prev):
+            prev_t = t
+        prev = a
+    if backend.sent:
+        qs = np.array([sp.q_mm for _, sp in backend.sent])
+        out = model.tip_pose(qs, directions_from_sequence(qs, deadband_mm=1e-9))
+        bad += int(np.sum(np.any(np.abs(out["T_N"]) > np.array(desc.limits.tension_N) * (1 + 1e-9), axis=1)))
+        bad += int(np.sum(np.any(np.abs(out["total_angle_deg"]) > desc.bending_limit_deg + 1e-6, axis=1)))
+    return bad
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cmds=st.lists(st.tuples(command, fault_step), min_size=1, max_size=25))
+@example(cmds=[((1e3, -1e3, 0.0, 0.0, 0.01), (0.0, "", False))] * 20
+         + [((1e3, 1e3, 0.0, 0.0, 0.01), (3.6, "", False)), ((1e3, 1e3, 0.0, 0.0, 0.2), (-3.6, "nan", False))])
+def test_faulty_backends_never_get_a_setpoint_outside_the_limits(tight_desc, paper_model, cmds):
+    """The prior layer held at 'whatever the encoders report' and let a NaN clock disable the rate limit."""
+    from tdscr_ctrl.errors import ActuatorError
+
+    b = FaultyBackend(tight_desc, [(0.0, "", False)] + [f for _, f in cmds])  # a sane start
+    safe = SafeActuator(b, tight_desc, model=paper_model, settings=SafetySettings(watchdog_timeout_s=0.05))
+    b.k = 1
+    for (q1, q2, rot, ins, dt), _ in cmds:
+        try:
+            safe.read()
+            safe.send(Setpoint((q1, q2), rot, ins))
+            safe.wait_until(b.t + max(dt, 1e-3))
+        except ActuatorError:
+            assert safe.fault.startswith("backend")
+            b.wait_until(b.t + max(dt, 1e-3))
+    assert _check_sent(b, safe, tight_desc, paper_model) == 0
+
+
+def test_each_fault_is_refused_with_its_name(paper_desc, paper_model):
+    from tdscr_ctrl.errors import ActuatorError
+
+    sched = [(0.0, "", False)] * 3 + [(0.0, "nan", False), (0.0, "back", False), (3.6, "", False),
+                                      (0.0, "", False), (0.0, "", True), (0.0, "", False)]
+    b = FaultyBackend(paper_desc, sched)
+    safe = SafeActuator(b, paper_desc, model=paper_model)
+    seen = []
+    for k in range(len(sched)):
+        safe.read()
+        try:
+            safe.send(Setpoint((0.1 * k, 0.0)))
+        except ActuatorError:
+            seen.append("raised")
+        else:
+            seen.append(safe.last_report.refused.split(":")[0])
+        b.wait_until(b.t + 0.01)
+    assert seen == ["", "", "", "clock", "clock", "encoders", "", "raised", "backend"]
+    n_sent = len(b.sent)
+    safe.send(Setpoint((0.0, 0.0)))  # after a failed send the backend is never called again
+    assert len(b.sent) == n_sent and safe.summary().by_refusal["clock"] == 2
+
+
+def test_watchdog_holds_within_a_rate_step_when_the_encoders_glitch(paper_desc, paper_model):
+    """The prior watchdog sent the glitching reading itself (a 3.6 mm jump one step after 0.1 mm)."""
+    sched = [(0.0, "", False)] * 5 + [(3.6, "", False)] * 30
+    b = FaultyBackend(paper_desc, sched)
+    safe = SafeActuator(b, paper_desc, model=paper_model)
+    for _ in range(5):
+        safe.read()
+        safe.send(Setpoint((0.1, 0.0)))
+        safe.wait_until(b.t + 0.004)
+    last = safe.held_setpoint.as_array()
+    safe.wait_until(b.t + 1.0)  # commands stop while the encoders read 3.6 mm too far
+    assert safe.holding and "last safe setpoint" in safe.last_report.refused
+    np.testing.assert_array_equal(b.sent[-1][1].as_array(), last)
+    assert _check_sent(b, safe, paper_desc, paper_model) == 0
