@@ -67,6 +67,7 @@ class LoopRun:
     refused: list = field(default_factory=list)
     wall_s: float = 0.0
     recording: str = ""
+    timing: object = None  # rig.monitor.TimingSummary: stage times, deadline misses, alarms
 
     def freeze(self) -> "LoopRun":
         out = LoopRun(**{k: (np.asarray(v) if isinstance(v, list) and k not in ("phase", "status", "clipped",
@@ -143,7 +144,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
              truth: PlantTruth | None = None,
              score: Callable[[float, np.ndarray], tuple[float | None, float | None, bool | None]] | None = None,
              duration_s: float | None = None, progress: Callable[[str], None] | None = None,
-             reference: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> LoopRun:
+             reference: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+             monitor=None) -> LoopRun:
     """Run the closed loop along ``trajectory`` for its duration (or ``duration_s``).
 
     ``reference(t) -> (ref (n, 3), u (n, 4))`` samples the reference (default
@@ -152,6 +154,9 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     ``actuator``: the SafeActuator in front of the backend; ``camera``: a Camera;
     ``estimator``: a TipEstimator; ``truth``: the simulation's truth (None on hardware);
     ``score(t, truth_world)`` -> (tip error mm, heading error deg, inside corridor) for the record.
+    ``monitor``: a rig.monitor.StepMonitor (default: stage times only, simulated time); a
+    real-time rig's monitor counts deadline misses on the actuator's clock and holds on a
+    miss streak or a device fault, and its ``stop`` ends the run early.
     """
     dt = 1.0 / settings.control_rate_hz
     T = trajectory.duration_s if duration_s is None else float(duration_s)
@@ -166,38 +171,53 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     look = mpc.horizon_s + mpc.settings.lead_s
     sample = reference or trajectory.sample
     n_rejected = len(getattr(estimator, "rejected", ()))
+    if monitor is None:
+        from .rig.monitor import StepMonitor
+
+        monitor = StepMonitor(dt, actuator.now)
     for k in range(n_steps):
         t = k * dt  # time since the start of the run
+        monitor.begin(k, t0 + t)
         ref_y, ref_u = sample(t + look)  # reference over the horizon
         ref_d = trajectory.dirs_at(t + look)
         enc = actuator.read()  # sense
         samples = camera.poll(t0 + t)
+        monitor.mark("read")
         est: Estimate = estimator.step(enc, samples)  # estimate
+        monitor.mark("estimate")
         u_meas = enc.as_array()
         dirs = tracker.update(u_meas[:2]) if np.all(np.isfinite(u_meas[:2])) else tracker.dirs
         y_est = world_from_base(est.pose, u_meas[3])
-        if est.ok:  # control
+        hold = monitor.hold_reason()  # a deadline streak or a device fault
+        if est.ok and hold is None:  # control
             ctrl: ControlStep = mpc.step(y_est=y_est, u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
                                          ref_u=ref_u, ref_dirs=ref_d)
         else:
-            ctrl = mpc.hold(u_prev, "estimate not usable")
+            ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":
             ctrl = through_planned_reversal(ctrl, mpc, estimator, trajectory, t, u_prev)
+        monitor.mark("mpc")
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
+        monitor.mark("send")
         u_prev = actuator.last_report.sent.as_array()
         rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
-                rejected, settings, sample)  # record
+                rejected, settings, sample, monitor)  # record
+        monitor.mark("record")
+        monitor.end()
+        if monitor.stop is not None:  # a device fault lasted too long: end the run (held)
+            break
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             progress(f"  t = {t:6.1f} s / {T:.1f} s  ({run.phase[-1]})  wall {time.perf_counter() - wall0:.1f} s")
         actuator.wait_until(t0 + t + dt)  # time runs on to the next step
     run.wall_s = time.perf_counter() - wall0
+    run.timing = monitor.summary()
     return run.freeze()
 
 
 def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, rep, truth, score, rejected,
-            settings: LoopSettings, sample) -> None:
+            settings: LoopSettings, sample, monitor=None) -> None:
     """Score the truth (simulation only), append to the run, hand the step to the recorder."""
     u_meas = enc.as_array()
     tb = drive = tension = None
@@ -236,6 +256,8 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
         tip_error_mm=err, heading_error_deg=head, inside_corridor=inside,
         solver=SolverStats(ctrl.status, int(ctrl.iterations), float(ctrl.step_time_s), float(ctrl.qp_time_s)),
         camera_rejected_t_taken_s=rejected,
+        timing=monitor.timing() if monitor is not None else None,
+        alarms=monitor.step_alarms() if monitor is not None else (),
     ))
 
 
@@ -313,12 +335,16 @@ class FollowResult:
 
 
 def follow(task, trajectory, model, config: FollowConfig, *, score=None, static: dict | None = None,
-           progress: Callable[[str], None] | None = None, plant=None, estimator=None, actuator=None) -> FollowResult:
+           progress: Callable[[str], None] | None = None, plant=None, estimator=None, actuator=None,
+           rig=None) -> FollowResult:
     """Set up the simulated plant, the safety layer, the filter and the MPC; run and record the loop.
 
     ``model`` is the controller's model (its description's limits are the safety layer's);
     the plant keeps its own truth. ``score(t, truth_world)`` fills the record's error fields.
     ``plant``/``estimator``/``actuator`` may be given (tests inject faults through them).
+    ``rig`` (a rigs/*.toml path or rig.RigConfig) runs on that rig's driver instead of
+    ``config.plant_path``: its actuator and camera, its sensors, its safety settings; a
+    real-time rig is paced by the wall clock and recorded from a writer thread (rig/).
     """
     from .actuator import SafeActuator
     from .estimation import TipEstimator, filter_settings_for
@@ -328,31 +354,41 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     from .recording.sink import RunRecorder
 
     rate = float(config.control_rate_hz)
-    if plant is None:
-        plant = load_plant(config.plant_path, seed=config.seed, control_rate_hz=rate)
+    session = None
+    if rig is not None:
+        from .rig.session import RigSession
+
+        session = RigSession.open(rig, control_rate_hz=rate, description=model.desc, seed=config.seed)
+        backend, camera, sensors, truth = session.backend, session.camera, session.sensors, session.truth
+    else:
+        if plant is None:
+            plant = load_plant(config.plant_path, seed=config.seed, control_rate_hz=rate)
+        backend, camera, sensors, truth = plant.actuator, plant.camera, plant.sensors, PlantTruth(plant)
     if actuator is None:
-        actuator = SafeActuator(plant.actuator, model.desc, model=model)
-    fs = filter_settings_for(model.desc, plant.sensors, control_rate_hz=rate, variant=model.variant)
+        actuator = SafeActuator(backend, model.desc, model=model, settings=session.safety if session else None)
+    fs = filter_settings_for(model.desc, sensors, control_rate_hz=rate, variant=model.variant)
     if estimator is None:
         estimator = TipEstimator(model, fs)
     mpc_settings = config.mpc or mpc_settings_for(task)
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
-    loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every,
-                                 feedforward_reversals=config.feedforward_reversals)
+    loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
+                                 session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
     with RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:
         st = dict(static or {})
         rec.log_static(
             model.desc, task=st.pop("task", None), filter_settings=fs.to_dict(),
             controller_settings={"mpc": mpc_settings.to_dict(), "loop": loop_settings.__dict__,
                                  "trajectory": dict(trajectory.meta)},
-            plant={"file": str(config.plant_path), "name": getattr(plant, "name", ""), "seed": getattr(plant, "seed", None)},
+            plant=session.info() if session else
+            {"file": str(config.plant_path), "name": getattr(plant, "name", ""), "seed": getattr(plant, "seed", None)},
             **st,
         )
-        run = run_loop(actuator=actuator, camera=plant.camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
-                       settings=loop_settings, recorder=rec, truth=PlantTruth(plant), score=score,
-                       duration_s=config.duration_s, progress=progress,
-                       reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
+        kw = dict(actuator=actuator, camera=camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
+                  settings=loop_settings, recorder=rec, truth=truth, score=score, duration_s=config.duration_s,
+                  progress=progress, reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
+        run = session.run(run_loop, **kw) if session else run_loop(**kw)
         path = str(rec.path)
     run.recording = path
     return FollowResult(run, path, dict(mpc.counts), dict(mpc.hold_reasons), actuator.summary(),
-                        estimator.counts, getattr(plant, "name", ""), rate, mpc.lin.backend)
+                        estimator.counts, session.name if session else getattr(plant, "name", ""), rate,
+                        mpc.lin.backend)

@@ -124,3 +124,5 @@ class StepRecord:
     inside_corridor: bool | None = None
     solver: SolverStats | None = None
     camera_rejected_t_taken_s: tuple[float, ...] = ()  # t_taken_s of samples the estimator rejected this step
+    timing: object = None  # rig.monitor.StepTiming: stage wall times, lateness vs the deadline, miss
+    alarms: tuple[str, ...] = ()  # alarms raised this step (deadline streak, device fault, clock)

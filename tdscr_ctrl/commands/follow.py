@@ -24,6 +24,8 @@ def add_arguments(p) -> None:
 
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_plant(p)
+    p.add_argument("--rig", metavar="RIG.toml",
+                   help="run on a rig (rigs/*.toml: a driver plug-in, e.g. rigs/hil_socket.toml) instead of --plant")
     add_model(p, help_="the controller's catheter description")
     p.add_argument("--ins-stroke", type=float, metavar="MM",
                    help="insertion stroke of the controller's description, [0, MM] instead of the file's "
@@ -92,7 +94,8 @@ def run(args) -> int:
                           mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile), duration_s=args.duration)
     say(f"closed loop at {args.rate_hz:g} Hz for {traj.duration_s if args.duration is None else args.duration:.1f} s "
         f"of simulated time ...")
-    res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say)
+    res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say,
+                 rig=getattr(args, "rig", None))
     wall = res.run.wall_s
     sim = float(res.run.t_s[-1]) if len(res.run.t_s) else 0.0
     say("")
@@ -109,9 +112,19 @@ def run(args) -> int:
         f"{c.reacquisitions} re-acquisitions, {c.not_ok} steps not usable")
     say(f"wall time {wall:.1f} s for {sim:.1f} s simulated ({sim / wall if wall > 0 else float('nan'):.2f} x real time); "
         f"total {time.perf_counter() - t0:.1f} s")
+    timing = res.run.timing
+    if timing is not None and getattr(args, "rig", None):  # rig runs: deadlines, stage times, alarms
+        for line in timing.lines():
+            say(line)
     say(f"recording: {res.recording}")
     if args.plot and hasattr(scorer, "plot"):
         say(f"plot: {scorer.plot(res.run, args.plot)}")
+    if timing is not None and timing.stop:
+        from ..rig.faults import exit_code
+
+        code = exit_code(timing.stop_kind)
+        say(f"tdscr follow: device fault ended the run: {timing.stop} (exit code {code}: {timing.stop_kind})")
+        return code
     return 0
 
 

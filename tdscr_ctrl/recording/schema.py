@@ -55,6 +55,9 @@ SOLVER_TIME = "/solver/time_ms"  # Scalars step_ms, qp_ms; AnyValues step_time_s
 SOLVER_ITERATIONS = "/solver/iterations"  # Scalars
 SOLVER_STATUS = "/solver/status"  # AnyValues status (str)
 SOLVER_LOG = "/log/solver"  # TextLog (WARN) when the status is not "solved"
+TIMING = "/loop/timing"  # Scalars read_ms, estimate_ms, mpc_ms, safety_ms, send_ms, record_ms (the previous
+#                         step's), lateness_ms (at send vs the deadline; NaN in simulated time); AnyValues missed
+ALARM_LOG = "/log/alarm"  # TextLog (WARN): alarms (deadline streak, device fault and its clearing, clock)
 SHAPE_3D = "/world/catheter/shape"  # LineStrips3D: spring-axis points in 3-D (rot/ins of the encoder)
 TIP_3D = {  # Points3D: tip positions in 3-D (rot/ins of the step's encoder)
     "truth": "/world/tip/truth",
@@ -87,6 +90,7 @@ SERIES: dict[str, tuple[str, ...]] = {
     INSIDE_CORRIDOR: ("inside_corridor",),
     SOLVER_TIME: ("step_ms", "qp_ms"),
     SOLVER_ITERATIONS: ("iterations",),
+    TIMING: ("read_ms", "estimate_ms", "mpc_ms", "safety_ms", "send_ms", "record_ms", "lateness_ms"),
 }
 
 #: Component names as rerun stores them (read.py looks columns up by these).

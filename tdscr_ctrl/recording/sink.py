@@ -250,6 +250,15 @@ def _batches(recs: list[StepRecord], camera_index0: int, rejected_index0: int = 
             strips = [pose3d_from_planar(s[:, 0], s[:, 1], np.zeros(len(s)), rot[i], ins[i])[0]
                       for s, i in zip(shapes, rows)]
         out.append(_Batch(S.SHAPE_3D, rows, strips=strips))
+    tim = [i for i, r in enumerate(recs) if r.timing is not None]
+    if tim:  # the loop's stage times and deadline (rig/monitor.py)
+        rows = np.array(tim)
+        tv = np.array([tuple(recs[i].timing.stage_s) + (recs[i].timing.lateness_s,) for i in rows], float)
+        out.append(_Batch(S.TIMING, rows, scalars=tv * 1e3,
+                          any={"missed": np.array([bool(recs[i].timing.missed) for i in rows])}))
+    alarms = [(i, a) for i, r in enumerate(recs) for a in r.alarms]
+    if alarms:
+        out.append(_Batch(S.ALARM_LOG, np.array([i for i, _ in alarms], dtype=np.int64), text=[a for _, a in alarms]))
     return out
 
 

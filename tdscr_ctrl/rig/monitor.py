@@ -1,0 +1,269 @@
+"""Per-step timing, deadline accounting, deadline-streak holds and device-fault holds of the loop.
+
+The closed loop (loop.run_loop) calls, every step::
+
+    begin(k, t_start_s)   # the step's nominal start on the actuator's clock; deadline = start + period
+    mark("read") ... mark("estimate") ... hold_reason() ... mark("mpc") ... mark("send") ... mark("record")
+    end()
+
+``mark(stage)`` closes a stage (its wall time, ``time.perf_counter``, since the previous
+mark); a stage never marked in a step is NaN (e.g. ``safety`` without a timed backend:
+the safety layer's time is then inside ``send``). With ``realtime`` the lateness of a step
+is the actuator's clock at the end of ``send`` (the command is out) minus the deadline; a
+positive lateness is a deadline miss. In simulated time the actuator's clock does not run
+while the loop computes, so there is no lateness (NaN) and no miss: one loop body serves both.
+
+Holds: ``miss_streak_hold`` misses in a row make ``hold_reason()`` say so (the loop holds
+the catheter, an alarm is raised once per streak) until a step meets its deadline again;
+a device fault (the driver's ``health()``) holds until it clears (alarm at the onset and
+at the clearing), and one lasting ``fault_abort_s`` sets ``stop`` (the loop ends the run).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
+_INDEX = {s: i for i, s in enumerate(STAGES)}
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    """One step's timing as recorded: stage wall times (s) up to ``send`` (``record`` is the
+    previous step's), lateness at the end of ``send`` (s; NaN in simulated time), miss flag."""
+
+    stage_s: tuple[float, ...]  # in the order of STAGES
+    lateness_s: float = math.nan
+    missed: bool = False
+    start_lateness_s: float = math.nan  # how late the step began (s)
+
+
+@dataclass(frozen=True)
+class TimingSummary:
+    """A run's deadline and stage statistics (times in s) and its alarms."""
+
+    realtime: bool
+    period_s: float
+    steps: int
+    misses: int
+    longest_streak: int
+    streak_holds: int  # steps held because of a deadline streak
+    fault_holds: int  # steps held because of a device fault
+    stage_s: dict  # stage -> (median, p99, max) over the steps that have it
+    step_s: tuple  # whole step (read .. record): (median, p99, max)
+    lateness_s: tuple  # (median, p99, max), NaN in simulated time
+    alarms: tuple = ()  # (step, text)
+    hold_latency_s: tuple = ()  # per fault onset: detection -> first hold command out (host clock)
+    stop: str = ""  # a fault that ended the run ("kind: message"), "" if none
+    stop_kind: str = ""
+    record_dropped: int = 0
+    record_written: int = 0
+
+    def lines(self) -> list[str]:
+        ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
+        out = []
+        if self.realtime:
+            out.append(f"deadline misses: {self.misses} of {self.steps} steps (period {self.period_s * 1e3:.3f} ms; "
+                       f"longest streak {self.longest_streak}; {self.streak_holds} steps held on a streak)")
+            out.append("lateness at send vs the deadline (ms): median {}, p99 {}, max {}".format(*map(ms, self.lateness_s)))
+        parts = [f"{s} {ms(v[0])}/{ms(v[1])}/{ms(v[2])}" for s, v in self.stage_s.items() if np.isfinite(v[0])]
+        out.append("stage times median/p99/max (ms): " + "; ".join(parts))
+        out.append("whole step (read .. record) median/p99/max (ms): {}/{}/{}".format(*map(ms, self.step_s)))
+        if self.realtime:
+            out.append(f"recording: {self.record_written} steps written, {self.record_dropped} dropped (writer queue full)")
+        if self.fault_holds or self.hold_latency_s:
+            lat = ", ".join(f"{v * 1e3:.2f}" for v in self.hold_latency_s)
+            out.append(f"device faults: {self.fault_holds} steps held; fault -> hold out (ms): {lat or '-'}")
+        if self.alarms:
+            out.append(f"alarms: {len(self.alarms)}")
+            out += [f"  step {k}: {a}" for k, a in self.alarms[:10]]
+            if len(self.alarms) > 10:
+                out.append(f"  ... {len(self.alarms) - 10} more (in the recording: /log/alarm)")
+        if self.stop:
+            out.append(f"run ended by a device fault: {self.stop}")
+        return out
+
+
+def _pct(values) -> tuple[float, float, float]:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return (math.nan, math.nan, math.nan)
+    return (float(np.median(v)), float(np.percentile(v, 99)), float(v.max()))
+
+
+@dataclass
+class StepMonitor:
+    """See the module docstring. ``clock`` is the actuator's clock (s)."""
+
+    period_s: float
+    clock: Callable[[], float]
+    realtime: bool = False
+    miss_streak_hold: int = 3
+    health: Callable | None = None  # () -> Fault | None
+    alarms_source: Callable | None = None  # () -> list[str]
+    fault_abort_s: float = 2.0
+    stop: object = None  # the Fault that ended the run
+    _stages: list = field(default_factory=list)
+    _lateness: list = field(default_factory=list)
+    _start_late: list = field(default_factory=list)
+    _missed: list = field(default_factory=list)
+    _alarms: list = field(default_factory=list)
+    _hold_latency: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self._streak = 0
+        self._longest = 0
+        self._streak_alarmed = False
+        self._streak_holds = 0
+        self._fault = None
+        self._fault_since = math.nan
+        self._fault_holds = 0
+        self._pending_hold_latency = None  # fault detection time awaiting its first hold command
+        self._k = -1
+        self._holding = ""
+        self.last_mark = ""
+
+    # ---- per step -------------------------------------------------------------------------
+    def begin(self, k: int, t_start_s: float) -> None:
+        self._k = int(k)
+        self._deadline = float(t_start_s) + self.period_s
+        self._cur = [math.nan] * len(STAGES)
+        self._late = math.nan
+        self._step_alarms: list[str] = []
+        self._holding = ""
+        now = self.clock()
+        self._start = math.nan if not self.realtime else now - float(t_start_s)
+        if self.alarms_source is not None:
+            for a in self.alarms_source():
+                self.alarm(a)
+        if self.health is not None:
+            self._check_health(now)
+        if self.realtime and self._streak >= self.miss_streak_hold:
+            if not self._streak_alarmed:
+                self.alarm(f"deadline: {self._streak} missed in a row; holding the catheter")
+                self._streak_alarmed = True
+        self._t_mark = time.perf_counter()
+        self.last_mark = "begin"
+
+    def _check_health(self, now: float) -> None:
+        f = self.health()
+        if f is not None and self._fault is None:
+            self._fault, self._fault_since = f, now
+            t_f = getattr(f, "t_s", math.nan)
+            self._pending_hold_latency = now if math.isnan(t_f) else t_f
+            self.alarm(f"device fault: {f}; holding the catheter")
+        elif f is None and self._fault is not None:
+            self.alarm(f"device fault cleared ({self._fault}); resuming")
+            self._fault = None
+        elif f is not None:
+            self._fault = f
+            if now - self._fault_since >= self.fault_abort_s and self.stop is None:
+                self.stop = f
+                self.alarm(f"device fault for {now - self._fault_since:.2f} s (limit {self.fault_abort_s:g} s): ending the run")
+
+    def hold_reason(self) -> str | None:
+        """Why the loop must hold now (None: control as usual)."""
+        if self._fault is not None:
+            self._holding = "fault"
+            return f"device fault ({self._fault.kind})"
+        if self.realtime and self._streak >= self.miss_streak_hold:
+            self._holding = "deadline"
+            return f"deadline: {self._streak} missed in a row"
+        return None
+
+    def mark(self, stage: str) -> None:
+        t = time.perf_counter()
+        i = _INDEX[stage]
+        self._cur[i] = (0.0 if math.isnan(self._cur[i]) else self._cur[i]) + (t - self._t_mark)
+        self._t_mark = t
+        self.last_mark = stage
+        if stage == "send":
+            now = self.clock()
+            if self.realtime:
+                self._late = now - self._deadline
+            if self._holding == "fault" and self._pending_hold_latency is not None:
+                self._hold_latency.append(now - self._pending_hold_latency)
+                self._pending_hold_latency = None
+
+    def alarm(self, text: str) -> None:
+        self._step_alarms.append(text)
+        self._alarms.append((self._k, text))
+
+    def step_alarms(self) -> tuple[str, ...]:
+        return tuple(self._step_alarms)
+
+    def timing(self) -> StepTiming:
+        """The step's timing so far (for the record, handed over before ``record``)."""
+        prev_record = self._stages[-1][_INDEX["record"]] if self._stages else math.nan
+        st = list(self._cur)
+        st[_INDEX["record"]] = prev_record
+        return StepTiming(tuple(st), self._late, bool(self._late > 0), self._start)
+
+    def end(self) -> None:
+        self._stages.append(list(self._cur))
+        self._lateness.append(self._late)
+        self._start_late.append(self._start)
+        missed = bool(self._late > 0)
+        self._missed.append(missed)
+        if self._holding == "deadline":
+            self._streak_holds += 1
+        elif self._holding == "fault":
+            self._fault_holds += 1
+        if missed:
+            self._streak += 1
+            self._longest = max(self._longest, self._streak)
+        else:
+            self._streak = 0
+            self._streak_alarmed = False
+
+    # ---- run ------------------------------------------------------------------------------
+    @property
+    def misses(self) -> int:
+        return int(sum(self._missed))
+
+    def summary(self, *, record_dropped: int = 0, record_written: int = 0) -> TimingSummary:
+        st = np.array(self._stages, float).reshape(-1, len(STAGES))
+        whole = np.where(np.isnan(st), 0.0, st).sum(axis=1) if len(st) else np.zeros(0)
+        return TimingSummary(
+            realtime=self.realtime, period_s=self.period_s, steps=len(self._stages), misses=self.misses,
+            longest_streak=self._longest, streak_holds=self._streak_holds, fault_holds=self._fault_holds,
+            stage_s={s: _pct(st[:, i]) for i, s in enumerate(STAGES)}, step_s=_pct(whole),
+            lateness_s=_pct(self._lateness), alarms=tuple(self._alarms), hold_latency_s=tuple(self._hold_latency),
+            stop=str(self.stop) if self.stop is not None else "", stop_kind=getattr(self.stop, "kind", "") or "",
+            record_dropped=int(record_dropped), record_written=int(record_written),
+        )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Per step: stage_s (n, 6), lateness_s (n,), missed (n,)."""
+        return {"stage_s": np.array(self._stages, float).reshape(-1, len(STAGES)),
+                "lateness_s": np.array(self._lateness, float), "missed": np.array(self._missed, bool)}
+
+
+class TimedBackend:
+    """An Actuator in front of a backend that splits the loop's ``send`` stage: the time up
+    to the backend's ``send`` is the safety layer's (``safety``), the rest the driver's."""
+
+    def __init__(self, backend, monitor: StepMonitor):
+        self.backend = backend
+        self.monitor = monitor
+        self.description = getattr(backend, "description", None)
+
+    def send(self, setpoint) -> None:
+        if self.monitor.last_mark == "mpc":  # the loop's command (not a watchdog hold inside read)
+            self.monitor.mark("safety")
+        self.backend.send(setpoint)
+
+    def read(self):
+        return self.backend.read()
+
+    def now(self) -> float:
+        return self.backend.now()
+
+    def wait_until(self, t_s: float) -> None:
+        self.backend.wait_until(t_s)

@@ -1,0 +1,92 @@
+"""One run on a rig: open the driver, time its backend, pace and record the loop, close it.
+
+``loop.follow(..., rig=...)`` uses it; the loop body itself is loop.run_loop, the same for
+simulated and wall-clock time (rig/monitor.py says how it is paced and accounted).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from .config import RigConfig
+from .monitor import StepMonitor, TimedBackend
+from .plugin import RigDriver, open_rig
+from .writer import ThreadedRecorder
+
+#: the interpreter's thread switch interval during a real-time run (default 5 ms): a writer
+#: or receiver thread holding the GIL delays the control thread by at most about this much
+SWITCH_INTERVAL_S = 2e-4
+
+
+@dataclass(eq=False)
+class RigSession:
+    """An open rig with its step monitor (see the module docstring)."""
+
+    config: RigConfig
+    driver: RigDriver
+    monitor: StepMonitor
+    backend: TimedBackend
+
+    @classmethod
+    def open(cls, rig: RigConfig | str | Path, *, control_rate_hz: float, description, seed=None) -> "RigSession":
+        cfg, drv = open_rig(rig, control_rate_hz=control_rate_hz, description=description, seed=seed)
+        d = cfg.deadline
+        mon = StepMonitor(1.0 / float(control_rate_hz), drv.actuator.now, realtime=cfg.realtime,
+                          miss_streak_hold=d.miss_streak_hold, health=drv.health, alarms_source=drv.alarms,
+                          fault_abort_s=d.fault_abort_s)
+        return cls(cfg, drv, mon, TimedBackend(drv.actuator, mon))
+
+    # ---- what follow needs ------------------------------------------------------------------
+    @property
+    def camera(self):
+        return self.driver.camera
+
+    @property
+    def sensors(self):
+        return self.config.sensors or self.driver.sensors
+
+    @property
+    def truth(self):
+        return self.driver.truth
+
+    @property
+    def safety(self):
+        return self.config.safety
+
+    @property
+    def name(self) -> str:
+        return self.driver.name or self.config.name
+
+    @property
+    def has_shape(self) -> bool:
+        return self.truth is not None and getattr(self.truth, "has_shape", True)
+
+    def info(self) -> dict:
+        return {"rig": self.config.to_dict(), "name": self.name, **self.driver.info}
+
+    def run(self, run_loop, **kw):
+        """``run_loop(**kw)`` with this rig's monitor; real time: recorder behind a writer thread."""
+        rec = kw.get("recorder")
+        sink = None
+        old = sys.getswitchinterval()
+        try:
+            if self.config.realtime:
+                if rec is not None:
+                    sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps)
+                    kw["recorder"] = sink
+                sys.setswitchinterval(SWITCH_INTERVAL_S)
+            run = run_loop(monitor=self.monitor, **kw)
+        finally:
+            sys.setswitchinterval(old)
+            try:
+                if sink is not None:
+                    sink.close()
+            finally:
+                self.driver.close()
+        if sink is not None:
+            run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written)
+        if run.timing.stop and rec is not None and hasattr(rec, "close"):
+            rec.close(f"fault: {run.timing.stop}")
+        return run
