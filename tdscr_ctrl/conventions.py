@@ -1,4 +1,4 @@
-"""Frames, units and signs of tdscr-ctrl: the one module that encodes shared/CONVENTIONS.md.
+"""Frames, units and signs of tdscr-ctrl: the one module that encodes docs/conventions.md.
 
 Base (bending-plane) frame: origin on the spring axis at the base of segment I,
 ``y`` along the catheter axis (distal), ``x`` lateral in the bending plane.
