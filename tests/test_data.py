@@ -53,7 +53,7 @@ def test_nan_rows_are_skipped_and_counted(tmp_path):
         ("t_s,q1_mm,x_mm,y_mm,phi_deg\n0,0,0,0,0\n", "missing column.*q2_mm"),
         (HEADER + "0,1200,0,0,72,0\n", "not mm of a catheter drive"),
         (HEADER + "0,0,0,0,72,0\n-1,0,0,0,72,0\n", "not in time order"),
-        (HEADER + "0,abc,0,0,72,0\n", "line 2: not a number"),
+        (HEADER + "0,abc,0,0,72,0\n", "line 2, column q1_mm: not a number"),
         (HEADER, "no usable rows"),
         ("", "empty file"),
     ],

@@ -337,10 +337,14 @@ def report_markdown(rep: dict, figures: dict[str, str]) -> str:
     return "\n".join(L)
 
 
-def write_report(res: CalibrationResult, out_dir: Path, data_path: str, model_path: str) -> dict[str, Path]:
-    """Write report.json, report.md and the figures into ``out_dir``; returns their paths."""
+def write_report(res: CalibrationResult, out_dir: Path, data_path: str, model_path: str,
+                 final_dir: Path | None = None) -> dict[str, Path]:
+    """Write report.json, report.md and the figures into ``out_dir``; returns their paths.
+
+    ``final_dir``: where the files will end up when ``out_dir`` is a staging directory
+    (the report names the calibrated model there)."""
     out_dir = Path(out_dir)
-    rep = report_dict(res, data_path, model_path, str(out_dir / "model.toml"))
+    rep = report_dict(res, data_path, model_path, str(Path(final_dir or out_dir) / "model.toml"))
     figures: dict[str, str] = {}
     paths: dict[str, Path] = {}
     paths["errors"] = plot_errors(res, out_dir / "errors.png")

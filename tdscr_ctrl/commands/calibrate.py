@@ -38,12 +38,13 @@ def run(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
     from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
     from ..description import load_description
+    from ..outputs import staged_dir
 
     from . import _options
 
     args.model = _options.model_path(args)
     desc = load_description(args.model)
-    data = read_data(args.data)
+    data = read_data(args.data, desc)
     out = Path(_options.out_dir(args))
     t0 = time.perf_counter()
 
@@ -55,9 +56,10 @@ def run(args) -> int:
                                    sampling=None if args.rows == "auto" else args.rows)
     res = calibrate(data, desc, settings, progress=say)
     say("writing model.toml, report.json, report.md and figures ...")
-    out.mkdir(parents=True, exist_ok=True)
-    model_path = write_model(res, out / "model.toml", args.data, args.model)
-    write_report(res, out, args.data, args.model)
+    with staged_dir(out) as tmp:  # nothing appears in DIR unless every file was written
+        write_model(res, tmp / "model.toml", args.data, args.model)
+        write_report(res, tmp, args.data, args.model, final_dir=out)
+    model_path = out / "model.toml"
     b, a = res.before, res.after
     print(f"calibrated {desc.name} on {args.data}: {res.data_info['rows_used']} rows used,"
           f" {res.data_info['rows_skipped_nan']} skipped (NaN), rows read as {res.data_info['sampling']}")

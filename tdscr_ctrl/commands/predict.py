@@ -40,17 +40,19 @@ def run(args) -> int:
     from ..calibration.source import read_data
     from ..data import write_measured
     from ..description import load_description
+    from ..outputs import staged_file
 
     from ._options import model_path
 
     args.model = model_path(args)
     desc = load_description(args.model)
-    data = read_data(args.data)
+    data = read_data(args.data, desc)
     sampling = None if args.rows == "auto" else args.rows
     if sampling is None and detect_sampling(data) == "settled" and recorded_sampling(args.model) == "stream":
         sampling = "stream"  # the calibration found the drift's friction does not follow the creep
     pred, sampling = predict_rows(desc, data, args.variant, sampling)
-    write_measured(Path(args.out), pred)
+    with staged_file(Path(args.out)) as tmp:  # PRED.csv appears only when complete
+        write_measured(tmp, pred)
     print(f"predicted {len(pred)} rows of {args.data} with {args.model} ({args.variant}, {sampling} rows) -> {args.out}")
     if data.skipped_rows:
         print(f"  {data.skipped_rows} input rows skipped: NaN encoder or time value (no prediction possible)")
