@@ -209,7 +209,9 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if monitor.stop is not None:  # a device fault lasted too long: end the run (held)
             break
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
-            progress(f"  t = {t:6.1f} s / {T:.1f} s  ({run.phase[-1]})  wall {time.perf_counter() - wall0:.1f} s")
+            w = time.perf_counter() - wall0
+            progress(f"  t = {t:6.1f} s / {T:.1f} s  ({run.phase[-1]})  wall {w:.1f} s, "
+                     f"ETA {w * (T - t) / max(t, dt):.0f} s")
         actuator.wait_until(t0 + t + dt)  # time runs on to the next step
     run.wall_s = time.perf_counter() - wall0
     run.timing = monitor.summary()
@@ -336,11 +338,13 @@ class FollowResult:
 
 def follow(task, trajectory, model, config: FollowConfig, *, score=None, static: dict | None = None,
            progress: Callable[[str], None] | None = None, plant=None, estimator=None, actuator=None,
-           rig=None) -> FollowResult:
+           rig=None, finish: Callable[["FollowResult"], dict | None] | None = None) -> FollowResult:
     """Set up the simulated plant, the safety layer, the filter and the MPC; run and record the loop.
 
     ``model`` is the controller's model (its description's limits are the safety layer's);
     the plant keeps its own truth. ``score(t, truth_world)`` fills the record's error fields.
+    ``finish(result) -> dict`` (tdscr_ctrl.verdict.TaskReport.to_dict) is called when the loop
+    has ended; its report is written into the recording (/run/report) before it is closed.
     ``plant``/``estimator``/``actuator`` may be given (tests inject faults through them).
     ``rig`` (a rigs/*.toml path or rig.RigConfig) runs on that rig's driver instead of
     ``config.plant_path``: its actuator and camera, its sensors, its safety settings; a
@@ -388,7 +392,12 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
                   progress=progress, reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
         run = session.run(run_loop, **kw) if session else run_loop(**kw)
         path = str(rec.path)
-    run.recording = path
-    return FollowResult(run, path, dict(mpc.counts), dict(mpc.hold_reasons), actuator.summary(),
-                        estimator.counts, session.name if session else getattr(plant, "name", ""), rate,
-                        mpc.lin.backend)
+        run.recording = path
+        result = FollowResult(run, path, dict(mpc.counts), dict(mpc.hold_reasons), actuator.summary(),
+                              estimator.counts, session.name if session else getattr(plant, "name", ""), rate,
+                              mpc.lin.backend)
+        if finish is not None:  # the task report, written into the recording before it closes
+            report = finish(result)
+            if report is not None and config.record:
+                rec.log_report(report)
+    return result

@@ -1,13 +1,16 @@
-"""Summary of a recorded run (tracking, corridor, solver, camera, safety) and CSV export.
+"""Summary of a recorded run (task report, tracking per phase, solver, camera, safety) and CSV export.
 
-Every number is computed here from the arrays read back from the recording
-(:func:`read.read_run`); :meth:`RunSummary.format` prints them.
+The task report (its scores per phase, targets and verdict) is the one the command wrote
+into the recording when the run ended (``/run/report``, :mod:`tdscr_ctrl.verdict`); every
+other number is computed here from the arrays read back from the recording
+(:func:`read.read_run`), over all steps and per phase of the report; :meth:`RunSummary.format`
+prints them, :meth:`RunSummary.to_dict` gives them to machines.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +37,30 @@ class ErrorStats:
         if a.size == 0:
             return None
         return cls(int(a.size), float(a.mean()), float(a.max()), float(np.percentile(a, 95)), float(np.sqrt(np.mean(a**2))))
+
+
+@dataclass(frozen=True)
+class PhaseStats:
+    """The per-step error streams over the steps of one phase name (all its stretches together)."""
+
+    name: str
+    steps: int
+    t0_s: float
+    t1_s: float
+    tip_error_mm: ErrorStats | None
+    heading_error_deg: ErrorStats | None
+    inside_corridor_pct: float | None
+
+    def line(self) -> str:
+        f = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+        parts = [f"  {self.name:<12} {self.steps:>6} steps  {self.t0_s:7.2f}-{self.t1_s:7.2f} s"]
+        if self.tip_error_mm is not None:
+            parts.append(f"tip error MAE {f(self.tip_error_mm.mae)} mm, max {f(self.tip_error_mm.max)} mm")
+        if self.heading_error_deg is not None:
+            parts.append(f"heading MAE {f(self.heading_error_deg.mae, 2)} deg, max {f(self.heading_error_deg.max, 2)} deg")
+        if self.inside_corridor_pct is not None:
+            parts.append(f"inside corridor {self.inside_corridor_pct:.2f} %")
+        return "  ".join(parts)
 
 
 @dataclass(frozen=True)
@@ -68,6 +95,19 @@ class RunSummary:
     safety_refused_steps: int
     safety_refused: dict[str, int]  # reason -> steps
     notes: tuple[str, ...]
+    report: object = None  # tdscr_ctrl.verdict.TaskReport written by the command, None: not in the recording
+    phases: tuple[PhaseStats, ...] = ()  # the streams per phase of the report
+
+    def verdict_line(self) -> str:
+        if self.report is None:
+            return "targets: not recorded (no task report in this recording: an older or interrupted run)"
+        return self.report.verdict.line()
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["report"] = None if self.report is None else self.report.to_dict()
+        d["verdict"] = self.verdict_line()
+        return d
 
     def format(self) -> str:
         f = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
@@ -82,7 +122,17 @@ class RunSummary:
             f"run      {self.path}",
             f"task     {self.task_name or '-'}   ended: {self.status}",
             f"steps    {self.steps}   duration {f(self.duration_s)} s   step {f(self.dt_s * 1e3, 2)} ms",
-            "tracking",
+        ]
+        if self.report is not None:
+            lines.append("-- task report, as the run's command printed it (from /run/report) --")
+            lines += list(self.report.lines)
+            if self.report.alarms:
+                lines += [f"alarm: {a}" for a in self.report.alarms]
+            lines.append("-- the per-step streams, per phase --")
+            lines += [p.line() for p in self.phases]
+        names = ", ".join(dict.fromkeys(p.name for p in self.phases)) if self.phases else "phases not recorded"
+        lines += [
+            f"tracking over ALL {self.steps} steps ({names})",
             err("tip error", self.tip_error_mm, "mm"),
             err("heading error", self.heading_error_deg, "deg"),
         ]
@@ -114,6 +164,7 @@ class RunSummary:
         lines.append(f"  clipped in {self.safety_clipped_steps} steps ({clip})")
         lines.append(f"  refused in {self.safety_refused_steps} steps ({ref})")
         lines += [f"note: {n}" for n in self.notes]
+        lines.append(self.verdict_line())
         return "\n".join(lines)
 
 
@@ -122,8 +173,38 @@ def _median_p95(a: np.ndarray) -> tuple[float, float] | None:
     return None if a.size == 0 else (float(np.median(a)), float(np.percentile(a, 95)))
 
 
+def _task_report(run: RunData):
+    if run.report is None:
+        return None
+    from ..verdict import TaskReport
+
+    return TaskReport.from_dict(run.report)
+
+
+def phase_stats(run: RunData, report) -> tuple[PhaseStats, ...]:
+    """The error streams per phase name of the report (steps first_step..last_step of each stretch)."""
+    if report is None or not report.phases:
+        return ()
+    out = []
+    for name in dict.fromkeys(p.name for p in report.phases):
+        m = np.zeros(len(run), dtype=bool)
+        for p in report.phases:
+            if p.name == name:
+                m |= (run.step >= p.first_step) & (run.step <= p.last_step)
+        if not m.any():
+            continue
+        ins = m & run.has_inside_corridor
+        out.append(PhaseStats(
+            name=name, steps=int(m.sum()), t0_s=float(run.t_s[m][0]), t1_s=float(run.t_s[m][-1]),
+            tip_error_mm=ErrorStats.of(run.tip_error_mm[m & run.has_tip_error]),
+            heading_error_deg=ErrorStats.of(run.heading_error_deg[m & run.has_heading_error]),
+            inside_corridor_pct=100.0 * float(np.mean(run.inside_corridor[ins])) if ins.any() else None,
+        ))
+    return tuple(out)
+
+
 def summarize(run: RunData) -> RunSummary:
-    """Compute the run's summary from its arrays."""
+    """Compute the run's summary from its arrays (and read its task report)."""
     n = len(run)
     t = run.t_s
     duration = float(t[-1] - t[0]) if n > 1 else 0.0
@@ -141,6 +222,7 @@ def summarize(run: RunData) -> RunSummary:
     clipped = Counter(name for c in run.safety_clipped for name in c)
     refused = Counter(r for r in run.safety_refused if r)
     iters = run.solver_iterations[sol]
+    report = _task_report(run)
     return RunSummary(
         path=str(run.path), task_name=run.task_name, status=run.status, steps=n, duration_s=duration, dt_s=dt,
         tip_error_mm=ErrorStats.of(run.tip_error_mm[run.has_tip_error]),
@@ -159,7 +241,7 @@ def summarize(run: RunData) -> RunSummary:
         estimate_not_ok=int((run.has_estimate & ~run.estimate_ok).sum()), estimate_steps=int(run.has_estimate.sum()),
         safety_clipped_steps=sum(1 for c in run.safety_clipped if c), safety_clipped=dict(clipped),
         safety_refused_steps=sum(1 for r in run.safety_refused if r), safety_refused=dict(refused),
-        notes=run.notes,
+        notes=run.notes, report=report, phases=phase_stats(run, report),
     )
 
 

@@ -105,6 +105,7 @@ class RunData:
     controller_settings: dict | None = None
     plant: dict | None = None
     extra: dict | None = None
+    report: dict | None = None  # /run/report: the task report (tdscr_ctrl.verdict.TaskReport.to_dict)
     reference_path_mm: np.ndarray | None = None
     corridor_mm: float | None = None
     model_p: np.ndarray | None = None
@@ -549,6 +550,7 @@ def read_run(path: str | Path) -> RunData:
         shape_3d_mm=tuple(shapes), run_info=run_info, end=end, description_toml=None if desc_text is None else _scalar(desc_text),
         task=settings("task"), filter_settings=settings("filter_settings"),
         controller_settings=settings("controller_settings"), plant=settings("plant"), extra=settings("/settings/extra"),
+        report=settings(S.REPORT),
         reference_path_mm=ref_path, corridor_mm=None if corridor is None else float(corridor),
         model_p=np.asarray(mp["p"], float) if "p" in mp else None,
         model_p_names=tuple(mp["names"]) if "names" in mp else None, notes=tuple(notes),

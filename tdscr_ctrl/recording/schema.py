@@ -15,6 +15,8 @@ TIMELINE_SIM_TIME = "sim_time"
 
 # --- static (logged once) -------------------------------------------------------------
 RUN = "/run"  # AnyValues: task_name, started_utc, application_id, tdscr_version, rerun_version, flush_steps, ...
+REPORT = "/run/report"  # TextDocument (text/plain): JSON of the task report (tdscr_ctrl.verdict.TaskReport): task,
+#                        phases, scores per phase, targets met / not met, alarms, the lines the command printed
 RUN_END = "/run/end"  # AnyValues: status ("completed" | "interrupted: ..." | "error: ..."), steps, ended_utc
 DESCRIPTION = "/description"  # TextDocument (text/plain): the description as TOML (description_to_toml)
 SETTINGS = {  # TextDocument (text/plain): JSON of each settings dict

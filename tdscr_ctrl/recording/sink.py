@@ -567,6 +567,14 @@ class RunRecorder:
         self._static_done = True
         self._flush()
 
+    def log_report(self, report: dict) -> None:
+        """Log the run's task report (JSON; tdscr_ctrl.verdict.TaskReport.to_dict) once the run has ended."""
+        self._need_open()
+        self._write_pending()
+        text = json.dumps(_jsonable(report, "report"), indent=1, sort_keys=True)
+        self._log_static(S.REPORT, rr.TextDocument(text, media_type="text/plain"))
+        self._flush()
+
     def log_step(self, rec: StepRecord) -> None:
         """Buffer one step; every ``flush_steps`` steps (or ``flush_interval_s``) write and flush the batch."""
         self._need_open()

@@ -101,12 +101,14 @@ class ArchScorer:
                          "branches": [{"name": b.name, "entrance_mm": b.entrance_mm, "axis": b.axis,
                                        "radius_mm": b.radius_mm} for b in t.branches]}}
 
-    def report(self, run) -> list[str]:
+    def results(self, run) -> list[dict]:
+        """Per branch (true tip): ``branch``, ``entered``, and at the deepest sample (the deepest inside the
+        branch when entered) ``depth_mm`` past the entrance, ``radial_mm`` from its axis, ``heading_error_deg``."""
         from .rings import truth_3d
 
         pos, d = truth_3d(run)
         t = self.task
-        lines, entered = [], 0
+        out = []
         for b in t.branches:
             rel = pos - b.entrance_mm
             depth = rel @ b.axis
@@ -117,14 +119,19 @@ class ArchScorer:
             ok_k = np.flatnonzero(deep & inside)
             k = int(np.nanargmax(np.where(np.isfinite(depth), depth, -np.inf)))
             if ok_k.size:
-                entered += 1
                 k = int(ok_k[np.argmax(depth[ok_k])])
-                verdict = "entered"
-            else:
-                verdict = "NOT entered"
-            lines.append(f"{b.name} ({b.angle_to_arch_deg:g} deg to the arch, {2 * b.radius_mm:g} mm): {verdict}; "
-                         f"deepest {depth[k]:.2f} mm past the entrance (needed {t.entry_depth_mm:g}), "
-                         f"{radial[k]:.3f} mm from the branch axis, heading error {ang[k]:.2f} deg")
+            out.append({"branch": b.name, "entered": bool(ok_k.size), "depth_mm": float(depth[k]),
+                        "radial_mm": float(radial[k]), "heading_error_deg": float(ang[k])})
+        return out
+
+    def report(self, run) -> list[str]:
+        t = self.task
+        res = self.results(run)
+        lines = [f"{b.name} ({b.angle_to_arch_deg:g} deg to the arch, {2 * b.radius_mm:g} mm): "
+                 f"{'entered' if r['entered'] else 'NOT entered'}; deepest {r['depth_mm']:.2f} mm past the entrance "
+                 f"(needed {t.entry_depth_mm:g} mm), {r['radial_mm']:.3f} mm from the branch axis, heading error "
+                 f"{r['heading_error_deg']:.2f} deg" for b, r in zip(t.branches, res)]
+        entered = sum(r["entered"] for r in res)
         return [f"branches entered: {entered} of {len(t.branches)} (true tip; vessel walls not simulated)"] + lines
 
 

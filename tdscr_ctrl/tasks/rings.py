@@ -124,23 +124,39 @@ class RingsScorer:
                          "rings": [{"centre_mm": r.centre_mm, "axis": r.axis, "inner_radius_mm": r.inner_radius_mm}
                                    for r in t.rings]}}
 
-    def report(self, run) -> list[str]:
+    def results(self, run) -> list[dict]:
+        """Per ring (true tip): ``ring``, ``tilt_deg``, ``reached``, ``passed``; where reached the crossing's
+        ``t_s``, ``radial_mm`` (tip centre from the ring's centre), ``heading_error_deg``; else ``closest_mm``
+        (closest approach to its plane)."""
         pos, d = truth_3d(run)
-        t = self.task
-        lines, passed = [], 0
-        for i, r in enumerate(t.rings, start=1):
+        out = []
+        for i, r in enumerate(self.task.rings, start=1):
             cr = plane_crossings(pos, d, r.centre_mm, r.axis)
             if not cr:
                 sd = (pos - r.centre_mm) @ r.axis
-                lines.append(f"ring {i} (tilt {r.tilt_deg:g} deg): NOT reached (closest approach to its plane "
-                             f"{np.nanmin(np.abs(sd)):.1f} mm)")
+                out.append({"ring": i, "tilt_deg": r.tilt_deg, "reached": False, "passed": False,
+                            "closest_mm": float(np.nanmin(np.abs(sd)))})
                 continue
             k, radial, ang = min(cr, key=lambda c: c[1])
-            ok = radial + t.tip_radius_mm <= r.inner_radius_mm and ang <= t.heading_tolerance_deg
-            passed += ok
-            lines.append(f"ring {i} (tilt {r.tilt_deg:g} deg): {'passed' if ok else 'MISSED'} at t = {run.t_s[k]:.2f} s; "
-                         f"tip {radial:.3f} mm from the centre (aperture radius {r.inner_radius_mm:g} mm, tip radius "
-                         f"{t.tip_radius_mm:g}), heading error {ang:.2f} deg (tolerance {t.heading_tolerance_deg:g})")
+            ok = radial + self.task.tip_radius_mm <= r.inner_radius_mm and ang <= self.task.heading_tolerance_deg
+            out.append({"ring": i, "tilt_deg": r.tilt_deg, "reached": True, "passed": bool(ok),
+                        "t_s": float(run.t_s[k]), "radial_mm": float(radial), "heading_error_deg": float(ang)})
+        return out
+
+    def report(self, run) -> list[str]:
+        t = self.task
+        res = self.results(run)
+        lines = []
+        for r, ring in zip(res, t.rings):
+            if not r["reached"]:
+                lines.append(f"ring {r['ring']} (tilt {r['tilt_deg']:g} deg): NOT reached (closest approach to its "
+                             f"plane {r['closest_mm']:.1f} mm)")
+                continue
+            lines.append(f"ring {r['ring']} (tilt {r['tilt_deg']:g} deg): {'passed' if r['passed'] else 'MISSED'} at "
+                         f"t = {r['t_s']:.2f} s; tip {r['radial_mm']:.3f} mm from the centre (aperture radius "
+                         f"{ring.inner_radius_mm:g} mm, tip radius {t.tip_radius_mm:g} mm), heading error "
+                         f"{r['heading_error_deg']:.2f} deg (tolerance {t.heading_tolerance_deg:g} deg)")
+        passed = sum(r["passed"] for r in res)
         return [f"rings passed: {passed} of {len(t.rings)} (true tip; only the tip is checked)"] + lines
 
 
