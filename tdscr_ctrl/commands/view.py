@@ -4,7 +4,8 @@ from __future__ import annotations
 
 DESCRIPTION = (
     "Open a recorded run in the rerun viewer (the rerun-sdk's own executable, started detached with "
-    "rerun's analytics off). Without a display ($DISPLAY / $WAYLAND_DISPLAY unset) it opens nothing, "
+    "rerun's analytics off). A viewer that exits with a failure within its first seconds is an error "
+    "with its message (exit status 2). Without a display ($DISPLAY / $WAYLAND_DISPLAY unset) it opens nothing, "
     "prints how to view the file elsewhere and exits with status 2."
 )
 

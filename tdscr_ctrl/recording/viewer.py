@@ -118,9 +118,41 @@ def how_to_view(path: Path) -> str:
     ])
 
 
-def open_viewer(path: str | Path) -> subprocess.Popen:
-    """Start the viewer on ``path`` detached from this process (it keeps running after tdscr exits)."""
+#: how long a freshly started viewer is watched: one that dies within this is an error with its message [s]
+STARTUP_WATCH_S = 2.0
+
+
+def open_viewer(path: str | Path, watch_s: float = STARTUP_WATCH_S) -> subprocess.Popen:
+    """Start the viewer on ``path`` detached from this process (it keeps running after tdscr exits).
+
+    The viewer's stderr goes to a log file (``<cache>/tdscr-ctrl/viewer.log``) so that it never
+    blocks on a full pipe; when the viewer exits with a failure status within ``watch_s`` seconds
+    (no GPU, a bad file, a missing library), TdscrError carries the end of that log.
+    """
+    import time
+
     path = check_recording(path)
     cmd = [str(rerun_executable()), str(path)]
-    return subprocess.Popen(cmd, env=viewer_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    env = viewer_env()
+    log = _viewer_log(env)
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=err, start_new_session=True)
+    deadline = time.monotonic() + watch_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    code = proc.poll()
+    if code is not None and code != 0:
+        text = log.read_text(errors="replace").strip().splitlines()
+        tail = " | ".join(text[-5:]) if text else "(it wrote nothing on stderr)"
+        raise TdscrError(f"the rerun viewer did not start on {path} (exit status {code}): {tail} "
+                         f"[full log: {log}]")
+    return proc
+
+
+def _viewer_log(env: dict) -> Path:
+    cache = env.get("XDG_CACHE_HOME")
+    base = Path(cache) if cache and Path(cache).is_absolute() else Path(env.get("HOME", str(Path.home()))) / ".cache"
+    d = base / "tdscr-ctrl"
+    d.mkdir(parents=True, exist_ok=True)
+    return d / "viewer.log"
