@@ -10,14 +10,18 @@
 
 The controller sees only what a bench would give it: encoder readings and camera samples,
 through the estimator. A simulated plant's truth (``truth`` callback) is recorded and
-scored, and nothing else. A hold (the estimate is not usable, the QP failed, any
-non-finite number) repeats the last command; the safety layer is the last line, not the
-first: the MPC keeps its commands within the limits itself.
+scored, and nothing else. A hold (the estimate is not usable, the QP failed or answered
+wrong, the safety layer distrusts the encoders, any non-finite number) repeats the last
+command; the safety layer is the last line, not the first: the MPC keeps its commands
+within the limits itself. Every hold is named in the run's ``status`` (``LoopRun.holds``)
+and the onset of each is an alarm (``/log/alarm``). SIGINT/SIGTERM (``stopping.py``) and
+OSQP's ``interrupted`` end the run within one control period, the catheter held.
 """
 
 from __future__ import annotations
 
 import math
+import signal
 import time
 from dataclasses import replace, dataclass, field
 from typing import Callable
@@ -68,12 +72,18 @@ class LoopRun:
     wall_s: float = 0.0
     recording: str = ""
     timing: object = None  # rig.monitor.TimingSummary: stage times, deadline misses, alarms
+    stopped: str = ""  # the signal that ended the run early ("SIGINT", "SIGTERM"; "" when it ran to its end)
 
     def freeze(self) -> "LoopRun":
         out = LoopRun(**{k: (np.asarray(v) if isinstance(v, list) and k not in ("phase", "status", "clipped",
                                                                                   "refused") else v)
                          for k, v in self.__dict__.items()})
         return out
+
+    @property
+    def alarms(self) -> tuple:
+        """(step, text) of every alarm of the run (also in the recording, /log/alarm)."""
+        return tuple(getattr(self.timing, "alarms", ()) or ())
 
     @property
     def holds(self) -> dict[str, int]:
@@ -145,8 +155,12 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
              score: Callable[[float, np.ndarray], tuple[float | None, float | None, bool | None]] | None = None,
              duration_s: float | None = None, progress: Callable[[str], None] | None = None,
              reference: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-             monitor=None) -> LoopRun:
+             monitor=None, stop=None) -> LoopRun:
     """Run the closed loop along ``trajectory`` for its duration (or ``duration_s``).
+
+    ``stop``: a stopping.StopRequest; once it is set (SIGINT/SIGTERM, or OSQP reports
+    ``interrupted``) the run ends after the current step, the catheter held, and
+    ``LoopRun.stopped`` names the signal.
 
     ``reference(t) -> (ref (n, 3), u (n, 4))`` samples the reference (default
     ``trajectory.sample``; :func:`path_reference` for a path).
@@ -171,6 +185,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     look = mpc.horizon_s + mpc.settings.lead_s
     sample = reference or trajectory.sample
     n_rejected = len(getattr(estimator, "rejected", ()))
+    onsets: dict[str, tuple[str, float]] = {}
     if monitor is None:
         from .rig.monitor import StepMonitor
 
@@ -189,6 +204,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         dirs = tracker.update(u_meas[:2]) if np.all(np.isfinite(u_meas[:2])) else tracker.dirs
         y_est = world_from_base(est.pose, u_meas[3])
         hold = monitor.hold_reason()  # a deadline streak or a device fault
+        if hold is None and getattr(actuator, "encoder_fault", ""):
+            hold = "safety: encoders not trusted"  # the safety layer refuses to move on them anyway
         if est.ok and hold is None:  # control
             ctrl: ControlStep = mpc.step(y_est=y_est, u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
                                          ref_u=ref_u, ref_dirs=ref_d)
@@ -200,13 +217,19 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
         monitor.mark("send")
         u_prev = actuator.last_report.sent.as_array()
+        if ctrl.status.startswith("stop:") and stop is not None:
+            stop.request(signal.SIGINT)  # OSQP caught a SIGINT while solving
+        if stop is not None and stop.requested:
+            run.stopped = stop.signal_name
+            monitor.alarm(f"stop: {stop.signal_name}; the catheter holds and the recording is closed")
+        _alarm_onsets(monitor, ctrl.status, actuator.last_report, onsets, t)
         rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
                 rejected, settings, sample, monitor)  # record
         monitor.mark("record")
         monitor.end()
-        if monitor.stop is not None:  # a device fault lasted too long: end the run (held)
+        if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)
             break
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             w = time.perf_counter() - wall0
@@ -216,6 +239,22 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     run.wall_s = time.perf_counter() - wall0
     run.timing = monitor.summary()
     return run.freeze()
+
+
+#: an alarm of the same kind and reason is raised again only after this much simulated time
+ALARM_REPEAT_S = 1.0
+
+
+def _alarm_onsets(monitor, status: str, rep, onsets: dict, t_s: float) -> None:
+    """An alarm at the onset of each hold (the controller's) and each refusal (the safety layer's);
+    a reason that comes back within ``ALARM_REPEAT_S`` of its last alarm is not raised again."""
+    for kind, reason, text in (("hold", "" if status == "solved" else status, f"controller {status}"),
+                               ("refused", rep.refused.split(" (")[0] if rep.refused else "",
+                                f"safety layer: {rep.refused}")):
+        if reason and reason != onsets.get(kind) and t_s - onsets.get((kind, reason), -math.inf) >= ALARM_REPEAT_S:
+            monitor.alarm(text)
+            onsets[(kind, reason)] = t_s
+        onsets[kind] = reason
 
 
 def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, rep, truth, score, rejected,
@@ -356,6 +395,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     from .plant import load_plant
     from .tasks.path import PathTask
     from .recording.sink import RunRecorder
+    from .stopping import stop_on_signals
 
     rate = float(config.control_rate_hz)
     session = None
@@ -377,7 +417,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
                                  session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
-    with RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:
+    with stop_on_signals() as stop, RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:
         st = dict(static or {})
         rec.log_static(
             model.desc, task=st.pop("task", None), filter_settings=fs.to_dict(),
@@ -389,7 +429,8 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         )
         kw = dict(actuator=actuator, camera=camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
                   settings=loop_settings, recorder=rec, truth=truth, score=score, duration_s=config.duration_s,
-                  progress=progress, reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
+                  progress=progress, stop=stop,
+                  reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
         run = session.run(run_loop, **kw) if session else run_loop(**kw)
         path = str(rec.path)
         run.recording = path
@@ -400,4 +441,6 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
             report = finish(result)
             if report is not None and config.record:
                 rec.log_report(report)
+        if run.stopped:
+            rec.close(f"interrupted: {run.stopped}")  # the footer is written: rerun rrd verify passes
     return result

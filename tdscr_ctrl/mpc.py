@@ -33,6 +33,15 @@ is returned, so even an inaccurate QP answer cannot leave the limits.
 Failures never raise from :meth:`MPC.step`: a non-finite input, a linearisation that
 does not converge, or a QP that is not solved (infeasible, iteration limit) give a
 *hold* (the last command again) with ``status = "hold:<reason>"``.
+
+Every answer a solver calls solved is checked before it is used (:meth:`MPC.check_answer`):
+it must be finite (``hold:answer non-finite``), inside the QP's own constraints, i.e.
+the input box, the rate limits and the linearised tension and bending limits, within
+``answer_tol`` (``hold:answer outside the <kind> constraints``), and its cost under the
+linearised prediction must not exceed that of holding the last command when holding
+is feasible (``hold:answer worse than holding``): a solver that answers wrong is caught
+here, not by the safety layer. OSQP's ``interrupted`` status (it caught a SIGINT) is a
+*stop* (``status = "stop:interrupted"``), never a fallback: the loop ends the run.
 """
 
 from __future__ import annotations
@@ -56,6 +65,7 @@ QPBackend = Literal["osqp", "qpsolvers"]
 NU = 4  #: inputs q1_mm, q2_mm, rot_deg, ins_mm
 NY = 3  #: outputs x_mm, z_mm, phi_deg (world plane)
 INPUT_NAMES = ("q1_mm", "q2_mm", "rot_deg", "ins_mm")
+INTERRUPTED = "interrupted"  #: a QP status: the solver caught a SIGINT (the run stops)
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,8 @@ class MPCSettings:
     max_iter: int = 1000
     qpsolvers_max_iter: int = 20000  # a cold start (qpsolvers: a new problem each call) needs far more ADMM iterations
     polishing: bool = False
+    answer_tol: float = 1e-3  # a solved answer may exceed its constraints by this much (mm, deg, N per row)
+    answer_cost_tol: float = 1e-6  # ... and cost this much more than holding (relative), else it is not used
     compile: bool = True  # the linearisation as compiled C (cached; falls back to the CasADi VM)
 
     def __post_init__(self) -> None:
@@ -112,6 +124,8 @@ class MPCSettings:
             "eps_rel": self.eps_rel >= 0,
             "max_iter": self.max_iter >= 1,
             "qpsolvers_max_iter": self.qpsolvers_max_iter >= 1,
+            "answer_tol": self.answer_tol > 0,
+            "answer_cost_tol": self.answer_cost_tol >= 0,
         }
         for name, good in ok.items():
             if not good:
@@ -375,6 +389,8 @@ class PersistentOSQP:
             self._x_prev, self._y_prev = np.array(res.x), np.array(res.y)
             return QPAnswer(np.array(res.x), "solved", int(res.info.iter), dt, "osqp")
         self._x_prev = self._y_prev = None
+        if res.info.status_val == self._osqp.SolverStatus.OSQP_SIGINT:
+            return QPAnswer(None, INTERRUPTED, int(res.info.iter), dt, "osqp")
         return QPAnswer(None, str(res.info.status), int(res.info.iter), dt, "osqp")
 
     def reset_warm_start(self) -> None:
@@ -531,8 +547,11 @@ class MPC:
             self.last_lin = lin
             qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
             self.last_qp = qp
-            ans = self._solve(qp, P, A)
+            ans = self.solve(qp, P, A)
             qp_time = ans.qp_time_s
+            if ans.status == INTERRUPTED:
+                return self._hold(u_prev, INTERRUPTED, t0, qp_time=qp_time, iterations=ans.iterations,
+                                  backend=ans.backend, kind="stop")
             if ans.x is None and self.settings.backend == "osqp" and self.settings.fallback:
                 self.counts["fallback"] += 1
                 fb = solve_with_qpsolvers(qp, self.settings)
@@ -545,6 +564,9 @@ class MPC:
             if ans.x is None:
                 return self._hold(u_prev, f"QP {ans.status}", t0, qp_time=qp_time, iterations=ans.iterations,
                                   backend=ans.backend)
+            wrong = self.check_answer(qp, P, ans.x, u_prev)
+            if wrong:
+                return self._hold(u_prev, wrong, t0, qp_time=qp_time, iterations=ans.iterations, backend=ans.backend)
             lo1, hi1 = self.first_move_box(u_prev, ref_dirs)
             u_cmd = np.clip(ans.x[:NU], lo1, hi1)
             Z = ans.x.reshape(N, NU)
@@ -668,6 +690,33 @@ class MPC:
             out.append(Wi)
         return out
 
+    def check_answer(self, qp: QPData, P: np.ndarray, x, u_prev) -> str:
+        """Why the solver's answer ``x`` must not be used ("" when it may): non-finite, outside the
+        QP's own constraints by more than ``answer_tol``, or costlier under the linearised
+        prediction than holding ``u_prev`` over the horizon (when holding is feasible)."""
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.structure.n,) or not np.all(np.isfinite(x)):
+            return "answer non-finite"
+        tol = self.settings.answer_tol
+        Ax = qp.A @ x
+        over = np.maximum(qp.l - Ax, Ax - qp.u)
+        if np.any(over > tol):
+            i = int(np.argmax(over))
+            return f"answer outside the {qp.row_kind[i]} constraints"
+        hold = np.tile(np.asarray(u_prev, dtype=float), qp.n_steps)
+        Ah = qp.A @ hold
+        if np.all(Ah >= qp.l - tol) and np.all(Ah <= qp.u + tol):
+            Pf = P + np.triu(P, k=1).T  # P is the upper part; the objective is 1/2 z'Pf z + q'z
+            c_x = 0.5 * x @ Pf @ x + qp.q @ x
+            c_h = 0.5 * hold @ Pf @ hold + qp.q @ hold
+            if c_x > c_h + self.settings.answer_cost_tol * (1.0 + abs(c_h)):
+                return "answer worse than holding"
+        return ""
+
+    def solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
+        """The QP through the chosen backend (the seam a fault injection wraps: plant/faults.py)."""
+        return self._solve(qp, P, A)
+
     def _solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
         if self.settings.backend == "osqp":
             return self.osqp.solve(qp, P, A)
@@ -678,10 +727,10 @@ class MPC:
         return self._hold(u_prev, reason, time.perf_counter())
 
     def _hold(self, u_prev, reason: str, t0: float, *, qp_time: float = 0.0, iterations: int = 0,
-              backend: str = "") -> ControlStep:
+              backend: str = "", kind: str = "hold") -> ControlStep:
         self.counts["hold"] += 1
         key = reason.split(":")[0] if reason.startswith("linearisation") else reason
         self.hold_reasons[key] = self.hold_reasons.get(key, 0) + 1
         self.osqp.reset_warm_start()
-        return ControlStep(np.asarray(u_prev, dtype=float).copy(), f"hold:{reason}", iterations,
+        return ControlStep(np.asarray(u_prev, dtype=float).copy(), f"{kind}:{reason}", iterations,
                            time.perf_counter() - t0, qp_time, backend, None)

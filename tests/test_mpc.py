@@ -231,3 +231,47 @@ def test_converges_on_the_model_itself(paper_model):
     errs = np.array(errs)
     assert errs[-1] < 1e-3
     assert errs[len(errs) // 4] < 0.5 * errs[0]
+
+
+def test_every_solved_answer_is_checked(paper_model):
+    """A solver that says "solved" and answers NaN, or wildly (outside its own box), or worse
+    than holding, gives a named hold (the prior MPC used a wild answer clipped to the rate box)."""
+    mpc = _mpc(paper_model, fallback=False)
+    u = np.array([0.5, 0.5, 0.0, 10.0])
+    inp = _inputs(paper_model, mpc, u, [1, 1], offset=(0.05, 0.02, 0.1))
+    good = mpc.step(**inp)
+    assert good.status == "solved"
+    n = mpc.structure.n
+    real = mpc.osqp.solve
+    cases = {
+        "hold:answer non-finite": np.full(n, np.nan),
+        "hold:answer outside the": np.tile(u + np.array([30.0, -30.0, 0.0, 0.0]), mpc.settings.horizon),
+        "hold:answer outside the rate constraints": np.tile(u + np.array([0.3, 0.0, 0.0, 0.0]), mpc.settings.horizon),
+    }
+    for want, x in cases.items():
+        mpc.osqp.solve = lambda qp, P, A, x=x: QPAnswer(x, "solved", 3, 0.0, "osqp")
+        r = mpc.step(**inp)
+        assert r.status.startswith(want) and r.held
+        np.testing.assert_array_equal(r.u, u)
+    # feasible but away from the target: the tip is predicted further off than if it held
+    away = np.tile(u, mpc.settings.horizon)
+    mpc.osqp.solve = real
+    ref = mpc.step(**inp)
+    step = ref.u - u
+    away_x = np.concatenate([u - step * (i + 1) for i in range(mpc.settings.horizon)])
+    mpc.osqp.solve = lambda qp, P, A: QPAnswer(away_x, "solved", 3, 0.0, "osqp")
+    assert mpc.step(**inp).status == "hold:answer worse than holding"
+    mpc.osqp.solve = lambda qp, P, A: QPAnswer(away, "solved", 3, 0.0, "osqp")  # holding itself: allowed
+    assert mpc.step(**inp).status == "solved"
+    assert mpc.hold_reasons["answer non-finite"] == 1
+
+
+def test_an_interrupted_qp_is_a_stop_not_a_fallback(paper_model):
+    from tdscr_ctrl.mpc import INTERRUPTED
+
+    mpc = _mpc(paper_model)
+    u = np.array([0.5, 0.5, 0.0, 10.0])
+    inp = _inputs(paper_model, mpc, u, [1, 1])
+    mpc.osqp.solve = lambda qp, P, A: QPAnswer(None, INTERRUPTED, 2, 0.0, "osqp")
+    r = mpc.step(**inp)
+    assert r.status == "stop:interrupted" and mpc.counts["fallback"] == 0

@@ -125,6 +125,11 @@ def run(args) -> int:
         code = exit_code(timing.stop_kind)
         say(f"tdscr follow: device fault ended the run: {timing.stop} (exit code {code}: {timing.stop_kind})")
         return code
+    if res.run.stopped:  # SIGINT / SIGTERM: the loop held the catheter and closed the recording
+        from ..stopping import exit_code_for
+
+        say(f"tdscr follow: stopped by {res.run.stopped} at t = {float(res.run.t_s[-1]):.2f} s; the recording is closed")
+        return exit_code_for(res.run.stopped)
     return 0
 
 
