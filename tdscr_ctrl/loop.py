@@ -30,6 +30,7 @@ import numpy as np
 
 from .conventions import DirectionTracker
 from .mpc import MPC, ControlStep
+from .paths import DEFAULT_PLANT
 from .signals import Estimate, Setpoint, SolverStats, StepRecord
 
 #: direction deadband of the controller's own tracker (as the estimator's: 1.5 encoder counts of 1 um)
@@ -312,17 +313,21 @@ def mpc_settings_for(task, **overrides):
     ``weight_tangential``), i.e. contouring. A tendon reversal makes the tip jump at once
     (the model's friction, CONVENTIONS 8); the planner puts the reversal where that jump
     runs along the path, and the contouring weight lets the controller take it as a change
-    of progress rather than pull the tip across the path to undo it. Other tasks (rings,
-    arch, poses) track the reference pose itself (MPCSettings defaults).
+    of progress rather than pull the tip across the path to undo it. A pose set is x and
+    phi (tdscr poses): the axial position is free and the heading weighs 0.1 mm per deg.
+    Other tasks (rings, arch) track the reference pose itself (MPCSettings defaults).
     """
     from .mpc import MPCSettings
     from .tasks.path import PathTask
+    from .tasks.pose_set import PoseSet
     from .trajopt import TrajoptSettings
 
     kw = {}
     if isinstance(task, PathTask):
         t = TrajoptSettings()
         kw = dict(weight_heading=t.weight_heading, weight_tangential=t.weight_tangential)
+    elif isinstance(task, PoseSet):  # a pose is x and phi (the axial position is free), as tdscr poses
+        kw = dict(weight_axial=0.0, weight_heading=0.1)
     kw.update(overrides)
     return MPCSettings(**kw)
 
@@ -331,7 +336,7 @@ def mpc_settings_for(task, **overrides):
 class FollowConfig:
     """What ``tdscr follow`` (and ``tdscr poses``) run on: files, rate, seed, QP backend."""
 
-    plant_path: str = "models/plants/default.toml"
+    plant_path: str = str(DEFAULT_PLANT)  # the project's own file, wherever the process runs
     control_rate_hz: float = 250.0
     seed: int | None = None
     logs_dir: str = "logs"
@@ -339,6 +344,25 @@ class FollowConfig:
     duration_s: float | None = None
     shape_every: int = 10
     feedforward_reversals: bool = False  # LoopSettings.feedforward_reversals (tdscr poses: its approach moves)
+    record: bool = True  # False: no recording is written (FollowResult.recording is "")
+
+
+class _NotRecorded:
+    """Stands in for the RunRecorder of a run that is not recorded (FollowConfig.record = False)."""
+
+    path = ""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def log_static(self, *args, **kwargs) -> None:
+        return None
+
+    def log_report(self, *args, **kwargs) -> None:
+        return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -417,7 +441,8 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
                                  session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
-    with stop_on_signals() as stop, RunRecorder(getattr(task, "name", "run"), config.logs_dir) as rec:
+    with stop_on_signals() as stop, \
+            (RunRecorder(getattr(task, "name", "run"), config.logs_dir) if config.record else _NotRecorded()) as rec:
         st = dict(static or {})
         rec.log_static(
             model.desc, task=st.pop("task", None), filter_settings=fs.to_dict(),
@@ -428,8 +453,8 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
             **st,
         )
         kw = dict(actuator=actuator, camera=camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
-                  settings=loop_settings, recorder=rec, truth=truth, score=score, duration_s=config.duration_s,
-                  progress=progress, stop=stop,
+                  settings=loop_settings, recorder=rec if config.record else None, truth=truth, score=score,
+                  duration_s=config.duration_s, progress=progress, stop=stop,
                   reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
         run = session.run(run_loop, **kw) if session else run_loop(**kw)
         path = str(rec.path)
@@ -441,6 +466,6 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
             report = finish(result)
             if report is not None and config.record:
                 rec.log_report(report)
-        if run.stopped:
+        if run.stopped and config.record:
             rec.close(f"interrupted: {run.stopped}")  # the footer is written: rerun rrd verify passes
     return result

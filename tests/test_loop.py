@@ -48,7 +48,7 @@ def _setup(model, plant=None, **mpc_kw):
 
 def run_short_path(model, logs_dir) -> dict:
     """The seeded short path run behind the golden metrics (also the regenerate command's)."""
-    from tdscr_ctrl.commands.follow import PathScorer
+    from tdscr_ctrl.scoring import PathScorer
     from tdscr_ctrl.loop import FollowConfig, follow, mpc_settings_for
     from tdscr_ctrl.tasks.path import score_path
     from tdscr_ctrl.trajopt import TrajoptSettings, plan_path
@@ -235,7 +235,8 @@ def test_the_loop_follows_the_plan_through_a_planned_reversal(paper_model, tmp_p
     reversal the closed loop ends on the pose; the QP alone, whose linear model does not see the
     friction flip, chases the reference's jump with the proximal tendon and ends ~2 mm and
     ~10 deg off."""
-    from tdscr_ctrl.commands.poses import _fixed_axially, pose_trajectory
+    from tdscr_ctrl.tasks.pose_set import fixed_axially
+    from tdscr_ctrl.trajopt import pose_trajectory
     from tdscr_ctrl.ik import solve_ik_any_directions
     from tdscr_ctrl.loop import FollowConfig, follow
     from tdscr_ctrl.model import build_model
@@ -243,7 +244,7 @@ def test_the_loop_follows_the_plan_through_a_planned_reversal(paper_model, tmp_p
     from tdscr_ctrl.tasks import load_task
     from tdscr_ctrl.trajopt import TrajoptSettings
 
-    model = build_model(_fixed_axially(paper_model.desc))
+    model = build_model(fixed_axially(paper_model.desc))
     r = solve_ik_any_directions(model, 40.0, -45.0)
     traj, dwells = pose_trajectory(model, [(np.array([*r.q_mm, 0.0, 0.0]), np.array([40.0, r.y_mm, -45.0]), r.dirs)],
                                    2.0, TrajoptSettings())

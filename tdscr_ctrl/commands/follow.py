@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from ..errors import InputError
+from ..scoring import task_scorer
 
 DESCRIPTION = (
     "Follow a task (planners/*.toml: a path, rings, aortic-arch targets) in closed loop on a simulated "
@@ -131,102 +130,3 @@ def run(args) -> int:
         say(f"tdscr follow: stopped by {res.run.stopped} at t = {float(res.run.t_s[-1]):.2f} s; the recording is closed")
         return exit_code_for(res.run.stopped)
     return 0
-
-
-def task_scorer(task):
-    """The scorer of a task kind: per-step record fields, static data, and the final report lines."""
-    from ..tasks.path import PathTask
-
-    if isinstance(task, PathTask):
-        return PathScorer(task)
-    from ..tasks.aortic_arch import ArchTask
-    from ..tasks.rings import RingsTask
-
-    if isinstance(task, RingsTask):
-        from ..tasks.rings import RingsScorer
-
-        return RingsScorer(task)
-    if isinstance(task, ArchTask):
-        from ..tasks.aortic_arch import ArchScorer
-
-        return ArchScorer(task)
-    raise InputError(f"tdscr follow does not follow tasks of kind {getattr(task, 'kind', type(task).__name__)!r}")
-
-
-class PathScorer:
-    """Scores a path run: per step (distance to the centre line, heading error, inside) and over the follow phase."""
-
-    def __init__(self, task):
-        from ..trajopt import TrajoptSettings
-
-        self.task = task
-        self.blend_mm = TrajoptSettings().corner_blend_mm
-        self._poly = task.corridor_polygon()
-
-    def step(self, t_s: float, truth_world: np.ndarray):
-        from ..tasks.path import points_in_polygon
-
-        xz = truth_world[None, :2]
-        if not np.all(np.isfinite(xz)):
-            return None, None, None
-        d, s = self.task.nearest(xz)
-        h = float(self.task.heading_reference(s, self.blend_mm)[0])
-        he = float((truth_world[2] - h + 180.0) % 360.0 - 180.0)
-        return float(d[0]), he, bool(points_in_polygon(xz, self._poly)[0])
-
-    def static(self) -> dict:
-        c = self.task.centre_line(1.0)
-        return {"task": {"kind": "path", "name": self.task.name, "source": self.task.source,
-                         "length_mm": self.task.length_mm, "corridor_width_mm": self.task.corridor_width_mm,
-                         "speed_mm_s": self.task.speed_mm_s, "layout": self.task.layout},
-                "reference_path_mm": c, "corridor_mm": self.task.half_width_mm}
-
-    def report(self, run) -> list[str]:
-        from ..tasks.path import score_path
-
-        fol = np.array([p == "follow" for p in run.phase])
-        if not fol.any():
-            return ["no step of the follow phase ran (the run was cut short?)"]
-        tw = np.asarray(run.truth_world)[fol]
-        sc = score_path(self.task, tw[:, :2], tw[:, 2], self.blend_mm)
-        lines = [f"follow phase: {fol.sum()} control steps, {float(np.asarray(run.t_s)[fol][-1] - np.asarray(run.t_s)[fol][0]):.1f} s"]
-        lines += sc.lines()
-        lines.append("paper (operator, Fig. 10): 78.2 % inside, outside MAE 1.15 mm, max 2.96 mm; "
-                     "target here: 100 % inside, max distance from the centre line < 0.5 mm")
-        return lines
-
-    def plot(self, run, out_png):
-        """The true tip in the corridor, and its distance to the centre line / heading error along the path."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fol = np.array([p == "follow" for p in run.phase])
-        tw = np.asarray(run.truth_world)
-        d, s = self.task.nearest(tw[fol, :2])
-        href = self.task.heading_reference(s, self.blend_mm)
-        fig, ax = plt.subplots(1, 2, figsize=(14, 5.5))
-        poly = self.task.corridor_polygon()
-        ax[0].fill(poly[:, 0], poly[:, 1], color="0.85", label=f"corridor {self.task.corridor_width_mm:g} mm")
-        c = self.task.centre_line()
-        ax[0].plot(c[:, 0], c[:, 1], "k-", lw=0.6, label="centre line")
-        ax[0].plot(tw[fol, 0], tw[fol, 1], "r-", lw=0.8, label="true tip (follow phase)")
-        ax[0].set_aspect("equal")
-        ax[0].set_xlabel("x (mm)")
-        ax[0].set_ylabel("z = y + ins (mm)")
-        ax[0].legend(fontsize=8)
-        ax[0].set_title(f"{self.task.name}: closed loop on the simulated plant")
-        ax[1].plot(s, d, "r-", lw=0.8, label="distance to the centre line (mm)")
-        ax[1].axhline(self.task.half_width_mm, color="k", ls="--", lw=0.8, label="corridor edge")
-        ax[1].axhline(0.5, color="tab:green", ls=":", lw=0.8, label="0.5 mm")
-        ax2 = ax[1].twinx()
-        ax2.plot(s, (tw[fol, 2] - href + 180.0) % 360.0 - 180.0, color="tab:blue", lw=0.6, alpha=0.7)
-        ax2.set_ylabel("heading error (deg)", color="tab:blue")
-        ax[1].set_xlabel("arc length s (mm)")
-        ax[1].set_ylabel("mm")
-        ax[1].legend(fontsize=8, loc="upper left")
-        fig.tight_layout()
-        fig.savefig(out_png, dpi=110)
-        plt.close(fig)
-        return out_png

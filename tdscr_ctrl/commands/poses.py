@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import replace
 
 import numpy as np
+
+from ..open_loop import open_loop
+from ..scoring import dwell_errors
+from ..tasks.pose_set import fixed_axially
+from ..trajopt import pose_trajectory
 
 DESCRIPTION = (
     "The paper's pose control experiment (sec. V-B, Table I) on a simulated plant: for every pose of "
@@ -37,58 +40,6 @@ def add_arguments(p) -> None:
     add_quiet(p)
 
 
-
-def _fixed_axially(desc):
-    """The catheter fixed axially (paper V-B): the insertion stroke is [0, 0]."""
-    return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, 0.0)))
-
-
-def pose_trajectory(model, targets, settle_s: float, st):
-    """One trajectory over all poses: from rest to each IK solution, dwell, back to rest. A target
-    is (u (4,), reference (3,), tendon directions (2,)); a solution whose directions are not those
-    of the straight catheter is reached by going past it and back (:func:`trajopt.approach_via`).
-    Returns the trajectory and the (start, end) time of each dwell."""
-    from ..conventions import directions_from_sequence
-    from ..trajopt import approach_via, make_trajectory, min_jerk, model_reference, move_duration_s, rates_of
-
-    rest = np.zeros(4)
-    rows_u, rows_ref, rows_t, phases, segs, dwells = [], [], [], [], [], []
-    t = 0.0
-    rates = rates_of(model)
-    dt = st.knot_dt_s
-    for i, (u_t, ref_t, dirs_t) in enumerate(targets):
-        via = approach_via(model, rest, u_t, dirs_t, st.limit_margin)
-        legs = [(rest, u_t, "move")] if via is None else [(rest, via, "move past"), (via, u_t, "move back")]
-        for a, b, label in legs + [(u_t, u_t, "dwell"), (u_t, rest, "back")]:
-            if label == "dwell":
-                n = max(1, int(round(settle_s / dt)))
-                dwells.append((t, t + n * dt))
-                u = np.repeat(u_t[None, :], n, 0)
-                ref = np.repeat(ref_t[None, :], n, 0)
-                T = n * dt
-            else:
-                T = move_duration_s(b - a, rates, st.approach_rate_fraction)
-                n = max(2, int(math.ceil(T / dt)))
-                u = min_jerk(a, b, n)[:-1]
-                d = directions_from_sequence(np.vstack([a[None, :2], u[:, :2]]), deadband_mm=1e-9)[1:]
-                if label == "move back":  # a tendon that does not move here keeps the direction it came with
-                    d = np.where(np.abs(b[:2] - a[:2]) > 0, d, np.asarray(dirs_t, dtype=int))
-                ref = model_reference(model, u, d)
-            rows_u.append(u)
-            rows_ref.append(ref)
-            rows_t.append(t + np.arange(len(u)) * (T / len(u)))
-            phases += [f"pose{i + 1} {label}"] * len(u)
-            segs += [i] * len(u)
-            t += T
-    rows_u.append(rest[None, :])
-    rows_ref.append(model_reference(model, rest[None, :], np.ones((1, 2), dtype=int)))
-    rows_t.append(np.array([t]))
-    phases.append("rest")
-    segs.append(-1)
-    return make_trajectory("pose_grid", np.concatenate(rows_t), np.vstack(rows_u), np.vstack(rows_ref),
-                           np.full(len(phases), np.nan), phases, segs), dwells
-
-
 def run(args) -> int:
     from ..actuator import SafeActuator
     from ..description import load_description
@@ -108,7 +59,7 @@ def run(args) -> int:
     task = load_task(args.task)
     if not isinstance(task, PoseSet):
         raise InputError(f"{args.task}: tdscr poses takes a pose_set task, this one is {type(task).__name__}")
-    desc = _fixed_axially(load_description(args.model))
+    desc = fixed_axially(load_description(args.model))
     st = TrajoptSettings()
     poses = task.as_array()
     t_all = time.perf_counter()
@@ -119,18 +70,7 @@ def run(args) -> int:
     rows = {}
 
     def score(run, dwells, targets):
-        """Mean true tip over the end of each dwell vs its target: lateral |dx| and |dphi|."""
-        t = np.asarray(run.t_s)
-        tw = np.asarray(run.truth_world)
-        ex, ep = [], []
-        for (a, b), (x_t, phi_t) in zip(dwells, targets):
-            m = (t >= b - args.average) & (t < b)
-            if not m.any():
-                continue
-            pose = tw[m].mean(axis=0)
-            ex.append(abs(pose[0] - x_t))
-            ep.append(abs((pose[2] - phi_t + 180.0) % 360.0 - 180.0))
-        return np.array(ex), np.array(ep)
+        return dwell_errors(run.t_s, run.truth_world, dwells, targets, args.average)
 
     if args.only != "closed":
         for variant in ("pcc", "simplified", "improved"):
@@ -189,38 +129,3 @@ def run(args) -> int:
               f"({ex[k]:.3f} mm, {ep[k]:.2f} deg)")
     print(f"total {time.perf_counter() - t_all:.1f} s")
     return 0
-
-
-def open_loop(safe, plant, traj, rate_hz: float, name: str, logs_dir: str, desc):
-    """Send the trajectory's inputs through the safety layer, no feedback; record encoders, camera and truth."""
-    from ..loop import LoopRun, world_from_base
-    from ..recording.sink import RunRecorder
-    from ..signals import Setpoint, StepRecord
-
-    dt = 1.0 / rate_hz
-    n = int(math.floor(traj.duration_s / dt)) + 1
-    run = LoopRun()
-    wall = time.perf_counter()
-    with RunRecorder(name, logs_dir) as rec:
-        rec.log_static(desc, task={"kind": "pose_set", "open_loop": True, "name": name},
-                       plant={"name": plant.name, "seed": plant.seed})
-        t0 = plant.t_s
-        for k in range(n):
-            t = k * dt
-            _, u = traj.sample([t])
-            enc = safe.read()
-            samples = plant.camera.poll(t0 + t)
-            safe.send(Setpoint.from_array(u[0]))
-            rep = safe.last_report
-            tb = plant.truth_pose()
-            drive = plant.drive_positions()
-            run.t_s.append(t)
-            run.truth_world.append(world_from_base(tb, drive[3]))
-            run.truth_rot_ins.append((drive[2], drive[3]))
-            rec.log_step(StepRecord(step=k, t_s=t, encoder=enc, sent=rep.sent, requested=rep.requested,
-                                    safety_clipped=rep.clipped, safety_refused=rep.refused, camera=tuple(samples),
-                                    truth=tb, tension_N=plant.truth_tension_N()))
-            safe.wait_until(t0 + t + dt)
-        run.recording = str(rec.path)
-    run.wall_s = time.perf_counter() - wall
-    return run.freeze()

@@ -8,12 +8,15 @@ Poses are in the bending-plane base frame (CONVENTIONS), mm and degrees.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
 
 from ..errors import DescriptionError
+from ..ik import solve_ik_any_directions
+from ..trajopt import PoseTarget, TrajoptSettings, plan_poses
 
 _TOP = {"kind", "name", "description", "grid", "pose"}
 _GRID = {"x_mm", "phi_deg"}
@@ -35,6 +38,32 @@ class PoseSet:
 
     def __len__(self) -> int:
         return len(self.poses)
+
+    @property
+    def kind(self) -> str:
+        return "pose_set"
+
+    def plan(self, model, settings: TrajoptSettings | None = None, *, p=None, progress=None, settle_s: float = 2.0):
+        """Visit every pose from rest and dwell ``settle_s`` (trajopt.plan_poses): each pose by the IK
+        with any tendon directions (:func:`~tdscr_ctrl.ik.solve_ik_any_directions`), the reference at
+        the asked-for x and phi (the axial position the model's); a pose out of reach is planned at
+        its closest pose (PlanResult.notes)."""
+        t0 = time.perf_counter()
+        results = [solve_ik_any_directions(model, float(x), float(phi), p=p) for x, phi in self.poses]
+        ik_s = time.perf_counter() - t0
+        targets = [PoseTarget.of(r, x, phi) for r, (x, phi) in zip(results, self.poses)]
+        res = plan_poses(model, targets, settings, settle_s=settle_s, name=self.name, ik_results=results,
+                         ik_time_s=ik_s, source=self.source)
+        if progress:
+            progress(f"poses: {len(self.poses)} targets by IK in {ik_s:.2f} s ({res.ik_unreachable} unreachable); "
+                     f"{res.trajectory.duration_s:.1f} s of motion")
+        return res
+
+
+def fixed_axially(desc):
+    """The description with the catheter fixed axially (the paper's pose experiment, sec. V-B):
+    insertion stroke [0, 0]."""
+    return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, 0.0)))
 
 
 def _number(path: str, key: str, v: Any) -> float:
