@@ -193,7 +193,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         monitor = StepMonitor(dt, actuator.now)
     for k in range(n_steps):
         t = k * dt  # time since the start of the run
-        monitor.begin(k, t0 + t)
+        t0 = monitor.begin(k, t0, t)  # real time: a step that starts a period late re-bases the schedule
         ref_y, ref_u = sample(t + look)  # reference over the horizon
         ref_d = trajectory.dirs_at(t + look)
         enc = actuator.read()  # sense

@@ -2,7 +2,7 @@
 
 The closed loop (loop.run_loop) calls, every step::
 
-    begin(k, t_start_s)   # the step's nominal start on the actuator's clock; deadline = start + period
+    t0 = begin(k, t0, t)  # step k due at t0 + t on the actuator's clock; deadline = due + period
     mark("read") ... mark("estimate") ... hold_reason() ... mark("mpc") ... mark("send") ... mark("record")
     end()
 
@@ -63,13 +63,16 @@ class TimingSummary:
     stop_kind: str = ""
     record_dropped: int = 0
     record_written: int = 0
+    slips: int = 0  # steps that started a period or more late and re-based the schedule
+    slip_s: float = 0.0  # the time the schedule was moved by in all (s)
 
     def lines(self) -> list[str]:
         ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
         out = []
         if self.realtime:
             out.append(f"deadline misses: {self.misses} of {self.steps} steps (period {self.period_s * 1e3:.3f} ms; "
-                       f"longest streak {self.longest_streak}; {self.streak_holds} steps held on a streak)")
+                       f"longest streak {self.longest_streak}; {self.streak_holds} steps held on a streak; "
+                       f"schedule re-based {self.slips} times, {self.slip_s:.3f} s in all)")
             out.append("lateness at send vs the deadline (ms): median {}, p99 {}, max {}".format(*map(ms, self.lateness_s)))
         parts = [f"{s} {ms(v[0])}/{ms(v[1])}/{ms(v[2])}" for s, v in self.stage_s.items() if np.isfinite(v[0])]
         out.append("stage times median/p99/max (ms): " + "; ".join(parts))
@@ -128,17 +131,29 @@ class StepMonitor:
         self._k = -1
         self._holding = ""
         self.last_mark = ""
+        self._slips = 0
+        self._slip_s = 0.0
 
     # ---- per step -------------------------------------------------------------------------
-    def begin(self, k: int, t_start_s: float) -> None:
+    def begin(self, k: int, t0_s: float, t_s: float) -> float:
+        """Start step ``k`` due at ``t0_s + t_s`` (actuator clock); returns the schedule's origin.
+
+        Real time: a step that starts a period or more behind its schedule re-bases it
+        (origin moved so that the step is due now; ``slips``): the loop does not run a
+        burst of late steps to catch up, the reference time stretches instead.
+        """
         self._k = int(k)
-        self._deadline = float(t_start_s) + self.period_s
+        now = self.clock()
+        if self.realtime and now - (t0_s + t_s) >= self.period_s:
+            self._slips += 1
+            self._slip_s += now - (t0_s + t_s)
+            t0_s = now - t_s
+        self._deadline = t0_s + t_s + self.period_s
         self._cur = [math.nan] * len(STAGES)
         self._late = math.nan
         self._step_alarms: list[str] = []
         self._holding = ""
-        now = self.clock()
-        self._start = math.nan if not self.realtime else now - float(t_start_s)
+        self._start = math.nan if not self.realtime else now - (t0_s + t_s)
         if self.alarms_source is not None:
             for a in self.alarms_source():
                 self.alarm(a)
@@ -150,6 +165,7 @@ class StepMonitor:
                 self._streak_alarmed = True
         self._t_mark = time.perf_counter()
         self.last_mark = "begin"
+        return t0_s
 
     def _check_health(self, now: float) -> None:
         f = self.health()
@@ -237,6 +253,7 @@ class StepMonitor:
             lateness_s=_pct(self._lateness), alarms=tuple(self._alarms), hold_latency_s=tuple(self._hold_latency),
             stop=str(self.stop) if self.stop is not None else "", stop_kind=getattr(self.stop, "kind", "") or "",
             record_dropped=int(record_dropped), record_written=int(record_written),
+            slips=self._slips, slip_s=self._slip_s,
         )
 
     def arrays(self) -> dict[str, np.ndarray]:

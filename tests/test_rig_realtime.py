@@ -1,0 +1,268 @@
+"""The real-time loop: deadline accounting (exact, on a virtual clock; and on the wall clock),
+a miss streak holds, a device that stops answering holds and the run resumes, a lasting fault
+ends the run with its kind, and the wall-clock loop agrees with the simulated-time loop."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.rig import RigDriver, parse_rig
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANT = ROOT / "models" / "plants" / "default.toml"
+SEED = 3
+
+
+def short_path():
+    from tdscr_ctrl.tasks.path import parse
+
+    return parse({"kind": "path", "name": "short_path", "corridor_width_mm": 3.0, "speed_mm_s": 6.0,
+                  "start": {"x_mm": 5.0, "z_mm": 75.0},
+                  "segment": [{"type": "line", "length_mm": 8.0, "heading_deg": 20.0}]}, "<short_path>")
+
+
+@pytest.fixture(scope="module")
+def short_plan(paper_model):
+    from tdscr_ctrl.trajopt import TrajoptSettings, plan_path
+
+    task = short_path()
+    return task, plan_path(task, paper_model, TrajoptSettings(settle_s=0.5, hold_s=0.2)).trajectory
+
+
+def scorer(task):
+    try:
+        from tdscr_ctrl.scoring import task_scorer
+    except ImportError:
+        from tdscr_ctrl.commands.follow import task_scorer
+    return task_scorer(task)
+
+
+def follow_on(model, task, traj, logs, rig, rate_hz, duration_s, mpc_wrap=None):
+    """loop.follow on ``rig``; ``mpc_wrap(mpc)`` may replace the MPC (a slow stage)."""
+    from tdscr_ctrl import loop
+    from tdscr_ctrl.loop import FollowConfig, mpc_settings_for
+
+    sc = scorer(task)
+    cfg = FollowConfig(plant_path=str(PLANT), control_rate_hz=rate_hz, seed=SEED, logs_dir=str(logs),
+                       mpc=mpc_settings_for(task, compile=False), duration_s=duration_s)
+    if mpc_wrap is None:
+        return loop.follow(task, traj, model, cfg, score=sc.step, static=sc.static(), rig=rig)
+    real = loop.MPC
+
+    def make(*a, **kw):
+        return mpc_wrap(real(*a, **kw))
+
+    loop.MPC = make  # follow builds its MPC from loop.MPC's module name at call time
+    try:
+        import tdscr_ctrl.mpc as mpc_mod
+
+        saved = mpc_mod.MPC
+        mpc_mod.MPC = make
+        try:
+            return loop.follow(task, traj, model, cfg, score=sc.step, static=sc.static(), rig=rig)
+        finally:
+            mpc_mod.MPC = saved
+    finally:
+        loop.MPC = real
+
+
+class SlowMPC:
+    """The real MPC with a stage made slow on purpose: ``delay(k) -> s`` spent before step k's solve."""
+
+    def __init__(self, mpc, delay):
+        self._mpc, self._delay, self.k = mpc, delay, 0
+
+    def step(self, **kw):
+        self._delay(self.k)
+        self.k += 1
+        return self._mpc.step(**kw)
+
+    def hold(self, *a, **kw):
+        self.k += 1
+        return self._mpc.hold(*a, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._mpc, name)
+
+
+# ---- a virtual clock: the loop's deadlines without the machine's load --------------------------
+class VirtualClockPlant:
+    """The simulated plant on a virtual clock that only the loop's waits and ``spend`` move."""
+
+    def __init__(self, plant):
+        self.plant, self.description, self.t = plant, plant.actuator.description, 0.0
+
+    def spend(self, seconds):
+        self.t += seconds
+        self.plant.advance(self.t)
+
+    def send(self, sp):
+        self.plant.actuator.send(sp)
+
+    def read(self):
+        return self.plant.actuator.read()
+
+    def now(self):
+        return self.t
+
+    def wait_until(self, t_s):
+        self.t = max(self.t, t_s)
+        self.plant.advance(self.t)
+
+    def poll(self, t_s):
+        return self.plant.camera.poll(t_s)
+
+
+_VIRTUAL: dict = {}
+
+
+def open_virtual(settings, context):
+    from tdscr_ctrl.loop import PlantTruth
+    from tdscr_ctrl.plant import load_plant
+
+    plant = load_plant(PLANT, seed=SEED, control_rate_hz=context.control_rate_hz)
+    drv = VirtualClockPlant(plant)
+    _VIRTUAL["drv"] = drv
+    return RigDriver(actuator=drv, camera=drv, sensors=plant.sensors, truth=PlantTruth(plant), name="virtual")
+
+
+def virtual_rig(streak=3):
+    return parse_rig({"driver": f"{__name__}:open_virtual", "realtime": True,
+                      "deadline": {"miss_streak_hold": streak}}, str(ROOT / "rigs" / "virtual.toml"))
+
+
+def test_deadline_accounting_is_exact_on_a_virtual_clock(paper_model, short_plan, tmp_path):
+    task, traj = short_plan
+    rate = 100.0
+    dt = 1.0 / rate
+    # isolated slow steps (1.5 periods): each misses; the next starts half a period late and is on time
+    isolated = {5, 15, 25}
+    # three slow steps in a row (1.2 periods each) miss 3 deadlines in a row: step 43 is held
+    # (it starts 0.6 periods late, meets its deadline) and control resumes at 44
+    burst = {40, 41, 42}
+    # one stall of 3.5 periods: missed; the next step starts 2.5 periods late and re-bases the schedule
+    stall = 50
+
+    def delay(k):
+        if k in isolated:
+            _VIRTUAL["drv"].spend(1.5 * dt)
+        elif k in burst:
+            _VIRTUAL["drv"].spend(1.2 * dt)
+        elif k == stall:
+            _VIRTUAL["drv"].spend(3.5 * dt)
+
+    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(), rate, 0.6, lambda m: SlowMPC(m, delay))
+    t = res.run.timing
+    assert t.steps == 61 and t.realtime
+    assert t.misses == len(isolated) + len(burst) + 1
+    assert t.longest_streak == 3 and t.streak_holds == 1
+    status = list(res.run.status)
+    assert [k for k, s in enumerate(status) if s.startswith("hold:deadline")] == [43]
+    assert status[44] == "solved"
+    assert [k for k, a in t.alarms if a.startswith("deadline:")] == [43], t.alarms
+    assert t.slips == 1 and t.slip_s == pytest.approx(2.5 * dt, abs=1e-9)
+    assert np.all(np.isfinite(t.lateness_s))
+
+
+def test_wall_clock_deadline_misses_are_counted(paper_model, short_plan, tmp_path):
+    """On the wall clock (in-process plant): the steps made slow by 1.5 periods are missed, and counted."""
+    task, traj = short_plan
+    rate = 20.0
+    slow = {6, 14}
+
+    def delay(k):
+        if k in slow:
+            time.sleep(1.5 / rate)
+
+    res = follow_on(paper_model, task, traj, tmp_path, ROOT / "rigs" / "simulated_realtime.toml", rate, 1.0,
+                    lambda m: SlowMPC(m, delay))
+    t = res.run.timing
+    from tdscr_ctrl.recording.read import read_run  # noqa: F401  (the recording is readable)
+
+    assert t.steps == 21 and t.misses >= len(slow)
+    assert t.record_written + t.record_dropped == t.steps
+    rec = res.recording
+    assert Path(rec).exists()
+
+
+def test_wall_clock_and_simulated_time_loops_agree(paper_model, short_plan, tmp_path):
+    """Same plant, same seed, same plan: the wall-clock run tracks like the simulated-time run
+    (within the camera's noise: the two see different frames at different times)."""
+    from tdscr_ctrl.tasks.path import score_path
+
+    task, traj = short_plan
+    rate = 20.0
+    wall_rig = parse_rig({"driver": "tdscr_ctrl.rig.simulated:open_simulated", "realtime": True,
+                          "settings": {"plant": str(PLANT), "clock": "wall"}, "deadline": {"miss_streak_hold": 10000}},
+                         str(ROOT / "rigs" / "wall.toml"))
+    sim = follow_on(paper_model, task, traj, tmp_path / "s", ROOT / "rigs" / "simulated.toml", rate, None)
+    wall = follow_on(paper_model, task, traj, tmp_path / "w", wall_rig, rate, None)
+    sc = scorer(task)
+    out = []
+    for r in (sim, wall):
+        fol = np.array([p == "follow" for p in r.run.phase])
+        tw = r.run.truth_world[fol]
+        out.append(score_path(task, tw[:, :2], tw[:, 2], sc.blend_mm))
+    assert len(sim.run.t_s) == len(wall.run.t_s)
+    noise_mm = 0.1  # the default plant's camera, 1 sigma per axis
+    assert out[0].inside_pct == out[1].inside_pct == 100.0
+    assert abs(out[0].centre_mae_mm - out[1].centre_mae_mm) < noise_mm
+    assert abs(out[0].centre_max_mm - out[1].centre_max_mm) < 3 * noise_mm
+    assert sim.run.timing.misses == 0 and wall.run.timing.realtime
+
+
+# ---- the socket rig: a device that stops answering, a lost device ----------------------------
+@pytest.fixture
+def device():
+    from tdscr_ctrl.plant import load_plant
+    from tdscr_ctrl.rig.device import start_in_thread
+
+    plant = load_plant(PLANT, seed=SEED, control_rate_hz=500.0)
+    dev, th = start_in_thread(plant, port=0, rate_hz=500.0, serve_forever=True, max_s=120.0)
+    yield dev
+    dev.stop.set()
+    th.join(5.0)
+    assert not th.is_alive()
+
+
+def socket_rig(port, abort_s=2.0):
+    return parse_rig({"driver": "tdscr_ctrl.rig.socket_driver:open_socket", "realtime": True,
+                      "settings": {"port": port, "connect_timeout_s": 10.0, "heartbeat_timeout_s": 0.15},
+                      "deadline": {"fault_abort_s": abort_s, "miss_streak_hold": 1000}},
+                     str(ROOT / "rigs" / "test_socket.toml"))
+
+
+def test_a_device_that_stops_answering_holds_and_the_run_resumes(paper_model, short_plan, tmp_path, device):
+    task, traj = short_plan
+    threading.Timer(0.8, device.pause, args=(0.5,)).start()
+    res = follow_on(paper_model, task, traj, tmp_path, socket_rig(device.port), 50.0, 2.5)
+    t = res.run.timing
+    status = list(res.run.status)
+    held = [k for k, s in enumerate(status) if s == "hold:device fault (heartbeat)"]
+    assert held, status
+    assert any(s == "solved" for s in status[held[-1] + 1:])  # control resumed
+    assert any("device fault: heartbeat" in a for _, a in t.alarms)
+    assert any("cleared" in a for _, a in t.alarms)
+    assert t.stop == "" and t.fault_holds == len(held)
+    assert len(t.hold_latency_s) >= 1
+    from tdscr_ctrl.recording.read import read_run
+
+    run = read_run(res.recording)
+    assert run is not None
+
+
+def test_a_lost_device_ends_the_run_with_its_fault(paper_model, short_plan, tmp_path, device):
+    from tdscr_ctrl.rig.faults import exit_code
+
+    task, traj = short_plan
+    threading.Timer(0.6, device.stop.set).start()  # the device goes away and does not come back
+    res = follow_on(paper_model, task, traj, tmp_path, socket_rig(device.port, abort_s=0.5), 50.0, 5.0)
+    t = res.run.timing
+    assert t.stop_kind == "connection" and exit_code(t.stop_kind) == 20
+    assert t.steps < 5.0 * 50.0  # ended early
+    assert res.run.status[-1].startswith("hold:device fault")
