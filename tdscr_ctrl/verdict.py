@@ -90,9 +90,9 @@ class Verdict:
         return all(c.met for c in self.checks)
 
     def line(self) -> str:
-        """``targets: 2 of 2 met`` or ``NOT MET: <each missed target>`` (``targets: none`` without any)."""
+        """``targets: 2 of 2 met`` or ``NOT MET: <each missed target>`` (``targets: none for this run`` without any)."""
         if not self.checks:
-            return "targets: none for this task"
+            return "targets: none for this run"
         if self.ok:
             return f"targets: {self.met} of {len(self.checks)} met"
         return "NOT MET: " + "; ".join(c.text() for c in self.checks if not c.met) + \

@@ -48,7 +48,10 @@ class Progress:
             while not stop.wait(0.25):
                 if time.perf_counter() - self._last >= self.every_s:
                     so_far = time.perf_counter() - start
-                    left = f", about {max(eta_s - so_far, 0.0):.0f} s left" if eta_s else ""
+                    left = ""
+                    if eta_s:
+                        left = (f", about {eta_s - so_far:.0f} s left" if so_far < eta_s
+                                else ", longer than the estimate")
                     self(f"still working: {what} ({so_far:.0f} s so far{left})")
 
         th = threading.Thread(target=beat, name=f"tdscr-{self.name}-progress", daemon=True)

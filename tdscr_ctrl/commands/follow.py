@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 
 from ..errors import InputError
@@ -18,8 +19,8 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import (add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz, add_seed,
-                           add_variant)
+    from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz,
+                           add_seed, add_strict, add_variant)
 
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_plant(p)
@@ -38,12 +39,10 @@ def add_arguments(p) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after this much simulated time [s]")
     add_logs(p)
     add_no_compile(p)
-    add_plot(p, "the run (path tasks: the true tip in the corridor)")
+    add_plot(p, "the run (path tasks: the true tip in the corridor; rings, arch: tip pose and errors over time)")
+    add_json(p, "the task report (scores per phase, targets, verdict) and the recording's path")
+    add_strict(p)
     add_quiet(p)
-
-
-def say(msg: str) -> None:
-    print(msg, flush=True)
 
 
 def with_ins_stroke(desc, stroke_mm):
@@ -56,7 +55,8 @@ def with_ins_stroke(desc, stroke_mm):
 
     if not stroke_mm > 0:
         raise InputError(f"--ins-stroke must be > 0 mm, got {stroke_mm}")
-    print(f"note: insertion stroke set to [0, {stroke_mm:g}] mm (file: {list(desc.limits.ins_mm)} mm)", flush=True)
+    print(f"note: insertion stroke set to [0, {stroke_mm:g}] mm (file: {list(desc.limits.ins_mm)} mm)",
+          file=sys.stderr, flush=True)
     return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, float(stroke_mm))))
 
 
@@ -68,7 +68,9 @@ def run(args) -> int:
     from ..trajopt import plan_task, read_trajectory
 
     from ._options import model_path, plant_path
+    from ._progress import Progress
 
+    say = Progress("follow", args.quiet)  # set-up and progress lines: stderr (results: stdout)
     if not args.rate_hz > 0:
         raise InputError(f"--rate-hz must be > 0, got {args.rate_hz}")
     args.model, args.plant = model_path(args), plant_path(args)
@@ -83,7 +85,8 @@ def run(args) -> int:
         say(f"trajectory {args.trajectory}: {len(traj.t_s)} rows, {traj.duration_s:.1f} s")
     else:
         say("planning (tdscr plan does this offline and writes the trajectory) ...")
-        plan = plan_task(task, model, progress=say)
+        with say.working("planning the task (IK warm start, then Ipopt)"):
+            plan = plan_task(task, model, progress=say)
         traj = plan.trajectory
         say(f"plan: {plan.status} in {plan.solve_time_s:.2f} s; {traj.duration_s:.1f} s of motion")
         for n in plan.notes:
@@ -93,40 +96,78 @@ def run(args) -> int:
                           mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile), duration_s=args.duration)
     say(f"closed loop at {args.rate_hz:g} Hz for {traj.duration_s if args.duration is None else args.duration:.1f} s "
         f"of simulated time ...")
-    res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say,
-                 rig=getattr(args, "rig", None))
-    wall = res.run.wall_s
-    sim = float(res.run.t_s[-1]) if len(res.run.t_s) else 0.0
-    say("")
-    say(f"== results ({task.name}, plant {res.plant_name}, seed {config.seed if config.seed is not None else 'file'}) ==")
-    say("scored on the simulation's TRUE tip pose (plant truth); the controller saw only encoders + camera")
-    for line in scorer.report(res.run):
-        say(line)
-    for line in res.solver_lines():
-        say(line)
-    for line in res.safety.lines():
-        say(line)
-    c = res.estimator_counts
-    say(f"filter: {c.camera_used} camera samples used, {c.camera_rejected} rejected, {c.camera_dropouts} dropouts, "
-        f"{c.reacquisitions} re-acquisitions, {c.not_ok} steps not usable")
-    say(f"wall time {wall:.1f} s for {sim:.1f} s simulated ({sim / wall if wall > 0 else float('nan'):.2f} x real time); "
-        f"total {time.perf_counter() - t0:.1f} s")
+    reports = []
+
+    def finish(res):
+        """The task report of the finished run (printed below and written into the recording)."""
+        from ..verdict import alarms_of, task_report
+
+        rep = task_report(task, scorer, res.run, lines=_result_lines(task, scorer, res, config, t0, args),
+                          alarms=alarms_of(res.run))
+        reports.append(rep)
+        return rep.to_dict()
+
+    with say.working("the closed loop"):
+        res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say,
+                     finish=finish, rig=getattr(args, "rig", None))
+    report = reports[0]
+    if args.json:
+        import json
+
+        print(json.dumps({**report.to_dict(), "recording": res.recording}, indent=1))
+    else:
+        print("", flush=True)
+        for line in report.lines:
+            print(line)
+        print(f"recording: {res.recording}")
+    if args.plot:
+        print(f"plot: {_plot(scorer, res, args.plot)}", file=sys.stderr if args.json else sys.stdout)
     timing = res.run.timing
-    if timing is not None and getattr(args, "rig", None):  # rig runs: deadlines, stage times, alarms
-        for line in timing.lines():
-            say(line)
-    say(f"recording: {res.recording}")
-    if args.plot and hasattr(scorer, "plot"):
-        say(f"plot: {scorer.plot(res.run, args.plot)}")
+    if not args.json:
+        print(report.verdict.line(), flush=True)
     if timing is not None and timing.stop:
         from ..rig.faults import exit_code
 
         code = exit_code(timing.stop_kind)
-        say(f"tdscr follow: device fault ended the run: {timing.stop} (exit code {code}: {timing.stop_kind})")
+        print(f"tdscr follow: device fault ended the run: {timing.stop} (exit code {code}: {timing.stop_kind})",
+              file=sys.stderr)
         return code
     if res.run.stopped:  # SIGINT / SIGTERM: the loop held the catheter and closed the recording
         from ..stopping import exit_code_for
 
-        say(f"tdscr follow: stopped by {res.run.stopped} at t = {float(res.run.t_s[-1]):.2f} s; the recording is closed")
+        print(f"tdscr follow: stopped by {res.run.stopped} at t = {float(res.run.t_s[-1]):.2f} s; "
+              f"the recording is closed", file=sys.stderr)
         return exit_code_for(res.run.stopped)
-    return 0
+    return 1 if args.strict and not report.verdict.ok else 0
+
+
+def _result_lines(task, scorer, res, config, t0: float, args) -> list[str]:
+    """The results block ``tdscr follow`` prints (and the recording keeps): task scores, solver, safety, filter."""
+    wall = res.run.wall_s
+    sim = float(res.run.t_s[-1]) if len(res.run.t_s) else 0.0
+    lines = [f"== results ({task.name}, plant {res.plant_name}, seed {config.seed if config.seed is not None else 'file'}) ==",
+             "scored on the simulation's TRUE tip pose (plant truth); the controller saw only encoders + camera"]
+    lines += scorer.report(res.run)
+    lines += res.solver_lines()
+    lines += res.safety.lines()
+    c = res.estimator_counts
+    lines.append(f"filter: {c.camera_used} camera samples used, {c.camera_rejected} rejected, {c.camera_dropouts} "
+                 f"dropouts, {c.reacquisitions} re-acquisitions, {c.not_ok} steps not usable")
+    lines.append(f"wall time {wall:.1f} s for {sim:.1f} s simulated "
+                 f"({sim / wall if wall > 0 else float('nan'):.2f} x real time); total {time.perf_counter() - t0:.1f} s")
+    timing = res.run.timing
+    if timing is not None and getattr(args, "rig", None):  # rig runs: deadlines, stage times, alarms
+        lines += list(timing.lines())
+    return lines
+
+
+def _plot(scorer, res, out_png: str) -> str:
+    """Path runs: the true tip in the corridor (the scorer's plot); rings and arch: the recorded run over time."""
+    if hasattr(scorer, "plot"):
+        return str(scorer.plot(res.run, out_png))
+    if not res.recording:
+        return "not drawn: the run was not recorded, and rings / aortic-arch runs are drawn from their recording"
+    from ..recording.plot import plot_run
+    from ..recording.read import read_run
+
+    return f"{plot_run(read_run(res.recording), out_png)} (tip pose, errors and solver time over the run)"

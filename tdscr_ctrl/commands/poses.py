@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 
 import numpy as np
@@ -23,7 +24,8 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed
+    from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed,
+                           add_strict)
 
     p.add_argument("task", nargs="?", metavar="TASK", default="planners/pose_grid.toml",
                    help="pose set (default: %(default)s)")
@@ -37,6 +39,8 @@ def add_arguments(p) -> None:
     add_logs(p)
     p.add_argument("--only", choices=("open", "closed"), help="run only the open- or the closed-loop part")
     add_no_compile(p)
+    add_json(p, "each run's task report (per-pose errors, targets, verdict)")
+    add_strict(p)
     add_quiet(p)
 
 
@@ -53,8 +57,11 @@ def run(args) -> int:
     from ..errors import InputError
     from ..trajopt import TrajoptSettings
 
+    from ..verdict import alarms_of, phases_of, pose_report
     from ._options import model_path, plant_path
+    from ._progress import Progress
 
+    say = Progress("poses", args.quiet)  # progress: stderr (results: stdout)
     args.model, args.plant = model_path(args), plant_path(args)
     task = load_task(args.task)
     if not isinstance(task, PoseSet):
@@ -63,31 +70,58 @@ def run(args) -> int:
     st = TrajoptSettings()
     poses = task.as_array()
     t_all = time.perf_counter()
-    print(f"tdscr poses {args.task}: {len(poses)} poses; plant {args.plant}; catheter fixed axially (ins = 0)",
-          flush=True)
+    out = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    out(f"tdscr poses {args.task}: {len(poses)} poses; plant {args.plant}; catheter fixed axially (ins = 0)")
     improved = build_model(desc, "improved")
-    ik_improved = [solve_ik_any_directions(improved, float(x), float(phi)) for x, phi in poses]  # closed loop, reach
+    with say.working(f"IK of the {len(poses)} poses (improved model, any tendon directions)"):
+        ik_improved = [solve_ik_any_directions(improved, float(x), float(phi)) for x, phi in poses]  # reach
     rows = {}
+    reports = {}
+    legs = (["pcc", "simplified", "improved"] if args.only != "closed" else []) + \
+        (["closed loop"] if args.only != "open" else [])
+    where = f"dwell ends (mean over the last {args.average:g} s of each {args.settle:g} s dwell)"
+    leg_wall: list[float] = []
+
+    def leg(i: int, name: str):
+        """Progress of the job: this run of all, with an ETA from the runs done so far."""
+        eta = f"; about {np.mean(leg_wall) * (len(legs) - i):.0f} s left" if leg_wall else ""
+        say(f"run {i + 1} of {len(legs)}: {name}{eta}")
+        return say.working(name, eta_s=float(np.mean(leg_wall)) if leg_wall else None)
+
+    def report_of(name, run, ex, ep, *, targets: bool, alarms=()):
+        lines = [f"{name}: position MAE {ex.mean():.3f} mm (max {ex.max():.3f}), orientation MAE {ep.mean():.3f} deg "
+                 f"(max {ep.max():.3f}) over {ex.size} poses, {where}"]
+        lines += [f"  pose {i} (x = {x:g} mm, phi = {phi:g} deg): {a:.3f} mm, {b:.3f} deg"
+                  for i, ((x, phi), a, b) in enumerate(zip(poses, ex, ep), start=1)]
+        r = pose_report(task, name, ex, ep, poses, phase=where, lines=lines, targets=targets,
+                        phases=phases_of(run.phase, run.t_s) if len(run.phase) else (), alarms=alarms)
+        reports[name] = r
+        return r.to_dict()
 
     def score(run, dwells, targets):
         return dwell_errors(run.t_s, run.truth_world, dwells, targets, args.average)
 
     if args.only != "closed":
         for variant in ("pcc", "simplified", "improved"):
-            model = build_model(desc, variant)
-            targets = []
-            for x, phi in poses:
-                r = solve_ik_any_directions(model, float(x), float(phi))
-                targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([r.x_mm, r.y_mm, r.phi_deg]),
-                                r.dirs))
-            traj, dwells = pose_trajectory(model, targets, args.settle, st)
-            plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
-            safe = SafeActuator(plant.actuator, desc, model=improved)
-            run = open_loop(safe, plant, traj, args.rate_hz, f"pose_grid_open_{variant}", args.logs, desc)
+            name = f"open loop, {variant}"
+            t_leg = time.perf_counter()
+            with leg(len(leg_wall), f"{name} (model, IK of the poses, the run)"):
+                model = build_model(desc, variant)
+                targets = []
+                for x, phi in poses:
+                    r = solve_ik_any_directions(model, float(x), float(phi))
+                    targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]),
+                                    np.array([r.x_mm, r.y_mm, r.phi_deg]), r.dirs))
+                traj, dwells = pose_trajectory(model, targets, args.settle, st)
+                plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
+                safe = SafeActuator(plant.actuator, desc, model=improved)
+                run = open_loop(safe, plant, traj, args.rate_hz, f"pose_grid_open_{variant}", args.logs, desc,
+                                finish=lambda r, n=name, d=dwells: report_of(n, r, *score(r, d, poses), targets=False))
+            leg_wall.append(time.perf_counter() - t_leg)
             ex, ep = score(run, dwells, poses)
-            rows[f"open loop, {variant}"] = (ex, ep, run.recording)
-            print(f"  open loop {variant:<10}: position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
-                  f"({run.recording})", flush=True)
+            rows[name] = (ex, ep, run.recording)
+            out(f"  open loop {variant:<10}: position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
+                f"({run.recording})")
     if args.only != "open":
         targets = []
         for (x, phi), r in zip(poses, ik_improved):
@@ -98,34 +132,47 @@ def run(args) -> int:
         # axially fixed: x and phi are the pose
         cfg = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate_hz, seed=args.seed, logs_dir=args.logs,
                            mpc=mpc, feedforward_reversals=True)  # an approach past a pose and back, as planned
-        res = follow(task, traj, improved, cfg, static={"task": {"kind": "pose_set", "name": task.name,
-                                                                 "source": task.source}})
+        name = "closed loop (MPC + filter), improved"
+        with leg(len(leg_wall), f"{name} ({traj.duration_s:.0f} s simulated)"):
+            res = follow(task, traj, improved, cfg, static={"task": {"kind": "pose_set", "name": task.name,
+                                                                     "source": task.source}},
+                         progress=say, finish=lambda r: report_of(name, r.run, *score(r.run, dwells, poses),
+                                                                  targets=True, alarms=alarms_of(r.run)))
         ex, ep = score(res.run, dwells, poses)
-        rows["closed loop (MPC + filter), improved"] = (ex, ep, res.recording)
-        print(f"  closed loop          : position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
-              f"({res.recording})", flush=True)
+        rows[name] = (ex, ep, res.recording)
+        out(f"  closed loop          : position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
+            f"({res.recording})")
         for line in res.solver_lines()[:2]:
-            print("   " + line)
-    print("")
-    print("Table I in simulation (TRUE simulated tip; position = lateral |x - x_target| with the axial position free, "
-          "as the paper's grid; mean over the last "
-          f"{args.average:g} s of a {args.settle:g} s dwell per pose)")
-    print(f"  {'':<40} {'pos MAE mm':>10} {'max':>7} {'ori MAE deg':>12} {'max':>7}   paper (prototype)")
+            out("   " + line)
+    out("")
+    out("Table I in simulation (TRUE simulated tip; position = lateral |x - x_target| with the axial position free, "
+        "as the paper's grid; mean over the last "
+        f"{args.average:g} s of a {args.settle:g} s dwell per pose)")
+    out(f"  {'':<40} {'pos MAE mm':>10} {'max':>7} {'ori MAE deg':>12} {'max':>7}   paper (prototype)")
     for name, (ex, ep, _) in rows.items():
         key = name.split(", ")[-1]
         paper = desc.accuracy.get(key) if name.startswith("open") else None  # [accuracy.<variant>]: paper Table I
         ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: < 0.2 mm / < 0.5 deg"
-        print(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
+        out(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
     reach = np.array([r.reachable for r in ik_improved])
     if not reach.all():
         bad = ", ".join(f"(x = {x:g} mm, phi = {ph:g} deg)" for x, ph in poses[~reach])
-        print(f"  beyond the model's reach (bending/tendon limits): {bad}; on the {int(reach.sum())} reachable poses:")
+        out(f"  beyond the model's reach (bending/tendon limits): {bad}; on the {int(reach.sum())} reachable poses:")
         for name, (ex, ep, _) in rows.items():
-            print(f"  {name:<40} {ex[reach].mean():>10.3f} {ex[reach].max():>7.3f} "
-                  f"{ep[reach].mean():>12.3f} {ep[reach].max():>7.3f}")
+            out(f"  {name:<40} {ex[reach].mean():>10.3f} {ex[reach].max():>7.3f} "
+                f"{ep[reach].mean():>12.3f} {ep[reach].max():>7.3f}")
     for name, (ex, ep, _) in rows.items():
         k = int(np.argmax(ep / max(ep.mean(), 1e-9) + ex / max(ex.mean(), 1e-9)))
-        print(f"  worst pose of {name}: x = {poses[k, 0]:g} mm, phi = {poses[k, 1]:g} deg "
-              f"({ex[k]:.3f} mm, {ep[k]:.2f} deg)")
-    print(f"total {time.perf_counter() - t_all:.1f} s")
-    return 0
+        out(f"  worst pose of {name}: x = {poses[k, 0]:g} mm, phi = {poses[k, 1]:g} deg "
+            f"({ex[k]:.3f} mm, {ep[k]:.2f} deg)")
+    out(f"total {time.perf_counter() - t_all:.1f} s")
+    closed = reports.get("closed loop (MPC + filter), improved")
+    if args.json:
+        import json
+
+        print(json.dumps({n: {**r.to_dict(), "recording": rows[n][2]} for n, r in reports.items()}, indent=1))
+    elif closed is not None:
+        print(closed.verdict.line())  # the closed loop's targets (the open-loop rows are the paper's comparison)
+    else:
+        print("targets: none checked (open loop only: the paper's comparison; the targets are the closed loop's)")
+    return 1 if args.strict and closed is not None and not closed.verdict.ok else 0

@@ -129,8 +129,13 @@ class RunSummary:
             if self.report.alarms:
                 lines += [f"alarm: {a}" for a in self.report.alarms]
             lines.append("-- the per-step streams, per phase --")
-            lines += [p.line() for p in self.phases]
-        names = ", ".join(dict.fromkeys(p.name for p in self.phases)) if self.phases else "phases not recorded"
+            scored = [p for p in self.phases if p.tip_error_mm or p.heading_error_deg or p.inside_corridor_pct is not None]
+            lines += [p.line() for p in scored] or [
+                f"  {len(self.phases)} phases ({self.phases[0].name} .. {self.phases[-1].name}), no per-step task "
+                "errors recorded: the task is scored as reported above"]
+        uniq = list(dict.fromkeys(p.name for p in self.phases))
+        names = (", ".join(uniq) if len(uniq) <= 6 else f"{len(uniq)} phases: {', '.join(uniq[:3])}, .., {uniq[-1]}") \
+            if uniq else "phases not recorded"
         lines += [
             f"tracking over ALL {self.steps} steps ({names})",
             err("tip error", self.tip_error_mm, "mm"),
