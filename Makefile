@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export RERUN_ANALYTICS := false
 export MPLBACKEND := Agg
 
-.PHONY: setup demo demo-calibrated test test-all lock bench clean
+.PHONY: setup demo demo-calibrated demo-hil test test-all lock bench clean
 
 # Exact versions of every package (requirements.lock), then the project itself without
 # resolving anything again: a fresh clone gets the numbers the docs quote.
@@ -29,6 +29,18 @@ demo-calibrated: $(STAMP)
 	$(BIN)/tdscr simulate --plant models/plants/default.toml --excite 240 --seed 11 --out logs/calibration/data.csv
 	$(BIN)/tdscr calibrate logs/calibration/data.csv --model models/paper_prototype.toml --out-dir logs/calibration
 	$(BIN)/tdscr follow planners/paper_path.toml --model logs/calibration/model.toml
+
+# Hardware in the loop: the simulated device in its own process behind the wire protocol
+# (docs/hardware.md), the paper path followed through it on the wall clock (rigs/hil_socket.toml).
+# The device exits when the host says bye; it is stopped here if the host failed before that.
+HIL_PORT ?= 7700
+HIL_RATE_HZ ?= 250
+demo-hil: $(STAMP)
+	$(BIN)/python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port $(HIL_PORT) --max-s 1200 & \
+	dev=$$!; \
+	TDSCR_DEVICE_PORT=$(HIL_PORT) $(BIN)/tdscr follow planners/paper_path.toml --rig rigs/hil_socket.toml \
+		--rate-hz $(HIL_RATE_HZ); rc=$$?; \
+	kill $$dev 2>/dev/null; wait $$dev 2>/dev/null; exit $$rc
 
 # The fast suite (slow-marked tests skipped); test-all runs every test.
 test: $(STAMP)
