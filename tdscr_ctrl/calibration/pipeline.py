@@ -35,6 +35,7 @@ from .diagnose import Progress, Search, SearchResult, SearchSettings, free_names
 from .evaluate import Evaluator
 from .fit import FitResult, FitSettings, Noise, fit, residuals
 from .holdout import Split, time_blocks
+from .reduce import reduce_for_calibration
 from .sampling import Sampling, detect_sampling
 from .metrics import Metrics, metrics
 from .noise_floor import NoiseFloor, noise_floor, verdict
@@ -171,10 +172,12 @@ def calibrate(
     """Fit, diagnose and extend ``desc`` from ``data`` (see the module docstring)."""
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()
+    data_in = data  # the noise floor reads the whole run
+    data, settings = reduce_for_calibration(data, settings, say)  # a long recorded run -> its informative rows
     timings: dict[str, float] = {}
     usable, info = _usable_rows(data, settings)
     check_enough(data, usable, settings)
-    floor = noise_floor(data, settings.sensors, settings.sensors_source)
+    floor = noise_floor(data_in, settings.sensors, settings.sensors_source)
     say(f"data: {info['rows_read']} rows, {info['rows_usable']} with a camera pose"
         f" ({info['rows_skipped_nan']} skipped: NaN)")
     split = time_blocks(usable, settings.n_blocks, settings.holdout_every)
