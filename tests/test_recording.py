@@ -167,7 +167,7 @@ def test_round_trip_field_by_field(tmp_path, paper_desc, api):
 
 
 def test_entity_paths_and_timelines_are_the_documented_ones(tmp_path, paper_desc):
-    """README.md lists every entity path; the file has exactly those (+ rerun's own)."""
+    """docs/recording.md lists every entity path; the file has exactly those (+ rerun's own)."""
     from rerun.chunk import RrdReader
 
     from tdscr_ctrl.recording import schema as S
@@ -182,10 +182,11 @@ def test_entity_paths_and_timelines_are_the_documented_ones(tmp_path, paper_desc
     for ch in RrdReader(rec.path).stream():
         found.add(ch.entity_path)
         timelines.update(ch.timeline_names)
-    doc = (ROOT / "README.md").read_text()
+    doc = (ROOT / "docs" / "recording.md").read_text()
     ours = found - {"/__properties"}
     for ent in ours:
-        assert f"`{ent}`" in doc, f"{ent} is not documented in README.md"
+        assert f"`{ent}`" in doc, f"{ent} is not documented in docs/recording.md"
+    assert f"`{S.REPORT}`" in doc  # written only by follow and poses, when the run has ended
     assert {S.ENCODER, S.CAMERA, S.CAMERA_REJECTED, S.SHAPE_3D, S.LOOP, S.DESCRIPTION} <= ours
     assert timelines == {S.TIMELINE_STEP, S.TIMELINE_SIM_TIME}
 
