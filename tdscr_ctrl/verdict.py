@@ -309,8 +309,9 @@ def _kind(task) -> str:
 
 
 def alarms_of(run) -> tuple[str, ...]:
-    """The alarms a loop run raised (``LoopRun.alarms`` or its timing summary's), as text."""
+    """The alarms a loop run raised (``LoopRun.alarms``: (step, text) pairs), as ``step k: text``."""
     a = getattr(run, "alarms", None)
     if a is None:
         a = getattr(getattr(run, "timing", None), "alarms", None)
-    return tuple(str(x) for x in (a or ()))
+    return tuple(f"step {x[0]}: {x[1]}" if isinstance(x, (tuple, list)) and len(x) == 2 else str(x)
+                 for x in (a or ()))

@@ -53,10 +53,16 @@ def run(args) -> int:
     to_stdout_json = args.json == "-"
     log = sys.stderr if to_stdout_json else sys.stdout
     print(f"tdscr bench  {info['date_utc']}  {info['cpu']}  {info['cores']} cores  Python {info['python']}", file=log)
-    for name in args.only or list(SECTIONS):
+    from ._progress import Progress
+
+    say = Progress("bench", args.quiet)  # heartbeats on stderr while a section runs (the table: stdout)
+    names = args.only or list(SECTIONS)
+    for i, name in enumerate(names, start=1):
         mod = importlib.import_module(SECTIONS[name])
-        print(f"\n== {name} ==", file=log)
-        section_rows = mod.run(quick=args.quick)
+        print(f"\n== {name} ==", file=log, flush=True)
+        say(f"section {i} of {len(names)}: {name}")
+        with say.working(f"section {name} ({i} of {len(names)})"):
+            section_rows = mod.run(quick=args.quick)
         for r in section_rows:
             ratio = f"  x{r.ratio:.1f} vs {r.baseline}" if r.ratio is not None else ""
             p95 = f"  p95 {_fmt(r.p95)}" if r.p95 is not None else ""

@@ -8,8 +8,6 @@ Progress goes to stderr, the summary to stdout.
 from __future__ import annotations
 
 import os
-import sys
-import time
 from pathlib import Path
 
 DESCRIPTION = (
@@ -46,15 +44,14 @@ def run(args) -> int:
     desc = load_description(args.model)
     data = read_data(args.data, desc)
     out = Path(_options.out_dir(args))
-    t0 = time.perf_counter()
+    from ._progress import Progress
 
-    def say(msg: str) -> None:
-        if not args.quiet:
-            print(f"[calibrate {time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+    say = Progress("calibrate", args.quiet)  # progress on stderr, a heartbeat while a fit runs
 
     settings = CalibrationSettings(variant=args.variant, use_tension=not args.no_tension,
                                    sampling=None if args.rows == "auto" else args.rows)
-    res = calibrate(data, desc, settings, progress=say)
+    with say.working("calibration (fits, held-out blocks, effect search)"):
+        res = calibrate(data, desc, settings, progress=say)
     say("writing model.toml, report.json, report.md and figures ...")
     with staged_dir(out) as tmp:  # nothing appears in DIR unless every file was written
         write_model(res, tmp / "model.toml", args.data, args.model)

@@ -158,6 +158,15 @@ def _result_lines(task, scorer, res, config, t0: float, args) -> list[str]:
     timing = res.run.timing
     if timing is not None and getattr(args, "rig", None):  # rig runs: deadlines, stage times, alarms
         lines += list(timing.lines())
+    else:
+        from ..verdict import alarms_of
+
+        alarms = alarms_of(res.run)
+        if alarms:
+            lines.append(f"alarms: {len(alarms)}")
+            lines += [f"  {a}" for a in alarms[:5]]
+            if len(alarms) > 5:
+                lines.append(f"  ... {len(alarms) - 5} more (in the recording: /log/alarm)")
     return lines
 
 
