@@ -6,7 +6,12 @@ the calibrated description (nominal fit, every round of the effect search, the f
 not the report's plots). The first calibration in a process also builds the model's
 CasADi Functions (the super models, cached for later calibrations); it is reported as
 "cold", the following ones as "warm". Accuracy rows: held-out errors before/after and
-whether the plant's effects (and only those) were found. Budget (issue 6): under 60 s.
+whether the plant's effects (and only those) were found. Budget (issue 12): under 30 s.
+
+A long stream (full runs only): the frames of the same excitation with the camera at
+``STREAM_CAMERA_HZ``, about 9k rows, the size of a recorded paper-path run; timed from the
+data to the calibrated description, the reduction to informative rows (calibration/reduce.py)
+included. Budget (issue 12): under 60 s.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ from . import Row, timing_row
 PLANTS_DIR = Path(__file__).resolve().parents[2] / "models" / "plants"
 MODEL = Path(__file__).resolve().parents[2] / "models" / "paper_prototype.toml"
 N_POSES = 240
-BUDGET_S = 60.0
+BUDGET_S = 30.0
+STREAM_BUDGET_S = 60.0
+STREAM_CAMERA_HZ = 120.0  #: 240 poses of frames at this rate: ~9k rows
 
 
 def _data(plant_name: str, seed: int):
@@ -30,6 +37,33 @@ def _data(plant_name: str, seed: int):
 
     plant = load_plant(PLANTS_DIR / f"{plant_name}.toml", control_rate_hz=200.0)
     return plant, simulate_excitation(plant, N_POSES, seed=seed)
+
+
+def _stream_data(seed: int):
+    from ..description import read_toml
+    from ..plant import ExcitationSettings, SimulatedPlant, parse_plant, simulate_excitation
+
+    path = PLANTS_DIR / "default.toml"
+    table = read_toml(path)
+    table["camera"] = {**table["camera"], "rate_hz": STREAM_CAMERA_HZ}
+    plant = SimulatedPlant(parse_plant(table, path), control_rate_hz=200.0)
+    return plant, simulate_excitation(plant, N_POSES, seed=seed, settings=ExcitationSettings(sample="frames"))
+
+
+def _stream_rows(desc) -> list[Row]:
+    plant, data = _stream_data(seed=1)
+    dt, res = _one("default", desc, data)
+    truth = {(e.name, e.segment) for e in plant.config.truth.effects}
+    found = {(e.name, e.segment) for e in res.effects if e.name not in ("unexplained", "residual_map")}
+    note = next((n for n in res.data_info["notes"] if n.startswith("long run reduced")), "not reduced")
+    return [
+        timing_row("calibration", f"calibrate a {len(data)}-row stream (frames at {STREAM_CAMERA_HZ:g} Hz), default plant",
+                   np.array([dt]), "s", note=f"budget {STREAM_BUDGET_S:.0f} s; {note}"),
+        Row("calibration", "stream: effects found == the plant's", float(found == truth), "bool",
+            note=", ".join(sorted(f"{n}{'_' + str(s) if s else ''}" for n, s in found)) or "none"),
+        Row("calibration", "stream: held-out position MAE before -> after", res.after.pos_mae_mm, "mm",
+            note=f"before {res.before.pos_mae_mm:.3f} mm"),
+    ]
 
 
 def _one(plant_name: str, desc, data):
@@ -68,6 +102,8 @@ def run(quick: bool) -> list[Row]:
                         note=f"before {res.before.pos_mae_mm:.3f} mm (the description as filed)"))
         rows.append(Row("calibration", f"{name}: held-out heading MAE before -> after", res.after.ang_mae_deg, "deg",
                         note=f"before {res.before.ang_mae_deg:.3f} deg"))
+    if not quick:
+        rows += _stream_rows(desc)
     # the cost of one evaluation and one Jacobian of the 240 rows (all parameters of the library)
     from ..calibration.candidates import initial_values
     from ..calibration.evaluate import Evaluator
