@@ -74,6 +74,7 @@ def test_clock_sync_recovers_offset_and_drift_from_the_delay_envelope():
         host_sent = i * 1e-3
         d = (1 + drift) * host_sent + off_s
         delay = 1e-4 + rng.exponential(5e-4) + (0.02 if i % 997 == 0 else 0.0)
+        delay += 0.05 if 3000 <= i < 4000 else 0.0  # a second in which every pair is late (a starved receiver)
         cs.add(d, host_sent + delay)
         if i > 6000:
             errs.append(cs.to_host(d) - host_sent)

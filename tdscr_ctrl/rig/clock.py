@@ -6,7 +6,8 @@ Every message the device stamps and sends at once (``encoder``, ``heartbeat``) g
 the clocks apart, so the filter keeps the *minimum-delay envelope*: per window of
 ``window_s`` of device time the pair with the smallest ``h - d``, and fits a line
 ``h - d = a + b (d - d_ref)`` through the last ``windows`` of those minima (least
-squares). ``b`` is the drift (s/s), ``a`` the offset at ``d_ref``; until three windows
+squares, refitted twice on the lower half of its residuals, so that windows in which
+every pair was late do not tilt it). ``b`` is the drift (s/s), ``a`` the offset at ``d_ref``; until three windows
 are filled and span ``min_baseline_s`` the offset is the minimum (a smaller delay simply
 lowers it) and the drift 0 (a short baseline under scheduling jitter gives no drift). ``to_host(d)`` maps any
 device stamp (camera ``t_taken``, encoder ``t_dev``) into host time; the filter only
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 class ClockSettings:
     window_s: float = 0.25  # device time per envelope window
     windows: int = 40  # envelope minima kept for the fit (10 s)
-    tolerance_s: float = 2e-3  # a pair this much before its fitted send time is a disagreement
+    tolerance_s: float = 5e-3  # a pair this much before its fitted send time is a disagreement
     max_drift: float = 1e-3  # |drift| above this (1000 ppm) is a disagreement
     min_baseline_s: float = 4.0  # the drift is fitted once the envelope spans this much device time
 
@@ -55,8 +56,8 @@ class ClockSync:
 
     @property
     def established(self) -> bool:
-        """Three envelope windows are filled: the fit is a line, disagreements are flagged."""
-        return len(self._minima) >= 3
+        """The envelope spans ``min_baseline_s``: the fit is a line, disagreements are flagged."""
+        return len(self._minima) >= 3 and self._minima[-1][0] - self._minima[0][0] >= self.settings.min_baseline_s
 
     @property
     def ready(self) -> bool:
@@ -95,12 +96,20 @@ class ClockSync:
         if len(self._minima) < 3 or pts[-1][0] - pts[0][0] < self.settings.min_baseline_s:
             self.d_ref, self.offset_s, self.drift = pts[-1][0], min(p[1] for p in pts), 0.0
             return
-        n = len(pts)
-        md = sum(p[0] for p in pts) / n
-        mo = sum(p[1] for p in pts) / n
-        sdd = sum((p[0] - md) ** 2 for p in pts)
-        b = sum((p[0] - md) * (p[1] - mo) for p in pts) / sdd if sdd > 0 else 0.0
-        # the line through the centroid, lowered so that no minimum lies below it (an envelope)
+        # least squares, then twice again on the lower half of the residuals: the envelope's
+        # lower edge, not windows whose every pair was late (a starved receiver, a busy device)
+        for _ in range(3):
+            n = len(pts)
+            md = sum(p[0] for p in pts) / n
+            mo = sum(p[1] for p in pts) / n
+            sdd = sum((p[0] - md) ** 2 for p in pts)
+            b = sum((p[0] - md) * (p[1] - mo) for p in pts) / sdd if sdd > 0 else 0.0
+            if n < 6:
+                break
+            res = sorted(p[1] - mo - b * (p[0] - md) for p in pts)
+            cut = res[(n - 1) // 2]
+            pts = [p for p in pts if p[1] - mo - b * (p[0] - md) <= cut]
+        # the line through the centroid, lowered so that no kept minimum lies below it
         a = min(p[1] - b * (p[0] - md) for p in pts)
         self.d_ref, self.offset_s, self.drift = md, a, b
         if abs(b) > self.settings.max_drift:

@@ -4,7 +4,8 @@
 on 127.0.0.1 (one host at a time) and, every tick of ``--rate-hz`` of the wall clock,
 brings the plant to the present, applies the setpoints that came, and sends an
 ``encoder`` reading stamped with its own clock, the ``camera`` frames that became
-available (after the camera's latency), the simulation's ``truth`` (scoring only) and,
+available (after the camera's latency), every ``--truth-every`` ticks the simulation's
+``truth`` (scoring only; a model evaluation per message while the catheter moves) and,
 every ``--heartbeat-s``, a ``heartbeat``. Its clock runs ``(1 + drift) t + offset`` of the
 plant's time (``--clock-offset-s``, ``--clock-drift-ppm``: what clock discipline has to
 undo). A non-finite or malformed setpoint is answered with an ``error`` (the device holds
@@ -38,7 +39,7 @@ class SimulatedDevice:
 
     def __init__(self, plant, *, port: int = 0, rate_hz: float = DEFAULT_RATE_HZ, heartbeat_s: float = 0.05,
                  watchdog_s: float = 0.25, clock_offset_s: float = 0.0, clock_drift_ppm: float = 0.0,
-                 send_truth: bool = True, name: str = "tdscr-simulated-device"):
+                 send_truth: bool = True, truth_every: int = 2, name: str = "tdscr-simulated-device"):
         self.plant = plant
         self.rate_hz = float(rate_hz)
         self.heartbeat_s = float(heartbeat_s)
@@ -46,6 +47,7 @@ class SimulatedDevice:
         self.offset_s = float(clock_offset_s)
         self.drift = float(clock_drift_ppm) * 1e-6
         self.send_truth = bool(send_truth)
+        self.truth_every = max(1, int(truth_every))  # truth (a model evaluation while moving) every n ticks
         self.name = name
         self._srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -123,11 +125,14 @@ class SimulatedDevice:
         hello = P.Hello(P.PROTOCOL_VERSION, self.name, self.device_time(self.plant_time()), self.rate_hz,
                         sensor_spec_to_tables(self.plant.sensors))
         out = [P.encode(hello)]
+        self._advance()
+        self.plant.camera.poll(self.plant.t_s)  # frames taken while no host was connected are not this host's
         last_sp = self.plant_time()
         holding = False
         hb_seq, next_hb = 0, 0.0
         next_tick = time.monotonic()
         in_error = False
+        ticks = 0
         self._drop.clear()
         try:
             while not self.stop.is_set() and time.monotonic() < end:
@@ -187,7 +192,8 @@ class SimulatedDevice:
                 out.append(P.encode(P.EncoderMsg(td, enc.q_mm, enc.rot_deg, enc.ins_mm)))
                 for c in self.plant.camera.poll(t):
                     out.append(P.encode(P.CameraMsg(self.device_time(c.t_taken_s), c.x_mm, c.y_mm, c.phi_deg, c.valid)))
-                if self.send_truth:
+                ticks += 1
+                if self.send_truth and ticks % self.truth_every == 0:
                     pose, drive, ten = self.plant.truth_pose(), self.plant.drive_positions(), self.plant.truth_tension_N()
                     out.append(P.encode(P.TruthMsg(td, tuple(pose), tuple(drive), tuple(ten))))
                 if t >= next_hb:
@@ -232,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clock-offset-s", type=float, default=0.0, help="the device clock's offset [s]")
     p.add_argument("--clock-drift-ppm", type=float, default=0.0, help="the device clock's drift [ppm]")
     p.add_argument("--no-truth", action="store_true", help="do not send the simulation's truth")
+    p.add_argument("--truth-every", type=int, default=2, help="send the truth every N ticks (default %(default)s)")
     p.add_argument("--serve-forever", action="store_true", help="keep serving after a host said bye")
     p.add_argument("--max-s", type=float, default=3600.0, help="end the process after this long [s]")
     args = p.parse_args(argv)
@@ -245,7 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
         dev = SimulatedDevice(plant, port=args.port, rate_hz=args.rate_hz, heartbeat_s=args.heartbeat_s,
                               watchdog_s=args.watchdog_s, clock_offset_s=args.clock_offset_s,
-                              clock_drift_ppm=args.clock_drift_ppm, send_truth=not args.no_truth)
+                              clock_drift_ppm=args.clock_drift_ppm, send_truth=not args.no_truth,
+                              truth_every=args.truth_every)
     except (TdscrError, OSError) as exc:
         print(f"tdscr device: error: {exc}", file=sys.stderr)
         return 2

@@ -87,6 +87,4 @@ class RigSession:
                 self.driver.close()
         if sink is not None:
             run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written)
-        if run.timing.stop and rec is not None and hasattr(rec, "close"):
-            rec.close(f"fault: {run.timing.stop}")
         return run
