@@ -270,7 +270,7 @@ class LoopResult:
 def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant=None, *, task=None,
                 record: bool = True, duration_s: float | None = None, logs: str | Path = "logs",
                 seed: int | None = None, control_rate_hz: float | None = None, mpc=None, average_s: float = 0.5,
-                progress: Callable[[str], None] | None = None) -> LoopResult:
+                progress: Callable[[str], None] | None = None, rig: str | Path | None = None) -> LoopResult:
     """Follow ``trajectory`` (a Trajectory, or a :func:`plan` result) in closed loop: MPC on
     ``model``, Kalman filter on encoders + camera, safety layer, on ``plant`` (None: the default
     simulated plant; a plant file; or a :func:`load_plant` plant, whose rate is then the loop's).
@@ -278,7 +278,8 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
     ``task``: the task the trajectory serves (default: the plan's), for its reference, MPC
     weights and scoring. ``record``: write ``logs/<UTC>_<task>.rrd``. ``duration_s``: stop
     early (simulated s). ``mpc``: :class:`~tdscr_ctrl.mpc.MPCSettings` (default per task kind).
-    ``seed`` replaces the plant file's seed (plant files only)."""
+    ``seed`` replaces the plant file's seed (plant files only). ``rig``: a rig file (rigs/*.toml,
+    docs/hardware.md) whose driver runs instead of ``plant`` (e.g. rigs/hil_socket.toml)."""
     if isinstance(trajectory, PlanResult):
         task = trajectory.task if task is None else task
         trajectory = trajectory.trajectory
@@ -298,7 +299,7 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
         if not (math.isfinite(rate) and rate > 0):
             raise InputError(f"closed_loop: control_rate_hz must be > 0, got {rate!r}")
         plant_path = str(project_file(DEFAULT_PLANT if plant is None else plant, PLANTS_DIR))
-        plant = _load_plant(plant_path, seed=seed, control_rate_hz=rate)
+        plant = _load_plant(plant_path, seed=seed, control_rate_hz=rate) if rig is None else None
     scorer = task_scorer(task) if isinstance(task, SCORED_KINDS) else None
     static = scorer.static() if scorer else ({"task": {"kind": "pose_set", "name": task.name, "source": task.source}}
                                              if isinstance(task, PoseSet) else None)
@@ -306,7 +307,7 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
                           mpc=mpc or mpc_settings_for(task), duration_s=duration_s, record=record,
                           shape_every=10 if record else 0)
     res = follow(task, trajectory, model, config, score=scorer.step if scorer else None, static=static,
-                 progress=progress, plant=plant)
+                 progress=progress, plant=plant, rig=rig)
     return _result(res, trajectory, task, scorer, average_s)
 
 
