@@ -30,6 +30,16 @@ EFFECT_PARAMS: dict[str, tuple[tuple[str, ...], bool]] = {
     "camera_misalignment": (("rotation_deg", "scale", "offset_x_mm", "offset_y_mm"), False),
 }
 
+#: Data-driven terms a description may hold beside the physical effects (never searched as physics):
+#: name -> {key: kind of value}; model/residual_map.py gives each its evaluation.
+DATA_DRIVEN_EFFECTS: dict[str, dict[str, str]] = {
+    "residual_map": {  # additive camera-pose correction fitted to residuals the library does not explain
+        "inputs": "names", "kind": "name", "range": "pairs", "q_range_mm": "pairs", "period": "number",
+        "harmonics": "count", "degree": "count", "coef_x_mm": "numbers", "coef_y_mm": "numbers",
+        "coef_phi_deg": "numbers", "sd_x_mm": "number", "sd_y_mm": "number", "sd_phi_deg": "number",
+    },
+}
+
 #: Model variants a description may give a measured accuracy for (model/catheter.py builds them).
 MODEL_VARIANTS = ("improved", "simplified", "pcc")
 
@@ -244,8 +254,11 @@ def parse_effect(e: Mapping[str, Any], path: str, i: int, n_segments: int) -> Ef
     if "name" not in e:
         raise DescriptionError(path, w + "name", "missing")
     name = e["name"]
+    if name in DATA_DRIVEN_EFFECTS:
+        return _parse_data_driven(e, path, w, n_segments)
     if name not in EFFECT_PARAMS:
-        raise DescriptionError(path, w + "name", f"unknown effect {name!r} (known: {', '.join(EFFECT_PARAMS)})")
+        known = ", ".join([*EFFECT_PARAMS, *DATA_DRIVEN_EFFECTS])
+        raise DescriptionError(path, w + "name", f"unknown effect {name!r} (known: {known})")
     keys, per_segment = EFFECT_PARAMS[name]
     allowed = {"name", *keys} | ({"segment"} if per_segment else set())
     _only(path, e, allowed, w)
@@ -263,6 +276,45 @@ def parse_effect(e: Mapping[str, Any], path: str, i: int, n_segments: int) -> Ef
     if name == "camera_misalignment":
         _num(path, w + "scale", params["scale"], positive=True)
     return Effect(name=name, segment=seg, params=params)
+
+
+def _parse_data_driven(e: Mapping[str, Any], path: str, w: str, n_segments: int) -> Effect:
+    """Validate a data-driven ``[[effect]]`` (``DATA_DRIVEN_EFFECTS``): keys, value kinds, then its model's check."""
+    name = e["name"]
+    spec = DATA_DRIVEN_EFFECTS[name]
+    _only(path, e, {"name", *spec}, w)
+    _need(path, e, {"name", *spec}, w)
+    params: dict[str, Any] = {}
+    for k, kind in spec.items():
+        v = e[k]
+        if kind == "number":
+            params[k] = _num(path, w + k, v)
+        elif kind == "count":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise DescriptionError(path, w + k, f"must be a whole number >= 1, got {v!r}")
+            params[k] = v
+        elif kind == "name":
+            if not isinstance(v, str):
+                raise DescriptionError(path, w + k, f"must be a string, got {v!r}")
+            params[k] = v
+        elif kind == "names":
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise DescriptionError(path, w + k, f"must be a list of names, got {v!r}")
+            params[k] = list(v)
+        elif kind == "numbers":
+            if not isinstance(v, list):
+                raise DescriptionError(path, w + k, f"must be a list of numbers, got {v!r}")
+            params[k] = [_num(path, w + k, x) for x in v]
+        else:  # pairs
+            if not isinstance(v, list):
+                raise DescriptionError(path, w + k, f"must be a list of [low, high] pairs, got {v!r}")
+            params[k] = [list(_pair(path, w + k, x)) for x in v]
+    from .model import residual_map  # the term's own check (a leaf module: numpy only)
+
+    why = residual_map.check(residual_map.from_params(params), n_segments)
+    if why:
+        raise DescriptionError(path, w + "name", f"{name}: {why}")
+    return Effect(name=name, segment=None, params=params)
 
 
 def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:

@@ -128,6 +128,8 @@ def initial_values(desc: Description) -> dict[str, float]:
     table = param_table(desc)
     values = {n: s.neutral for n, s in table.items()}
     for e in desc.effects:
+        if e.name not in EFFECT_PARAMS:  # a data-driven term (residual_map): not a fit parameter
+            continue
         for k, v in e.params.items():
             values[f"{e.key()}.{k}"] = float(v)
     return values

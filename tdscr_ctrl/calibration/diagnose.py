@@ -192,7 +192,7 @@ class Search:
             f" ({'significant' if test.all.significant else 'not significant'})"
         )
         used = {c.key for c in structure}
-        cands = [c for c in ev.library if c.key not in used]
+        cands = [c for c in ev.candidates if c.key not in used]
         if not cands or test_only:
             r = Round(index, _keys(structure), noise, S, held.size, int((~ok).sum()), test.all, (), (),
                       time.perf_counter() - t0, test)

@@ -110,10 +110,11 @@ class Evaluator:
     ``desc`` supplies geometry, nominal friction/stiffness and the variant; its own effects
     are not used here (they enter as values of the parameter table, see
     ``candidates.initial_values``). Super models are built on first use (seconds) and kept.
+    ``excluded``: effect keys the search must not try (the data cannot identify them).
     """
 
     def __init__(self, desc: Description, data: MeasuredData, variant: str = "improved",
-                 sampling: Sampling = "stream"):
+                 sampling: Sampling = "stream", excluded: frozenset[str] = frozenset()):
         self.desc = desc
         self.sampling = sampling
         self.variant = variant
@@ -121,6 +122,9 @@ class Evaluator:
         self.nseg = desc.n_segments
         self.table = param_table(desc)
         self.library = library(desc)
+        #: candidates the search may try: the library without the effects this data cannot identify
+        self.candidates = tuple(c for c in self.library if c.key not in excluded)
+        self.excluded = frozenset(excluded)
         self.t_s = np.asarray(data.t_s, dtype=float)
         self.q_enc_mm = np.asarray(data.q_mm, dtype=float)[:, : self.nseg]
         self.measured = data.pose()

@@ -30,7 +30,7 @@ import numpy as np
 from ..data import MeasuredData
 from ..description import Description
 from ..errors import DataError
-from .candidates import Candidate, candidate_of, description_with, initial_values
+from .candidates import Candidate, candidate_of, description_with, initial_values, library
 from .diagnose import Progress, Search, SearchResult, SearchSettings, free_names, noise_of
 from .evaluate import Evaluator
 from .fit import FitResult, FitSettings, Noise, fit, residuals
@@ -39,7 +39,11 @@ from .reduce import reduce_for_calibration
 from .sampling import Sampling, detect_sampling
 from .metrics import Metrics, metrics
 from .noise_floor import NoiseFloor, noise_floor, verdict
-from .structure import StructureTest
+from .locate import InputTest, Location, locate
+from .residual_fit import fit_map, map_correction, mappable
+from .structure import StructureTest, held_out_gain
+from ..description import Effect
+from ..model import residual_map as rm
 from ..sensor_spec import SensorSpec
 
 MIN_ROWS = 60  #: usable rows (with a camera pose) a calibration needs at the least
@@ -195,9 +199,16 @@ def calibrate(
     say("building the model's Functions ...")
     sampling = settings.sampling or detect_sampling(data)
     info["sampling"] = sampling
-    ev = Evaluator(desc, data, settings.variant, sampling)
     values0 = initial_values(desc)
-    structure0: tuple[Candidate, ...] = tuple(candidate_of(e) for e in desc.effects)
+    unident = _unidentifiable(desc, data, usable, Evaluator(desc, data, settings.variant, sampling), values0, settings)
+    excluded = frozenset(unident["effects"])
+    ev = Evaluator(desc, data, settings.variant, sampling, excluded)
+    if unident["frozen_camera"]:
+        say("   " + unident["frozen_camera"])
+    structure0: tuple[Candidate, ...] = tuple(candidate_of(e) for e in desc.effects if e.name != rm.NAME)
+    if len(structure0) < len(desc.effects):
+        info["notes"].append("the description's residual_map is not a starting point: refitted from this data")
+        desc = desc.with_effects(tuple(e for e in desc.effects if e.name != rm.NAME))
     ev.predict(values0, split.train)
     timings["build_s"] = time.perf_counter() - t0
 
@@ -214,8 +225,12 @@ def calibrate(
                 "not identifiable from tip poses under displacement control (the shape does not depend on EI);"
                 " tension readings (T1_N, T2_N) make it identifiable; kept at the filed value"
             )
+    for name, why in unident["nominal"].items():  # what this data cannot identify: filed value, and why
+        fixed[name] = why
+        if name in nominal_free:
+            nominal_free.remove(name)
     noise0 = noise_of(ev, values0, split.train, fs)
-    say(f"1. nominal fit of {', '.join(nominal_free)} ...")
+    say(f"1. nominal fit of {', '.join(nominal_free) or 'nothing'} ...")
     fr = fit(ev, values0, free_names(tuple(nominal_free), structure0), split.train, noise0, fs)
     fr = fit(ev, fr.values, fr.free, split.train, noise_of(ev, fr.values, split.train, fs), fs)
     # fixed only when the data cannot determine it even with a right model (conditioning at the
@@ -245,7 +260,7 @@ def calibrate(
         # the catheter (a Coulomb contact reverses on any motion; a real one after some pre-slide):
         # the data decides, on the held-out blocks.
         say("   a drift at settled rows: trying the rows as a stream too (friction not following the creep) ...")
-        ev2 = Evaluator(desc, data, settings.variant, "stream")
+        ev2 = Evaluator(desc, data, settings.variant, "stream", excluded)
         search2 = Search(ev2, split, tuple(nominal_free), search_settings, say, filed).run(
             structure0, fit(ev2, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs))
         common = search.noise
@@ -259,6 +274,49 @@ def calibrate(
             info["notes"].append("rows look settled, but a stream reading fits the drift better:"
                                  " predict with --rows stream (tdscr predict reads this from model.toml)")
     timings["search_s"] = time.perf_counter() - t0
+
+    # -- 5. where the residual lives; the search again with it removed; the data-driven term
+    t0 = time.perf_counter()
+    floor_pos = floor.floor.pos_mm if floor.floor is not None else search.noise.pos_mm
+    ev_orig = ev
+    loc = _locate(ev, data, search.fit.values, split, search.noise, fs, floor_pos, settings)
+    if unident["frozen_camera"]:
+        loc = Location((), None, 0.0)
+    rmap, map_info = None, {"kept": False, "reason": mappable(loc.best) or ""}
+    if loc.best is not None:
+        b = loc.best
+        say(f"5. residual structure: {b.kind} in {', '.join(b.inputs)}, {b.size_mm:.3g} mm"
+            + (f", period {b.period:.4g}" if b.period else ""))
+    if loc.best is not None and mappable(loc.best) is None:
+        say("   effect search again with that structure removed ...")
+        m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values), -_residual_all(ev, search.fit.values, usable),
+                     split.train)
+        ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded)
+        nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
+        search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
+        loc2 = _locate(ev, data, search2.fit.values, split, search.noise, fs, floor_pos, settings)
+        test2 = loc2.best if (loc2.best is not None and mappable(loc2.best) is None) else loc.best
+        dirs2 = _dirs(ev, search2.fit.values)
+        m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train)
+        ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded)
+        z_without, _ = residuals(ev, search.fit.values, split.held_out, search.noise, fs)
+        z_with, _ = residuals(ev2, search2.fit.values, split.held_out, search.noise, fs)
+        g = held_out_gain(z_without[:, :3], z_with[:, :3], fs.f_scale, fs.loss, ("x", "y", "phi"),
+                          search_settings.t_min, 0.0)
+        map_info = {"kept": bool(g.significant), "held_out_gain": g.gain, "held_out_share": g.relative,
+                    "t_stat": g.t_stat, "search_with_structure_removed": [c.key for c in search2.structure],
+                    "search_as_first_run": [c.key for c in search.structure]}
+        if g.significant:
+            say(f"   residual_map kept (held-out loss gain {g.gain:.1f}, t {g.t_stat:.1f}); effects with it:"
+                f" {', '.join(c.key for c in search2.structure) or 'none'}")
+            ev, search, rmap = ev2, search2, m2
+            loc = loc2 if loc2.best is not None else loc
+            map_info["reason"] = "lowers the held-out error"
+        else:
+            map_info["reason"] = f"does not lower the held-out error (gain {g.gain:.1f}, t {g.t_stat:.1f})"
+            say(f"   residual_map not kept: {map_info['reason']}")
+    timings["structure_s"] = time.perf_counter() - t0
+    search = _free_stiffness_ratio(ev, search, split, nominal_free, fixed, has_T, unident, fs, info, say)
     structure = search.structure
 
     # -- 6. refit on all usable rows
@@ -278,9 +336,17 @@ def calibrate(
         free = free_names(tuple(nominal_free), structure)
         say(f"   {', '.join(unsure)} not identified by the data: kept at the filed value, refit")
         final = fit(ev, v, free, rows_all, final.noise, fs)
+    final_map = None
+    if rmap is not None:  # the map again on all usable rows, with the final physics
+        d_all = _dirs(ev_orig, final.values)
+        final_map = fit_map(loc.best if mappable(loc.best) is None else _test_of(rmap), ev_orig.q_enc_mm, d_all,
+                            -_residual_all(ev_orig, final.values, usable), rows_all,
+                            channels=np.any(np.asarray(rmap.coef) != 0, axis=0))
     timings["final_fit_s"] = time.perf_counter() - t0
     name = desc.name if desc.name.endswith("_calibrated") else f"{desc.name}_calibrated"
     calibrated = description_with(desc, final.values, structure, name=name)
+    if final_map is not None:
+        calibrated = calibrated.with_effects(calibrated.effects + (Effect(rm.NAME, None, rm.to_params(final_map)),))
     src = data.source or "measured data"
     calibrated = replace(calibrated, text=f"{desc.text} - calibrated on {src}".strip(" -"))
 
@@ -290,13 +356,21 @@ def calibrate(
     held_ok = split.held_out[~wild]
     z_all, _ = residuals(ev, final.values, rows_all, final.noise, fs)
     outlier_rows = rows_all[np.any(np.abs(z_all[:, :3]) > settings.outlier_z, axis=1)]
-    before = _metrics_of(ev, values0, held_ok)
+    before = _metrics_of(ev_orig, values0, held_ok)
     after = _metrics_of(ev, search.fit.values, held_ok)
-    stages = {"as_given": before, "nominal_fit": _metrics_of(ev, nominal_fit.values, held_ok), "calibrated": after}
+    stages = {"as_given": before, "nominal_fit": _metrics_of(ev_orig, nominal_fit.values, held_ok)}
+    if rmap is not None:
+        stages["calibrated_physics_only"] = _metrics_of(ev_orig, search.fit.values, held_ok)
+    stages["calibrated"] = after
     info["held_out_rows"] = int(split.held_out.size)
     info["held_out_outliers_excluded"] = int(wild.sum())
 
-    effects = _effect_reports(structure, final, search.final_test, search.noise)
+    effects = _effect_reports(structure, final, search.final_test, search.noise, loc, map_info)
+    if final_map is not None:
+        map_info.update(inputs=list(final_map.inputs), kind=final_map.kind, range=[list(r) for r in final_map.range],
+                        period=final_map.period or None, n_coefficients=int(np.asarray(final_map.coef).size),
+                        uncertainty={"x_mm": final_map.sd[0], "y_mm": final_map.sd[1], "phi_deg": final_map.sd[2]})
+    info["residual_map"] = map_info
     nominal = {
         "params": {n: final.values[n] for n in ev.table if ev.table[n].where == "nominal"},
         "uncertainty": {n: final.sd[n] for n in final.free if ev.table[n].where == "nominal"},
@@ -304,7 +378,11 @@ def calibrate(
         "filed": {n: values0[n] for n in ev.table if ev.table[n].where == "nominal"},
     }
     ident = _identifiability(final, structure, has_T, fixed)
+    ident["not_identifiable_effects"] = dict(unident["effects"])
+    if unident["frozen_camera"]:
+        ident["notes"].insert(0, unident["frozen_camera"])
     features = {"t_s": ev.t_s, "q1_mm": ev.q_enc_mm[:, 0], "dirs": search_dirs(ev),
+                "inputs": loc.extras.get("inputs", {}),
                 "meas_x_mm": ev.measured[:, 0], "meas_y_mm": ev.measured[:, 1]}
     if nseg > 1:
         features["q2_mm"] = ev.q_enc_mm[:, 1]
@@ -313,9 +391,10 @@ def calibrate(
     T_pred[rows_all] = pr_final.T_N
     features["T_N"] = T_pred
     res = {
-        "as_given": _residual_all(ev, values0, usable),
-        "nominal_fit": _residual_all(ev, nominal_fit.values, usable),
+        "as_given": _residual_all(ev_orig, values0, usable),
+        "nominal_fit": _residual_all(ev_orig, nominal_fit.values, usable),
         "calibrated": _residual_all(ev, search.fit.values, usable),
+        "physics_only": _residual_all(ev_orig, search.fit.values, usable),
     }
     for c in structure:  # what each effect explains: the calibrated model with it switched off
         v = dict(search.fit.values)
@@ -335,6 +414,123 @@ def calibrate(
     )
 
 
+def _dirs(ev: Evaluator, values) -> np.ndarray:
+    """Motion directions of the tendons at every row under ``values`` (what predict_measured uses)."""
+    return ev.tendon_mm(values, with_dirs=True)[1]
+
+
+def _with_map(desc: Description, data: MeasuredData, m, dirs, variant: str, sampling,
+              excluded: frozenset[str] = frozenset()) -> Evaluator:
+    """An evaluator on ``data`` with the map's correction subtracted from the camera pose: its
+    residuals are those of the physics plus the map (the map depends on the readings only)."""
+    corr = map_correction(m, np.asarray(data.q_mm, float)[:, : desc.n_segments], dirs)
+    shifted = replace(data, x_mm=data.x_mm - corr[:, 0], y_mm=data.y_mm - corr[:, 1], phi_deg=data.phi_deg - corr[:, 2])
+    return Evaluator(desc, shifted, variant, sampling, excluded)
+
+
+def _test_of(m) -> InputTest:
+    from .structure import Gain
+
+    return InputTest(m.inputs, m.kind, Gain(0.0, 0.0, 0.0, 0), 0.0, 0.0, True, m.period or None)
+
+
+def _locate(ev: Evaluator, data: MeasuredData, values, split: Split, noise: Noise, fs: FitSettings,
+            floor_pos_mm: float, settings: CalibrationSettings) -> Location:
+    """The residual of ``values`` tested against every input of the data (``locate.py``)."""
+    z_tr, _ = residuals(ev, values, split.train, noise, fs)
+    z_h, _ = residuals(ev, values, split.held_out, noise, fs)
+    ok = np.all(np.abs(z_h[:, :3]) <= settings.search.wild_z, axis=1)
+    held = split.held_out[ok]
+    pr = ev.predict(values)
+    dirs = pr.dirs
+    inputs: dict[str, np.ndarray] = {}
+    directions: dict[str, np.ndarray] = {}
+    for j in range(ev.nseg):
+        inputs[f"q{j + 1}_mm"] = ev.q_enc_mm[:, j]
+        directions[f"q{j + 1}_mm"] = dirs[:, j]
+    for name, col in (("rot_deg", data.rot_deg), ("ins_mm", data.ins_mm)):
+        if col is not None and np.ptp(np.asarray(col, float)[np.isfinite(col)]) > 0:
+            inputs[name] = np.asarray(col, float)
+    inputs["t_s"] = ev.t_s
+    T = ev.T_measured if ev.T_measured is not None and np.all(np.isfinite(ev.T_measured[split.train])) else pr.T_N
+    for j in range(ev.nseg):
+        inputs[f"T{j + 1}_N"] = np.asarray(T, float)[:, j]
+    for i, name in enumerate(("x_mm", "y_mm", "phi_deg")):
+        inputs[name] = ev.measured[:, i]
+    sigma = noise.vector(False, ev.nseg)
+    loc = locate(inputs, directions, z_tr, z_h[ok], split.train, held, sigma, floor_pos_mm, fs.f_scale, fs.loss,
+                 settings.search.t_min, settings.search.min_relative)
+    return replace(loc, extras={"inputs": inputs})  # the report plots the residual against its input
+
+
+def _free_stiffness_ratio(ev: Evaluator, search: SearchResult, split: Split, nominal_free: list[str], fixed: dict,
+                          has_T: bool, unident: dict, fs: FitSettings, info: dict, say: Progress) -> SearchResult:
+    """A tip load makes EI_2 / EI_1 identifiable under displacement control (the poses see F/EI_1 and
+    the ratio; the common scale of F and EI stays unseen): free EI_2, keep it if the held-out criterion
+    ``n ln(S/S') > ln n`` says so. Updates ``nominal_free`` and ``fixed``."""
+    if has_T or ev.nseg < 2 or not any(c.name == "tip_load" for c in search.structure) or "EI_2_Nm2" in unident["nominal"]:
+        return search
+    say("   a tip load: freeing EI_2 (the stiffness ratio EI_2/EI_1 is then seen) ...")
+    free = free_names(tuple(nominal_free) + ("EI_2_Nm2",), search.structure)
+    fr = fit(ev, search.fit.values, free, split.train, search.noise, fs)
+    S0 = _held_out_loss(ev, search.fit.values, split, search.noise, fs)
+    S1 = _held_out_loss(ev, fr.values, split, search.noise, fs)
+    n_res = 3 * split.held_out.size
+    crit = n_res * math.log(max(S0, 1e-300) / max(S1, 1e-300)) - math.log(n_res)
+    info["stiffness_ratio"] = {"held_out_loss_fixed": S0, "held_out_loss_free": S1, "criterion": crit,
+                               "EI_2_Nm2": fr.values["EI_2_Nm2"], "kept": bool(crit > 0)}
+    if not crit > 0:
+        fixed["EI_2_Nm2"] = ("identifiable relative to EI_1 through the tip load, but freeing it does not lower the"
+                             f" held-out error (criterion {crit:.1f} <= 0); kept at the filed value")
+        return search
+    nominal_free.append("EI_2_Nm2")
+    fixed.pop("EI_2_Nm2", None)
+    fixed["EI_1_Nm2"] = ("kept at the filed value as the scale: with a tip load and no tension readings the poses"
+                         " see EI_2/EI_1 and F/EI_1 only (EI_2 and the load are fitted relative to it)")
+    say(f"   EI_2 freed: {fr.values['EI_2_Nm2']:.4g} N m^2 (held-out criterion {crit:.1f})")
+    return replace(search, fit=fr)
+
+
+HELD_STILL_SHARE = 0.1  #: a tendon moved over less than this share of its admissible range is "held still"
+FROZEN_SHARE = 0.02  #: a camera whose pose spans less than this share of the predicted span is "frozen"
+
+
+def _unidentifiable(desc: Description, data: MeasuredData, usable: np.ndarray, ev: Evaluator, values0,
+                    settings: CalibrationSettings) -> dict:
+    """What this data cannot identify, and why: the parameters and effects of a tendon held still
+    (or moved over too small a range), everything when the camera is frozen."""
+    nseg = desc.n_segments
+    rows = np.flatnonzero(usable)
+    lo, hi = desc.q_range_mm()
+    span = np.ptp(ev.q_enc_mm[rows], axis=0)
+    nominal: dict[str, str] = {}
+    effects: dict[str, str] = {}
+    for j in range(nseg):
+        if span[j] < HELD_STILL_SHARE * (hi - lo):
+            why = (f"not identifiable from this data: tendon {j + 1} moved over {span[j]:.3g} mm only"
+                   f" (< {HELD_STILL_SHARE:.0%} of its {hi - lo:.3g} mm range); kept at the filed value")
+            nominal[f"mu_{j + 1}"] = why
+            nominal[f"EI_{j + 1}_Nm2"] = why
+            for name in ("backlash", "compliance"):
+                effects[f"{name}_{j + 1}"] = why
+            if j == 1:
+                effects["coupling"] = why
+    meas = ev.measured[rows, :2]
+    pred = ev.predict(values0, rows).pose[:, :2]
+    meas_span, pred_span = float(np.max(np.ptp(meas, axis=0))), float(np.max(np.ptp(pred, axis=0)))
+    frozen = ""
+    if pred_span > 0 and meas_span < FROZEN_SHARE * pred_span:
+        frozen = (f"not identifiable from this data: the camera pose spans {meas_span:.3g} mm while the model"
+                  f" predicts {pred_span:.3g} mm for these readings (a frozen camera); every parameter kept at"
+                  f" its filed value, no effect searched")
+        for j in range(1, nseg + 1):
+            nominal[f"mu_{j}"] = frozen
+            nominal[f"EI_{j}_Nm2"] = frozen
+        for c in library(desc):
+            effects[c.key] = frozen
+    return {"nominal": nominal, "effects": effects, "frozen_camera": frozen}
+
+
 def _mu_note(j: int, sd: float, limit: float) -> str:
     return (f"not identified by this data (sd {sd:.3g} > {limit}): it needs tendon {j} pulled and released"
             f" at several bends; kept at the filed value")
@@ -346,29 +542,31 @@ def search_dirs(ev: Evaluator) -> np.ndarray:
     return directions_from_sequence(ev.q_enc_mm, deadband_mm=1e-9)
 
 
-def _effect_reports(structure, final: FitResult, test: StructureTest, noise: Noise) -> tuple[EffectReport, ...]:
+def _effect_reports(structure, final: FitResult, test: StructureTest, noise: Noise, loc: Location | None = None,
+                    map_info: dict | None = None) -> tuple[EffectReport, ...]:
     out = []
     for c in structure:
         params = {k: float(final.values[n]) for k, n in zip(c.param_keys, c.param_names)}
         unc = {k: float(final.sd.get(n, math.nan)) for k, n in zip(c.param_keys, c.param_names)}
         out.append(EffectReport(c.name, c.segment, params, unc))
-    if test is not None and test.all.significant:
-        corr = test.correlates_with() or ["q1", "q2", "t", "dir1", "dir2"]
-        out.append(EffectReport(
-            "unexplained", None,
-            {"pos_rms_mm": test.explained_rms["pos_mm"], "ang_rms_deg": test.explained_rms["ang_deg"]},
-            {},
-            {
-                "correlates_with": corr,
-                "held_out_gain": test.all.gain,
-                "held_out_share": test.all.relative,
-                "t_stat": test.all.t_stat,
-                "groups": {k: {"gain": g.gain, "share": g.relative, "t_stat": g.t_stat, "significant": g.significant}
-                           for k, g in test.groups.items()},
-                "channels": {k: v for k, v in test.all.per_channel.items()},
-                "note": "residual structure no effect of the library explains; see report.md",
-            },
-        ))
+    if loc is not None and loc.best is not None:
+        short = [n.split("_")[0] for n in loc.best.inputs]
+        corr = (test.correlates_with() if test is not None and test.all.significant else []) or short
+        extra = {
+            "correlates_with": corr,
+            **loc.unexplained_entry(),
+            "held_out_gain": loc.best.gain.gain,
+            "held_out_share": loc.best.gain.relative,
+            "t_stat": loc.best.gain.t_stat,
+            "channels": dict(loc.best.gain.per_channel),
+            "residual_map": dict(map_info or {}),
+            "note": "residual structure no effect of the library explains; see report.md",
+        }
+        if test is not None:
+            extra["groups"] = {k: {"gain": g.gain, "share": g.relative, "t_stat": g.t_stat, "significant": g.significant}
+                               for k, g in test.groups.items()}
+        out.append(EffectReport("unexplained", None, {"pos_rms_mm": loc.best.size_mm, "ang_rms_deg": loc.best.size_deg},
+                                {}, extra))
     return tuple(out)
 
 

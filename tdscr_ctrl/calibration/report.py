@@ -111,11 +111,22 @@ def _feature_for(res: CalibrationResult, name: str, segment: int | None, extra: 
         return f["q1_mm"], "encoder q1 (mm)", 0, "x residual (mm)", f.get("q2_mm"), "q2 (mm)"
     if name == "camera_misalignment":
         return None, "", 0, "", None, ""
-    # unexplained: the feature it correlates with most
-    top = (extra or {}).get("correlates_with", ["q1"])[0]
-    chans = (extra or {}).get("channels", {})
+    # unexplained: the input the structure test placed it in (locate.py)
+    extra = extra or {}
+    chans = extra.get("channels", {})
     ch = max(range(3), key=lambda i: chans.get(("x", "y", "phi")[i], 0.0)) if chans else 0
     label = ("x residual (mm)", "y residual (mm)", "heading residual (deg)")[ch]
+    inputs = extra.get("inputs")
+    if inputs:
+        top = inputs[0]
+        x = f["inputs"][top]
+        if len(inputs) > 1:
+            return x, top, ch, label, f["inputs"][inputs[1]], inputs[1]
+        if extra.get("kind") == "hysteretic" and top.startswith("q"):
+            j = int(top[1]) - 1
+            return x, top, ch, label, dirs[:, j], f"direction of tendon {j + 1}"
+        return x, top, ch, label, None, ""
+    top = extra.get("correlates_with", ["q1"])[0]
     if top.startswith("dir"):
         j = int(top[3:]) - 1
         return f[f"q{j + 1}_mm"], f"encoder q{j + 1} (mm)", ch, label, dirs[:, j], f"direction of tendon {j + 1}"
@@ -131,9 +142,10 @@ def plot_effect(res: CalibrationResult, name: str, segment: int | None, path: Pa
     the feature that shows it; for ``unexplained``: the nominal fit and the calibrated model."""
     plt = _plt()
     key = name if segment is None else f"{name}_{segment}"
-    before = res.residuals.get(f"without_{key}", res.residuals["nominal_fit"])
+    fallback = "physics_only" if name == "unexplained" else "nominal_fit"
+    before = res.residuals.get(f"without_{key}", res.residuals[fallback])
     after = res.residuals["calibrated"]
-    left = f"without {key}" if f"without_{key}" in res.residuals else "nominal fit"
+    left = f"without {key}" if f"without_{key}" in res.residuals else fallback.replace("_", " ")
     ok = np.all(np.isfinite(after), axis=1)
     held = np.zeros(ok.size, dtype=bool)
     held[res.split.held_out] = True
@@ -283,11 +295,34 @@ def report_markdown(rep: dict, figures: dict[str, str]) -> str:
     un = [e for e in rep["effects"] if e["name"] == "unexplained"]
     for e in un:
         L.append("")
-        L.append(f"**Unexplained structure** (no library effect explains it): held-out RMS of a generic fit"
+        per = f", period {e['period']:.4g} ({e['inputs'][0]})" if e.get("period") else ""
+        L.append(f"**Unexplained structure** (no library effect explains it): **{e.get('kind', '?')}** in"
+                 f" **{', '.join(e.get('inputs') or e['correlates_with'])}**{per}, held-out RMS"
                  f" {e['params']['pos_rms_mm']:.3f} mm / {e['params']['ang_rms_deg']:.3f} deg,"
-                 f" {e['held_out_share']:.0%} of the held-out loss (t = {e['t_stat']:.1f});"
-                 f" correlates with **{', '.join(e['correlates_with'])}**; channels (loss gain): "
+                 f" {e['held_out_share']:.0%} of the held-out loss (t = {e['t_stat']:.1f}); channels (loss gain): "
                  + ", ".join(f"{k} {v:.1f}" for k, v in e["channels"].items()) + ".")
+        ev = e.get("evidence", {})
+        if ev.get("tests"):
+            L.append("")
+            L.append("| inputs | test | held-out gain | t | size (mm) | size (deg) | counts |")
+            L.append("|---|---|---|---|---|---|---|")
+            for t in ev["tests"]:
+                L.append(f"| {', '.join(t['inputs'])} | {t['kind']} | {_fmt(t['gain'])} | {_fmt(t['t_stat'])} |"
+                         f" {_fmt(t['size_mm'])} | {_fmt(t['size_deg'])} | {'yes' if t['significant'] else 'no'} |")
+    dd = rep["data"].get("residual_map") or {}
+    if dd.get("kept"):
+        L.append("")
+        u = dd.get("uncertainty", {})
+        L.append(f"**Data-driven term** `residual_map` (not a physical effect): a {dd['kind']} function of"
+                 f" {', '.join(dd['inputs'])} over {dd['range']}, {dd['n_coefficients']} coefficients, added to the"
+                 f" predicted camera pose (model.toml); held-out loss gain {dd['held_out_gain']:.1f} (t = {dd['t_stat']:.1f});"
+                 f" uncertainty (RMS 1 sd) {u.get('x_mm', float('nan')):.3g} / {u.get('y_mm', float('nan')):.3g} mm,"
+                 f" {u.get('phi_deg', float('nan')):.3g} deg; zero outside the range the data covered."
+                 f" Effects found with the structure removed: {', '.join(dd['search_with_structure_removed']) or 'none'}"
+                 f" (first search: {', '.join(dd['search_as_first_run']) or 'none'}).")
+    elif dd.get("reason"):
+        L.append("")
+        L.append(f"No data-driven term: {dd['reason']}.")
     L.append("")
     L.append("## Nominal parameters")
     L.append("")
@@ -401,9 +436,12 @@ def model_header(res: CalibrationResult, data_path: str, model_path: str) -> str
         lines.append("Effects found: none (the data supports no effect of the library).")
     for e in res.effects:
         if e.name == "unexplained":
+            kept = e.extra.get("residual_map", {}).get("kept")
             lines.append(
-                f"Unexplained residual structure (not in this file): correlates with {', '.join(e.extra['correlates_with'])},"
-                f" held-out RMS {e.params['pos_rms_mm']:.3g} mm / {e.params['ang_rms_deg']:.3g} deg."
+                f"Unexplained residual structure: {e.extra.get('kind')} in {', '.join(e.extra.get('inputs', []))},"
+                f" held-out RMS {e.params['pos_rms_mm']:.3g} mm / {e.params['ang_rms_deg']:.3g} deg;"
+                + (" modelled by the data-driven residual_map below (not a physical effect)." if kept
+                   else " not modelled in this file.")
             )
     b, a = res.before, res.after
     lines.append(

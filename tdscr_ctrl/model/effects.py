@@ -12,6 +12,10 @@ places:
   proximal segment's effective displacement by ``mm_per_N`` x T2), ``tip_load``;
 - measurement side: ``camera_misalignment`` (the camera reports
   ``scale * R(rotation) (x, y) + offset`` and ``phi + rotation``, R as eq. 16).
+
+Beside the physics, a description may hold the data-driven ``residual_map``
+(``model/residual_map.py``): an additive correction of the camera pose that calibration
+fits where the residual has structure no effect here explains; ``predict_measured`` adds it.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 
 from ..conventions import directions_from_sequence, planar_rotation
 from ..description import Description, Effect
+from . import residual_map
 
 DRIVE_EFFECTS = ("drift", "backlash")
 MEASUREMENT_EFFECTS = ("camera_misalignment",)
@@ -114,6 +119,13 @@ def predict_measured(desc: Description, model, q_enc_mm, t_s, p=None) -> dict[st
     dirs = directions_from_sequence(q_t, deadband_mm=1e-9)
     out = model.tip_pose(q_t, dirs, p)
     xc, yc, phic = camera_from_base(out["x_mm"], out["y_mm"], out["phi_deg"], *camera_params(desc))
+    if any(e.name == residual_map.NAME for e in desc.effects):  # the data-driven term, if the description has one
+        pose = np.column_stack([np.ravel(xc), np.ravel(yc), np.ravel(phic)])
+        T = np.atleast_2d(np.asarray(out["T_N"], float))
+        corr = residual_map.correction(desc, np.atleast_2d(np.asarray(q_enc_mm, float))[:, : desc.n_segments],
+                                       np.atleast_2d(dirs), T.reshape(pose.shape[0], -1), pose)
+        shape = np.shape(xc)
+        xc, yc, phic = ((pose[:, i] + corr[:, i]).reshape(shape) for i in range(3))
     return {"x_mm": xc, "y_mm": yc, "phi_deg": phic, "q_tendon_mm": q_t, "dirs": dirs, "T_N": out["T_N"]}
 
 

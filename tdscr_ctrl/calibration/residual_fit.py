@@ -1,0 +1,83 @@
+"""Fit the data-driven ``residual_map`` (model/residual_map.py) to the residual the structure test placed.
+
+The map is fitted to ``measured - predicted`` (camera pose, mm/deg) of the physics on the
+given rows (the training blocks, or all usable rows for the written model), by ridge least
+squares per channel, the deviations from the fit winsorised at ``WINSOR`` robust sigmas of
+themselves and refitted (camera outliers do not bend it). Its uncertainty is the RMS over the fitted rows of the prediction's standard
+deviation ``sqrt(diag(A Cov A^T))``, ``Cov = s^2 (A^T A + lam I)^-1`` with ``s`` the robust
+residual scale of the fit. Only structure along the encoder readings becomes a map: those
+inputs do not depend on the physics' parameters, so the map and the physics can be fitted in
+turn (the physics on the data with the map subtracted).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..model import residual_map as rm
+from .locate import InputTest
+from .structure import WINSOR
+
+RIDGE = 1e-6  #: ridge weight per row, relative to the basis' mean square
+MAPPABLE = ("q1_mm", "q2_mm")
+
+
+def mappable(test: InputTest | None) -> str | None:
+    """Why a located structure cannot become a map (None: it can)."""
+    if test is None:
+        return "no structure located"
+    if test.kind == "time":
+        return "a structure in time does not carry over to other runs: no map"
+    if any(n not in MAPPABLE for n in test.inputs):
+        return (f"the structure lives in {', '.join(test.inputs)}; a map is built only on the encoder readings"
+                f" ({', '.join(MAPPABLE)})")
+    return None
+
+
+def map_values(q_enc_mm: np.ndarray) -> dict[str, np.ndarray]:
+    q = np.atleast_2d(q_enc_mm)
+    return {f"q{j + 1}_mm": q[:, j] for j in range(q.shape[1])}
+
+
+def channels_of(test: InputTest) -> np.ndarray:
+    """Channels (x, y, phi) whose held-out loss the structure test lowered: the map corrects only those."""
+    per = test.gain.per_channel
+    if not per:
+        return np.ones(3, dtype=bool)
+    return np.array([per.get(c, 0.0) > 0 for c in ("x", "y", "phi")])
+
+
+def fit_map(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
+            rows: np.ndarray, channels: np.ndarray | None = None) -> rm.ResidualMap:
+    """A residual map of ``test``'s inputs and kind fitted on ``rows`` (see the module docstring);
+    ``channels`` (3 booleans, default :func:`channels_of`) are corrected, the others left at zero."""
+    values = map_values(q_enc_mm)
+    q = np.atleast_2d(q_enc_mm)
+    rng = tuple((float(values[n][rows].min()), float(values[n][rows].max())) for n in test.inputs)
+    q_rng = tuple((float(q[rows, j].min()), float(q[rows, j].max())) for j in range(q.shape[1]))
+    kind = test.kind if test.kind in rm.KINDS else "smooth"
+    degree = 6 if len(test.inputs) == 1 else 4
+    m = rm.ResidualMap(tuple(test.inputs), kind, rng, q_rng, float(test.period or 0.0), 2, degree, None)
+    sub = {k: v[rows] for k, v in values.items()}
+    A = rm.basis(m, sub, dirs[rows])
+    r = np.asarray(meas_minus_pred, float)[rows]
+    lam = RIDGE * len(A) * max(float(np.mean(A**2)), 1e-300)
+    H = A.T @ A + lam * np.eye(A.shape[1])
+    coef = np.linalg.solve(H, A.T @ r)
+    for _ in range(2):  # winsorise the deviations from the fit (camera outliers), refit
+        e = r - A @ coef
+        s = np.maximum(1.4826 * np.median(np.abs(e), axis=0), 1e-12)
+        coef = np.linalg.solve(H, A.T @ (A @ coef + np.clip(e, -WINSOR * s, WINSOR * s)))
+    keep = channels_of(test) if channels is None else np.asarray(channels, bool)
+    coef[:, ~keep] = 0.0
+    e = r - A @ coef
+    s = 1.4826 * np.median(np.abs(e), axis=0) * keep
+    Hinv = np.linalg.inv(H)
+    lev = np.einsum("ij,jk,ik->i", A, Hinv, A)
+    sd = tuple(float(np.sqrt(np.mean(lev)) * sc) for sc in s)
+    return rm.ResidualMap(m.inputs, kind, rng, q_rng, m.period, m.harmonics, m.degree, coef, sd)
+
+
+def map_correction(m: rm.ResidualMap, q_enc_mm: np.ndarray, dirs: np.ndarray, warn: bool = False) -> np.ndarray:
+    """The map's correction (n, 3) at every row (zero outside its range)."""
+    return rm.evaluate(m, map_values(q_enc_mm), dirs, warn)

@@ -1,0 +1,168 @@
+"""Where the residual lives (calibration/locate.py) and the data-driven residual_map (model/residual_map.py).
+
+Fast tests on synthetic residuals (no model in the loop): each kind of structure is placed in
+the right input with the right kind, and pure noise is not placed anywhere (the false-alarm
+rate over 20 seeds); the residual map fits, round-trips through a description file, is added
+by ``predict_measured`` and falls back to zero outside its range with a warning.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.calibration.holdout import time_blocks
+from tdscr_ctrl.calibration.locate import InputTest, locate
+from tdscr_ctrl.calibration.residual_fit import fit_map, map_correction
+from tdscr_ctrl.calibration.structure import Gain
+from tdscr_ctrl.conventions import directions_from_sequence
+from tdscr_ctrl.description import Effect, description_to_toml, load_description, parse_description
+from tdscr_ctrl.errors import DescriptionError
+from tdscr_ctrl.model import build_model
+from tdscr_ctrl.model import residual_map as rm
+from tdscr_ctrl.model.effects import predict_measured
+
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "models" / "paper_prototype.toml"
+SIGMA = np.array([0.1, 0.1, 0.5])  # camera noise: mm, mm, deg
+N = 220
+
+
+def _rows(seed: int):
+    """Settled random poses in time order (q in mm, t in s) and their motion directions."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-4.5, 4.5, (N, 2))
+    t = 0.6 * np.arange(1, N + 1)
+    return q, t, directions_from_sequence(q, deadband_mm=1e-9).astype(float)
+
+
+def _locate(resid_mm, q, t, dirs, seed):
+    """locate() on camera residuals (mm, mm, deg) plus noise, with the calibration's blocks of time."""
+    rng = np.random.default_rng(seed + 100)
+    r = resid_mm + rng.normal(size=(N, 3)) * SIGMA
+    z = r / SIGMA
+    sp = time_blocks(np.ones(N, dtype=bool))
+    inputs = {"q1_mm": q[:, 0], "q2_mm": q[:, 1], "t_s": t,
+              "x_mm": 30 * np.sin(0.2 * q[:, 0]) + rng.normal(size=N), "y_mm": 60 - q[:, 1] ** 2 * 0.3}
+    directions = {"q1_mm": dirs[:, 0], "q2_mm": dirs[:, 1]}
+    return locate(inputs, directions, z[sp.train], z[sp.held_out], sp.train, sp.held_out, SIGMA, SIGMA[0], 2.0, "soft_l1")
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_periodic_error_in_q1_is_placed_in_q1_as_periodic_with_its_period(seed):
+    q, t, d = _rows(seed)
+    resid = np.zeros((N, 3))
+    resid[:, 0] = 0.3 * np.sin(2 * np.pi * q[:, 0] / 1.7)
+    resid[:, 2] = 0.8 * np.cos(2 * np.pi * q[:, 0] / 1.7)
+    loc = _locate(resid, q, t, d, seed)
+    assert loc.best is not None
+    assert loc.best.inputs == ("q1_mm",) and loc.best.kind == "periodic", loc.best
+    assert loc.best.period == pytest.approx(1.7, rel=0.05)
+    entry = loc.unexplained_entry()
+    assert entry["period_mm"] == loc.best.period and entry["size_mm"] > 0.1
+    assert set(entry) >= {"inputs", "kind", "size_mm", "evidence"}
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_direction_dependent_error_is_placed_as_hysteretic(seed):
+    q, t, d = _rows(seed)
+    resid = np.zeros((N, 3))
+    resid[:, 0] = 0.25 * d[:, 1]  # tendon 2's direction shifts the tip: a lag, not a function of q2
+    resid[:, 1] = 0.1 * d[:, 1]
+    loc = _locate(resid, q, t, d, seed)
+    assert loc.best is not None and loc.best.kind == "hysteretic" and loc.best.inputs == ("q2_mm",), loc.best
+
+
+def test_a_smooth_error_and_a_drift_in_time_are_placed():
+    q, t, d = _rows(3)
+    resid = np.zeros((N, 3))
+    resid[:, 1] = 0.08 * q[:, 1] ** 2 - 0.5
+    loc = _locate(resid, q, t, d, 3)
+    assert loc.best is not None and loc.best.inputs[0] in ("q2_mm", "y_mm") and loc.best.kind == "smooth", loc.best
+    resid = np.zeros((N, 3))
+    resid[:, 0] = 0.6 * (t / t[-1]) ** 2
+    loc = _locate(resid, q, t, d, 3)
+    assert loc.best is not None and loc.best.inputs == ("t_s",) and loc.best.kind == "time", loc.best
+
+
+def test_pure_noise_is_placed_nowhere_in_at_least_19_of_20_seeds():
+    alarms = []
+    for seed in range(20):
+        q, t, d = _rows(seed)
+        loc = _locate(np.zeros((N, 3)), q, t, d, seed)
+        alarms.append(loc.best is not None)
+    assert sum(alarms) <= 1, alarms
+
+
+def test_a_structure_below_the_noise_floor_is_not_reported():
+    q, t, d = _rows(4)
+    resid = np.zeros((N, 3))
+    resid[:, 0] = 0.02 * np.sin(2 * np.pi * q[:, 0] / 1.7)  # 0.02 mm: a fifth of the camera noise
+    assert _locate(resid, q, t, d, 4).best is None
+
+
+# ---- the residual map ---------------------------------------------------------------------------
+def _periodic_map(seed=1):
+    q, t, d = _rows(seed)
+    truth = np.zeros((N, 3))
+    truth[:, 0] = 0.4 * np.sin(2 * np.pi * q[:, 0] / 1.7) * (1 + 0.1 * q[:, 1])
+    rng = np.random.default_rng(seed)
+    meas = truth + rng.normal(size=(N, 3)) * SIGMA
+    test = InputTest(("q1_mm",), "periodic", Gain(0, 0, 0, 0), 0, 0, True, 1.7)
+    return fit_map(test, q, d, meas, np.arange(N)), q, d, truth
+
+
+def test_residual_map_recovers_a_periodic_error():
+    m, q, d, truth = _periodic_map()
+    c = map_correction(m, q, d)
+    assert np.sqrt(np.mean((c - truth) ** 2, axis=0))[0] < 0.15 * np.sqrt(np.mean(truth[:, 0] ** 2))
+    assert 0 < m.sd[0] < 0.05  # its uncertainty: small against the 0.28 mm RMS it models, not zero
+
+
+def test_residual_map_round_trips_through_a_description_and_is_predicted(tmp_path):
+    m, q, d, truth = _periodic_map()
+    desc = load_description(MODEL)
+    with_map = desc.with_effects((Effect(rm.NAME, None, rm.to_params(m)),))
+    path = tmp_path / "model.toml"
+    path.write_text(description_to_toml(with_map))
+    back = load_description(path)
+    assert back.effects == with_map.effects
+    model = build_model(desc)
+    qq, tt = q[:40], 0.6 * np.arange(1, 41)
+    plain = predict_measured(desc, model, qq, tt)
+    corrected = predict_measured(back, model, qq, tt)
+    dirs = plain["dirs"]
+    expect = rm.correction(back, qq, dirs, plain["T_N"], np.column_stack([plain["x_mm"], plain["y_mm"], plain["phi_deg"]]))
+    np.testing.assert_allclose(corrected["x_mm"] - plain["x_mm"], expect[:, 0], atol=1e-12)
+    assert np.max(np.abs(expect[:, 0])) > 0.2
+
+
+def test_residual_map_is_zero_outside_its_range_with_a_warning():
+    m, q, d, _ = _periodic_map()
+    far = np.array([[m.range[0][1] + 1.0, 0.0], [0.5 * (m.range[0][0] + m.range[0][1]), 0.0]])
+    with pytest.warns(rm.ResidualMapWarning, match="outside the range"):
+        c = map_correction(m, far, np.ones((2, 2)), warn=True)
+    assert np.all(c[0] == 0.0) and np.any(c[1] != 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        map_correction(m, q, d, warn=True)  # inside: no warning
+
+
+def test_a_bad_residual_map_in_a_file_is_a_clear_error():
+    m, *_ = _periodic_map()
+    data = tomllib.loads(description_to_toml(load_description(MODEL)))
+    params = rm.to_params(m)
+    params["coef_x_mm"] = params["coef_x_mm"][:-1]
+    data["effect"] = [{"name": "residual_map", **params}]
+    with pytest.raises(DescriptionError, match="coef_x_mm, coef_y_mm, coef_phi_deg must each have"):
+        parse_description(data, "bad.toml")
+    params = rm.to_params(m)
+    params["kind"] = "wavy"
+    data["effect"] = [{"name": "residual_map", **params}]
+    with pytest.raises(DescriptionError, match="kind must be one of"):
+        parse_description(data, "bad.toml")
