@@ -3,7 +3,8 @@
 After the effect search, the residual of the calibrated model is tested against each input:
 each tendon's encoder reading ``q1_mm``, ``q2_mm`` (and its motion direction), ``rot_deg``,
 ``ins_mm`` when they move, time ``t_s``, the tensions ``T1_N``, ``T2_N`` (measured, else the
-model's), the tip pose ``x_mm``, ``y_mm``, ``phi_deg`` (measured) and the pair ``(q1, q2)``.
+model's), the tip pose ``x_mm``, ``y_mm``, ``phi_deg`` (measured) and the pairs ``(q1, q2)``,
+``(x, y)``.
 All tests are fitted on the training rows and scored on the held-out rows (the search's
 blocks of time), as paired held-out loss gains (``structure.held_out_gain``):
 
@@ -41,6 +42,7 @@ SPECIFIC_SHARE = 0.7  #: a periodic/hysteretic test explaining this share of the
 PERIOD_MIN_SPACINGS = 6.0  #: shortest period tried, in median spacings of the training rows along the input
 PERIOD_MAX_RANGE = 0.6  #: longest period tried, as a share of the input's range (longer is "smooth")
 N_FREQ = 400
+PARSIMONY_SHARE = 0.8  #: a single input explaining this share of a pair's gain is named instead of the pair
 
 
 @dataclass(frozen=True)
@@ -191,10 +193,10 @@ def locate(
             h = score((name,), "hysteretic", same_dir, base=smooth)  # gain over the direction-blind smooth fit
             # its size: what the direction split explains on its own
             _ = sm, h
-    q_names = [n for n in ("q1_mm", "q2_mm") if n in inputs]
-    if len(q_names) == 2:
-        U = np.column_stack([inputs[n] for n in q_names])
-        score(tuple(q_names), "smooth", knn_predict(U[train], zt, U[held]))
+    for pair in (("q1_mm", "q2_mm"), ("x_mm", "y_mm")):
+        if all(n in inputs for n in pair):
+            U = np.column_stack([inputs[n] for n in pair])
+            score(pair, "smooth", knn_predict(U[train], zt, U[held]))
 
     best = _best(tests)
     return Location(tuple(tests), best, float(min_size))
@@ -208,6 +210,11 @@ def _best(tests: list[InputTest]) -> InputTest | None:
     if not sig:
         return max(specific, key=lambda t: t.gain.gain)
     top = max(sig, key=lambda t: t.gain.gain)
+    singles = [t for t in sig if len(t.inputs) == 1]
+    if len(top.inputs) > 1 and singles:  # one input that explains nearly as much as a pair is the simpler account
+        one = max(singles, key=lambda t: t.gain.gain)
+        if one.gain.gain >= PARSIMONY_SHARE * top.gain.gain:
+            top = one
     # a periodic fit along the same input that explains nearly as much names the kind
     per = [t for t in specific if t.inputs == top.inputs and t.kind == "periodic"
            and t.gain.gain >= SPECIFIC_SHARE * top.gain.gain]

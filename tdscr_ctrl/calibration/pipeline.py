@@ -289,16 +289,18 @@ def calibrate(
             + (f", period {b.period:.4g}" if b.period else ""))
     if loc.best is not None and mappable(loc.best) is None:
         say("   effect search again with that structure removed ...")
+        pose1 = ev.predict(search.fit.values).pose
         m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values), -_residual_all(ev, search.fit.values, usable),
-                     split.train)
-        ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded)
+                     split.train, pose=pose1)
+        ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded, pose1)
         nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
         search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
         loc2 = _locate(ev, data, search2.fit.values, split, search.noise, fs, floor_pos, settings)
         test2 = loc2.best if (loc2.best is not None and mappable(loc2.best) is None) else loc.best
         dirs2 = _dirs(ev, search2.fit.values)
-        m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train)
-        ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded)
+        pose2 = ev.predict(search2.fit.values).pose
+        m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train, pose=pose2)
+        ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded, pose2)
         z_without, _ = residuals(ev, search.fit.values, split.held_out, search.noise, fs)
         z_with, _ = residuals(ev2, search2.fit.values, split.held_out, search.noise, fs)
         g = held_out_gain(z_without[:, :3], z_with[:, :3], fs.f_scale, fs.loss, ("x", "y", "phi"),
@@ -341,7 +343,7 @@ def calibrate(
         d_all = _dirs(ev_orig, final.values)
         final_map = fit_map(loc.best if mappable(loc.best) is None else _test_of(rmap), ev_orig.q_enc_mm, d_all,
                             -_residual_all(ev_orig, final.values, usable), rows_all,
-                            channels=np.any(np.asarray(rmap.coef) != 0, axis=0))
+                            channels=np.any(np.asarray(rmap.coef) != 0, axis=0), pose=ev_orig.predict(final.values).pose)
     timings["final_fit_s"] = time.perf_counter() - t0
     name = desc.name if desc.name.endswith("_calibrated") else f"{desc.name}_calibrated"
     calibrated = description_with(desc, final.values, structure, name=name)
@@ -420,10 +422,11 @@ def _dirs(ev: Evaluator, values) -> np.ndarray:
 
 
 def _with_map(desc: Description, data: MeasuredData, m, dirs, variant: str, sampling,
-              excluded: frozenset[str] = frozenset()) -> Evaluator:
+              excluded: frozenset[str] = frozenset(), pose: np.ndarray | None = None) -> Evaluator:
     """An evaluator on ``data`` with the map's correction subtracted from the camera pose: its
-    residuals are those of the physics plus the map (the map depends on the readings only)."""
-    corr = map_correction(m, np.asarray(data.q_mm, float)[:, : desc.n_segments], dirs)
+    residuals are those of the physics plus the map (the map depends on the readings, or on the
+    model's camera pose ``pose`` (n, 3) at the current fit, which the physics then barely moves)."""
+    corr = map_correction(m, np.asarray(data.q_mm, float)[:, : desc.n_segments], dirs, pose=pose)
     shifted = replace(data, x_mm=data.x_mm - corr[:, 0], y_mm=data.y_mm - corr[:, 1], phi_deg=data.phi_deg - corr[:, 2])
     return Evaluator(desc, shifted, variant, sampling, excluded)
 

@@ -5,9 +5,10 @@ given rows (the training blocks, or all usable rows for the written model), by r
 squares per channel, the deviations from the fit winsorised at ``WINSOR`` robust sigmas of
 themselves and refitted (camera outliers do not bend it). Its uncertainty is the RMS over the fitted rows of the prediction's standard
 deviation ``sqrt(diag(A Cov A^T))``, ``Cov = s^2 (A^T A + lam I)^-1`` with ``s`` the robust
-residual scale of the fit. Only structure along the encoder readings becomes a map: those
-inputs do not depend on the physics' parameters, so the map and the physics can be fitted in
-turn (the physics on the data with the map subtracted).
+residual scale of the fit. Only structure along the encoder readings or the tip pose becomes a
+map. Readings do not depend on the physics' parameters, and the pose only through a model that
+is already close, so the map and the physics are fitted in turn (the physics on the data with
+the map, at the current model's pose, subtracted).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from .locate import InputTest
 from .structure import WINSOR
 
 RIDGE = 1e-6  #: ridge weight per row, relative to the basis' mean square
-MAPPABLE = ("q1_mm", "q2_mm")
+MAPPABLE = ("q1_mm", "q2_mm", "x_mm", "y_mm", "phi_deg")
 
 
 def mappable(test: InputTest | None) -> str | None:
@@ -30,13 +31,17 @@ def mappable(test: InputTest | None) -> str | None:
         return "a structure in time does not carry over to other runs: no map"
     if any(n not in MAPPABLE for n in test.inputs):
         return (f"the structure lives in {', '.join(test.inputs)}; a map is built only on the encoder readings"
-                f" ({', '.join(MAPPABLE)})")
+                f" and the tip pose ({', '.join(MAPPABLE)})")
     return None
 
 
-def map_values(q_enc_mm: np.ndarray) -> dict[str, np.ndarray]:
+def map_values(q_enc_mm: np.ndarray, pose: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The map's inputs at every row: encoder readings and (if given) the model's camera pose (n, 3)."""
     q = np.atleast_2d(q_enc_mm)
-    return {f"q{j + 1}_mm": q[:, j] for j in range(q.shape[1])}
+    out = {f"q{j + 1}_mm": q[:, j] for j in range(q.shape[1])}
+    if pose is not None:
+        out.update(x_mm=pose[:, 0], y_mm=pose[:, 1], phi_deg=pose[:, 2])
+    return out
 
 
 def channels_of(test: InputTest) -> np.ndarray:
@@ -48,10 +53,11 @@ def channels_of(test: InputTest) -> np.ndarray:
 
 
 def fit_map(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
-            rows: np.ndarray, channels: np.ndarray | None = None) -> rm.ResidualMap:
+            rows: np.ndarray, channels: np.ndarray | None = None, pose: np.ndarray | None = None) -> rm.ResidualMap:
     """A residual map of ``test``'s inputs and kind fitted on ``rows`` (see the module docstring);
-    ``channels`` (3 booleans, default :func:`channels_of`) are corrected, the others left at zero."""
-    values = map_values(q_enc_mm)
+    ``channels`` (3 booleans, default :func:`channels_of`) are corrected, the others left at zero;
+    ``pose`` (n, 3): the model's camera pose at every row, for a map of the pose."""
+    values = map_values(q_enc_mm, pose)
     q = np.atleast_2d(q_enc_mm)
     rng = tuple((float(values[n][rows].min()), float(values[n][rows].max())) for n in test.inputs)
     q_rng = tuple((float(q[rows, j].min()), float(q[rows, j].max())) for j in range(q.shape[1]))
@@ -78,6 +84,7 @@ def fit_map(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_
     return rm.ResidualMap(m.inputs, kind, rng, q_rng, m.period, m.harmonics, m.degree, coef, sd)
 
 
-def map_correction(m: rm.ResidualMap, q_enc_mm: np.ndarray, dirs: np.ndarray, warn: bool = False) -> np.ndarray:
+def map_correction(m: rm.ResidualMap, q_enc_mm: np.ndarray, dirs: np.ndarray, warn: bool = False,
+                   pose: np.ndarray | None = None) -> np.ndarray:
     """The map's correction (n, 3) at every row (zero outside its range)."""
-    return rm.evaluate(m, map_values(q_enc_mm), dirs, warn)
+    return rm.evaluate(m, map_values(q_enc_mm, pose), dirs, warn)

@@ -15,8 +15,8 @@ Basis (inputs scaled to [-1, 1] over the range the data covered, ``range``):
   depends smoothly on the pose;
 - ``smooth``: Legendre polynomials P1..P``degree`` of each input, and for one input its
   products P1, P2 with the other readings; for two inputs all products up to ``degree``;
-- ``hysteretic`` (one tendon reading): the smooth basis plus ``dir * [P0..P3]`` of it, with
-  ``dir`` that tendon's motion direction.
+- ``hysteretic`` (one tendon reading): the smooth basis plus ``dir * [P0..P3]`` of it and
+  ``dir`` times the other readings, with ``dir`` that tendon's motion direction.
 
 Coefficients per channel: ``coef_x_mm``, ``coef_y_mm``, ``coef_phi_deg`` (one per column);
 ``sd_*`` their RMS prediction uncertainty over the data. Outside the covered range
@@ -100,6 +100,7 @@ def basis(m: ResidualMap, values: dict[str, np.ndarray], dirs: np.ndarray) -> np
         j = int(own[1]) - 1
         d = np.asarray(dirs, float)[:, j]
         cols.append(legendre.legvander(np.clip(u[0], -1.5, 1.5), 3) * d[:, None])
+        cols += [(d * qj)[:, None] for k, qj in enumerate(q) if k != j]
     return np.column_stack(cols)
 
 
