@@ -29,6 +29,8 @@ def add_arguments(p) -> None:
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
                    help="how the rows were sampled (default: detect; matters only for drift, see README.md)")
     p.add_argument("--no-tension", action="store_true", help="ignore T1_N, T2_N columns even if present")
+    p.add_argument("--sensors", metavar="FILE", default=None,
+                   help="sensor, plant or rig file whose [camera] table gives the camera noise (the noise floor)")
     add_quiet(p)
 
 
@@ -48,8 +50,14 @@ def run(args) -> int:
 
     say = Progress("calibrate", args.quiet)  # progress on stderr, a heartbeat while a fit runs
 
+    sensors = None
+    if args.sensors:
+        from ..sensor_spec import load_sensor_spec
+
+        sensors = load_sensor_spec(args.sensors)
     settings = CalibrationSettings(variant=args.variant, use_tension=not args.no_tension,
-                                   sampling=None if args.rows == "auto" else args.rows)
+                                   sampling=None if args.rows == "auto" else args.rows,
+                                   sensors=sensors, sensors_source=str(args.sensors or ""))
     with say.working("calibration (fits, held-out blocks, effect search)"):
         res = calibrate(data, desc, settings, progress=say)
     say("writing model.toml, report.json, report.md and figures ...")
@@ -70,12 +78,16 @@ def run(args) -> int:
         print("  no effect of the library is supported by the data")
     for e in res.effects:
         if e.name == "unexplained":
-            print(f"  unexplained structure, correlates with {', '.join(e.extra['correlates_with'])}"
-                  f" (held-out RMS {e.params['pos_rms_mm']:.3g} mm / {e.params['ang_rms_deg']:.3g} deg)")
+            kept = e.extra.get("residual_map", {}).get("kept")
+            print(f"  unexplained structure: {e.extra.get('kind')} in {', '.join(e.extra.get('inputs', []))}"
+                  f" (held-out RMS {e.params['pos_rms_mm']:.3g} mm / {e.params['ang_rms_deg']:.3g} deg)"
+                  + ("; modelled by the data-driven residual_map" if kept else ""))
     for k, v in res.nominal["params"].items():
         note = " (filed, not identified)" if k in res.nominal["fixed"] else f" ± {res.nominal['uncertainty'].get(k, 0):.2g}"
         print(f"  {k} = {v:.5g}{note}")
     print(f"  held-out position MAE {b.pos_mae_mm:.4f} -> {a.pos_mae_mm:.4f} mm, max {b.pos_max_mm:.4f} -> {a.pos_max_mm:.4f} mm")
     print(f"  held-out heading MAE {b.ang_mae_deg:.4f} -> {a.ang_mae_deg:.4f} deg, max {b.ang_max_deg:.4f} -> {a.ang_max_deg:.4f} deg")
+    if res.residual_vs_noise.get("text"):
+        print(f"  {res.residual_vs_noise['text']}")
     print(f"  wrote {model_path}, {out / 'report.json'}, {out / 'report.md'} ({res.seconds:.1f} s)")
     return 0
