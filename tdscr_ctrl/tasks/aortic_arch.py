@@ -38,6 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import DescriptionError
+from ..trajopt.waypoints import WaypointLeg, line_targets, plan_waypoints
 from .path import _keys, _num
 
 _TOP = {"kind", "name", "description", "arch_type", "tip_radius_mm", "heading_tolerance_deg", "lead_mm",
@@ -73,8 +74,6 @@ class ArchTask:
 
     def plan(self, model, settings, *, p=None, progress=None):
         """Per branch: along its axis from ``lead_mm`` outside to ``entry_depth_mm`` inside, then back out."""
-        from ..trajopt import WaypointLeg, line_targets, plan_waypoints
-
         legs = []
         for i, b in enumerate(self.branches):
             outside = b.entrance_mm - self.lead_mm * b.axis

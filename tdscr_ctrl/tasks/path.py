@@ -39,6 +39,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import DescriptionError, InputError
+from ..trajopt.path import plan_path
 
 _TOP = {"kind", "name", "description", "corridor_width_mm", "speed_mm_s", "start", "segment", "layout"}
 _START = {"x_mm", "z_mm"}
@@ -126,6 +127,10 @@ class PathTask:
     @property
     def kind(self) -> str:
         return "path"
+
+    def plan(self, model, settings, *, p=None, progress=None):
+        """Optimise the following of the path (:func:`tdscr_ctrl.trajopt.path.plan_path`)."""
+        return plan_path(self, model, settings, p=p, progress=progress)
 
     @property
     def length_mm(self) -> float:

@@ -34,6 +34,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import DescriptionError
+from ..trajopt.waypoints import WaypointLeg, line_targets, plan_waypoints
 from .path import _keys, _num
 
 _TOP = {"kind", "name", "description", "inner_diameter_mm", "spacing_mm", "first_z_mm", "tip_radius_mm",
@@ -68,8 +69,6 @@ class RingsTask:
 
     def plan(self, model, settings, *, p=None, progress=None):
         """IK waypoints along each ring's axis, joined in actuator space (trajopt.plan_waypoints)."""
-        from ..trajopt import WaypointLeg, line_targets, plan_waypoints
-
         legs = []
         for i, r in enumerate(self.rings):
             pts, dirs = line_targets(r.centre_mm - self.lead_mm * r.axis, r.centre_mm + self.lead_mm * r.axis, r.axis)
