@@ -296,6 +296,12 @@ class SafeActuator:
         )
 
     @property
+    def trusted_reading(self) -> EncoderState:
+        """The last plausible encoder reading (rule 4): what the loop senses while ``encoder_fault`` is set."""
+        a = self._enc_ok
+        return EncoderState(self._t_enc_ok, (float(a[0]), float(a[1])), float(a[2]), float(a[3]))
+
+    @property
     def held_setpoint(self) -> Setpoint:
         """The last setpoint sent to the backend."""
         return Setpoint.from_array(self._held)

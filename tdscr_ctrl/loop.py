@@ -156,12 +156,15 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
              score: Callable[[float, np.ndarray], tuple[float | None, float | None, bool | None]] | None = None,
              duration_s: float | None = None, progress: Callable[[str], None] | None = None,
              reference: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-             monitor=None, stop=None) -> LoopRun:
+             monitor=None, stop=None, supervisor=None) -> LoopRun:
     """Run the closed loop along ``trajectory`` for its duration (or ``duration_s``).
 
     ``stop``: a stopping.StopRequest; once it is set (SIGINT/SIGTERM, or OSQP reports
     ``interrupted``) the run ends after the current step, the catheter held, and
-    ``LoopRun.stopped`` names the signal.
+    ``LoopRun.stopped`` names the signal. ``supervisor``: a supervisor.Supervisor (graceful
+    degradation): it checks the camera's time base and sets how fast the reference advances
+    (slower, then held, when the estimate's uncertainty would leave the margin); the run then
+    lasts until the reference reaches its end (at most ``MAX_EXTENSION_S`` longer).
 
     ``reference(t) -> (ref (n, 3), u (n, 4))`` samples the reference (default
     ``trajectory.sample``; :func:`path_reference` for a path).
@@ -176,6 +179,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     dt = 1.0 / settings.control_rate_hz
     T = trajectory.duration_s if duration_s is None else float(duration_s)
     n_steps = int(math.floor(T / dt + 1e-9)) + 1
+    n_max = n_steps + (int(MAX_EXTENSION_S / dt) if supervisor is not None else 0)
+    tau, speed = 0.0, 1.0  # the reference's time, and how fast it runs (supervisor)
     run, wall0 = LoopRun(), time.perf_counter()
     tracker = DirectionTracker(2, DIRECTION_DEADBAND_MM)
     u_prev = actuator.read().as_array()
@@ -191,19 +196,32 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         from .rig.monitor import StepMonitor
 
         monitor = StepMonitor(dt, actuator.now)
-    for k in range(n_steps):
+    for k in range(n_max):
         t = k * dt  # time since the start of the run
+        if supervisor is None:
+            tau = t
+        elif tau > T + 1e-9:
+            break
         t0 = monitor.begin(k, t0, t)  # real time: a step that starts a period late re-bases the schedule
-        ref_y, ref_u = sample(t + look)  # reference over the horizon
-        ref_d = trajectory.dirs_at(t + look)
+        ref_y, ref_u = sample(tau + speed * look)  # reference over the horizon
+        ref_d = trajectory.dirs_at(tau + speed * look)
         enc = actuator.read()  # sense
+        if getattr(actuator, "encoder_fault", ""):  # a jump no drive can make: sense the last plausible reading
+            enc = actuator.trusted_reading
         samples = camera.poll(t0 + t)
+        if supervisor is not None:  # a stamp that disagrees with its arrival is not followed
+            samples = supervisor.check_samples(t, samples)
         monitor.mark("read")
         est: Estimate = estimator.step(enc, samples)  # estimate
         monitor.mark("estimate")
         u_meas = enc.as_array()
         dirs = tracker.update(u_meas[:2]) if np.all(np.isfinite(u_meas[:2])) else tracker.dirs
         y_est = world_from_base(est.pose, u_meas[3])
+        if supervisor is not None:  # the speed of the reference from the next step on
+            err = float(np.hypot(*(y_est[:2] - ref_y[0, :2]))) if est.ok else math.inf
+            speed = supervisor.step(t, est, u_meas[:2], err, dt)
+            for a in supervisor.take_alarms():
+                monitor.alarm(a)
         hold = monitor.hold_reason()  # a deadline streak or a device fault
         if hold is None and getattr(actuator, "encoder_fault", ""):
             hold = "safety: encoders not trusted"  # the safety layer refuses to move on them anyway
@@ -213,7 +231,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         else:
             ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":
-            ctrl = through_planned_reversal(ctrl, mpc, estimator, trajectory, t, u_prev)
+            ctrl = through_planned_reversal(ctrl, mpc, estimator, trajectory, tau, u_prev)
         monitor.mark("mpc")
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
         monitor.mark("send")
@@ -227,7 +245,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
-                rejected, settings, sample, monitor)  # record
+                rejected, settings, sample, monitor, t_ref=tau)  # record
+        tau += speed * dt
         monitor.mark("record")
         monitor.end()
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)
@@ -242,6 +261,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     return run.freeze()
 
 
+#: with a supervisor, a run may last this much longer than its trajectory (the reference slowed or held)
+MAX_EXTENSION_S = 30.0
 #: an alarm of the same kind and reason is raised again only after this much simulated time
 ALARM_REPEAT_S = 1.0
 
@@ -259,8 +280,10 @@ def _alarm_onsets(monitor, status: str, rep, onsets: dict, t_s: float) -> None:
 
 
 def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, rep, truth, score, rejected,
-            settings: LoopSettings, sample, monitor=None) -> None:
-    """Score the truth (simulation only), append to the run, hand the step to the recorder."""
+            settings: LoopSettings, sample, monitor=None, t_ref=None) -> None:
+    """Score the truth (simulation only), append to the run, hand the step to the recorder
+    (``t_ref``: the reference's time at this step, when a supervisor slowed it; default ``t``)."""
+    t_ref = t if t_ref is None else t_ref
     u_meas = enc.as_array()
     tb = drive = tension = None
     tw = np.full(3, np.nan)
@@ -270,9 +293,9 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
         tw = world_from_base(tb, drive[3])
         if score is not None:
             err, head, inside = score(t, tw)
-    ref_now = sample(t)[0][0]
+    ref_now = sample(t_ref)[0][0]
     run.t_s.append(t)
-    run.phase.append(trajectory.phase_at(t))
+    run.phase.append(trajectory.phase_at(t_ref))
     run.ref_world.append(ref_now)
     run.est_world.append(y_est)
     run.est_ok.append(bool(est.ok))
@@ -345,6 +368,7 @@ class FollowConfig:
     shape_every: int = 10
     feedforward_reversals: bool = False  # LoopSettings.feedforward_reversals (tdscr poses: its approach moves)
     record: bool = True  # False: no recording is written (FollowResult.recording is "")
+    supervise: bool = True  # graceful degradation (supervisor.py): slow / hold on an uncertain estimate
 
 
 class _NotRecorded:
@@ -439,6 +463,15 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         estimator = TipEstimator(model, fs)
     mpc_settings = config.mpc or mpc_settings_for(task)
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
+    supervisor = None
+    if config.supervise:
+        from .supervisor import Supervisor, SupervisorSettings
+
+        supervisor = Supervisor(SupervisorSettings.for_run(sensors, task))
+    if plant is not None:  # a plant file's [[fault]] kind = "solver" answers in the MPC's place
+        from .plant.faults import attach_solver_faults
+
+        attach_solver_faults(mpc, plant)
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
                                  session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
     with stop_on_signals() as stop, \
@@ -454,7 +487,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         )
         kw = dict(actuator=actuator, camera=camera, estimator=estimator, mpc=mpc, trajectory=trajectory,
                   settings=loop_settings, recorder=rec if config.record else None, truth=truth, score=score,
-                  duration_s=config.duration_s, progress=progress, stop=stop,
+                  duration_s=config.duration_s, progress=progress, stop=stop, supervisor=supervisor,
                   reference=path_reference(task, trajectory) if isinstance(task, PathTask) else None)
         run = session.run(run_loop, **kw) if session else run_loop(**kw)
         path = str(rec.path)

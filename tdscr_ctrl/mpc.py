@@ -103,7 +103,7 @@ class MPCSettings:
     qpsolvers_max_iter: int = 20000  # a cold start (qpsolvers: a new problem each call) needs far more ADMM iterations
     polishing: bool = False
     answer_tol: float = 1e-3  # a solved answer may exceed its constraints by this much (mm, deg, N per row)
-    answer_cost_tol: float = 1e-6  # ... and cost this much more than holding (relative), else it is not used
+    answer_cost_tol: float = 1e-3  # ... and cost this much more than holding (x (1 + |hold cost|)), else it is not used
     compile: bool = True  # the linearisation as compiled C (cached; falls back to the CasADi VM)
 
     def __post_init__(self) -> None:

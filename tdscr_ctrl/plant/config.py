@@ -26,6 +26,7 @@ A plant file describes a simulated catheter the way a lab would describe its ben
     ins_rate_mm_s = 40.0
 
     [[unmodelled]]                      # effects outside the calibration library (plant/unmodelled.py)
+    [[fault]]                           # injected faults: camera loss, stamps, encoders, solver, clock (plant/faults.py)
     name = "transmission_error"
     segment = 1
     amplitude_mm = 0.015
@@ -42,6 +43,7 @@ filed is kept as ``nominal``: what a lab's controller believes before calibratio
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -50,9 +52,11 @@ from ..description import Description, load_description, parse_effect, read_toml
 from ..errors import DescriptionError
 from ..model.catheter import VARIANTS, Variant
 from ..sensor_spec import SensorSpec, parse_sensor_spec
+from .faults import Fault, parse_faults
 from .unmodelled import Unmodelled, parse_unmodelled_list
 
-_TOP = {"name", "description", "truth", "variant", "seed", "overrides", "effect", "servo", "encoders", "camera", "unmodelled"}
+_TOP = {"name", "description", "truth", "variant", "seed", "overrides", "effect", "servo", "encoders", "camera", "unmodelled",
+        "fault"}
 _OVERRIDES = {"mu", "EI_Nm2"}
 
 
@@ -82,6 +86,7 @@ class PlantConfig:
     sensors: SensorSpec = field(default_factory=SensorSpec)
     text: str = ""
     unmodelled: tuple[Unmodelled, ...] = ()  # effects only the plant knows (plant/unmodelled.py)
+    faults: tuple[Fault, ...] = ()  # [[fault]]: injected sensor, clock and solver faults (plant/faults.py)
 
     def with_seed(self, seed: int) -> "PlantConfig":
         return replace(self, seed=int(seed))
@@ -171,10 +176,30 @@ def parse_plant(data: Mapping[str, Any], path: str | Path) -> PlantConfig:
         sensors=sensors,
         text=str(data.get("description", "")),
         unmodelled=parse_unmodelled_list(data.get("unmodelled"), str(path), truth.n_segments),
+        faults=parse_faults(data.get("fault"), str(path)),
     )
 
 
 def load_plant_config(path: str | Path) -> PlantConfig:
-    """Read and validate a plant file."""
+    """Read and validate a plant file (``base = "other.toml"``: that plant file, then this file's keys)."""
     path = Path(path)
-    return parse_plant(read_toml(path, "plant file"), path)
+    return parse_plant(_with_base(path, read_toml(path, "plant file")), path)
+
+
+def _with_base(path: Path, data: Mapping[str, Any]) -> dict:
+    """A plant file with ``base`` is its base plant file (relative to it) with this file's keys on top;
+    its ``[[fault]]`` tables come after the base's. One level only (a base has no base)."""
+    if "base" not in data:
+        return dict(data)
+    b = data["base"]
+    base_path = (path.parent / b).resolve() if isinstance(b, str) else None
+    if base_path is None or not base_path.exists():
+        raise DescriptionError(path, "base", f"must name an existing plant file (relative to this one), got {b!r}")
+    base = dict(read_toml(base_path, "plant file"))
+    if "base" in base:
+        raise DescriptionError(path, "base", f"{b!r} has a base itself; one level only")
+    if "truth" in base and isinstance(base["truth"], str):  # relative to the base file: make it relative to this one
+        base["truth"] = os.path.relpath(base_path.parent / base["truth"], path.parent.resolve())
+    out = {**base, **{k: v for k, v in data.items() if k != "base"}}
+    out["fault"] = list(base.get("fault", [])) + list(data.get("fault", []))
+    return out

@@ -39,6 +39,7 @@ from ..sensor_spec import SensorSpec
 from ..signals import EncoderState, Setpoint
 from ..conventions import DirectionTracker
 from .config import PlantConfig
+from .faults import apply_plant_faults
 from .sensors import SimCamera, encoder_resolutions, quantise
 from .servo import servo_step
 from .unmodelled import UnmodelledSet, distort, hysteresis_step
@@ -158,6 +159,7 @@ class SimulatedPlant:
         self.frame_truth: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t_taken_s, true pose, true T_N)
         self.evaluations = 0
         self.full_fk = 0
+        apply_plant_faults(self)  # [[fault]] tables: wrappers around the drive and the camera
 
     def encoder(self) -> EncoderState:
         """Encoder readings now: the drive positions quantised to the encoder resolution."""

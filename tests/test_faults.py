@@ -1,0 +1,192 @@
+"""Fault injection ([[fault]] in plant files): parsing, each wrapper, and the closed loop's answer to each fault."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.errors import DescriptionError
+from tdscr_ctrl.plant.faults import FAULT_KEYS, Fault, parse_faults
+
+ROOT = Path(__file__).resolve().parents[1]
+FAULT_PLANTS = sorted((ROOT / "models" / "plants" / "faults").glob("*.toml"))
+RATE_HZ = 250.0
+
+
+def _plant(name_or_faults, seed=3):
+    """The default plant with these faults (a tuple of Fault) or a file of models/plants/faults."""
+    from tdscr_ctrl.plant import SimulatedPlant, load_plant_config
+
+    if isinstance(name_or_faults, str):
+        cfg = load_plant_config(ROOT / "models" / "plants" / "faults" / name_or_faults)
+    else:
+        cfg = replace(load_plant_config(ROOT / "models" / "plants" / "default.toml"), faults=tuple(name_or_faults))
+    return SimulatedPlant(cfg, seed=seed, control_rate_hz=RATE_HZ)
+
+
+def test_every_fault_plant_loads_with_one_fault_of_a_known_kind():
+    from tdscr_ctrl.plant import load_plant_config
+
+    assert len(FAULT_PLANTS) >= 5
+    kinds = set()
+    default = load_plant_config(ROOT / "models" / "plants" / "default.toml")
+    for f in FAULT_PLANTS:
+        cfg = load_plant_config(f)
+        assert len(cfg.faults) == 1, f
+        kinds.add(cfg.faults[0].kind)
+        assert cfg.truth.effects == replace(default.truth, name=cfg.truth.name, source=cfg.truth.source).effects
+        assert cfg.sensors == default.sensors  # the base plant's, not defaults
+    assert kinds == set(FAULT_KEYS)  # one plant file per kind at least
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"kind": "meteor"}, "fault[1].kind"),
+    ({"kind": "camera_loss", "start_s": -1.0}, "fault[1].start_s"),
+    ({"kind": "camera_loss", "duration_s": 0.0}, "fault[1].duration_s"),
+    ({"kind": "camera_loss", "size_mm": 1.0}, "fault[1].size_mm"),
+    ({"kind": "encoder_glitch"}, "fault[1].probability"),
+    ({"kind": "encoder_glitch", "probability": 1.5}, "fault[1].probability"),
+    ({"kind": "solver", "mode": "slow"}, "fault[1].mode"),
+    ({"kind": "camera_time_offset", "offset_s": math.inf}, "fault[1].offset_s"),
+])
+def test_bad_fault_tables_name_the_key(table, key):
+    with pytest.raises(DescriptionError) as e:
+        parse_faults([table], "p.toml")
+    assert e.value.key == key
+
+
+def test_camera_loss_and_time_offset():
+    plant = _plant((Fault("camera_loss", 0.5, 0.4), Fault("camera_time_offset", 1.0, math.inf, {"offset_s": 0.1})))
+    got = []
+    for k in range(1, 400):  # 1.6 s
+        plant.advance(k / RATE_HZ)
+        got += plant.camera.poll(k / RATE_HZ)
+    taken_true = np.array([t for t, _, _ in plant.frame_truth])
+    stamps = np.array([s.t_taken_s for s in got])
+    arrival = np.array([s.t_arrival_s for s in got])
+    lost = (taken_true >= 0.5) & (taken_true < 0.9)
+    assert plant.camera.lost == lost.sum() > 10
+    late = stamps - (arrival - plant.sensors.camera.latency_s)
+    np.testing.assert_allclose(late[arrival - 0.05 >= 1.0 + 1e-9], 0.1, atol=1e-9)  # stamped 100 ms late
+    np.testing.assert_allclose(late[arrival - 0.05 < 1.0 - 1e-9], 0.0, atol=1e-9)
+    assert not np.any((stamps >= 0.5) & (stamps < 0.9))
+
+
+def test_encoder_glitches_and_clock_faults():
+    plant = _plant((Fault("encoder_glitch", 0.0, math.inf, {"probability": 0.2, "size_mm": 3.6}),
+                    Fault("actuator_clock", 0.2, 0.1, {"mode": "nan", "back_s": 0.5}),
+                    Fault("actuator_clock", 0.4, 0.1, {"mode": "backwards", "back_s": 0.5})))
+    reads, clocks = [], []
+    for k in range(1, 200):
+        plant.actuator.wait_until(k / RATE_HZ)
+        reads.append(plant.actuator.read().as_array())
+        clocks.append(plant.actuator.now())
+    off = np.abs(np.array(reads)[:, :2]).max(axis=1) > 1.0  # the drives are at rest at 0
+    assert 0.1 < off.mean() < 0.3 and plant.actuator.glitches == off.sum()
+    t = np.arange(1, 200) / RATE_HZ
+    c = np.array(clocks)
+    assert np.all(np.isnan(c[(t >= 0.2) & (t < 0.3 - 1e-9)]))
+    np.testing.assert_allclose(c[(t >= 0.4 + 1e-9) & (t < 0.5 - 1e-9)], t[(t >= 0.4 + 1e-9) & (t < 0.5 - 1e-9)] - 0.5)
+    np.testing.assert_allclose(c[t < 0.2 - 1e-9], t[t < 0.2 - 1e-9])
+
+
+# ---- the closed loop against each fault -----------------------------------------------------
+def _ramp_trajectory(model, duration_s=1.6):
+    """Rest, then a slow ramp of both tendons and the insertion (no planning: fast)."""
+    from tdscr_ctrl.trajopt import make_trajectory, model_reference
+
+    t = np.linspace(0.0, duration_s, 41)
+    a = np.clip((t - 0.2) / (duration_s - 0.2), 0.0, 1.0)
+    u = np.stack([0.8 * a, 0.5 * a, 0.0 * a, 10.0 + 2.0 * a], axis=1)
+    ref = model_reference(model, u, np.ones((len(t), 2)))
+    return make_trajectory("ramp", t, u, ref, np.full(len(t), np.nan), ["follow"] * len(t))
+
+
+def _follow(model, plant, tmp_path):
+    from tdscr_ctrl.loop import FollowConfig, follow, mpc_settings_for
+
+    task = type("Ramp", (), {"name": "ramp"})()
+    traj = _ramp_trajectory(model)
+    res = follow(task, traj, model, FollowConfig(control_rate_hz=RATE_HZ, logs_dir=str(tmp_path), shape_every=0,
+                                                 mpc=mpc_settings_for(task, compile=False)), plant=plant)
+    return traj, res
+
+
+def _violations(res, desc, model):
+    from tdscr_ctrl.conventions import directions_from_sequence
+
+    u = np.asarray(res.run.u_sent)
+    lim = desc.limits
+    bad = int(np.sum(np.any(u[:, :2] < lim.q_mm[0] - 1e-9, axis=1) | np.any(u[:, :2] > lim.q_mm[1] + 1e-9, axis=1)))
+    step = np.abs(np.diff(u, axis=0))
+    rate = np.array([lim.q_rate_mm_s, lim.q_rate_mm_s, lim.rot_rate_deg_s, lim.ins_rate_mm_s])
+    bad += int(np.sum(np.any(step > rate * min(0.1, 2.0 / RATE_HZ) + 1e-9, axis=1)))  # per-step rate (<= 2 periods)
+    out = model.tip_pose(u[:, :2], directions_from_sequence(u[:, :2], deadband_mm=1e-9))
+    bad += int(np.sum(np.any(np.abs(out["T_N"]) > np.array(lim.tension_N) * (1 + 1e-6), axis=1)))
+    return bad
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode, reason", [("wild", "hold:answer outside the"), ("nan", "hold:answer non-finite")])
+def test_a_solver_answering_wrong_is_a_named_hold(paper_model, tmp_path, mode, reason):
+    """The prior loop took a 'solved' wild answer (clipped to the rate box: 28 mm off in 1 s) and
+    recorded a NaN answer as 'holds: 0'."""
+    plant = _plant((Fault("solver", 0.6, 0.4, {"mode": mode}),))
+    traj, res = _follow(paper_model, plant, tmp_path)
+    st = np.array(res.run.status)
+    t = np.asarray(res.run.t_s)
+    win = (t >= 0.6 - 0.01) & (t < 1.0 - 0.01)
+    assert np.mean([s.startswith(reason) for s in st[win]]) > 0.9
+    assert sum(n for k, n in res.run.holds.items() if k.startswith(reason)) >= 0.9 * win.sum()
+    assert any(reason.split(":", 1)[1] in a for _, a in res.run.alarms)
+    tw = np.asarray(res.run.truth_world)
+    i0 = int(np.argmax(win))
+    moved = np.hypot(*(tw[win, :2] - tw[i0, :2]).T)
+    assert moved.max() < 0.3  # the tip held where it was, it did not wander off
+    ref = np.asarray(res.run.ref_world)
+    assert np.hypot(*(tw[-1, :2] - ref[-1, :2])) < 0.5  # and caught up after the fault
+    assert _violations(res, paper_model.desc, paper_model) == 0
+
+
+@pytest.mark.slow
+def test_glitching_encoders_and_a_broken_clock_never_breach_a_limit(paper_model, tmp_path):
+    """The prior layer: 699 rate and 1,709 tension breaches in 9,953 setpoints with 20 % glitching reads."""
+    plant = _plant((Fault("encoder_glitch", 0.0, math.inf, {"probability": 0.2, "size_mm": 3.6}),
+                    Fault("actuator_clock", 0.8, 0.1, {"mode": "nan", "back_s": 0.5}),
+                    Fault("actuator_clock", 1.0, 0.1, {"mode": "backwards", "back_s": 0.5})))
+    traj, res = _follow(paper_model, plant, tmp_path)
+    assert plant.actuator.glitches > 50
+    assert _violations(res, paper_model.desc, paper_model) == 0
+    refused = [r.split(":")[0] for r in res.run.refused if r]
+    assert refused.count("encoders") >= 0.8 * plant.actuator.glitches and "clock" in refused
+    assert res.safety.by_refusal.get("clock", 0) >= 40  # ~0.2 s of the clock's faults, refused and held
+    tw, ref = np.asarray(res.run.truth_world), np.asarray(res.run.ref_world)
+    assert np.hypot(*(tw[-1, :2] - ref[-1, :2])) < 0.5  # and the run still got where it was going
+
+
+@pytest.mark.slow
+def test_camera_loss_slows_then_holds_the_reference_and_resumes(paper_model, tmp_path):
+    """The prior loop followed on the model alone through a camera loss (1 s: 1.95 mm peak, no alarm)."""
+    plant = _plant((Fault("camera_loss", 0.5, 0.8),))
+    traj, res = _follow(paper_model, plant, tmp_path)
+    texts = [a for _, a in res.run.alarms]
+    assert any(a.startswith("camera lost") for a in texts) and any(a.startswith("camera back") for a in texts)
+    assert any(a.startswith(("slowing", "holding")) for a in texts) and any(a.startswith("resuming") for a in texts)
+    t = np.asarray(res.run.t_s)
+    assert t[-1] > traj.duration_s + 0.05  # the reference was slowed: the run took longer than its plan
+    tw, ref = np.asarray(res.run.truth_world), np.asarray(res.run.ref_world)
+    assert np.hypot(*(tw[-1, :2] - ref[-1, :2])) < 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("offset_s", [0.1, -0.1])
+def test_a_wrong_camera_time_base_is_flagged_not_followed(paper_model, tmp_path, offset_s):
+    plant = _plant((Fault("camera_time_offset", 0.0, math.inf, {"offset_s": offset_s}),))
+    traj, res = _follow(paper_model, plant, tmp_path)
+    assert any(a.startswith("camera time base") for _, a in res.run.alarms)
+    tw, ref = np.asarray(res.run.truth_world), np.asarray(res.run.ref_world)
+    assert np.hypot(*(tw[-1, :2] - ref[-1, :2])) < 0.5
