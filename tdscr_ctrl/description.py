@@ -322,9 +322,12 @@ def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
     :class:`DescriptionError` that names the file and says why it cannot be read."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise DescriptionError(path, "-", f"cannot read the {what}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        line = path.read_bytes()[: exc.start].count(b"\n") + 1
+        raise DescriptionError(path, "-", f"line {line}: not UTF-8 text: the {what} must be a TOML file in UTF-8") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -216,3 +216,14 @@ def test_calibrate_failing_while_writing_leaves_nothing(tmp_path, sim_csv, capsy
     import json
 
     assert json.loads((out / "report.json").read_text())["model"]["output"] == str(out / "model.toml")
+
+
+@pytest.mark.parametrize("verb", ["calibrate", "predict"])
+def test_a_non_utf8_description_is_refused_in_one_line(tmp_path, sim_csv, capsys, verb):
+    bad = tmp_path / "model.toml"
+    bad.write_bytes(MODEL.read_bytes().replace(b"# The two-segment", b"# The tw\xf6-segment", 1))
+    out = ["--out-dir", str(tmp_path / "cal")] if verb == "calibrate" else ["--out", str(tmp_path / "p.csv")]
+    rc = cli.main([verb, str(sim_csv), "--model", str(bad), *out, *(["--quiet"] if verb == "calibrate" else [])])
+    err = capsys.readouterr().err
+    assert rc == 2 and "line 1: not UTF-8" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.toml"]
