@@ -117,6 +117,7 @@ from .conventions import DEG_PER_RAD, MM_PER_M, planar_rotation, wrap_deg
 from .description import Description
 from .errors import InputError
 from .model.catheter import VARIANTS, CatheterModel
+from .model import residual_map
 from .model.effects import DriveEffects, base_from_camera, camera_params, play_step
 from .sensor_spec import SensorSpec
 from .signals import CameraSample, EncoderState, Estimate
@@ -486,6 +487,7 @@ class TipEstimator:
         if self.p.shape != model.p_nominal.shape or not np.all(np.isfinite(self.p)):
             raise InputError(f"parameter vector must be {model.p_nominal.size} finite numbers, got {p!r}")
         self._drive = DriveEffects.of(model.desc)
+        self._has_map = any(e.name == residual_map.NAME for e in model.desc.effects)
         self._R = settings.R_camera
         self._gate_d2 = settings.gate_d2
         self._sb2 = np.square(np.asarray(settings.bias_sigma, dtype=float))
@@ -931,6 +933,9 @@ class TipEstimator:
             # older than the history, or before a re-acquisition: it cannot be applied exactly
             self.rejected.append(Rejection(t, t_arr, "stale"))
             return "rejected"
+        if self._has_map:  # the model's data-driven camera term (model/residual_map.py): what the camera adds
+            q_t = self._lerp_q(self._q, t)[None, :]
+            zc = zc - residual_map.correction(self.model.desc, q_t, self._s_prev[None, :], None, zc[None, :], warn=False)[0]
         z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
         m, C, Qe = self._at(t)
         meas = _Meas(t, t_arr, z_base, self._R, m, C, Qe)

@@ -166,3 +166,41 @@ def test_a_bad_residual_map_in_a_file_is_a_clear_error():
     data["effect"] = [{"name": "residual_map", **params}]
     with pytest.raises(DescriptionError, match="kind must be one of"):
         parse_description(data, "bad.toml")
+
+
+PLANT = """name = "map_plant"
+truth = "{truth}"
+variant = "improved"
+seed = 5
+[servo]
+time_constant_s = 0.02
+q_rate_mm_s = 10.0
+rot_rate_deg_s = 180.0
+ins_rate_mm_s = 40.0
+[camera]
+rate_hz = 30.0
+latency_s = 0.0
+noise_xy_mm = 0.0
+noise_phi_deg = 0.0
+dropout_prob = 0.0
+outlier_prob = 0.0
+"""
+
+
+def test_a_plant_whose_truth_has_a_residual_map_shows_it_to_its_camera(tmp_path):
+    from tdscr_ctrl.plant import load_plant, simulate_excitation
+
+    m, *_ = _periodic_map()
+    desc = load_description(MODEL)
+    files = {}
+    for name, d in (("plain", desc), ("mapped", desc.with_effects((Effect(rm.NAME, None, rm.to_params(m)),)))):
+        (tmp_path / f"{name}.toml").write_text(description_to_toml(d))
+        files[name] = tmp_path / f"{name}_plant.toml"
+        files[name].write_text(PLANT.format(truth=(tmp_path / f"{name}.toml").as_posix()))
+    runs = {k: simulate_excitation(load_plant(f, control_rate_hz=100.0), 12, seed=3) for k, f in files.items()}
+    a, b = runs["plain"], runs["mapped"]
+    np.testing.assert_array_equal(a.q_mm, b.q_mm)  # the same drive sequence: only the camera differs
+    dirs = directions_from_sequence(a.q_mm, deadband_mm=1e-9)
+    expect = map_correction(m, a.q_mm, dirs)
+    np.testing.assert_allclose(b.pose() - a.pose(), expect, atol=2e-3)  # encoders quantised to 1 um
+    assert np.max(np.abs(expect[:, 0])) > 0.1
