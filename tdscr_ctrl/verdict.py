@@ -125,8 +125,15 @@ class TaskReport:
     alarms: tuple[str, ...]
     lines: tuple[str, ...]
 
+    def alarm_lines(self, most: int = 5) -> tuple[str, ...]:
+        """``alarms: N`` and the first ``most`` of them (none without alarms)."""
+        if not self.alarms:
+            return ()
+        more = (f"  ... {len(self.alarms) - most} more (in the recording: /log/alarm)",) if len(self.alarms) > most else ()
+        return (f"alarms: {len(self.alarms)}", *(f"  {a}" for a in self.alarms[:most]), *more)
+
     def format(self) -> str:
-        return "\n".join([*self.lines, self.verdict.line()])
+        return "\n".join([*self.lines, *self.alarm_lines(), self.verdict.line()])
 
     def score(self, key: str) -> Score | None:
         return next((s for s in self.scores if s.key == key), None)

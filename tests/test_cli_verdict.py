@@ -117,7 +117,8 @@ def test_verdict_line_and_round_trip():
     assert not check(s, {"missing_mm": "< 1"}).ok  # a target without its figure is not met
     rep = TaskReport({"kind": "path"}, (), s, v, ("deadline streak",), ("a line",))
     back = TaskReport.from_dict(json.loads(json.dumps(rep.to_dict())))
-    assert back.to_dict() == rep.to_dict() and back.format().splitlines() == ["a line", v.line()]
+    assert back.to_dict() == rep.to_dict()
+    assert back.format().splitlines() == ["a line", "alarms: 1", "  deadline streak", v.line()]
 
 
 @pytest.mark.parametrize("bad", ["0.5", "< x", "== 1", 0.5])

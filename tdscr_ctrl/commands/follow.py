@@ -117,7 +117,7 @@ def run(args) -> int:
         print(json.dumps({**report.to_dict(), "recording": res.recording}, indent=1))
     else:
         print("", flush=True)
-        for line in report.lines:
+        for line in report.lines + report.alarm_lines():
             print(line)
         print(f"recording: {res.recording}")
     if args.plot:
@@ -156,17 +156,12 @@ def _result_lines(task, scorer, res, config, t0: float, args) -> list[str]:
     lines.append(f"wall time {wall:.1f} s for {sim:.1f} s simulated "
                  f"({sim / wall if wall > 0 else float('nan'):.2f} x real time); total {time.perf_counter() - t0:.1f} s")
     timing = res.run.timing
-    if timing is not None and getattr(args, "rig", None):  # rig runs: deadlines, stage times, alarms
-        lines += list(timing.lines())
-    else:
-        from ..verdict import alarms_of
-
-        alarms = alarms_of(res.run)
-        if alarms:
-            lines.append(f"alarms: {len(alarms)}")
-            lines += [f"  {a}" for a in alarms[:5]]
-            if len(alarms) > 5:
-                lines.append(f"  ... {len(alarms) - 5} more (in the recording: /log/alarm)")
+    if timing is not None and getattr(args, "rig", None):  # rig runs: deadlines and stage times
+        in_alarms = False  # its alarm block is the report's (TaskReport.alarm_lines), printed once
+        for ln in timing.lines():
+            in_alarms = ln.startswith("alarms:") or (in_alarms and ln.startswith(("  step ", "  ... ")))
+            if not in_alarms:
+                lines.append(ln)
     return lines
 
 

@@ -125,9 +125,7 @@ class RunSummary:
         ]
         if self.report is not None:
             lines.append("-- task report, as the run's command printed it (from /run/report) --")
-            lines += list(self.report.lines)
-            if self.report.alarms:
-                lines += [f"alarm: {a}" for a in self.report.alarms]
+            lines += list(self.report.lines) + list(self.report.alarm_lines())
             lines.append("-- the per-step streams, per phase --")
             scored = [p for p in self.phases if p.tip_error_mm or p.heading_error_deg or p.inside_corridor_pct is not None]
             lines += [p.line() for p in scored] or [
