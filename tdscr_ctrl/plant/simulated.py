@@ -43,6 +43,7 @@ from .faults import apply_plant_faults
 from .sensors import SimCamera, encoder_resolutions, quantise
 from .servo import servo_step
 from .unmodelled import UnmodelledSet, distort, hysteresis_step
+from ..model import residual_map
 
 SHAPE_TOL_MM = 1e-9  #: tendon motion below which the catheter shape is not re-evaluated
 DIRECTION_DEADBAND_MM = 1e-9  #: as effects.predict_measured: any real tendon motion sets the direction
@@ -191,7 +192,7 @@ class SimulatedPlant:
                 break
             self._integrate(t_frame)
             pose, T = self._evaluate()
-            self.camera.take(t_frame, self._camera_view(pose))
+            self.camera.take(t_frame, self._camera_view(pose, T))
             self.frame_truth.append((t_frame, pose.copy(), T.copy()))
             self._frame_k += 1
         self._integrate(t_s)
@@ -211,18 +212,26 @@ class SimulatedPlant:
             self._q_tendon = self._q_play - self._sheath_lag
             self._dirs.update(self._q_tendon)
 
-    def _camera_view(self, pose_base: np.ndarray) -> np.ndarray:
+    def _camera_view(self, pose_base: np.ndarray, T_N: np.ndarray | None = None) -> np.ndarray:
         """The base-frame pose to expose so that the camera reports its distorted image.
 
         The camera maps through its misalignment (``camera_from_base``); a lens distortion
         acts on the image, after it: the pose is mapped to the image, distorted, and mapped
-        back, so that the camera's own map lands on the distorted image.
+        back, so that the camera's own map lands on the distorted image. A calibrated truth's
+        data-driven ``residual_map`` (model/residual_map.py) is added to the image the same way.
         """
         lens = self.unmodelled.lens
-        if lens is None:
+        has_map = any(e.name == residual_map.NAME for e in self.truth.effects)
+        if lens is None and not has_map:
             return pose_base
         cam = camera_from_base(pose_base[0], pose_base[1], pose_base[2], *self.misalignment)
-        img = distort(lens, *cam)
+        img = distort(lens, *cam) if lens is not None else cam
+        if has_map:
+            img_arr = np.array([float(v) for v in img])
+            T = np.full(self.nseg, np.nan) if T_N is None else np.asarray(T_N, float)
+            corr = residual_map.correction(self.truth, self._drive[None, : self.nseg], self._dirs.dirs[None, :],
+                                           T[None, :], img_arr[None, :])[0]
+            img = tuple(img_arr + corr)
         return np.array([float(v) for v in base_from_camera(*img, *self.misalignment)])
 
     # ---- the catheter (quasi-static, lazily evaluated) ----------------------------------
