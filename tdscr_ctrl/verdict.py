@@ -268,12 +268,12 @@ def task_report(task, scorer, run, *, lines: list[str], extra_scores: tuple[Scor
         scores = path_scores(scorer.score(run))
     elif kind == "rings":
         res = scorer.results(run)
-        scores = count_scores(res, "rings_passed", "passed", "rings passed", "rings", "whole run")
+        scores = count_scores(res, "rings_passed", "passed", "rings passed", "", "whole run")
         counts["rings_passed"] = len(res)
         details["rings"] = res
     elif kind == "aortic_arch":
         res = scorer.results(run)
-        scores = count_scores(res, "branches_entered", "entered", "branches entered", "branches", "whole run")
+        scores = count_scores(res, "branches_entered", "entered", "branches entered", "", "whole run")
         counts["branches_entered"] = len(res)
         details["branches"] = res
     else:
