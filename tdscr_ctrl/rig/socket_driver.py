@@ -136,17 +136,24 @@ class SocketDevice:
                 except P.ProtocolError as exc:
                     self.counts["bad_lines"] += 1
                     self._alarm(f"protocol: {exc}")
+                except Exception as exc:  # never let the receiver die silently: the loop would hold forever
+                    self.counts["receiver_errors"] += 1
+                    self._alarm(f"driver: {type(exc).__name__}: {exc} handling {line[:80]!r}")
 
     def _handle(self, m, t_host: float) -> None:
         if isinstance(m, P.EncoderMsg):
             self.sync.add(m.t_dev_s, t_host)
-            enc = EncoderState(self.sync.to_host(m.t_dev_s), m.q_mm, m.rot_deg, m.ins_mm)
             with self._lock:
-                self._enc = enc
+                # taken no later than received, and never before the previous reading (a re-fit of
+                # the clocks must not make the filter's time run backwards)
+                t_prev = self._enc.t_s if self._enc is not None else -math.inf
+                t = min(max(self.sync.to_host(m.t_dev_s), t_prev), t_host)
+                self._enc = EncoderState(t, m.q_mm, m.rot_deg, m.ins_mm)
             self.counts["encoder"] += 1
             self._got_first.set()
         elif isinstance(m, P.CameraMsg):
-            c = CameraSample(self.sync.to_host(m.t_taken_dev_s), t_host, m.x_mm, m.y_mm, m.phi_deg, m.valid)
+            c = CameraSample(min(self.sync.to_host(m.t_taken_dev_s), t_host), t_host, m.x_mm, m.y_mm, m.phi_deg,
+                             m.valid)
             with self._lock:
                 self._frames.append(c)
             self.counts["camera"] += 1
