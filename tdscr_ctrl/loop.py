@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .conventions import DirectionTracker
+from .errors import InputError
 from .mpc import MPC, ControlStep
 from .paths import DEFAULT_PLANT
 from .signals import Estimate, Setpoint, SolverStats, StepRecord
@@ -369,6 +370,14 @@ class FollowConfig:
     feedforward_reversals: bool = False  # LoopSettings.feedforward_reversals (tdscr poses: its approach moves)
     record: bool = True  # False: no recording is written (FollowResult.recording is "")
     supervise: bool = True  # graceful degradation (supervisor.py): slow / hold on an uncertain estimate
+
+    def __post_init__(self):
+        d = self.duration_s
+        if d is not None and (isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0):
+            raise InputError(f"the run's duration must be a finite number of seconds > 0, got {d!r}")
+        s = self.seed
+        if s is not None and (isinstance(s, bool) or not isinstance(s, int) or s < 0):
+            raise InputError(f"the plant's seed must be a whole number >= 0, got {s!r}")
 
 
 class _NotRecorded:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -73,6 +74,10 @@ def run(args) -> int:
     say = Progress("follow", args.quiet)  # set-up and progress lines: stderr (results: stdout)
     if not args.rate_hz > 0:
         raise InputError(f"--rate-hz must be > 0, got {args.rate_hz}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise InputError(f"--duration must be a finite number of seconds > 0, got {args.duration}")
+    if args.seed is not None and args.seed < 0:
+        raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
     args.model, args.plant = model_path(args), plant_path(args)
     task = load_task(args.task)
     desc = with_ins_stroke(load_description(args.model), args.ins_stroke)

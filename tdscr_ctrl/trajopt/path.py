@@ -100,6 +100,11 @@ def plan_path(task, model: CatheterModel, settings: TrajoptSettings | None = Non
     q_w, y_w, dirs_w, reversals, unreachable = ik_along(model, x, h, p=p)
     u_w = np.column_stack([q_w, np.zeros(K), z - y_w])
     ik_time = time.perf_counter() - t0
+    if unreachable == K:  # nothing of the path can be followed: no plan (a trajectory would mislead)
+        from ..errors import UnreachableError
+
+        raise UnreachableError(f"{getattr(task, 'name', 'path')}: all {K} knots of the path are beyond the "
+                               f"model's reach ({model.desc.name}); nothing planned")
     if unreachable:
         notes.append(f"{unreachable} of {K} knots are beyond the model's reach (IK closest poses used)")
     if reversals:
