@@ -42,7 +42,7 @@ from .recording.inspect import export_csv
 from .recording.plot import plot_run
 from .recording.read import RunData
 from .recording.read import read_run as _read_run
-from .scoring import SCORED_KINDS, dwell_errors, task_scorer
+from .scoring import SCORED_KINDS, dwell_errors, run_dwell_spans, task_scorer
 from .tasks import load_task
 from .tasks.path import PathTask
 from .tasks.pose_set import PoseSet
@@ -319,16 +319,20 @@ def _result(res: FollowResult, traj: Trajectory, task, scorer, average_s: float)
     st = np.asarray(r.step_time_s, dtype=float)[solved] * 1e3
     last = (tw[-1] - ref[-1]) if len(t) else np.full(3, np.nan)
     spans = dwell_spans(traj)
-    if spans:
+    if spans:  # each dwell's target: the plan's reference there; scored over the run's own dwell steps
         targets = [(float(traj.ref[traj.index_at(a), 0]), float(traj.ref[traj.index_at(a), 2])) for a, _ in spans]
-        ex, ep = dwell_errors(t, tw, spans, targets, average_s)
+        ex, ep = dwell_errors(t, tw, run_dwell_spans(t, r.phase), targets, average_s)
     else:
         ex, ep = np.array([]), np.array([])
     path_score = scorer.score(r) if hasattr(scorer, "score") else None
-    lines = tuple(scorer.report(r)) if scorer else tuple(
-        f"poses: {ex.size} of {len(spans)} dwells scored: lateral position MAE {ex.mean():.3f} mm (max {ex.max():.3f}), "
-        f"heading MAE {ep.mean():.3f} deg (max {ep.max():.3f}) over the last {average_s:g} s of each"
-        for _ in [0] if ex.size)
+    if scorer:
+        lines = tuple(scorer.report(r))
+    elif ex.size:
+        lines = (f"poses: {ex.size} of {len(spans)} dwells scored: lateral position MAE {ex.mean():.3f} mm "
+                 f"(max {ex.max():.3f}), heading MAE {ep.mean():.3f} deg (max {ep.max():.3f}) over the last "
+                 f"{average_s:g} s of each",)
+    else:
+        lines = ()
     return LoopResult(res, len(t), float(t[-1]) if len(t) else 0.0, float(r.wall_s), int(solved.sum()), dict(r.holds),
                       float(np.median(st)) if st.size else float("nan"),
                       float(np.percentile(st, 95)) if st.size else float("nan"),

@@ -135,3 +135,17 @@ def dwell_errors(t_s, truth_world, dwells, targets, average_s: float) -> tuple[n
         ex.append(abs(pose[0] - x_t))
         ep.append(abs(float(wrap_deg(pose[2] - phi_t))))
     return np.array(ex), np.array(ep)
+
+
+def run_dwell_spans(t_s, phase) -> list[tuple[float, float]]:
+    """(start, end) times (s) of the dwells of a run along a pose trajectory, in the run's own time:
+    the steps whose phase is ``pose<i> dwell`` (a supervisor that slows the reference stretches them),
+    end = the last such step + one period. In pose order."""
+    t = np.asarray(t_s, dtype=float)
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+    spans: dict[str, list[float]] = {}
+    for ti, ph in zip(t, phase):
+        if ph.endswith(" dwell"):
+            spans.setdefault(ph, [ti, ti])[1] = ti
+    return [(a, b + dt) for a, b in spans.values()]
+

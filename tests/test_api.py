@@ -34,7 +34,8 @@ def model():
 
 def test_import_is_cheap_and_the_api_loads_on_first_use():
     assert callable(td.solve_ik) and 'tdscr_ctrl.api' in sys.modules  # here: loaded by the first use
-    code = ("import sys, tdscr_ctrl as td; heavy = [m for m in ('casadi', 'rerun', 'tdscr_ctrl.api') if m in sys.modules];"
+    code = ("import sys, tdscr_ctrl as td;"
+            "heavy = [m for m in ('casadi', 'rerun', 'tdscr_ctrl.api') if m in sys.modules];"
             "assert not heavy, heavy; assert issubclass(td.UnreachableError, td.TdscrError);"
             "print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/")
@@ -161,7 +162,8 @@ def test_trajectory_from_rows_needs_no_positional_arrays():
 def test_closed_loop_records_a_run_that_reads_back(elsewhere, model):
     p = td.plan(model, [td.solve_ik(model, x_mm=15.0, phi_deg=20.0)], settle_s=1.0)
     res = td.closed_loop(model, p, plant=td.load_plant(seed=3), duration_s=1.2, logs="runs")
-    assert res.steps == int(1.2 * 250) + 1 and res.simulated_s == pytest.approx(1.2)
+    assert res.steps >= int(1.2 * 250) + 1 and res.simulated_s >= 1.2 - 1e-9  # (a supervisor may slow the reference)
+    assert p.trajectory.duration_s > 1.5 and res.run.phase[-1] != "rest"  # stopped before the plan's end
     assert Path(res.recording).resolve().parent == (elsewhere / "runs").resolve()
     assert res.solved_steps > 0.9 * res.steps and np.isfinite(res.mpc_step_median_ms)
     assert any(line.startswith("MPC:") for line in res.lines())

@@ -22,6 +22,7 @@ from ..conventions import planar_from_pose3d, pose3d_from_planar, wrap_deg
 from ..errors import InputError
 from .result import IK3DResult
 from .settings import POSE_METRIC_MM_PER_DEG, IKSolverName
+from .solve import solve_ik
 
 ON_AXIS_MM = 1e-9  #: a target closer than this to the axis leaves the rotation free
 
@@ -40,8 +41,6 @@ def solve_ik_3d(model, position_mm, direction, *, solver: IKSolverName = "fast",
     Returns the best candidate (see module docstring); ``reachable`` is False when the
     in-plane IK could not meet the target or the insertion needed is outside its stroke.
     """
-    from . import solve_ik
-
     t0 = time.perf_counter()
     pos = np.asarray(position_mm, dtype=float).ravel()
     d = np.asarray(direction, dtype=float).ravel()
