@@ -2,9 +2,9 @@
 
 ``python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port 7700`` listens
 on 127.0.0.1 (one host at a time) and, every tick of ``--rate-hz`` of the wall clock,
-brings the plant to the present, applies the setpoints that came, and sends an
+brings the plant to the present (integrated at ``--plant-rate-hz``), applies the setpoints that came, and sends an
 ``encoder`` reading stamped with its own clock, the ``camera`` frames that became
-available (after the camera's latency), every ``--truth-every`` ticks the simulation's
+available (after the camera's latency), ``--truth-hz`` times a second the simulation's
 ``truth`` (scoring only; a model evaluation per message while the catheter moves) and,
 every ``--heartbeat-s``, a ``heartbeat``. Its clock runs ``(1 + drift) t + offset`` of the
 plant's time (``--clock-offset-s``, ``--clock-drift-ppm``: what clock discipline has to
@@ -31,7 +31,9 @@ from ..errors import TdscrError
 from ..signals import Setpoint
 from . import protocol as P
 
-DEFAULT_RATE_HZ = 1000.0
+DEFAULT_RATE_HZ = 500.0  #: encoder readings per second (the device's tick)
+DEFAULT_PLANT_RATE_HZ = 250.0  #: the plant's integration step (as the simulated-time loop at 250 Hz)
+DEFAULT_TRUTH_HZ = 100.0  #: truth messages per second (each a model evaluation while the catheter moves)
 
 
 class SimulatedDevice:
@@ -39,7 +41,7 @@ class SimulatedDevice:
 
     def __init__(self, plant, *, port: int = 0, rate_hz: float = DEFAULT_RATE_HZ, heartbeat_s: float = 0.05,
                  watchdog_s: float = 0.25, clock_offset_s: float = 0.0, clock_drift_ppm: float = 0.0,
-                 send_truth: bool = True, truth_every: int = 2, name: str = "tdscr-simulated-device"):
+                 send_truth: bool = True, truth_hz: float = DEFAULT_TRUTH_HZ, name: str = "tdscr-simulated-device"):
         self.plant = plant
         self.rate_hz = float(rate_hz)
         self.heartbeat_s = float(heartbeat_s)
@@ -47,7 +49,7 @@ class SimulatedDevice:
         self.offset_s = float(clock_offset_s)
         self.drift = float(clock_drift_ppm) * 1e-6
         self.send_truth = bool(send_truth)
-        self.truth_every = max(1, int(truth_every))  # truth (a model evaluation while moving) every n ticks
+        self.truth_period_s = 1.0 / float(truth_hz)  # truth (a model evaluation while moving) this often
         self.name = name
         self._srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -64,6 +66,8 @@ class SimulatedDevice:
         self.setpoints = 0
         self.errors_sent = 0
         self.holds = 0
+        self.ticks = 0
+        self.max_tick_s = 0.0  # the longest tick (advance, read, send), wall time
 
     # ---- clocks -------------------------------------------------------------------------------
     def plant_time(self) -> float:
@@ -132,7 +136,7 @@ class SimulatedDevice:
         hb_seq, next_hb = 0, 0.0
         next_tick = time.monotonic()
         in_error = False
-        ticks = 0
+        next_truth = 0.0
         self._drop.clear()
         try:
             while not self.stop.is_set() and time.monotonic() < end:
@@ -174,6 +178,7 @@ class SimulatedDevice:
                         out = []
                     continue
                 next_tick = max(next_tick + period, time.monotonic())
+                t_tick = time.monotonic()
                 self._advance()
                 t = self.plant.t_s
                 td = self.device_time(t)
@@ -192,8 +197,8 @@ class SimulatedDevice:
                 out.append(P.encode(P.EncoderMsg(td, enc.q_mm, enc.rot_deg, enc.ins_mm)))
                 for c in self.plant.camera.poll(t):
                     out.append(P.encode(P.CameraMsg(self.device_time(c.t_taken_s), c.x_mm, c.y_mm, c.phi_deg, c.valid)))
-                ticks += 1
-                if self.send_truth and ticks % self.truth_every == 0:
+                if self.send_truth and t >= next_truth:
+                    next_truth = t + self.truth_period_s
                     pose, drive, ten = self.plant.truth_pose(), self.plant.drive_positions(), self.plant.truth_tension_N()
                     out.append(P.encode(P.TruthMsg(td, tuple(pose), tuple(drive), tuple(ten))))
                 if t >= next_hb:
@@ -202,6 +207,8 @@ class SimulatedDevice:
                     next_hb = t + self.heartbeat_s
                 conn.sendall(b"".join(out))
                 out = []
+                self.max_tick_s = max(self.max_tick_s, time.monotonic() - t_tick)
+                self.ticks += 1
             return "stopped"
         except (OSError, P.ProtocolError):
             return "lost"
@@ -238,22 +245,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clock-offset-s", type=float, default=0.0, help="the device clock's offset [s]")
     p.add_argument("--clock-drift-ppm", type=float, default=0.0, help="the device clock's drift [ppm]")
     p.add_argument("--no-truth", action="store_true", help="do not send the simulation's truth")
-    p.add_argument("--truth-every", type=int, default=2, help="send the truth every N ticks (default %(default)s)")
+    p.add_argument("--truth-hz", type=float, default=DEFAULT_TRUTH_HZ, help="truth messages per second (default %(default)s)")
+    p.add_argument("--plant-rate-hz", type=float, default=DEFAULT_PLANT_RATE_HZ,
+                   help="the plant's integration rate [Hz] (default %(default)s)")
     p.add_argument("--serve-forever", action="store_true", help="keep serving after a host said bye")
     p.add_argument("--max-s", type=float, default=3600.0, help="end the process after this long [s]")
     args = p.parse_args(argv)
     try:
-        for name in ("rate_hz", "heartbeat_s", "watchdog_s", "max_s"):
+        for name in ("rate_hz", "plant_rate_hz", "truth_hz", "heartbeat_s", "watchdog_s", "max_s"):
             v = getattr(args, name)
             if not (math.isfinite(v) and v > 0):
                 raise TdscrError(f"--{name.replace('_', '-')} must be > 0, got {v}")
         from ..plant import load_plant
 
-        plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
+        plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.plant_rate_hz)
         dev = SimulatedDevice(plant, port=args.port, rate_hz=args.rate_hz, heartbeat_s=args.heartbeat_s,
                               watchdog_s=args.watchdog_s, clock_offset_s=args.clock_offset_s,
                               clock_drift_ppm=args.clock_drift_ppm, send_truth=not args.no_truth,
-                              truth_every=args.truth_every)
+                              truth_hz=args.truth_hz)
     except (TdscrError, OSError) as exc:
         print(f"tdscr device: error: {exc}", file=sys.stderr)
         return 2
@@ -263,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         why = "interrupted"
     print(f"tdscr device: {why} after {dev.connections} connection(s), {dev.setpoints} setpoints, "
-          f"{dev.holds} holds, {dev.errors_sent} errors sent", flush=True)
+          f"{dev.holds} holds, {dev.errors_sent} errors sent; {dev.ticks} ticks, the longest {dev.max_tick_s * 1e3:.1f} ms",
+          flush=True)
     return 0
 
 

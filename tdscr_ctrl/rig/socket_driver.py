@@ -63,7 +63,12 @@ class SocketDevice:
         self._seq = 0
         self._closed = threading.Event()
         self._got_first = threading.Event()
-        if not self._connect(timeout_s=connect_timeout_s):
+        deadline = self.clock.now() + connect_timeout_s
+        while not self._connect(timeout_s=max(0.05, deadline - self.clock.now())):  # the device may be starting
+            if self.clock.now() >= deadline:
+                break
+            self._closed.wait(min(self.reconnect_s, max(0.0, deadline - self.clock.now())))
+        if self._sock is None:
             raise InputError(f"no device answered at {host}:{port} within {connect_timeout_s:g} s "
                              f"(is 'python -m tdscr_ctrl.rig.device --port {port}' running?)")
         self._thread = threading.Thread(target=self._receive, name="tdscr-socket-driver", daemon=True)
