@@ -129,3 +129,22 @@ def test_malformed_targets_are_refused(bad, tmp_path, capsys):
     task.write_text(LINE_TASK + f"\n[targets]\ncentre_max_mm = {json.dumps(bad)}\n")
     assert main(["follow", str(task), "--quiet", "--logs", str(tmp_path)]) == 2
     assert "[targets]" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_poses_writes_per_pose_errors_and_strict_fails_an_impossible_target(tmp_path):
+    """Closed loop on two poses with a position target no tip meets: exit 1; inspect reads the same report."""
+    task = tmp_path / "two.toml"
+    task.write_text('kind = "pose_set"\nname = "two_poses"\n[grid]\nx_mm = [10.0]\nphi_deg = [0.0, 45.0]\n'
+                    '[targets]\npos_mae_mm = "< 0.000001"\n')
+    rc, out = _run(["poses", str(task), "--only", "closed", "--settle", "0.8", "--average", "0.3", "--rate-hz", "100",
+                    "--logs", str(tmp_path / "logs"), "--json", "--strict", "--quiet"])
+    assert rc == 1
+    runs = json.loads(out)
+    rep = runs["closed loop (MPC + filter), improved"]
+    keys = {s["key"] for s in rep["scores"]}
+    assert {"pose1_pos_err_mm", "pose2_ori_err_deg", "pos_mae_mm", "ori_mae_deg"} <= keys
+    by_key = {t["key"]: t["met"] for t in rep["targets"]}
+    assert by_key == {"pos_mae_mm": False, "ori_mae_deg": by_key["ori_mae_deg"]}  # the default orientation target
+    rc, got = _run(["inspect", rep["recording"], "--json", "--strict"])
+    assert rc == 1 and json.loads(got)["report"] == {k: v for k, v in rep.items() if k != "recording"}
