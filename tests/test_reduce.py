@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tdscr_ctrl.calibration import CalibrationSettings
-from tdscr_ctrl.calibration.reduce import REDUCE_ABOVE_ROWS, reduce_for_calibration, reduce_run, turning_points
+from tdscr_ctrl.calibration.reduce import reduce_for_calibration, reduce_run, turning_points
 from tdscr_ctrl.conventions import directions_from_sequence
 from tdscr_ctrl.data import MeasuredData
 from tdscr_ctrl.model.effects import backlash_sequence
@@ -67,7 +67,7 @@ def test_jitter_raises_the_reversal_tolerance_and_says_so():
 
 def test_only_long_streams_are_reduced():
     s = CalibrationSettings()
-    short = _run(n=REDUCE_ABOVE_ROWS)
+    short = _run(n=s.max_rows)
     assert reduce_for_calibration(short, s)[0] is short
     settled = _run(n=3000, rate_hz=1.0)  # one row per second, the drives moved between all: settled poses
     assert reduce_for_calibration(settled, s)[0] is settled

@@ -36,8 +36,7 @@ import numpy as np
 from ..data import MeasuredData
 from .sampling import detect_sampling
 
-REDUCE_ABOVE_ROWS = 1500  #: runs longer than this are reduced before a calibration
-MAX_ROWS = 600  #: rows a reduced run keeps at most
+MAX_ROWS = 600  #: rows a reduced run keeps at most (and a stream longer than the calibration's max_rows is reduced)
 REVERSAL_TOLS_MM = (0.0, 0.001, 0.002, 0.005, 0.01)  #: the smallest that leaves half the budget is used
 AFTER_REVERSAL_MM = (0.01, 0.02, 0.04, 0.08, 0.16)  #: travel after a turning point at which a row is kept
 
@@ -170,10 +169,11 @@ def reduce_run(data: MeasuredData, max_rows: int = MAX_ROWS, *, reversal_tol_mm:
 
 
 def reduce_for_calibration(data: MeasuredData, settings, say=None):
-    """``(data, settings)`` for the calibration: a long stream reduced to its informative rows
-    (the reduction noted in ``data.notes``, the sampling fixed to ``stream`` as detected on
-    the whole run); shorter or settled data unchanged."""
-    if len(data) <= REDUCE_ABOVE_ROWS or (settings.sampling or detect_sampling(data)) != "stream":
+    """``(data, settings)`` for the calibration: a stream longer than ``settings.max_rows``
+    reduced to its informative rows (the reduction noted in ``data.notes``, the sampling fixed
+    to ``stream`` as detected on the whole run); shorter or settled data unchanged (settled
+    rows beyond ``max_rows`` are thinned evenly by the pipeline, as before)."""
+    if len(data) <= settings.max_rows or (settings.sampling or detect_sampling(data)) != "stream":
         return data, settings
     red = reduce_run(data, min(MAX_ROWS, settings.max_rows))
     if say is not None:
