@@ -97,10 +97,13 @@ class RunSummary:
     notes: tuple[str, ...]
     report: object = None  # tdscr_ctrl.verdict.TaskReport written by the command, None: not in the recording
     phases: tuple[PhaseStats, ...] = ()  # the streams per phase of the report
+    task_kind: str = ""  # /settings/task kind ("path", "excitation", ...)
 
     def verdict_line(self) -> str:
-        if self.report is None:
+        if self.report is None and self.task_kind in ("path", "rings", "aortic_arch", "pose_set", ""):
             return "targets: not recorded (no task report in this recording: an older or interrupted run)"
+        if self.report is None:
+            return f"targets: none for this run (a {self.task_kind} run has no task targets)"
         return self.report.verdict.line()
 
     def to_dict(self) -> dict:
@@ -245,6 +248,7 @@ def summarize(run: RunData) -> RunSummary:
         safety_clipped_steps=sum(1 for c in run.safety_clipped if c), safety_clipped=dict(clipped),
         safety_refused_steps=sum(1 for r in run.safety_refused if r), safety_refused=dict(refused),
         notes=run.notes, report=report, phases=phase_stats(run, report),
+        task_kind=str((run.task or {}).get("kind", "")),
     )
 
 
