@@ -103,7 +103,7 @@ class RunSummary:
         if self.report is None and self.task_kind in ("path", "rings", "aortic_arch", "pose_set", ""):
             return "targets: not recorded (no task report in this recording: an older or interrupted run)"
         if self.report is None:
-            return f"targets: none for this run (a {self.task_kind} run has no task targets)"
+            return f"targets: none for this run ({self.task_kind} runs have no task targets)"
         return self.report.verdict.line()
 
     def to_dict(self) -> dict:
