@@ -36,7 +36,7 @@ from .ik import solve_ik as _solve_ik
 from .loop import FollowConfig, FollowResult, LoopRun, follow, mpc_settings_for
 from .model import CatheterModel, build_model
 from .paths import DEFAULT_MODEL, DEFAULT_PLANT, MODELS_DIR, PLANNERS_DIR, PLANTS_DIR, project_file
-from .plant import SimulatedPlant, simulate_excitation
+from .plant import ExcitationSettings, SimulatedPlant, simulate_excitation
 from .plant import load_plant as _load_plant
 from .recording.inspect import export_csv
 from .recording.plot import plot_run
@@ -345,8 +345,6 @@ def simulate(plant=None, n_poses: int = 80, *, seed: int | None = None, sample: 
     """Measured data (encoders + camera, CONVENTIONS format) of a simulated plant (None: the
     default; a file; or a plant) driven through a quasi-static excitation of ``n_poses`` poses:
     one row per settled pose (``sample="settled"``) or per camera frame (``"frames"``)."""
-    from .plant import ExcitationSettings
-
     if not (isinstance(n_poses, int) and n_poses >= 1):
         raise InputError(f"simulate: n_poses must be a whole number >= 1, got {n_poses!r}")
     if not isinstance(plant, SimulatedPlant):

@@ -40,6 +40,7 @@ import numpy as np
 from ..errors import DescriptionError
 from ..trajopt.waypoints import WaypointLeg, line_targets, plan_waypoints
 from .path import _keys, _num
+from .rings import truth_3d
 
 _TOP = {"kind", "name", "description", "arch_type", "tip_radius_mm", "heading_tolerance_deg", "lead_mm",
         "entry_depth_mm", "speed_mm_s", "branch"}
@@ -103,8 +104,6 @@ class ArchScorer:
     def results(self, run) -> list[dict]:
         """Per branch (true tip): ``branch``, ``entered``, and at the deepest sample (the deepest inside the
         branch when entered) ``depth_mm`` past the entrance, ``radial_mm`` from its axis, ``heading_error_deg``."""
-        from .rings import truth_3d
-
         pos, d = truth_3d(run)
         t = self.task
         out = []

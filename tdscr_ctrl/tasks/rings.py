@@ -33,6 +33,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ..conventions import pose3d_from_planar
 from ..errors import DescriptionError
 from ..trajopt.waypoints import WaypointLeg, line_targets, plan_waypoints
 from .path import _keys, _num
@@ -99,8 +100,6 @@ def plane_crossings(pos_mm: np.ndarray, dir_unit: np.ndarray, centre_mm: np.ndar
 
 def truth_3d(run) -> tuple[np.ndarray, np.ndarray]:
     """The true tip position (N, 3) and direction (N, 3) in 3-D from a loop run (true rot and ins)."""
-    from ..conventions import pose3d_from_planar
-
     tw = np.asarray(run.truth_world, dtype=float)
     ri = np.asarray(run.truth_rot_ins, dtype=float)
     pos, d = pose3d_from_planar(tw[:, 0], tw[:, 1] - ri[:, 1], tw[:, 2], ri[:, 0], ri[:, 1])

@@ -36,6 +36,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..errors import UnreachableError
 from ..ik import solve_ik
 from ..model.catheter import CatheterModel
 from .moves import approach, model_reference
@@ -101,8 +102,6 @@ def plan_path(task, model: CatheterModel, settings: TrajoptSettings | None = Non
     u_w = np.column_stack([q_w, np.zeros(K), z - y_w])
     ik_time = time.perf_counter() - t0
     if unreachable == K:  # nothing of the path can be followed: no plan (a trajectory would mislead)
-        from ..errors import UnreachableError
-
         raise UnreachableError(f"{getattr(task, 'name', 'path')}: all {K} knots of the path are beyond the "
                                f"model's reach ({model.desc.name}); nothing planned")
     if unreachable:
