@@ -625,7 +625,9 @@ class TipEstimator:
         t = float(encoder.t_s)
         if q_enc.shape != (self.model.nseg,) or not np.all(np.isfinite(q_enc)) or not math.isfinite(t):
             return None
-        if self._t and t <= self._t[-1]:
+        if self._t and t == self._t[-1] and self._m:  # the same reading again (a real-time driver's read()
+            return self._m[-1], self._C[-1], self._Qe[-1]  # between two device readings): nothing new to predict
+        if self._t and t < self._t[-1]:
             return None
         # drive effects of the model's description (calibrated): drift, then the play operator
         q_t = q_enc + self._drive.drift_mm_s * t

@@ -266,3 +266,18 @@ def test_a_lost_device_ends_the_run_with_its_fault(paper_model, short_plan, tmp_
     assert t.stop_kind == "connection" and exit_code(t.stop_kind) == 20
     assert t.steps < 5.0 * 50.0  # ended early
     assert res.run.status[-1].startswith("hold:device fault")
+
+
+def test_a_repeated_encoder_reading_keeps_the_estimate(paper_model):
+    """A real-time driver's read() may give the same reading twice (no new one from the device
+    within a period): the filter keeps its estimate; a reading older than the last is unusable."""
+    from tdscr_ctrl.estimation import TipEstimator, filter_settings_for
+    from tdscr_ctrl.sensor_spec import SensorSpec
+    from tdscr_ctrl.signals import EncoderState
+
+    est = TipEstimator(paper_model, filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=250.0))
+    a = est.step(EncoderState(0.0, (0.5, 0.2)), [])
+    b = est.step(EncoderState(0.0, (0.5, 0.2)), [])
+    c = est.step(EncoderState(-0.004, (0.5, 0.2)), [])
+    assert a.ok and b.ok and not c.ok
+    np.testing.assert_allclose(b.pose, a.pose)
