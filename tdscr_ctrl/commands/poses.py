@@ -57,7 +57,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..trajopt import TrajoptSettings
 
-    from ..verdict import alarms_of, phases_of, pose_report
+    from ..verdict import alarms_of, phases_of, pose_report, task_targets
     from ._options import model_path, plant_path
     from ._progress import Progress
 
@@ -152,7 +152,8 @@ def run(args) -> int:
     for name, (ex, ep, _) in rows.items():
         key = name.split(", ")[-1]
         paper = desc.accuracy.get(key) if name.startswith("open") else None  # [accuracy.<variant>]: paper Table I
-        ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: < 0.2 mm / < 0.5 deg"
+        ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: " + ", ".join(
+            f"{k} {v}" for k, v in task_targets("pose_set", task.source).items())
         out(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
     reach = np.array([r.reachable for r in ik_improved])
     if not reach.all():
