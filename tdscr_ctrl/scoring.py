@@ -20,8 +20,7 @@ from .tasks.rings import RingsScorer, RingsTask
 from .trajopt import TrajoptSettings
 
 #: the paper's operator result on the path (Fig. 10), printed beside ours
-PAPER_PATH_LINE = ("paper (operator, Fig. 10): 78.2 % inside, outside MAE 1.15 mm, max 2.96 mm; "
-                   "target here: 100 % inside, max distance from the centre line < 0.5 mm")
+PAPER_PATH_LINE = "paper (operator, Fig. 10): 78.2 % inside, outside MAE 1.15 mm, max 2.96 mm"
 
 
 SCORED_KINDS = (PathTask, RingsTask, ArchTask)  #: the task kinds :func:`task_scorer` scores
@@ -78,7 +77,10 @@ class PathScorer:
         t = np.asarray(run.t_s)[np.array([p == "follow" for p in run.phase], dtype=bool)]
         lines = [f"follow phase: {t.size} control steps, {float(t[-1] - t[0]):.1f} s"]
         lines += sc.lines()
-        lines.append(PAPER_PATH_LINE)
+        from .verdict import task_targets  # the targets the verdict checks: the task file's or the kind's
+
+        targets = ", ".join(f"{k} {v}" for k, v in task_targets("path", self.task.source).items())
+        lines.append(f"{PAPER_PATH_LINE}; targets here (follow phase): {targets}")
         return lines
 
     def plot(self, run, out_png):
