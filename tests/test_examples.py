@@ -44,6 +44,7 @@ def test_quickstart(tmp_path):
     assert list(tmp_path.iterdir()) == []  # record=False: nothing written
 
 
+@pytest.mark.slow  # (tests/test_api.py covers the same calls in the fast suite)
 def test_ik_closed_loop(tmp_path):
     out = run_example("ik_closed_loop.py", tmp_path)
     assert "out of reach; the closest pose" in out
@@ -53,6 +54,7 @@ def test_ik_closed_loop(tmp_path):
     assert (tmp_path / rrd).is_file() and (tmp_path / rrd).parent == tmp_path / "logs"
 
 
+@pytest.mark.slow  # (tests/test_api.py covers the same calls in the fast suite)
 def test_read_recording_makes_one_then_reads_plots_and_exports_it(tmp_path):
     out = run_example("read_recording.py", tmp_path)
     steps = int(re.search(r": (\d+) steps over", out).group(1))
