@@ -270,7 +270,8 @@ class LoopResult:
 def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant=None, *, task=None,
                 record: bool = True, duration_s: float | None = None, logs: str | Path = "logs",
                 seed: int | None = None, control_rate_hz: float | None = None, mpc=None, average_s: float = 0.5,
-                progress: Callable[[str], None] | None = None, rig: str | Path | None = None) -> LoopResult:
+                progress: Callable[[str], None] | None = None, rig: str | Path | None = None,
+                compile: bool = True) -> LoopResult:
     """Follow ``trajectory`` (a Trajectory, or a :func:`plan` result) in closed loop: MPC on
     ``model``, Kalman filter on encoders + camera, safety layer, on ``plant`` (None: the default
     simulated plant; a plant file; or a :func:`load_plant` plant, whose rate is then the loop's).
@@ -278,6 +279,8 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
     ``task``: the task the trajectory serves (default: the plan's), for its reference, MPC
     weights and scoring. ``record``: write ``logs/<UTC>_<task>.rrd``. ``duration_s``: stop
     early (simulated s). ``mpc``: :class:`~tdscr_ctrl.mpc.MPCSettings` (default per task kind).
+    ``compile``: the MPC's linearisation as compiled C (once per model structure, cached; a
+    new description, e.g. a calibrated one, compiles again) or, False, in the CasADi VM.
     ``seed`` replaces the plant file's seed (plant files only). ``rig``: a rig file (rigs/*.toml,
     docs/hardware.md) whose driver runs instead of ``plant`` (e.g. rigs/hil_socket.toml)."""
     if isinstance(trajectory, PlanResult):
@@ -304,7 +307,7 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
     static = scorer.static() if scorer else ({"task": {"kind": "pose_set", "name": task.name, "source": task.source}}
                                              if isinstance(task, PoseSet) else None)
     config = FollowConfig(plant_path=plant_path, control_rate_hz=rate, seed=seed, logs_dir=str(logs),
-                          mpc=mpc or mpc_settings_for(task), duration_s=duration_s, record=record,
+                          mpc=mpc or mpc_settings_for(task, compile=compile), duration_s=duration_s, record=record,
                           shape_every=10 if record else 0)
     res = follow(task, trajectory, model, config, score=scorer.step if scorer else None, static=static,
                  progress=progress, plant=plant, rig=rig)

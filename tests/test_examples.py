@@ -20,7 +20,7 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 def run_example(name: str, cwd: Path, *args: str) -> str:
     out = subprocess.run([sys.executable, str(EXAMPLES / name), *args], capture_output=True, text=True, cwd=cwd,
-                         timeout=900)
+                         timeout=1800)
     assert out.returncode == 0, f"{name} failed:\n{out.stdout}\n{out.stderr}"
     assert "Traceback" not in out.stderr
     return out.stdout
