@@ -148,3 +148,16 @@ def test_poses_writes_per_pose_errors_and_strict_fails_an_impossible_target(tmp_
     assert by_key == {"pos_mae_mm": False, "ori_mae_deg": by_key["ori_mae_deg"]}  # the default orientation target
     rc, got = _run(["inspect", rep["recording"], "--json", "--strict"])
     assert rc == 1 and json.loads(got)["report"] == {k: v for k, v in rep.items() if k != "recording"}
+
+
+@pytest.mark.slow
+def test_follow_plot_of_a_rings_run_is_drawn_from_its_recording(tmp_path):
+    from pathlib import Path
+
+    rings = Path(__file__).resolve().parents[1] / "planners" / "rings.toml"
+    png = tmp_path / "rings.png"
+    rc, out = _run(["follow", str(rings), "--duration", "0.3", "--rate-hz", "100", "--plot", str(png),
+                    "--logs", str(tmp_path / "logs"), "--quiet"])
+    assert rc == 0  # a missed target without --strict
+    assert f"plot: {png} (tip pose, errors and solver time over the run)" in out and png.stat().st_size > 10_000
+    assert out.splitlines()[-1].startswith("NOT MET: rings passed 0 < 4")
