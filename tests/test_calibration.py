@@ -79,6 +79,10 @@ PLANT_CASES = {
 }
 
 
+#: the cases of the search tests; the tip-load case (its model is ~7x slower to evaluate) only in `make test-all`
+SEARCH_CASES = [pytest.param(n, marks=pytest.mark.slow) if n == "tip_load" else n for n in PLANT_CASES if n != "none"]
+
+
 def _effects_toml(effects) -> str:
     out = []
     for e in effects:
@@ -134,7 +138,7 @@ def case(tmp_path_factory):
 
 
 # ---- the issue's acceptance tests -------------------------------------------------------
-@pytest.mark.parametrize("name", [n for n in PLANT_CASES if n != "none"])
+@pytest.mark.parametrize("name", SEARCH_CASES)
 def test_hidden_effects_are_found_and_fresh_error_falls(case, name):
     c = case(name)
     expected = PLANT_CASES[name][1]
@@ -146,7 +150,7 @@ def test_hidden_effects_are_found_and_fresh_error_falls(case, name):
     assert c.report["after"]["pos_mae_mm"] <= 0.3 * c.report["before"]["pos_mae_mm"]
 
 
-@pytest.mark.parametrize("name", [n for n in PLANT_CASES if n != "none"])
+@pytest.mark.parametrize("name", SEARCH_CASES)
 def test_fitted_parameters_are_the_plants(case, name):
     c = case(name)
     truth = {e.key(): e for e in c.truth.effects}
@@ -334,6 +338,7 @@ def test_sampling_is_detected_from_the_rows(case):
     assert detect_sampling(MeasuredData(t, q, z, z, z)) == "stream"
 
 
+@pytest.mark.slow  # ~3 min loaded; stream reading stays covered by the evaluator and sampling tests
 def test_a_drift_whose_friction_ignores_the_creep_is_read_as_a_stream(tmp_path):
     """Settled-looking rows, but the catheter's friction follows the row order (no creep reversal):
     the search tries both readings, the held-out blocks choose, and tdscr predict follows the choice."""

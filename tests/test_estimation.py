@@ -575,6 +575,7 @@ def test_turn_window_marks_the_steps_around_a_drive_turn():
     assert not near[t < 0.4].any() and not near[t > 0.8].any()
 
 
+@pytest.mark.slow  # a property of tdscr bench; camera calibration stays covered by tests/test_calibration.py
 def test_the_bench_calibrates_the_camera_frame_it_gives_the_filter():
     """The calibrated-camera case of the estimation bench uses the camera frame the calibration
     pipeline finds on simulated excitation data, not the plant's truth."""

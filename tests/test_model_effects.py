@@ -31,6 +31,7 @@ def test_tip_load_deflects_towards_the_force_and_keeps_q(paper_model, loaded):
     assert b["T_N"][0] < a["T_N"][0]
 
 
+@pytest.mark.slow  # the tip load stays covered by test_tip_load_deflects_towards_the_force_and_keeps_q
 def test_tip_load_is_a_converged_equilibrium(paper_desc, loaded):
     """The fk solution is a fixed point: the load angles implied by its shape are the ones used."""
     import tdscr_ctrl.model.catheter as C

@@ -210,6 +210,7 @@ def test_plan_short_path_converges_within_limits(paper_model, paper_desc):
     assert phases == {"approach", "settle", "follow", "hold"}
 
 
+@pytest.mark.slow  # planning stays covered by test_plan_short_path_converges_within_limits
 def test_plan_paper_path(paper_model, paper_desc, paper_path, tmp_path):
     st = TrajoptSettings()
     res = plan_path(paper_path, paper_model, st)
