@@ -161,3 +161,14 @@ def test_follow_plot_of_a_rings_run_is_drawn_from_its_recording(tmp_path):
     assert rc == 0  # a missed target without --strict
     assert f"plot: {png} (tip pose, errors and solver time over the run)" in out and png.stat().st_size > 10_000
     assert out.splitlines()[-1].startswith("NOT MET: rings passed 0 < 4")
+
+
+@pytest.mark.slow
+def test_plan_of_rings_prints_no_nan_and_says_why_a_figure_is_missing(tmp_path):
+    from pathlib import Path
+
+    rings = Path(__file__).resolve().parents[1] / "planners" / "rings.toml"
+    rc, out = _run(["plan", str(rings), "--out", str(tmp_path / "rings.csv"), "--quiet"])
+    assert rc == 0 and "nan" not in out.lower()
+    assert "centre line n/a (the task has no path)" in out and "RMS n/a (waypoint plans" in out
+    assert (tmp_path / "rings.png").stat().st_size > 10_000
