@@ -33,10 +33,11 @@ EFFECT_PARAMS: dict[str, tuple[tuple[str, ...], bool]] = {
 #: Data-driven terms a description may hold beside the physical effects (never searched as physics):
 #: name -> {key: kind of value}; model/residual_map.py gives each its evaluation.
 DATA_DRIVEN_EFFECTS: dict[str, dict[str, str]] = {
-    "residual_map": {  # additive camera-pose correction fitted to residuals the library does not explain
-        "inputs": "names", "kind": "name", "range": "pairs", "q_range_mm": "pairs", "period": "number",
-        "harmonics": "count", "degree": "count", "coef_x_mm": "numbers", "coef_y_mm": "numbers",
-        "coef_phi_deg": "numbers", "sd_x_mm": "number", "sd_y_mm": "number", "sd_phi_deg": "number",
+    "residual_map": {  # camera-pose correction or tendon shift fitted to residuals the library does not explain
+        "inputs": "names", "kind": "name", "acts_on": "name", "range": "pairs", "q_range_mm": "pairs",
+        "period": "number", "harmonics": "count", "degree": "count", "coef_x_mm": "numbers", "coef_y_mm": "numbers",
+        "coef_phi_deg": "numbers", "coef_q_mm": "numbers", "sd_x_mm": "number", "sd_y_mm": "number",
+        "sd_phi_deg": "number", "sd_q_mm": "number",
     },
 }
 

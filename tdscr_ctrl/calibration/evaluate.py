@@ -110,11 +110,13 @@ class Evaluator:
     ``desc`` supplies geometry, nominal friction/stiffness and the variant; its own effects
     are not used here (they enter as values of the parameter table, see
     ``candidates.initial_values``). Super models are built on first use (seconds) and kept.
-    ``excluded``: effect keys the search must not try (the data cannot identify them).
+    ``excluded``: effect keys the search must not try (the data cannot identify them);
+    ``fixed_drive``: effects applied on the drive side as they are (a tendon ``residual_map``).
     """
 
     def __init__(self, desc: Description, data: MeasuredData, variant: str = "improved",
-                 sampling: Sampling = "stream", excluded: frozenset[str] = frozenset()):
+                 sampling: Sampling = "stream", excluded: frozenset[str] = frozenset(),
+                 fixed_drive: tuple = ()):
         self.desc = desc
         self.sampling = sampling
         self.variant = variant
@@ -125,6 +127,7 @@ class Evaluator:
         #: candidates the search may try: the library without the effects this data cannot identify
         self.candidates = tuple(c for c in self.library if c.key not in excluded)
         self.excluded = frozenset(excluded)
+        self.fixed_drive = tuple(fixed_drive)  #: effects applied on the drive side, not fitted (a tendon residual_map)
         self.t_s = np.asarray(data.t_s, dtype=float)
         self.q_enc_mm = np.asarray(data.q_mm, dtype=float)[:, : self.nseg]
         self.measured = data.pose()
@@ -156,7 +159,7 @@ class Evaluator:
         return any(values[n] != self.table[n].neutral or n in names for n in load)
 
     def drive_description(self, values: dict[str, float]) -> Description:
-        return self.base.with_effects(tuple(c.effect(values) for c in self._drive))
+        return self.base.with_effects(tuple(c.effect(values) for c in self._drive) + self.fixed_drive)
 
     def tendon_mm(self, values: dict[str, float], with_dirs: bool = False):
         """Tendon displacement at the catheter (N, nseg) through the drive effects of ``values``
@@ -207,6 +210,37 @@ class Evaluator:
         self._last = (key, state)
         return state
 
+    def _chain_jacobians(self, st: dict, n: int):
+        """d pose / d q (n, 3, nseg; mm or deg per mm), d pose / d p (n, 3, npar), and the same of the tension."""
+        sm: SuperModel = st["sm"]
+        nseg, npar = self.nseg, len(sm.model.layout.names)
+        Jq, Jp, JTq, JTp = (np.asarray(a) for a in sm.mapped("jac", n)(st["tau"], st["s"], st["p"].reshape(-1, 1)))
+        # a mapped Function puts the per-row matrices side by side: (r, c*n) -> (n, r, c)
+        Jq = Jq.reshape(3, n, nseg).transpose(1, 0, 2) * _POSE_SCALE[None, :, None] / MM_PER_M
+        Jp = Jp.reshape(3, n, npar).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
+        JTq = JTq.reshape(nseg, n, nseg).transpose(1, 0, 2) / MM_PER_M
+        JTp = JTp.reshape(nseg, n, npar).transpose(1, 0, 2)
+        return Jq, Jp, JTq, JTp
+
+    @staticmethod
+    def _camera_jacobian(base: np.ndarray, cam) -> np.ndarray:
+        """d camera pose / d base pose (n, 3, 3), central differences of camera_from_base."""
+        cam_of = lambda b, c: np.column_stack(camera_from_base(b[:, 0], b[:, 1], b[:, 2], *c))  # noqa: E731
+        D = np.zeros((base.shape[0], 3, 3))
+        for a in range(3):
+            up, dn = base.copy(), base.copy()
+            up[:, a] += 1e-6
+            dn[:, a] -= 1e-6
+            D[:, :, a] = (cam_of(up, cam) - cam_of(dn, cam)) / 2e-6
+        return D
+
+    def pose_q_jacobian(self, values: dict[str, float], rows=None) -> np.ndarray:
+        """d camera pose / d tendon displacement at the catheter (n, 3, nseg): mm (or deg) per mm."""
+        rows = np.arange(self.n_rows) if rows is None else np.asarray(rows)
+        st = self._state(values, rows, self.needs_load(values))
+        Jq = self._chain_jacobians(st, rows.size)[0]
+        return np.einsum("nab,nbk->nak", self._camera_jacobian(st["base"], st["cam"]), Jq)
+
     # ---- prediction -------------------------------------------------------------------
     def predict(self, values: dict[str, float], rows=None, jac_names: tuple[str, ...] = ()) -> Prediction:
         """Predicted camera pose at ``rows`` (all rows if None) and, for ``jac_names``, its Jacobian."""
@@ -219,13 +253,8 @@ class Evaluator:
         self.jacobian_evaluations += 1
         sm: SuperModel = st["sm"]
         layout = sm.model.layout
-        n, k, nseg, npar = rows.size, len(jac_names), self.nseg, len(layout.names)
-        Jq, Jp, JTq, JTp = (np.asarray(a) for a in sm.mapped("jac", n)(st["tau"], st["s"], st["p"].reshape(-1, 1)))
-        # a mapped Function puts the per-row matrices side by side: (r, c*n) -> (n, r, c)
-        Jq = Jq.reshape(3, n, nseg).transpose(1, 0, 2) * _POSE_SCALE[None, :, None] / MM_PER_M
-        Jp = Jp.reshape(3, n, npar).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
-        JTq = JTq.reshape(nseg, n, nseg).transpose(1, 0, 2) / MM_PER_M
-        JTp = JTp.reshape(nseg, n, npar).transpose(1, 0, 2)
+        n, k, nseg = rows.size, len(jac_names), self.nseg
+        Jq, Jp, JTq, JTp = self._chain_jacobians(st, n)
         Jbase, JT, Jcam = np.zeros((n, 3, k)), np.zeros((n, nseg, k)), np.zeros((n, 3, k))
         cam_of = lambda b, c: np.column_stack(camera_from_base(b[:, 0], b[:, 1], b[:, 2], *c))  # noqa: E731
         for i, name in enumerate(jac_names):
@@ -247,11 +276,5 @@ class Evaluator:
                 up[a] += h
                 dn[a] -= h
                 Jcam[:, :, i] = (cam_of(base, up) - cam_of(base, dn)) / (2 * h)
-        D = np.zeros((n, 3, 3))  # d camera pose / d base pose
-        for a in range(3):
-            up, dn = base.copy(), base.copy()
-            up[:, a] += 1e-6
-            dn[:, a] -= 1e-6
-            D[:, :, a] = (cam_of(up, cam) - cam_of(dn, cam)) / 2e-6
-        J_pose = np.einsum("nab,nbk->nak", D, Jbase) + Jcam
+        J_pose = np.einsum("nab,nbk->nak", self._camera_jacobian(base, cam), Jbase) + Jcam
         return Prediction(rows, st["pose"], st["T"], q_t[rows], st["dirs"][rows], tuple(jac_names), J_pose, JT)

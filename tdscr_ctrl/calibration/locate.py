@@ -11,8 +11,9 @@ blocks of time), as paired held-out loss gains (``structure.held_out_gain``):
 - **smooth**: each held-out row's residual predicted by its ``K_NEIGHBOURS`` nearest training
   rows in that input (inputs scaled to their range);
 - **periodic**: the Lomb-Scargle periodogram (``scipy.signal.lombscargle``) of the training
-  residual against that input picks a period; a sine and cosine of it and of its second
-  harmonic, fitted on the training rows, predict the held-out rows;
+  residual against that input picks a period (refined by least squares near the peak); the residual map's periodic basis (a sine and
+  cosine of it and of its second harmonic, each times [1, q1, q2]), fitted on the training
+  rows, predicts the held-out rows;
 - **hysteretic** (a tendon's reading): the smooth prediction from neighbours that moved in the
   same direction against the one from any neighbour; the gain of the first over the second;
 - **time**: the smooth test along ``t_s``.
@@ -33,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.signal import lombscargle
 
+from ..model import residual_map as rm
 from .fit import Loss
 from .structure import CHANNELS, WINSOR, Gain, held_out_gain
 
@@ -40,8 +42,9 @@ K_NEIGHBOURS = 5
 MIN_SIZE_OF_NOISE = 0.5  #: least size of a reported structure, in 2-D camera noise RMS (sqrt(2) sigma)
 SPECIFIC_SHARE = 0.7  #: a periodic/hysteretic test explaining this share of the smooth one names the kind
 PERIOD_MIN_SPACINGS = 6.0  #: shortest period tried, in median spacings of the training rows along the input
-PERIOD_MAX_RANGE = 0.6  #: longest period tried, as a share of the input's range (longer is "smooth")
+PERIOD_MAX_RANGE = 0.35  #: longest period tried, as a share of the input's range (longer is "smooth")
 N_FREQ = 400
+REFINE_SHARE, REFINE_STEPS = 0.1, 101  #: the period is refined by least squares within +-10 % of the peak
 PARSIMONY_SHARE = 0.8  #: a single input explaining this share of a pair's gain is named instead of the pair
 
 
@@ -116,9 +119,9 @@ def knn_predict(u_tr: np.ndarray, z_tr: np.ndarray, u_h: np.ndarray, k: int = K_
 def best_period(u: np.ndarray, z: np.ndarray) -> tuple[float | None, float]:
     """Period (input units) of the strongest Lomb-Scargle peak of the residual channels, and its
     normalised power (summed over channels); None when the input cannot resolve a period."""
-    su = np.sort(u)
-    spacing = float(np.median(np.diff(su))) if u.size > 2 else 0.0
-    span = float(su[-1] - su[0]) if u.size else 0.0
+    uu = np.unique(u)  # rows may repeat a reading (a pose visited again): spacing of distinct values
+    span = float(uu[-1] - uu[0]) if uu.size else 0.0
+    spacing = span / (uu.size - 1) if uu.size > 2 else 0.0
     p_min, p_max = max(PERIOD_MIN_SPACINGS * spacing, 1e-12), PERIOD_MAX_RANGE * span
     if not span > 0 or p_min >= p_max:
         return None, 0.0
@@ -132,12 +135,31 @@ def best_period(u: np.ndarray, z: np.ndarray) -> tuple[float | None, float]:
     return float(2 * np.pi / w[i]), float(power[i])
 
 
-def periodic_basis(u: np.ndarray, period: float, harmonics: int = 2) -> np.ndarray:
-    cols = [np.ones_like(u)]
-    for h in range(1, harmonics + 1):
-        a = 2 * np.pi * h * u / period
-        cols += [np.sin(a), np.cos(a)]
-    return np.column_stack(cols)
+def periodic_basis(name: str, period: float, inputs: dict[str, np.ndarray], rows: np.ndarray,
+                   ref: np.ndarray) -> np.ndarray:
+    """A constant and the residual map's periodic basis along ``name`` (its sines and cosines times
+    [1, q1, q2]: a periodic drive error moves the pose by a pose-dependent amount) at ``rows``;
+    readings scaled over the ``ref`` rows."""
+    qn = [n for n in ("q1_mm", "q2_mm") if n in inputs]
+    m = rm.ResidualMap((name,), "periodic", ((float(np.min(inputs[name][ref])), float(np.max(inputs[name][ref]))),),
+                       tuple((float(np.min(inputs[n][ref])), float(np.max(inputs[n][ref]))) for n in qn), period, 2)
+    A = rm.basis(m, {k: v[rows] for k, v in inputs.items()}, np.ones((rows.size, len(qn))))
+    return np.column_stack([np.ones(rows.size), A])
+
+
+def refine_period(name: str, period: float, inputs: dict[str, np.ndarray], train: np.ndarray, z_tr: np.ndarray) -> float:
+    """The period near the periodogram's peak (+- REFINE_SHARE) whose periodic basis fits the training
+    residual best: the peak of a short record is broad, and a small period error adds up over the range."""
+    best, best_sse = period, np.inf
+    u = inputs[name][train]
+    p_max = PERIOD_MAX_RANGE * float(np.ptp(u))
+    for p in np.unique(np.minimum(period * (1.0 + np.linspace(-REFINE_SHARE, REFINE_SHARE, REFINE_STEPS)), p_max)):
+        A = periodic_basis(name, float(p), inputs, train, train)
+        beta, *_ = np.linalg.lstsq(A, z_tr, rcond=None)
+        sse = float(np.sum((z_tr - A @ beta) ** 2))
+        if sse < best_sse:
+            best, best_sse = float(p), sse
+    return best
 
 
 def _lsq_predict(A_tr, z_tr, A_h):
@@ -185,7 +207,9 @@ def locate(
             continue
         period, _ = best_period(u_tr, zt)
         if period is not None:
-            pred = _lsq_predict(periodic_basis(u_tr, period), zt, periodic_basis(u_h, period))
+            period = refine_period(name, period, inputs, train, zt)
+            pred = _lsq_predict(periodic_basis(name, period, inputs, train, train), zt,
+                                periodic_basis(name, period, inputs, held, train))
             score((name,), "periodic", pred, period)
         d = directions.get(name)
         if d is not None and len(np.unique(d[train])) > 1:

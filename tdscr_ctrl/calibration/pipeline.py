@@ -40,7 +40,7 @@ from .sampling import Sampling, detect_sampling
 from .metrics import Metrics, metrics
 from .noise_floor import NoiseFloor, noise_floor, verdict
 from .locate import InputTest, Location, locate
-from .residual_fit import fit_map, map_correction, mappable
+from .residual_fit import choose_tendon_kind, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
 from .structure import StructureTest, held_out_gain
 from ..description import Effect
 from ..model import residual_map as rm
@@ -289,28 +289,52 @@ def calibrate(
             + (f", period {b.period:.4g}" if b.period else ""))
     if loc.best is not None and mappable(loc.best) is None:
         say("   effect search again with that structure removed ...")
-        pose1 = ev.predict(search.fit.values).pose
-        m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values), -_residual_all(ev, search.fit.values, usable),
-                     split.train, pose=pose1)
-        ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded, pose1)
-        nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
-        search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
-        loc2 = _locate(ev, data, search2.fit.values, split, search.noise, fs, floor_pos, settings)
-        test2 = loc2.best if (loc2.best is not None and mappable(loc2.best) is None) else loc.best
-        dirs2 = _dirs(ev, search2.fit.values)
-        pose2 = ev.predict(search2.fit.values).pose
-        m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train, pose=pose2)
-        ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded, pose2)
+        j_t = tendon_of(loc.best, nseg)
+        sigma = search.noise.vector(False, nseg)
+        if j_t is not None:  # in one tendon's reading: a drive-side shift of that tendon, through the model
+            d_enc = search_dirs(ev)
+            r1, J1 = -_residual_all(ev, search.fit.values, usable), ev.pose_q_jacobian(search.fit.values)
+            blocks = [split.train[(split.train >= a) & (split.train <= b)] for a, b, h in split.blocks if not h]
+            kind_test = choose_tendon_kind(loc.tests, j_t, ev.q_enc_mm, d_enc, r1, J1, blocks, sigma)
+            if kind_test.kind != loc.best.kind:
+                say(f"   as a shift of tendon {j_t + 1}, the structure is best fitted as {kind_test.kind}"
+                    f" (leave-one-training-block-out)")
+                loc = replace(loc, best=replace(loc.best, kind=kind_test.kind, period=kind_test.period),
+                              extras={**loc.extras, "kind_from": "tendon map, leave-one-training-block-out"})
+            m1 = fit_tendon_map(loc.best, j_t, ev.q_enc_mm, d_enc, r1, J1, split.train, sigma)
+            ev1 = _with_tendon_map(desc, data, m1, settings.variant, sampling, excluded)
+            nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
+            search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
+            m2 = fit_tendon_map(loc.best, j_t, ev.q_enc_mm, d_enc, -_residual_all(ev1, search2.fit.values, usable),
+                                ev1.pose_q_jacobian(search2.fit.values), split.train, sigma, previous=m1)
+            ev2 = _with_tendon_map(desc, data, m2, settings.variant, sampling, excluded)
+            search2 = replace(search2, fit=fit(ev2, search2.fit.values, search2.fit.free, split.train, search2.noise, fs))
+            loc2 = loc  # the structure as placed and as the tendon map fitted it
+        else:  # in the pose or in both readings: a camera-side correction
+            pose1 = ev.predict(search.fit.values).pose
+            m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values),
+                         -_residual_all(ev, search.fit.values, usable), split.train, pose=pose1)
+            ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded, pose1)
+            nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
+            search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
+            loc2 = _locate(ev, data, search2.fit.values, split, search.noise, fs, floor_pos, settings)
+            test2 = loc2.best if (loc2.best is not None and mappable(loc2.best) is None) else loc.best
+            dirs2 = _dirs(ev, search2.fit.values)
+            pose2 = ev.predict(search2.fit.values).pose
+            m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train,
+                         pose=pose2)
+            ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded, pose2)
         z_without, _ = residuals(ev, search.fit.values, split.held_out, search.noise, fs)
         z_with, _ = residuals(ev2, search2.fit.values, split.held_out, search.noise, fs)
         g = held_out_gain(z_without[:, :3], z_with[:, :3], fs.f_scale, fs.loss, ("x", "y", "phi"),
                           search_settings.t_min, 0.0)
         map_info = {"kept": bool(g.significant), "held_out_gain": g.gain, "held_out_share": g.relative,
-                    "t_stat": g.t_stat, "search_with_structure_removed": [c.key for c in search2.structure],
+                    "t_stat": g.t_stat, "acts_on": m2.acts_on,
+                    "search_with_structure_removed": [c.key for c in search2.structure],
                     "search_as_first_run": [c.key for c in search.structure]}
         if g.significant:
-            say(f"   residual_map kept (held-out loss gain {g.gain:.1f}, t {g.t_stat:.1f}); effects with it:"
-                f" {', '.join(c.key for c in search2.structure) or 'none'}")
+            say(f"   residual_map on the {m2.acts_on} kept (held-out loss gain {g.gain:.1f}, t {g.t_stat:.1f});"
+                f" effects with it: {', '.join(c.key for c in search2.structure) or 'none'}")
             ev, search, rmap = ev2, search2, m2
             loc = loc2 if loc2.best is not None else loc
             map_info["reason"] = "lowers the held-out error"
@@ -339,7 +363,11 @@ def calibrate(
         say(f"   {', '.join(unsure)} not identified by the data: kept at the filed value, refit")
         final = fit(ev, v, free, rows_all, final.noise, fs)
     final_map = None
-    if rmap is not None:  # the map again on all usable rows, with the final physics
+    if rmap is not None and rmap.tendon is not None:  # one more step of the tendon map on all rows
+        final_map = fit_tendon_map(_test_of(rmap), rmap.tendon, ev_orig.q_enc_mm, search_dirs(ev_orig),
+                                   -_residual_all(ev, final.values, usable), ev.pose_q_jacobian(final.values),
+                                   rows_all, final.noise.vector(False, nseg), previous=rmap)
+    elif rmap is not None:  # the map again on all usable rows, with the final physics
         d_all = _dirs(ev_orig, final.values)
         final_map = fit_map(loc.best if mappable(loc.best) is None else _test_of(rmap), ev_orig.q_enc_mm, d_all,
                             -_residual_all(ev_orig, final.values, usable), rows_all,
@@ -371,7 +399,9 @@ def calibrate(
     if final_map is not None:
         map_info.update(inputs=list(final_map.inputs), kind=final_map.kind, range=[list(r) for r in final_map.range],
                         period=final_map.period or None, n_coefficients=int(np.asarray(final_map.coef).size),
-                        uncertainty={"x_mm": final_map.sd[0], "y_mm": final_map.sd[1], "phi_deg": final_map.sd[2]})
+                        acts_on=final_map.acts_on,
+                        uncertainty=({"x_mm": final_map.sd[0], "y_mm": final_map.sd[1], "phi_deg": final_map.sd[2]}
+                                     if final_map.tendon is None else {"q_mm": final_map.sd[0]}))
     info["residual_map"] = map_info
     nominal = {
         "params": {n: final.values[n] for n in ev.table if ev.table[n].where == "nominal"},
@@ -429,6 +459,12 @@ def _with_map(desc: Description, data: MeasuredData, m, dirs, variant: str, samp
     corr = map_correction(m, np.asarray(data.q_mm, float)[:, : desc.n_segments], dirs, pose=pose)
     shifted = replace(data, x_mm=data.x_mm - corr[:, 0], y_mm=data.y_mm - corr[:, 1], phi_deg=data.phi_deg - corr[:, 2])
     return Evaluator(desc, shifted, variant, sampling, excluded)
+
+
+def _with_tendon_map(desc: Description, data: MeasuredData, m, variant: str, sampling,
+                     excluded: frozenset[str] = frozenset()) -> Evaluator:
+    """An evaluator whose drive side shifts a tendon by the map (``Evaluator.fixed_drive``)."""
+    return Evaluator(desc, data, variant, sampling, excluded, (Effect(rm.NAME, None, rm.to_params(m)),))
 
 
 def _test_of(m) -> InputTest:

@@ -22,7 +22,10 @@ with the rows it fits, so a long run is reduced first, to at most ``max_rows`` r
    tip at rest is one row, not hundreds;
 4. the first and the last row.
 
-Time order and times are kept (drift is a function of time). Rows without a camera
+Time order and times are kept (drift is a function of time). With a drift the tendon is
+the reading plus a creep, so it may turn where the reading does not (while a drive holds):
+the play state at a kept row can then differ from the full run's by the creep between two
+kept rows (micrometres for a drift of micrometres per second). Rows without a camera
 pose are dropped unless they are turning points (their encoder readings set the state).
 Only a stream of frames is reduced: settled rows (one per pose) are informative already.
 """

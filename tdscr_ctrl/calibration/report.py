@@ -314,10 +314,12 @@ def report_markdown(rep: dict, figures: dict[str, str]) -> str:
         L.append("")
         u = dd.get("uncertainty", {})
         L.append(f"**Data-driven term** `residual_map` (not a physical effect): a {dd['kind']} function of"
-                 f" {', '.join(dd['inputs'])} over {dd['range']}, {dd['n_coefficients']} coefficients, added to the"
-                 f" predicted camera pose (model.toml); held-out loss gain {dd['held_out_gain']:.1f} (t = {dd['t_stat']:.1f});"
-                 f" uncertainty (RMS 1 sd) {u.get('x_mm', float('nan')):.3g} / {u.get('y_mm', float('nan')):.3g} mm,"
-                 f" {u.get('phi_deg', float('nan')):.3g} deg; zero outside the range the data covered."
+                 f" {', '.join(dd['inputs'])} over {dd['range']}, {dd['n_coefficients']} coefficients, acting on the"
+                 f" {dd.get('acts_on', 'camera')} (model.toml); held-out loss gain {dd['held_out_gain']:.1f} (t = {dd['t_stat']:.1f});"
+                 + (f" uncertainty (RMS 1 sd) {u.get('x_mm', float('nan')):.3g} / {u.get('y_mm', float('nan')):.3g} mm,"
+                    f" {u.get('phi_deg', float('nan')):.3g} deg;" if "q_mm" not in u else
+                    f" a shift of {dd['acts_on']}'s displacement (drive side), uncertainty (RMS 1 sd) {u['q_mm']:.3g} mm;")
+                 + " zero outside the range the data covered."
                  f" Effects found with the structure removed: {', '.join(dd['search_with_structure_removed']) or 'none'}"
                  f" (first search: {', '.join(dd['search_as_first_run']) or 'none'}).")
     elif dd.get("reason"):

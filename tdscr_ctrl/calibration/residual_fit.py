@@ -88,3 +88,80 @@ def map_correction(m: rm.ResidualMap, q_enc_mm: np.ndarray, dirs: np.ndarray, wa
                    pose: np.ndarray | None = None) -> np.ndarray:
     """The map's correction (n, 3) at every row (zero outside its range)."""
     return rm.evaluate(m, map_values(q_enc_mm, pose), dirs, warn)
+
+
+def tendon_of(test: InputTest | None, n_segments: int) -> int | None:
+    """The tendon (0-based) a located structure acts through, when it lives in one tendon's reading
+    alone: a drive-side error of that tendon, which the model's own Jacobian carries to the pose."""
+    if test is None or test.kind == "time" or len(test.inputs) != 1:
+        return None
+    name = test.inputs[0]
+    if name in ("q1_mm", "q2_mm") and int(name[1]) <= n_segments:
+        return int(name[1]) - 1
+    return None
+
+
+def fit_tendon_map(test: InputTest, j: int, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
+                   J_q: np.ndarray, rows: np.ndarray, sigma: np.ndarray,
+                   previous: rm.ResidualMap | None = None) -> rm.ResidualMap:
+    """A map of tendon ``j``'s displacement (mm) along its reading: the camera residual ``meas - pred``
+    (n, 3) at ``rows`` ~ ``J_q[:, :, j] * basis @ coef`` with ``J_q`` (n, 3, nseg) the model's d pose / d q
+    (``Evaluator.pose_q_jacobian``), channels weighted by ``sigma`` (mm, mm, deg). With ``previous``
+    (already in the prediction) the step is added to its coefficients (a Gauss-Newton step)."""
+    values = map_values(q_enc_mm)
+    q = np.atleast_2d(q_enc_mm)
+    name = f"q{j + 1}_mm"
+    kind = test.kind if test.kind in rm.KINDS else "smooth"
+    if previous is not None:
+        m = previous
+    else:
+        rng = ((float(values[name][rows].min()), float(values[name][rows].max())),)
+        q_rng = tuple((float(q[rows, k].min()), float(q[rows, k].max())) for k in range(q.shape[1]))
+        m = rm.ResidualMap((name,), kind, rng, q_rng, float(test.period or 0.0), 2, 6, None, (0.0,), f"tendon{j + 1}")
+    B = rm.basis(m, {k: v[rows] for k, v in values.items()}, dirs[rows])
+    sig = np.asarray(sigma, float)[:3]
+    A = (J_q[rows][:, :3, j][:, :, None] * B[:, None, :]) / sig[None, :, None]  # (n, 3, k)
+    A = A.reshape(-1, B.shape[1])
+    r = (np.asarray(meas_minus_pred, float)[rows] / sig[None, :]).ravel()
+    ok = np.isfinite(r) & np.all(np.isfinite(A), axis=1)
+    A, r = A[ok], r[ok]
+    lam = RIDGE * len(A) * max(float(np.mean(A**2)), 1e-300)
+    H = A.T @ A + lam * np.eye(A.shape[1])
+    step = np.linalg.solve(H, A.T @ r)
+    for _ in range(2):  # winsorise the deviations (camera outliers), refit
+        e = r - A @ step
+        s = max(1.4826 * float(np.median(np.abs(e))), 1e-12)
+        step = np.linalg.solve(H, A.T @ (A @ step + np.clip(e, -WINSOR * s, WINSOR * s)))
+    e = r - A @ step
+    s = 1.4826 * float(np.median(np.abs(e)))
+    Hinv = np.linalg.inv(H)
+    lev = np.einsum("ij,jk,ik->i", B, Hinv, B)  # variance of the map's value per unit residual variance
+    sd = (float(np.sqrt(np.mean(lev)) * s),)
+    coef = step[:, None] if previous is None else np.asarray(previous.coef, float) + step[:, None]
+    return rm.ResidualMap(m.inputs, m.kind, m.range, m.q_range_mm, m.period, m.harmonics, m.degree, coef, sd,
+                          m.acts_on)
+
+
+def choose_tendon_kind(loc_tests, j: int, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
+                       J_q: np.ndarray, train_blocks: list[np.ndarray], sigma: np.ndarray) -> InputTest:
+    """Of the tests along tendon ``j``'s reading (smooth, periodic with its period, hysteretic), the one
+    whose tendon map predicts best, leave-one-training-block-out (the held-out blocks stay unseen)."""
+    name = f"q{j + 1}_mm"
+    cands = [t for t in loc_tests if t.inputs == (name,) and t.kind in rm.KINDS and (t.kind != "periodic" or t.period)]
+    if not cands:
+        raise ValueError(f"no test along {name}")
+    sig = np.asarray(sigma, float)[:3]
+    best, best_err = cands[0], np.inf
+    for t in cands:
+        err = 0.0
+        for k, held in enumerate(train_blocks):
+            fit_rows = np.concatenate([b for i, b in enumerate(train_blocks) if i != k])
+            m = fit_tendon_map(t, j, q_enc_mm, dirs, meas_minus_pred, J_q, fit_rows, sigma)
+            B = rm.basis(m, {n: v[held] for n, v in map_values(q_enc_mm).items()}, dirs[held])
+            pred = J_q[held][:, :3, j] * (B @ m.coef)[:, :1]
+            e = (np.asarray(meas_minus_pred, float)[held] - pred) / sig
+            e = e[np.all(np.isfinite(e), axis=1)]
+            err += float(np.sum(np.minimum(e**2, WINSOR**2)))
+        if err < best_err:
+            best, best_err = t, err
+    return best

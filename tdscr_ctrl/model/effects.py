@@ -72,10 +72,16 @@ class DriveEffects:
 
 
 def drive_to_tendon(desc: Description, q_enc_mm, t_s) -> np.ndarray:
-    """Encoder readings (N, k) at times t_s (N,) -> tendon displacement at the catheter (N, k)."""
+    """Encoder readings (N, k) at times t_s (N,) -> tendon displacement at the catheter (N, k).
+
+    Order: a data-driven tendon map (``residual_map`` on a tendon, a function of the reading),
+    the drift, then the backlash play."""
     eff = DriveEffects.of(desc)
     q = np.atleast_2d(np.asarray(q_enc_mm, dtype=float))
     t = np.asarray(t_s, dtype=float).reshape(-1, 1)
+    if any(e.name == residual_map.NAME for e in desc.effects):  # a data-driven drive-side shift (tendon map)
+        dirs = directions_from_sequence(q, deadband_mm=1e-9)
+        q = q + residual_map.tendon_offset(desc, q, dirs)
     q = q + eff.drift_mm_s * t
     if np.any(eff.backlash_mm > 0):
         q = backlash_sequence(q, eff.backlash_mm)

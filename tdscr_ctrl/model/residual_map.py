@@ -18,8 +18,13 @@ Basis (inputs scaled to [-1, 1] over the range the data covered, ``range``):
 - ``hysteretic`` (one tendon reading): the smooth basis plus ``dir * [P0..P3]`` of it and
   ``dir`` times the other readings, with ``dir`` that tendon's motion direction.
 
-Coefficients per channel: ``coef_x_mm``, ``coef_y_mm``, ``coef_phi_deg`` (one per column);
-``sd_*`` their RMS prediction uncertainty over the data. Outside the covered range
+``acts_on = "camera"``: an additive correction of the camera pose, coefficients per channel
+``coef_x_mm``, ``coef_y_mm``, ``coef_phi_deg`` (one per column). ``acts_on = "tendon1"`` /
+``"tendon2"``: a shift of that tendon's displacement beyond its encoder reading (a drive-side
+error such as a periodic transmission error; its own reading is its one input, no
+modulation), coefficients ``coef_q_mm``; ``effects.drive_to_tendon`` applies it (before the
+backlash play), so the model's own Jacobian carries it to the pose. ``sd_*`` are the RMS
+prediction uncertainty over the data. Outside the covered range
 (``range`` widened by ``RANGE_MARGIN``) the correction is zero, with a
 :class:`ResidualMapWarning`.
 """
@@ -56,8 +61,17 @@ class ResidualMap:
     period: float = 0.0
     harmonics: int = 2
     degree: int = 6
-    coef: np.ndarray | None = None  # (n_basis, 3)
-    sd: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    coef: np.ndarray | None = None  # (n_basis, 3) on the camera, (n_basis, 1) on a tendon
+    sd: tuple[float, ...] = (0.0, 0.0, 0.0)  # per output: x, y, phi (camera) or q (tendon)
+    acts_on: str = "camera"  # "camera" | "tendon1" | "tendon2"
+
+    @property
+    def tendon(self) -> int | None:
+        """The tendon (0-based) whose displacement the map shifts, or None for a camera map."""
+        return None if self.acts_on == "camera" else int(self.acts_on[-1]) - 1
+
+    def n_outputs(self) -> int:
+        return 3 if self.tendon is None else 1
 
     def n_basis(self) -> int:
         dummy = {n: np.zeros(1) for n in INPUTS}
@@ -75,7 +89,9 @@ def _P(x, deg):
 
 def basis(m: ResidualMap, values: dict[str, np.ndarray], dirs: np.ndarray) -> np.ndarray:
     """Basis columns (n, k) at rows whose inputs are ``values`` (name -> (n,)) and directions (n, nseg)."""
-    q = [_scale(values[f"q{j + 1}_mm"], r) for j, r in enumerate(m.q_range_mm)]
+    # a camera map's pose effect depends on the pose (modulation by the readings); a tendon map is
+    # a function of its own inputs only
+    q = [_scale(values[f"q{j + 1}_mm"], r) for j, r in enumerate(m.q_range_mm)] if m.tendon is None else []
     u = [_scale(values[n], r) for n, r in zip(m.inputs, m.range)]
     n = u[0].size
     if m.kind == "periodic":
@@ -100,7 +116,7 @@ def basis(m: ResidualMap, values: dict[str, np.ndarray], dirs: np.ndarray) -> np
         j = int(own[1]) - 1
         d = np.asarray(dirs, float)[:, j]
         cols.append(legendre.legvander(np.clip(u[0], -1.5, 1.5), 3) * d[:, None])
-        cols += [(d * qj)[:, None] for k, qj in enumerate(q) if k != j]
+        cols += [(d * qj)[:, None] for k, qj in enumerate(q) if k != j]  # (none for a tendon map)
     return np.column_stack(cols)
 
 
@@ -115,7 +131,8 @@ def inside(m: ResidualMap, values: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def evaluate(m: ResidualMap, values: dict[str, np.ndarray], dirs: np.ndarray, warn: bool = True) -> np.ndarray:
-    """The correction (n, 3) in mm, mm, deg; zero (with a warning) outside the covered range."""
+    """The correction (n, 3) in mm, mm, deg (camera) or (n, 1) in mm (tendon); zero (with a warning)
+    outside the covered range."""
     A = basis(m, values, dirs)
     out = A @ np.asarray(m.coef, float)
     ok = inside(m, values)
@@ -132,27 +149,40 @@ def evaluate(m: ResidualMap, values: dict[str, np.ndarray], dirs: np.ndarray, wa
 def to_params(m: ResidualMap) -> dict:
     """The ``[[effect]]`` table's keys (description.DATA_DRIVEN_EFFECTS) of a map."""
     c = np.asarray(m.coef, float)
+    cam = m.tendon is None
+    col = lambda i: [float(v) for v in c[:, i]] if cam else []  # noqa: E731
+    sd = tuple(m.sd) + (0.0,) * 3
     return {
-        "inputs": list(m.inputs), "kind": m.kind, "range": [list(map(float, r)) for r in m.range],
+        "inputs": list(m.inputs), "kind": m.kind, "acts_on": m.acts_on, "range": [list(map(float, r)) for r in m.range],
         "q_range_mm": [list(map(float, r)) for r in m.q_range_mm], "period": float(m.period),
         "harmonics": int(m.harmonics), "degree": int(m.degree),
-        "coef_x_mm": [float(v) for v in c[:, 0]], "coef_y_mm": [float(v) for v in c[:, 1]],
-        "coef_phi_deg": [float(v) for v in c[:, 2]],
-        "sd_x_mm": float(m.sd[0]), "sd_y_mm": float(m.sd[1]), "sd_phi_deg": float(m.sd[2]),
+        "coef_x_mm": col(0), "coef_y_mm": col(1), "coef_phi_deg": col(2),
+        "coef_q_mm": [] if cam else [float(v) for v in c[:, 0]],
+        "sd_x_mm": float(sd[0]) if cam else 0.0, "sd_y_mm": float(sd[1]) if cam else 0.0,
+        "sd_phi_deg": float(sd[2]) if cam else 0.0, "sd_q_mm": 0.0 if cam else float(sd[0]),
     }
 
 
 def from_params(p) -> ResidualMap:
-    cols = [np.asarray(p[k], float).ravel() for k in ("coef_x_mm", "coef_y_mm", "coef_phi_deg")]
-    coef = np.column_stack(cols) if len({c.size for c in cols}) == 1 else np.zeros((0, 3))  # check() says why
+    acts_on = str(p.get("acts_on", "camera"))
+    if acts_on == "camera":
+        cols = [np.asarray(p[k], float).ravel() for k in ("coef_x_mm", "coef_y_mm", "coef_phi_deg")]
+        sd = (float(p["sd_x_mm"]), float(p["sd_y_mm"]), float(p["sd_phi_deg"]))
+    else:
+        cols = [np.asarray(p["coef_q_mm"], float).ravel()]
+        sd = (float(p["sd_q_mm"]),)
+    coef = np.column_stack(cols) if len({c.size for c in cols}) == 1 else np.zeros((0, len(cols)))  # check() says why
     return ResidualMap(tuple(p["inputs"]), str(p["kind"]), tuple(tuple(map(float, r)) for r in p["range"]),
                        tuple(tuple(map(float, r)) for r in p["q_range_mm"]), float(p["period"]),
-                       int(p["harmonics"]), int(p["degree"]), coef,
-                       (float(p["sd_x_mm"]), float(p["sd_y_mm"]), float(p["sd_phi_deg"])))
+                       int(p["harmonics"]), int(p["degree"]), coef, sd, acts_on)
 
 
 def check(m: ResidualMap, n_segments: int) -> str | None:
     """Why a map cannot be evaluated (None: it can)."""
+    if m.acts_on not in ("camera", "tendon1", "tendon2"):
+        return f"acts_on must be camera, tendon1 or tendon2, got {m.acts_on!r}"
+    if m.tendon is not None and (m.tendon >= n_segments or m.inputs != (f"q{m.tendon + 1}_mm",)):
+        return f"a map on {m.acts_on} must have its own reading (q{m.tendon + 1}_mm) as its one input"
     if m.kind not in KINDS:
         return f"kind must be one of {', '.join(KINDS)}, got {m.kind!r}"
     if not 1 <= len(m.inputs) <= 2 or any(n not in INPUTS for n in m.inputs):
@@ -170,8 +200,9 @@ def check(m: ResidualMap, n_segments: int) -> str | None:
     if m.harmonics < 1 or m.degree < 1:
         return "harmonics and degree must be >= 1"
     k = m.n_basis()
-    if np.asarray(m.coef).shape != (k, 3):
-        return f"coef_x_mm, coef_y_mm, coef_phi_deg must each have {k} entries for this basis"
+    if np.asarray(m.coef).shape != (k, m.n_outputs()):
+        which = "coef_x_mm, coef_y_mm, coef_phi_deg must each" if m.tendon is None else "coef_q_mm must"
+        return f"{which} have {k} entries for this basis"
     if not np.all(np.isfinite(m.coef)):
         return "coefficients must be finite"
     return None
@@ -183,7 +214,7 @@ def maps_of(desc) -> tuple[ResidualMap, ...]:
 
 
 def correction(desc, q_enc_mm, dirs, T_N, pose_camera, warn: bool = True) -> np.ndarray:
-    """Sum of the description's residual maps (n, 3) (mm, mm, deg) at these rows; zeros if it has none.
+    """Sum of the description's camera maps (n, 3) (mm, mm, deg) at these rows; zeros if it has none.
 
     ``q_enc_mm`` (n, nseg) encoder readings, ``dirs`` (n, nseg) motion directions, ``T_N``
     (n, nseg) the model's entry tensions, ``pose_camera`` (n, 3) the model's camera pose
@@ -193,7 +224,7 @@ def correction(desc, q_enc_mm, dirs, T_N, pose_camera, warn: bool = True) -> np.
     pose = np.atleast_2d(np.asarray(pose_camera, float))
     out = np.zeros((pose.shape[0], 3))
     maps = maps_of(desc)
-    if not maps:
+    if not any(m.tendon is None for m in maps):
         return out
     q = np.atleast_2d(np.asarray(q_enc_mm, float))
     T = np.atleast_2d(np.asarray(T_N, float)) if T_N is not None else np.full_like(q, np.nan)
@@ -202,5 +233,19 @@ def correction(desc, q_enc_mm, dirs, T_N, pose_camera, warn: bool = True) -> np.
         values[f"q{j + 1}_mm"] = q[:, j]
         values[f"T{j + 1}_N"] = T[:, j]
     for m in maps:
-        out += evaluate(m, values, np.atleast_2d(dirs), warn)
+        if m.tendon is None:
+            out += evaluate(m, values, np.atleast_2d(dirs), warn)
+    return out
+
+
+def tendon_offset(desc, q_enc_mm, dirs, warn: bool = True) -> np.ndarray:
+    """Sum of the description's tendon maps (n, nseg) in mm: what each tendon moves beyond its encoder
+    reading (a drive-side error, e.g. a periodic transmission error), at readings ``q_enc_mm`` (n, nseg)
+    with motion directions ``dirs`` (n, nseg); zeros if it has none."""
+    q = np.atleast_2d(np.asarray(q_enc_mm, float))
+    out = np.zeros_like(q)
+    for m in maps_of(desc):
+        if m.tendon is not None:
+            values = {f"q{j + 1}_mm": q[:, j] for j in range(q.shape[1])}
+            out[:, m.tendon] += evaluate(m, values, np.atleast_2d(dirs), warn)[:, 0]
     return out
