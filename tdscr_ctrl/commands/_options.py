@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 
 from ..errors import InputError
+from ..paths import project_file
 
 SUPPRESS = argparse.SUPPRESS
 VARIANTS = ("improved", "simplified", "pcc")
@@ -46,7 +47,7 @@ def model_path(args) -> str:
     m = given or pos or getattr(args, "_model_default", None)
     if not m:
         raise InputError("no description given: --model FILE.toml (e.g. models/paper_prototype.toml)")
-    return m
+    return m if (given or pos) else str(project_file(m))  # a default is the project's own file, from any directory
 
 
 def add_plant(p, *, positional_alias: bool = False) -> None:
@@ -61,7 +62,7 @@ def plant_path(args) -> str:
     given, pos = getattr(args, "plant", None), getattr(args, "plant_pos", None)
     if given and pos and given != pos:
         raise InputError(f"two plants given: --plant {given} and {pos}; give one (--plant)")
-    return given or pos or DEFAULT_PLANT
+    return given or pos or str(project_file(DEFAULT_PLANT))  # the default: the project's own file
 
 
 def add_variant(p, *, what: str = "the model's") -> None:
