@@ -198,6 +198,10 @@ def read_measured(path: str | Path, *, keep_nan_pose: bool = False, bounds: Data
     else:
         notes = ()
     T = np.column_stack([arr["T1_N"], arr["T2_N"]]) if "T1_N" in arr and "T2_N" in arr else None
+    if T is not None and np.isfinite(T).any() and not np.isfinite(T).all():
+        i, j = np.argwhere(~np.isfinite(T))[0]
+        raise DataError(f"{path}: line {line_no[i]}, column T{j + 1}_N: empty while other rows have tension readings"
+                        " (a calibration would have to drop every tension): fill it or leave the row out")
     data = MeasuredData(
         t, q, arr["x_mm"], arr["y_mm"], arr["phi_deg"], arr.get("rot_deg"), arr.get("ins_mm"), T,
         str(path), skipped, notes, line_no,

@@ -47,6 +47,7 @@ def _csv(tmp_path, rows, header=HEADER, name="d.csv"):
     (HEADER, GOOD + ["1.5,0.1,0.1,31,50,1e308,0.1,0.1"], "line 5, column phi_deg", "beyond"),
     (HEADER, GOOD + ["1e308,0.1,0.1,31,50,60,0.1,0.1"], "line 5, column t_s", "beyond"),
     (HEADER, GOOD + ["1.5,0.1,zero,31,50,60,0.1,0.1"], "line 5, column q2_mm", "not a number: 'zero'"),
+    (HEADER, GOOD + ["1.5,0.1,0.1,31,50,60,,0.1"], "line 5, column T1_N", "empty while other rows have tension"),
 ])
 def test_bad_rows_and_columns_are_refused_with_file_line_column(tmp_path, desc, header, rows, where, problem):
     p = _csv(tmp_path, rows, header)
