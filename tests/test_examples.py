@@ -27,7 +27,10 @@ def run_example(name: str, cwd: Path, *args: str) -> str:
 
 
 def numbers(pattern: str, text: str) -> list[float]:
-    return [float(v) for v in re.findall(pattern, text)]
+    """The groups of the first match of ``pattern`` in ``text``, as numbers."""
+    m = re.search(pattern, text)
+    assert m, f"not in the output: {pattern}"
+    return [float(v) for v in m.groups()]
 
 
 def test_every_example_is_tested():
