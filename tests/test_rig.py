@@ -95,11 +95,7 @@ def short_plan(paper_model):
 
 def run_follow(model, task, traj, logs, rig=None, rate_hz=100.0, duration_s=None):
     from tdscr_ctrl.loop import FollowConfig, follow, mpc_settings_for
-
-    try:
-        from tdscr_ctrl.scoring import task_scorer
-    except ImportError:  # before the scorers moved out of the command
-        from tdscr_ctrl.commands.follow import task_scorer
+    from tdscr_ctrl.scoring import task_scorer
 
     sc = task_scorer(task)
     cfg = FollowConfig(plant_path=str(PLANT), control_rate_hz=rate_hz, seed=SEED, logs_dir=str(logs),
@@ -112,9 +108,9 @@ def test_simulated_rig_is_the_plain_simulation(paper_model, short_plan, tmp_path
     task, traj = short_plan
     plain = run_follow(paper_model, task, traj, tmp_path / "a", duration_s=1.5)
     rig = run_follow(paper_model, task, traj, tmp_path / "b", rig=ROOT / "rigs" / "simulated.toml", duration_s=1.5)
-    assert len(plain.run.t_s) == len(rig.run.t_s) == 151
+    assert len(plain.run.t_s) == len(rig.run.t_s) >= 151  # (the supervisor may slow the reference: more steps)
     np.testing.assert_array_equal(plain.run.u_sent, rig.run.u_sent)
     np.testing.assert_array_equal(plain.run.truth_world, rig.run.truth_world)
     t = rig.run.timing
-    assert not t.realtime and t.misses == 0 and t.steps == 151
+    assert not t.realtime and t.misses == 0 and t.steps == len(rig.run.t_s)
     assert all(np.isfinite(t.stage_s[s][0]) for s in ("read", "estimate", "mpc", "safety", "send", "record"))
