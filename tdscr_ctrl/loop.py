@@ -510,4 +510,6 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
                 rec.log_report(report)
         if run.stopped and config.record:
             rec.close(f"interrupted: {run.stopped}")  # the footer is written: rerun rrd verify passes
+        elif getattr(run.timing, "stop", "") and config.record:  # a device fault ended the run (rig/)
+            rec.close(f"fault: {run.timing.stop}")
     return result

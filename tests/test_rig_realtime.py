@@ -214,6 +214,17 @@ def device():
     assert not th.is_alive()
 
 
+def after_setpoints(device, n: int, action, timeout_s: float = 60.0) -> None:
+    """Run ``action`` (in a thread) once the device has received ``n`` setpoints: the loop is running."""
+    def wait():
+        end = time.monotonic() + timeout_s
+        while device.setpoints < n and time.monotonic() < end and not device.stop.is_set():
+            time.sleep(0.005)
+        action()
+
+    threading.Thread(target=wait, daemon=True).start()
+
+
 def socket_rig(port, abort_s=2.0):
     return parse_rig({"driver": "tdscr_ctrl.rig.socket_driver:open_socket", "realtime": True,
                       "settings": {"port": port, "connect_timeout_s": 10.0, "heartbeat_timeout_s": 0.15},
@@ -223,7 +234,7 @@ def socket_rig(port, abort_s=2.0):
 
 def test_a_device_that_stops_answering_holds_and_the_run_resumes(paper_model, short_plan, tmp_path, device):
     task, traj = short_plan
-    threading.Timer(0.8, device.pause, args=(0.5,)).start()
+    after_setpoints(device, 40, lambda: device.pause(0.5))
     res = follow_on(paper_model, task, traj, tmp_path, socket_rig(device.port), 50.0, 2.5)
     t = res.run.timing
     status = list(res.run.status)
@@ -244,12 +255,15 @@ def test_a_lost_device_ends_the_run_with_its_fault(paper_model, short_plan, tmp_
     from tdscr_ctrl.rig.faults import exit_code
 
     task, traj = short_plan
-    threading.Timer(0.6, device.stop.set).start()  # the device goes away and does not come back
+    after_setpoints(device, 30, device.stop.set)  # the device goes away and does not come back
     res = follow_on(paper_model, task, traj, tmp_path, socket_rig(device.port, abort_s=0.5), 50.0, 5.0)
     t = res.run.timing
     assert t.stop_kind == "connection" and exit_code(t.stop_kind) == 20
     assert t.steps < 5.0 * 50.0  # ended early
     assert res.run.status[-1].startswith("hold:device fault")
+    from tdscr_ctrl.recording.read import read_run
+
+    assert read_run(res.recording).status.startswith("fault: connection")  # the recording says how it ended
 
 
 def test_a_repeated_encoder_reading_keeps_the_estimate(paper_model):
@@ -265,3 +279,4 @@ def test_a_repeated_encoder_reading_keeps_the_estimate(paper_model):
     c = est.step(EncoderState(-0.004, (0.5, 0.2)), [])
     assert a.ok and b.ok and not c.ok
     np.testing.assert_allclose(b.pose, a.pose)
+
