@@ -11,7 +11,7 @@ blocks of time), as paired held-out loss gains (``structure.held_out_gain``):
 - **smooth**: each held-out row's residual predicted by its ``K_NEIGHBOURS`` nearest training
   rows in that input (inputs scaled to their range);
 - **periodic**: the Lomb-Scargle periodogram (``scipy.signal.lombscargle``) of the training
-  residual against that input picks a period (refined by least squares near the peak); the residual map's periodic basis (a sine and
+  residual against that input picks a period (its peak refined on a fine grid); the residual map's periodic basis (a sine and
   cosine of it and of its second harmonic, each times [1, q1, q2]), fitted on the training
   rows, predicts the held-out rows;
 - **hysteretic** (a tendon's reading): the smooth prediction from neighbours that moved in the
@@ -44,7 +44,7 @@ SPECIFIC_SHARE = 0.7  #: a periodic/hysteretic test explaining this share of the
 PERIOD_MIN_SPACINGS = 6.0  #: shortest period tried, in median spacings of the training rows along the input
 PERIOD_MAX_RANGE = 0.35  #: longest period tried, as a share of the input's range (longer is "smooth")
 N_FREQ = 400
-REFINE_SHARE, REFINE_STEPS = 0.1, 101  #: the period is refined by least squares within +-10 % of the peak
+REFINE_SHARE, REFINE_STEPS = 0.05, 201  #: the periodogram's peak refined on a fine grid within +-5 %
 PARSIMONY_SHARE = 0.8  #: a single input explaining this share of a pair's gain is named instead of the pair
 
 
@@ -148,18 +148,18 @@ def periodic_basis(name: str, period: float, inputs: dict[str, np.ndarray], rows
 
 
 def refine_period(name: str, period: float, inputs: dict[str, np.ndarray], train: np.ndarray, z_tr: np.ndarray) -> float:
-    """The period near the periodogram's peak (+- REFINE_SHARE) whose periodic basis fits the training
-    residual best: the peak of a short record is broad, and a small period error adds up over the range."""
-    best, best_sse = period, np.inf
+    """The periodogram's peak on a fine grid within +- REFINE_SHARE of the coarse one (the peak of a short
+    record is broad, and a small period error adds up over the range)."""
     u = inputs[name][train]
     p_max = PERIOD_MAX_RANGE * float(np.ptp(u))
-    for p in np.unique(np.minimum(period * (1.0 + np.linspace(-REFINE_SHARE, REFINE_SHARE, REFINE_STEPS)), p_max)):
-        A = periodic_basis(name, float(p), inputs, train, train)
-        beta, *_ = np.linalg.lstsq(A, z_tr, rcond=None)
-        sse = float(np.sum((z_tr - A @ beta) ** 2))
-        if sse < best_sse:
-            best, best_sse = float(p), sse
-    return best
+    grid = np.unique(np.minimum(period * (1.0 + np.linspace(-REFINE_SHARE, REFINE_SHARE, REFINE_STEPS)), p_max))
+    w = 2 * np.pi / grid
+    power = np.zeros(w.size)
+    for c in range(z_tr.shape[1]):
+        y = z_tr[:, c] - np.mean(z_tr[:, c])
+        if np.std(y) > 0:
+            power += lombscargle(u, y, w, normalize=True)
+    return float(grid[int(np.argmax(power))])
 
 
 def _lsq_predict(A_tr, z_tr, A_h):

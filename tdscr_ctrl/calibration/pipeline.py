@@ -40,7 +40,7 @@ from .sampling import Sampling, detect_sampling
 from .metrics import Metrics, metrics
 from .noise_floor import NoiseFloor, noise_floor, verdict
 from .locate import InputTest, Location, locate
-from .residual_fit import choose_tendon_kind, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
+from .residual_fit import choose_map, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
 from .structure import StructureTest, held_out_gain
 from ..description import Effect
 from ..model import residual_map as rm
@@ -289,18 +289,19 @@ def calibrate(
             + (f", period {b.period:.4g}" if b.period else ""))
     if loc.best is not None and mappable(loc.best) is None:
         say("   effect search again with that structure removed ...")
-        j_t = tendon_of(loc.best, nseg)
         sigma = search.noise.vector(False, nseg)
+        d_enc = search_dirs(ev)
+        r1, J1 = -_residual_all(ev, search.fit.values, usable), ev.pose_q_jacobian(search.fit.values)
+        blocks = [split.train[(split.train >= a) & (split.train <= b)] for a, b, h in split.blocks if not h]
+        target, kind_test, cv = choose_map(loc.tests, loc.best, nseg, ev.q_enc_mm, d_enc, _dirs(ev, search.fit.values),
+                                           r1, J1, ev.predict(search.fit.values).pose, blocks, sigma)
+        say(f"   the map that predicts best (leave-one-training-block-out): {target} {kind_test.kind}"
+            f" ({', '.join(f'{k} {v:.0f}' for k, v in cv.items())})")
+        j_t = tendon_of(kind_test, nseg) if target == "tendon" else None
+        if kind_test.kind != loc.best.kind:
+            loc = replace(loc, best=replace(loc.best, kind=kind_test.kind, period=kind_test.period))
+        loc = replace(loc, extras={**loc.extras, "map_choice": {"target": target, "cv_error": cv}})
         if j_t is not None:  # in one tendon's reading: a drive-side shift of that tendon, through the model
-            d_enc = search_dirs(ev)
-            r1, J1 = -_residual_all(ev, search.fit.values, usable), ev.pose_q_jacobian(search.fit.values)
-            blocks = [split.train[(split.train >= a) & (split.train <= b)] for a, b, h in split.blocks if not h]
-            kind_test = choose_tendon_kind(loc.tests, j_t, ev.q_enc_mm, d_enc, r1, J1, blocks, sigma)
-            if kind_test.kind != loc.best.kind:
-                say(f"   as a shift of tendon {j_t + 1}, the structure is best fitted as {kind_test.kind}"
-                    f" (leave-one-training-block-out)")
-                loc = replace(loc, best=replace(loc.best, kind=kind_test.kind, period=kind_test.period),
-                              extras={**loc.extras, "kind_from": "tendon map, leave-one-training-block-out"})
             m1 = fit_tendon_map(loc.best, j_t, ev.q_enc_mm, d_enc, r1, J1, split.train, sigma)
             ev1 = _with_tendon_map(desc, data, m1, settings.variant, sampling, excluded)
             nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
@@ -329,7 +330,7 @@ def calibrate(
         g = held_out_gain(z_without[:, :3], z_with[:, :3], fs.f_scale, fs.loss, ("x", "y", "phi"),
                           search_settings.t_min, 0.0)
         map_info = {"kept": bool(g.significant), "held_out_gain": g.gain, "held_out_share": g.relative,
-                    "t_stat": g.t_stat, "acts_on": m2.acts_on,
+                    "t_stat": g.t_stat, "acts_on": m2.acts_on, "choice_cv_error": cv,
                     "search_with_structure_removed": [c.key for c in search2.structure],
                     "search_as_first_run": [c.key for c in search.structure]}
         if g.significant:

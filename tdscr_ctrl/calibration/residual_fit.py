@@ -13,6 +13,8 @@ the map, at the current model's pose, subtracted).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..model import residual_map as rm
@@ -142,26 +144,66 @@ def fit_tendon_map(test: InputTest, j: int, q_enc_mm: np.ndarray, dirs: np.ndarr
                           m.acts_on)
 
 
-def choose_tendon_kind(loc_tests, j: int, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
-                       J_q: np.ndarray, train_blocks: list[np.ndarray], sigma: np.ndarray) -> InputTest:
-    """Of the tests along tendon ``j``'s reading (smooth, periodic with its period, hysteretic), the one
-    whose tendon map predicts best, leave-one-training-block-out (the held-out blocks stay unseen)."""
-    name = f"q{j + 1}_mm"
-    cands = [t for t in loc_tests if t.inputs == (name,) and t.kind in rm.KINDS and (t.kind != "periodic" or t.period)]
-    if not cands:
-        raise ValueError(f"no test along {name}")
+def _cv(fit_one, predict_one, meas_minus_pred: np.ndarray, blocks: list[np.ndarray], sigma: np.ndarray) -> float:
+    """Leave-one-training-block-out error (winsorised squared, sigma units) of a map fitted by ``fit_one(rows)``."""
     sig = np.asarray(sigma, float)[:3]
-    best, best_err = cands[0], np.inf
-    for t in cands:
-        err = 0.0
-        for k, held in enumerate(train_blocks):
-            fit_rows = np.concatenate([b for i, b in enumerate(train_blocks) if i != k])
-            m = fit_tendon_map(t, j, q_enc_mm, dirs, meas_minus_pred, J_q, fit_rows, sigma)
-            B = rm.basis(m, {n: v[held] for n, v in map_values(q_enc_mm).items()}, dirs[held])
-            pred = J_q[held][:, :3, j] * (B @ m.coef)[:, :1]
-            e = (np.asarray(meas_minus_pred, float)[held] - pred) / sig
-            e = e[np.all(np.isfinite(e), axis=1)]
-            err += float(np.sum(np.minimum(e**2, WINSOR**2)))
-        if err < best_err:
-            best, best_err = t, err
+    err = 0.0
+    for k, held in enumerate(blocks):
+        m = fit_one(np.concatenate([b for i, b in enumerate(blocks) if i != k]))
+        e = (np.asarray(meas_minus_pred, float)[held] - predict_one(m, held)) / sig
+        e = e[np.all(np.isfinite(e), axis=1)]
+        err += float(np.sum(np.minimum(e**2, WINSOR**2)))
+    return err
+
+
+PERIOD_SCAN = np.linspace(-0.08, 0.08, 81)  #: relative period offsets a tendon map's period is scanned over
+
+
+def tendon_period(test: InputTest, j: int, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma) -> float:
+    """The period (near the test's) whose periodic tendon map fits ``rows`` best: through the model's
+    Jacobian the map has the physics' shape, so its fit pins the period better than a periodogram of the
+    pose channels (whose amplitude varies over the workspace)."""
+    sig = np.asarray(sigma, float)[:3]
+    best, best_sse = test.period, np.inf
+    for p in test.period * (1.0 + PERIOD_SCAN):
+        m = fit_tendon_map(replace(test, period=float(p)), j, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma)
+        values = {k: v[rows] for k, v in map_values(q_enc_mm).items()}
+        pred = J_q[rows][:, :3, j] * rm.evaluate(m, values, dirs[rows], warn=False)[:, :1]
+        e = (np.asarray(meas_minus_pred, float)[rows] - pred) / sig
+        sse = float(np.nansum(np.minimum(e**2, WINSOR**2)))
+        if sse < best_sse:
+            best, best_sse = float(p), sse
     return best
+
+
+def choose_map(loc_tests, best: InputTest, n_segments: int, q_enc_mm: np.ndarray, dirs_enc: np.ndarray,
+               dirs: np.ndarray, meas_minus_pred: np.ndarray, J_q: np.ndarray, pose: np.ndarray,
+               blocks: list[np.ndarray], sigma: np.ndarray) -> tuple[str, InputTest, dict[str, float]]:
+    """Where a map of ``best`` acts and with which kind: ("tendon", test) for a shift of the tendon whose
+    reading it lives in (each kind the structure tests tried along it: smooth, periodic with its period,
+    hysteretic), or ("camera", best); the one that predicts best leave-one-training-block-out (the
+    held-out blocks stay unseen). Returns also every candidate's error."""
+    errs: dict[str, float] = {}
+    values = map_values(q_enc_mm, pose)
+    cam = _cv(lambda rows: fit_map(best, q_enc_mm, dirs, meas_minus_pred, rows, pose=pose),
+              lambda m, rows: rm.evaluate(m, {k: v[rows] for k, v in values.items()}, dirs[rows], warn=False),
+              meas_minus_pred, blocks, sigma)
+    errs[f"camera {best.kind}"] = cam
+    choice = ("camera", best, cam)
+    j = tendon_of(best, n_segments)
+    if j is not None:
+        name = f"q{j + 1}_mm"
+        for t in loc_tests:
+            if t.inputs != (name,) or t.kind not in rm.KINDS or (t.kind == "periodic" and not t.period):
+                continue
+            if t.kind == "periodic":
+                t = replace(t, period=tendon_period(t, j, q_enc_mm, dirs_enc, meas_minus_pred, J_q,
+                                                    np.concatenate(blocks), sigma))
+            err = _cv(lambda rows, t=t: fit_tendon_map(t, j, q_enc_mm, dirs_enc, meas_minus_pred, J_q, rows, sigma),
+                      lambda m, rows: J_q[rows][:, :3, j] * rm.evaluate(m, {k: v[rows] for k, v in values.items()},
+                                                                        dirs_enc[rows], warn=False)[:, :1],
+                      meas_minus_pred, blocks, sigma)
+            errs[f"tendon{j + 1} {t.kind}"] = err
+            if err < choice[2]:
+                choice = ("tendon", t, err)
+    return choice[0], choice[1], errs
