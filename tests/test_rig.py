@@ -114,3 +114,29 @@ def test_simulated_rig_is_the_plain_simulation(paper_model, short_plan, tmp_path
     t = rig.run.timing
     assert not t.realtime and t.misses == 0 and t.steps == len(rig.run.t_s)
     assert all(np.isfinite(t.stage_s[s][0]) for s in ("read", "estimate", "mpc", "safety", "send", "record"))
+
+
+def test_the_recording_writer_never_blocks_and_counts_what_it_drops():
+    """A recorder that stalls: the control thread's log_step returns at once; what does not fit
+    the bounded queue is dropped and counted; close() writes the rest, in order."""
+    import threading
+
+    from tdscr_ctrl.rig.writer import ThreadedRecorder
+
+    taken, release, got = threading.Event(), threading.Event(), []
+
+    class StalledRecorder:
+        def log_step(self, rec):
+            taken.set()
+            release.wait(10.0)
+            got.append(rec)
+
+    w = ThreadedRecorder(StalledRecorder(), max_queue_steps=2)
+    w.log_step(0)
+    assert taken.wait(10.0)  # the writer holds step 0 and stalls
+    for k in range(1, 5):
+        w.log_step(k)  # 1 and 2 fit the queue, 3 and 4 do not
+    assert w.dropped == 2
+    release.set()
+    w.close()
+    assert got == [0, 1, 2] and w.written == 3
