@@ -181,7 +181,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     T = trajectory.duration_s if duration_s is None else float(duration_s)
     n_steps = int(math.floor(T / dt + 1e-9)) + 1
     n_max = n_steps + (int(MAX_EXTENSION_S / dt) if supervisor is not None else 0)
-    tau, speed = 0.0, 1.0  # the reference's time, and how fast it runs (supervisor)
+    lag, speed = 0.0, 1.0  # how far the reference's time is behind the run's, and how fast it runs (supervisor)
     run, wall0 = LoopRun(), time.perf_counter()
     tracker = DirectionTracker(2, DIRECTION_DEADBAND_MM)
     u_prev = actuator.read().as_array()
@@ -199,9 +199,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         monitor = StepMonitor(dt, actuator.now)
     for k in range(n_max):
         t = k * dt  # time since the start of the run
-        if supervisor is None:
-            tau = t
-        elif tau > T + 1e-9:
+        tau = t - lag  # the reference's time (exactly t while nothing slowed it)
+        if tau > T + 1e-9:
             break
         t0 = monitor.begin(k, t0, t)  # real time: a step that starts a period late re-bases the schedule
         ref_y, ref_u = sample(tau + speed * look)  # reference over the horizon
@@ -220,7 +219,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         y_est = world_from_base(est.pose, u_meas[3])
         if supervisor is not None:  # the speed of the reference from the next step on
             err = float(np.hypot(*(y_est[:2] - ref_y[0, :2]))) if est.ok else math.inf
-            speed = supervisor.step(t, est, u_meas[:2], err, dt)
+            speed = supervisor.step(t, est, u_meas[:2], err, dt, trajectory.phase_at(tau))
             for a in supervisor.take_alarms():
                 monitor.alarm(a)
         hold = monitor.hold_reason()  # a deadline streak or a device fault
@@ -247,7 +246,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
                 rejected, settings, sample, monitor, t_ref=tau)  # record
-        tau += speed * dt
+        lag += (1.0 - speed) * dt
         monitor.mark("record")
         monitor.end()
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)

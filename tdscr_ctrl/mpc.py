@@ -37,7 +37,8 @@ does not converge, or a QP that is not solved (infeasible, iteration limit) give
 Every answer a solver calls solved is checked before it is used (:meth:`MPC.check_answer`):
 it must be finite (``hold:answer non-finite``), inside the QP's own constraints, i.e.
 the input box, the rate limits and the linearised tension and bending limits, within
-``answer_tol`` (``hold:answer outside the <kind> constraints``), and its cost under the
+``answer_tol`` plus ``ANSWER_TOL_FACTOR`` x OSQP's own residual tolerance
+(``hold:answer outside the <kind> constraints``), and its cost under the
 linearised prediction must not exceed that of holding the last command when holding
 is feasible (``hold:answer worse than holding``): a solver that answers wrong is caught
 here, not by the safety layer. OSQP's ``interrupted`` status (it caught a SIGINT) is a
@@ -66,6 +67,8 @@ NU = 4  #: inputs q1_mm, q2_mm, rot_deg, ins_mm
 NY = 3  #: outputs x_mm, z_mm, phi_deg (world plane)
 INPUT_NAMES = ("q1_mm", "q2_mm", "rot_deg", "ins_mm")
 INTERRUPTED = "interrupted"  #: a QP status: the solver caught a SIGINT (the run stops)
+#: a solved answer may exceed its constraints by answer_tol + this x OSQP's own residual tolerance
+ANSWER_TOL_FACTOR = 10.0
 
 
 @dataclass(frozen=True)
@@ -102,7 +105,7 @@ class MPCSettings:
     max_iter: int = 1000
     qpsolvers_max_iter: int = 20000  # a cold start (qpsolvers: a new problem each call) needs far more ADMM iterations
     polishing: bool = False
-    answer_tol: float = 1e-3  # a solved answer may exceed its constraints by this much (mm, deg, N per row)
+    answer_tol: float = 1e-3  # a solved answer may exceed its constraints by this (mm, deg, N) + ANSWER_TOL_FACTOR x OSQP's tolerance
     answer_cost_tol: float = 1e-3  # ... and cost this much more than holding (x (1 + |hold cost|)), else it is not used
     compile: bool = True  # the linearisation as compiled C (cached; falls back to the CasADi VM)
 
@@ -697,8 +700,11 @@ class MPC:
         x = np.asarray(x, dtype=float)
         if x.shape != (self.structure.n,) or not np.all(np.isfinite(x)):
             return "answer non-finite"
-        tol = self.settings.answer_tol
         Ax = qp.A @ x
+        bounds = np.concatenate([qp.l[np.isfinite(qp.l)], qp.u[np.isfinite(qp.u)]])
+        scale = max(float(np.max(np.abs(Ax))), float(np.max(np.abs(bounds))) if bounds.size else 0.0)
+        st = self.settings  # OSQP's own residual test is eps_abs + eps_rel x this scale (inf-norms)
+        tol = st.answer_tol + ANSWER_TOL_FACTOR * (st.eps_abs + st.eps_rel * scale)
         over = np.maximum(qp.l - Ax, Ax - qp.u)
         if np.any(over > tol):
             i = int(np.argmax(over))

@@ -55,13 +55,15 @@ class SupervisorSettings:
     slow_fraction: float = 0.6  # start slowing when e + u reaches this fraction of the margin
     hold_fraction: float = 0.85  # hold when it reaches this fraction
     resume_per_s: float = 1.0  # the speed comes back at most this fast (1/s)
+    phases: tuple[str, ...] | None = None  # act only in these phases of the trajectory (None: all)
 
     @classmethod
     def for_run(cls, sensors, task=None, **kw) -> "SupervisorSettings":
         """From the sensor spec (its camera latency) and the task (a path's corridor half-width)."""
         margin = getattr(task, "half_width_mm", None)
         out = cls(camera_latency_s=float(sensors.camera.latency_s), **kw)
-        return replace(out, margin_mm=float(margin)) if margin else out
+        # a path's corridor binds in its follow phase (settling onto the path is not scored)
+        return replace(out, margin_mm=float(margin), phases=("follow",)) if margin else out
 
 
 @dataclass
@@ -99,9 +101,10 @@ class Supervisor:
             out.append(smp)
         return out
 
-    def step(self, t_s: float, est, q_meas_mm, err_mm: float, dt_s: float) -> float:
+    def step(self, t_s: float, est, q_meas_mm, err_mm: float, dt_s: float, phase: str = "") -> float:
         """The reference speed for this step, from the estimate ``est`` (an Estimate), the encoder
-        tendon readings ``q_meas_mm`` (2,), the estimated distance ``err_mm`` from the reference."""
+        tendon readings ``q_meas_mm`` (2,), the estimated distance ``err_mm`` from the reference,
+        in the trajectory's ``phase`` there (outside ``settings.phases`` the speed is 1)."""
         s = self.settings
         q = np.asarray(q_meas_mm, dtype=float)[:2]
         if self._q_prev is not None and np.all(np.isfinite(q)):
@@ -111,6 +114,9 @@ class Supervisor:
         if getattr(est, "camera_used", 0) > 0:
             self._fix(t_s, est)
         if not math.isfinite(self._t_fix):  # no camera fix yet: nothing to judge the estimate by
+            return self.speed
+        if s.phases is not None and phase not in s.phases:
+            self.speed, self.state = 1.0, "nominal"
             return self.speed
         stale = t_s - self._t_fix > s.stale_s
         if stale and not self.camera_lost:

@@ -256,13 +256,14 @@ def test_every_solved_answer_is_checked(paper_model):
     # feasible but away from the target: the tip is predicted further off than if it held
     away = np.tile(u, mpc.settings.horizon)
     mpc.osqp.solve = real
-    ref = mpc.step(**inp)
+    far = _inputs(paper_model, mpc, u, [1, 1])  # a target 0.6 mm away: moving away costs clearly more
+    ref = mpc.step(**far)
     step = ref.u - u
     away_x = np.concatenate([u - step * (i + 1) for i in range(mpc.settings.horizon)])
     mpc.osqp.solve = lambda qp, P, A: QPAnswer(away_x, "solved", 3, 0.0, "osqp")
-    assert mpc.step(**inp).status == "hold:answer worse than holding"
+    assert mpc.step(**far).status == "hold:answer worse than holding"
     mpc.osqp.solve = lambda qp, P, A: QPAnswer(away, "solved", 3, 0.0, "osqp")  # holding itself: allowed
-    assert mpc.step(**inp).status == "solved"
+    assert mpc.step(**far).status == "solved"
     assert mpc.hold_reasons["answer non-finite"] == 1
 
 
