@@ -414,11 +414,13 @@ class SafeActuator:
             self._check_encoders(self.backend.read(), t_s)  # where the drives are now
         except Exception as exc:
             self.encoder_fault = f"encoders: the backend's read failed ({type(exc).__name__}: {exc})"
-        if self.encoder_fault:
-            target, where = self._held.copy(), f"at the last safe setpoint ({self.encoder_fault})"
+        t_now, clock_problem = self._clock()  # the rate step is measured on the clock as it reads now
+        if self.encoder_fault or t_now is None:
+            why = self.encoder_fault or clock_problem
+            target, where, t_now = self._held.copy(), f"at the last safe setpoint ({why})", self._t_sent
         else:
             target, where = self._enc_ok.copy(), "at the encoder positions, within the limits from the last safe setpoint"
-        cand, _, v = self._make_safe(target, max(t_s, self._t_sent))
+        cand, _, v = self._make_safe(target, max(t_now, self._t_sent))
         sent = self._deliver(cand, v)
         self.holding = True
         self.counts["watchdog"] += 1
