@@ -504,6 +504,7 @@ class TipEstimator:
         self.counts = EstimatorCounts()
         self.pose_cov = np.full((3, 3), np.nan)
         self._t: list[float] = []
+        self._q_enc_last = np.full(model.nseg, np.nan)  # the last accepted encoder reading (mm)
         self._m: list[np.ndarray] = []
         self._C: list[np.ndarray] = []
         self._Qe: list[np.ndarray] = []
@@ -625,9 +626,11 @@ class TipEstimator:
         t = float(encoder.t_s)
         if q_enc.shape != (self.model.nseg,) or not np.all(np.isfinite(q_enc)) or not math.isfinite(t):
             return None
-        if self._t and t == self._t[-1] and self._m:  # the same reading again (a real-time driver's read()
-            return self._m[-1], self._C[-1], self._Qe[-1]  # between two device readings): nothing new to predict
-        if self._t and t < self._t[-1]:
+        if self._t and t == self._t[-1] and self._m and np.array_equal(q_enc, self._q_enc_last):
+            # the same reading again (a real-time driver's read() between two device readings): nothing
+            # new to predict; the same stamp with another reading is bad input (below)
+            return self._m[-1], self._C[-1], self._Qe[-1]
+        if self._t and t <= self._t[-1]:
             return None
         # drive effects of the model's description (calibrated): drift, then the play operator
         q_t = q_enc + self._drive.drift_mm_s * t
@@ -676,6 +679,7 @@ class TipEstimator:
             C = np.zeros(7)
         self._s_prev = s.copy()
         self._t.append(t)
+        self._q_enc_last = q_enc.copy()
         self._m.append(m)
         self._q.append(q_drv)
         self._qt.append(q_t.copy())
