@@ -43,11 +43,14 @@ demo-hil: $(STAMP)
 	kill $$dev 2>/dev/null; wait $$dev 2>/dev/null; exit $$rc
 
 # The fast suite (slow-marked tests skipped); test-all runs every test.
+# Tests run on $(TEST_WORKERS) workers (pytest-xdist), one test file per worker at a time, so a
+# file's module fixtures (calibrated data sets, compiled models) are built once.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow" --durations=15
+	$(BIN)/python -m pytest -m "not slow" -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest --durations=15
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 # Regenerate the lock from the venv (after adding or upgrading a dependency in pyproject.toml
 # and installing it): every installed package except the project itself, exact versions.
