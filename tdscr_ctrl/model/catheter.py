@@ -19,6 +19,7 @@ Inputs and outputs of the Functions are SI: m, rad, N.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Literal
@@ -411,4 +412,7 @@ def build_model(desc: Description, variant: Variant = "improved") -> CatheterMod
     m = _MODELS.get(key)
     if m is None:
         m = _MODELS[key] = CatheterModel(desc, variant)
+    elif m.desc != desc:  # the same build, but the caller's description (its name and provenance)
+        m = copy.copy(m)
+        m.desc = desc
     return m
