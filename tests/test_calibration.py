@@ -79,12 +79,8 @@ PLANT_CASES = {
 }
 
 
-#: the cases of the search tests. `make test` runs the one-effect case; the two-effect cases (60-80 s
-#: each) and the tip load (its model is ~7x slower to evaluate) run in `make test-all`. Two library
-#: effects found beside a third, unknown one stay in the fast suite (test_calibration_unexplained.py).
-FAST_SEARCH_CASES = {"coupling"}
-SEARCH_CASES = [n if n in FAST_SEARCH_CASES else pytest.param(n, marks=pytest.mark.slow)
-                for n in PLANT_CASES if n != "none"]
+#: the cases of the search tests; the tip-load case (its model is ~7x slower to evaluate) only in `make test-all`
+SEARCH_CASES = [pytest.param(n, marks=pytest.mark.slow) if n == "tip_load" else n for n in PLANT_CASES if n != "none"]
 
 
 def _effects_toml(effects) -> str:
