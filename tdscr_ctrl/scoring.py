@@ -18,6 +18,7 @@ from .tasks.aortic_arch import ArchScorer, ArchTask
 from .tasks.path import PathTask, points_in_polygon, score_path
 from .tasks.rings import RingsScorer, RingsTask
 from .trajopt import TrajoptSettings
+from .verdict import task_targets
 
 #: the paper's operator result on the path (Fig. 10), printed beside ours
 PAPER_PATH_LINE = "paper (operator, Fig. 10): 78.2 % inside, outside MAE 1.15 mm, max 2.96 mm"
@@ -77,8 +78,6 @@ class PathScorer:
         t = np.asarray(run.t_s)[np.array([p == "follow" for p in run.phase], dtype=bool)]
         lines = [f"follow phase: {t.size} control steps, {float(t[-1] - t[0]):.1f} s"]
         lines += sc.lines()
-        from .verdict import task_targets  # the targets the verdict checks: the task file's or the kind's
-
         targets = ", ".join(f"{k} {v}" for k, v in task_targets("path", self.task.source).items())
         lines.append(f"{PAPER_PATH_LINE}; targets here (follow phase): {targets}")
         return lines
@@ -107,7 +106,10 @@ class PathScorer:
         ax[0].set_title(f"{self.task.name}: closed loop on the simulated plant")
         ax[1].plot(s, d, "r-", lw=0.8, label="distance to the centre line (mm)")
         ax[1].axhline(self.task.half_width_mm, color="k", ls="--", lw=0.8, label="corridor edge")
-        ax[1].axhline(0.5, color="tab:green", ls=":", lw=0.8, label="0.5 mm")
+        target = task_targets("path", self.task.source).get("centre_max_mm")  # e.g. "< 0.5"
+        if target:
+            limit_mm = float(target.lstrip("<>= "))
+            ax[1].axhline(limit_mm, color="tab:green", ls=":", lw=0.8, label=f"target: centre line {target} mm")
         ax2 = ax[1].twinx()
         ax2.plot(s, wrap_deg(tw[fol, 2] - href), color="tab:blue", lw=0.6, alpha=0.7)
         ax2.set_ylabel("heading error (deg)", color="tab:blue")
