@@ -295,7 +295,7 @@ def test_the_camera_shows_a_turn_inside_the_encoder_deadband(paper_model):
     assert back_at(err_off) >= t_enc
     assert back_at(err) <= 1.0 + (8 + 12) / RATE + 1e-9
     # and once the encoders move the new way, the flip stands (no second reversal of the model)
-    assert not est._early[0] and est._committed[0] == -1.0
+    assert not est.reversal_tracker.early[0] and est.reversal_tracker.committed[0] == -1.0
 
 
 def test_a_turn_is_looked_for_once_the_camera_has_measured_no_play(paper_model):
@@ -366,7 +366,7 @@ def test_no_turn_where_the_play_is_unknown(paper_model):
         est.step(EncoderState(0.0, (0.0, 0.0)), [])
         for k in range(1, 20):
             est.step(EncoderState(k / RATE, q), [])
-        assert list(est._turn_candidates(10 / RATE)) == expect
+        assert list(est.reversal_tracker.turn_candidates(10 / RATE)) == expect
 
 
 # ---- latency ---------------------------------------------------------------------------

@@ -1,0 +1,435 @@
+"""The tip estimator: the encoder-driven model fused with the (slow, late, noisy) camera.
+
+Data flow, one control step (:meth:`TipEstimator.step`)::
+
+    EncoderState ──drive effects, directions (reversals.py)──> tendon q, s ──model_pose.py──> model pose m_k
+                                                                                        │
+    CameraSample(s) ──camera frame -> base frame──> z at t_taken ──Mahalanobis gate──┐  │
+                                                                                     ▼  ▼
+                      anchor (filter state at the newest camera sample's t_taken) ──KF──> Estimate
+
+The equations, the noise settings and the reversal logic are in docs/estimation.md; the
+algebra in kalman.py, the step buffer in history.py, the noise adaptation in adaptation.py.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+
+from ..conventions import MM_PER_M, wrap_deg
+from ..errors import InputError
+from ..model import residual_map
+from ..model.catheter import CatheterModel
+from ..model.effects import DriveEffects, base_from_camera, play_step
+from ..signals import CameraSample, EncoderState, Estimate
+from . import kalman
+from .adaptation import NoiseAdaptation
+from .history import StepHistory
+from .kalman import Anchor, Measurement
+from .model_pose import PoseSolution, PoseSolver
+from .reversals import ReversalEvent, ReversalTracker
+from .settings import FLIP_FRACTIONS, FilterSettings
+from .subcount import SubcountFit
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A camera sample the filter did not use: why, and how far it was from the estimate."""
+
+    t_taken_s: float
+    t_arrival_s: float
+    reason: Literal["gate", "stale", "non-finite"]
+    mahalanobis2: float = float("nan")
+
+
+@dataclass
+class EstimatorCounts:
+    """Running totals of what happened to inputs (for reports and tests)."""
+
+    steps: int = 0
+    not_ok: int = 0
+    camera_used: int = 0
+    camera_rejected: int = 0
+    camera_dropouts: int = 0
+    reacquisitions: int = 0
+    out_of_order: int = 0
+    fk_fallbacks: int = 0
+    resets: int = 0
+
+
+class TipEstimator:
+    """Kalman filter of the tip pose from encoders (through the model) and camera samples.
+
+    ``model`` is the controller's model (never the plant's truth); ``p`` its parameter
+    vector (default ``model.p_nominal``; a calibrated vector after calibration). The
+    model's description supplies the drive effects (a calibrated backlash or drift is
+    applied to the encoder readings before the model); the camera frame comes from the
+    settings. ``compile``: the model's chain as compiled C (model_pose.py).
+
+    After each :meth:`step`: :attr:`pose_cov` is the 3x3 covariance of the returned pose
+    (mm^2, mm deg, deg^2), :attr:`rejected` lists every rejected camera sample
+    (:class:`Rejection`), :attr:`counts` holds the running totals and :attr:`noise_scale`
+    the adapted scale of the model-error random walk per axis (x, y, phi).
+    """
+
+    def __init__(self, model: CatheterModel, settings: FilterSettings, p: np.ndarray | None = None,
+                 compile: bool = True):
+        self.model = model
+        self.settings = settings
+        self.p = model.p_nominal if p is None else np.asarray(p, dtype=float).copy()
+        if self.p.shape != model.p_nominal.shape or not np.all(np.isfinite(self.p)):
+            raise InputError(f"parameter vector must be {model.p_nominal.size} finite numbers, got {p!r}")
+        self._drive = DriveEffects.of(model.desc)
+        self._has_backlash = bool(np.any(self._drive.backlash_mm > 0))
+        self._has_map = any(e.name == residual_map.NAME for e in model.desc.effects)
+        self._R = settings.R_camera
+        self._gate_d2 = settings.gate_d2
+        self._sb2 = np.square(np.asarray(settings.bias_sigma, dtype=float))
+        self._enc_var = settings.encoder_sigma_mm**2
+        self._rev2 = np.square(np.asarray(settings.reversal_sigma, dtype=float))
+        self._keep = float(settings.reversal_keep)
+        self._keep2 = self._keep**2
+        self._solver = PoseSolver(model, self.p, settings.fk_tolerance_mm / MM_PER_M, compile)
+        self._adapt = NoiseAdaptation(settings)
+        self._rev = ReversalTracker(model.nseg, settings, self._drive.backlash_mm)
+        self._fit = SubcountFit(settings.encoder_fit_steps, settings.encoder_sigma_mm * math.sqrt(12.0))
+        self._hist = StepHistory()
+        self.rejected: list[Rejection] = []
+        self.counts = EstimatorCounts()
+        self.pose_cov = np.full((3, 3), np.nan)
+        self._pending: list[CameraSample] = []
+        self._q_enc_last = np.full(model.nseg, np.nan)  # the last accepted encoder reading (mm)
+        self._s_prev: np.ndarray | None = None
+        self._tendon_prev: np.ndarray | None = None
+        self._sol: PoseSolution | None = None  # the model at the newest step (the next step's Newton start)
+        self._fk_key: tuple[np.ndarray, np.ndarray] | None = None  # (q_t, s) of self._sol's pose
+        self._J: np.ndarray | None = None
+        self._t_J = -math.inf
+        self._last: Estimate | None = None
+        self._anchors: list[Anchor] = []
+        self._streak: list[Measurement] = []
+
+    # ---- public --------------------------------------------------------------------
+    @property
+    def rejected_t_taken_s(self) -> tuple[float, ...]:
+        """``t_taken_s`` of every rejected camera sample so far (for the recorder)."""
+        return tuple(r.t_taken_s for r in self.rejected)
+
+    @property
+    def model_directions(self) -> np.ndarray | None:
+        """The friction directions the model uses now (+1 pulled, -1 released): the encoders'
+        (rule 8), except a tendon still sitting in an unknown play or turned by the camera
+        (None before the first reading)."""
+        return None if self._rev.committed is None else self._rev.committed.copy()
+
+    @property
+    def reversals(self) -> list[ReversalEvent]:
+        """Every reversal of a tendon whose play is unknown (and every turn the camera showed)."""
+        return self._rev.events
+
+    @property
+    def play_mm(self) -> np.ndarray:
+        """The play of each drive measured online: the mean over the camera-confirmed reversals (NaN: none yet)."""
+        return self._rev.play_mm
+
+    @property
+    def play_lower_mm(self) -> np.ndarray:
+        """The first engagement of each drive from rest: a lower bound of its play (NaN: none yet)."""
+        return self._rev.play_lower_mm
+
+    @property
+    def reversal_tracker(self) -> ReversalTracker:
+        """The per-tendon direction state machine (reversals.py)."""
+        return self._rev
+
+    @property
+    def noise_scale(self) -> np.ndarray:
+        """Current adapted scale of the model-error random walk (x, y, phi); 1 = as derived."""
+        return self._anchors[-1].lam.copy() if self._anchors else np.ones(3)
+
+    def step(self, encoder: EncoderState, camera: Sequence[CameraSample]) -> Estimate:
+        """Predict with this encoder reading, apply this step's camera samples at their
+        ``t_taken_s``, and return the estimate at ``encoder.t_s`` (mm, deg). Never raises
+        on bad data: ``ok=False`` then (see docs/estimation.md)."""
+        self.counts.steps += 1
+        if camera:
+            self._pending.extend(camera)
+        if not self._model_step(encoder):
+            return self._not_ok(encoder.t_s)
+        used = rejected = dropouts = 0
+        if self._pending:
+            pending, self._pending = self._pending, []
+            for smp in sorted(pending, key=lambda c: (c.t_taken_s, c.t_arrival_s)):
+                verdict = self._apply(smp)
+                if verdict == "pending":
+                    self._pending.append(smp)
+                elif verdict == "used":
+                    used += 1
+                elif verdict == "dropout":
+                    dropouts += 1
+                else:
+                    rejected += 1
+            self.counts.camera_used += used
+            self.counts.camera_rejected += rejected
+            self.counts.camera_dropouts += dropouts
+        m, C, Qe = self._hist.last  # (a confirmed reversal rewrites them)
+        pose, bias, cov = kalman.predict_pose(self._anchors[-1], m, C, Qe, self._keep)
+        if not (np.isfinite(pose).all() and np.isfinite(cov).all() and np.isfinite(bias).all()):
+            self.counts.resets += 1
+            self._anchors = [self._prior_anchor(self._hist.t[-1], m, C, Qe)]
+            self._streak = []
+            return self._not_ok(encoder.t_s)
+        self._trim()
+        self.pose_cov = cov
+        est = Estimate(
+            t_s=float(encoder.t_s),
+            pose=pose,
+            std=np.sqrt(np.diag(cov)),
+            model_pose=m.copy(),
+            bias=bias.copy(),
+            camera_used=used,
+            camera_rejected=rejected,
+            camera_dropouts=dropouts,
+            ok=True,
+        )
+        self._last = est
+        return est
+
+    # ---- model side ------------------------------------------------------------------
+    def _prior_anchor(self, t: float, m: np.ndarray, C: np.ndarray, Qe: np.ndarray) -> Anchor:
+        """The a-priori state: pose = model pose, model error 0 with the model's accuracy."""
+        x, P = kalman.prior(m, np.diag(self._sb2), Qe)
+        w0 = self._adapt.prior_weights(self._sb2, self._R)
+        return Anchor(t, C.copy(), x, P, np.ones(3), w0.copy(), w0.copy())
+
+    def _model_step(self, encoder: EncoderState) -> bool:
+        """Encoder reading -> (model pose, cumulative C, Q_e), appended to the history; False if unusable."""
+        q_enc = np.asarray(encoder.q_mm, dtype=float)
+        t = float(encoder.t_s)
+        if q_enc.shape != (self.model.nseg,) or not np.isfinite(q_enc).all() or not math.isfinite(t):
+            return False
+        hist = self._hist
+        if hist and t == hist.t[-1] and np.array_equal(q_enc, self._q_enc_last):
+            # the same reading again (a real-time driver's read() between two device readings): nothing
+            # new to predict; the same stamp with another reading is bad input (below)
+            return True
+        if hist and t <= hist.t[-1]:
+            return False
+        # drive effects of the model's description (calibrated): drift, then the play operator
+        q_t = q_enc + self._drive.drift_mm_s * t
+        if self._has_backlash:
+            prev = np.zeros_like(q_t) if self._tendon_prev is None else self._tendon_prev
+            q_t = play_step(prev, q_t, self._drive.backlash_mm)
+        q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
+        s, moving = self._rev.directions(q_drv, t)
+        sub, qvar = self._fit(q_enc, t)
+        q_t = self._rev.tendon(q_drv, sub)
+        key = self._fk_key
+        if key is None or not (np.array_equal(key[0], q_t) and np.array_equal(key[1], s)):
+            sol = self._solver.solve(q_t / MM_PER_M, s, self._sol)  # (nothing moved, a hold: the same pose)
+            self.counts.fk_fallbacks = self._solver.cold_solves
+            if sol is None:
+                return False
+            self._sol, self._fk_key = sol, (q_t.copy(), s.copy())
+        self._rev.record(q_drv, t, moving)
+        m = self._sol.pose
+        # Jacobian (mm/mm, deg/mm) for the quantisation noise, refreshed every jacobian_period_s
+        if self._J is None or t - self._t_J >= self.settings.jacobian_period_s:
+            J = self._sol.jacobian_mm()
+            if np.isfinite(J).all():
+                self._J, self._t_J = J, t
+        if self._J is None:
+            Qe = np.zeros((3, 3))
+        elif not self._fit.on or np.all(qvar == 1.0):
+            Qe = self._enc_var * (self._J @ self._J.T)
+        else:  # the sub-count fit of a moving encoder leaves a share of its quantisation variance
+            Qe = (self._J * (self._enc_var * qvar)) @ self._J.T
+        # model-error random walk: bias_sigma^2 per bias_travel_mm of tendon travel and per bias_time_s
+        if hist:
+            travel = float(np.sum(np.abs(q_t - self._tendon_prev)))
+            dt = t - hist.t[-1]
+            n_rev = int(np.count_nonzero(s != self._s_prev))
+            C = kalman.renewed(hist.C[-1], n_rev, self._keep2, self._rev2) if n_rev else hist.C[-1].copy()
+            C[:3] += self._sb2 * (travel / self.settings.bias_travel_mm + dt / self.settings.bias_time_s)
+        else:
+            C = np.zeros(7)
+        self._s_prev = s
+        self._q_enc_last = q_enc.copy()
+        hist.append(t, m, C, Qe, q_drv, q_t)
+        self._tendon_prev = q_t
+        if not self._anchors:  # first good reading: the prior is anchored here
+            self._anchors = [self._prior_anchor(t, m, C, Qe)]
+        return True
+
+    def _renewed(self, C: np.ndarray, reversals: int) -> np.ndarray:
+        return kalman.renewed(C, reversals, self._keep2, self._rev2)
+
+    def _pose(self, q_mm: np.ndarray, s: np.ndarray) -> np.ndarray | None:
+        """Model pose (mm, deg) at tendon positions ``q_mm`` with directions ``s`` (None: not placed),
+        Newton from the newest step's solution (which it leaves as it is)."""
+        sol = self._solver.solve(np.asarray(q_mm, dtype=float) / MM_PER_M, np.asarray(s, dtype=float), self._sol)
+        self.counts.fk_fallbacks = self._solver.cold_solves
+        return None if sol is None else sol.pose
+
+    def _recompute(self, t0: float, js: list, moved_on: bool) -> None:
+        """Buffered model poses after ``t0`` with the committed directions (tendons ``js`` just
+        flipped; ``moved_on``: they left a play and move on with the drive from where they sat),
+        with the model-error renewal of their reversals."""
+        hist, rev = self._hist, self._rev
+        s = rev.committed.copy()
+        sol = self._sol
+        for i in hist.since(t0):
+            q = hist.qt[i].copy()
+            if moved_on:
+                for j in js:
+                    q[j] = hist.q[i][j] + rev.offset[j]
+            got = self._solver.solve(q / MM_PER_M, s, sol)
+            self.counts.fk_fallbacks = self._solver.cold_solves
+            if got is not None:
+                sol = got
+                hist.m[i], hist.qt[i] = got.pose, q
+            hist.C[i] = self._renewed(hist.C[i], len(js))
+        if sol is not None and hist.since(t0):
+            self._sol = sol  # (the newest step's, recomputed: the next step's Newton start)
+        self._s_prev = s
+        self._fk_key = None
+
+    # ---- camera side -----------------------------------------------------------------
+    def _apply(self, smp: CameraSample) -> str:
+        if not smp.valid:
+            return "dropout"
+        zc = np.array([smp.x_mm, smp.y_mm, smp.phi_deg], dtype=float)
+        t, t_arr = float(smp.t_taken_s), float(smp.t_arrival_s)
+        hist, rev = self._hist, self._rev
+        if not (np.all(np.isfinite(zc)) and math.isfinite(t)):
+            self.rejected.append(Rejection(t, t_arr, "non-finite"))
+            return "rejected"
+        if t > hist.t[-1]:
+            return "pending"  # taken after the newest encoder reading: apply when the encoders cover it
+        k = bisect_right([a.t_s for a in self._anchors], t) - 1  # last anchor at or before t
+        later = [a.meas for a in self._anchors[k + 1 :]]
+        if t < hist.t[0] or k < 0 or any(mm is None for mm in later):
+            # older than the history, or before a re-acquisition: it cannot be applied exactly
+            self.rejected.append(Rejection(t, t_arr, "stale"))
+            return "rejected"
+        if self._has_map:  # the model's data-driven camera term (model/residual_map.py): what the camera adds
+            q_t = hist.lerp_q(hist.q, t)[None, :]
+            zc = zc - residual_map.correction(self.model.desc, q_t, self._s_prev[None, :], None, zc[None, :], warn=False)[0]
+        z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
+        m, C, Qe = hist.at(t)
+        meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)
+        waiting = rev.waiting
+        turning = rev.turn_candidates(t) if not later else ()
+        if not later and (np.any(waiting) or len(turning)):  # a flip the encoders do not show?
+            a = self._anchors[k]
+
+            def score(pose, Ch):  # squared Mahalanobis distance of the sample from a model pose
+                xh, Ph = kalman.transition(a, pose, Ch, Qe, self._keep)
+                return kalman.innovation(xh, Ph, Measurement(t, t_arr, z_base, self._R, pose, Ch, Qe))[2]
+
+            # a flip is made where it explains the sample better than "no flip" by the margin (the
+            # same covariance: a likelihood ratio), and the sample passes the gate under the
+            # flipped model with the renewal the flip brings (an outlier confirms nothing)
+            d2_none = score(m, C)
+            best = (d2_none - self.settings.reversal_confirm_d2, None, None)
+
+            def consider(pose, flips, kind, what):
+                nonlocal best
+                if pose is None:
+                    return
+                d2 = score(pose, C)
+                if d2 < best[0] and score(pose, self._renewed(C, flips)) <= self._gate_d2:
+                    best = (d2, kind, what)
+
+            if np.any(waiting):  # a tendon sits in its play: still?
+                for frac in FLIP_FRACTIONS:  # when did it leave the play, if it did?
+                    q_h, s_h, flips = rev.flip_hypothesis(hist, t, a.t_s, frac)
+                    consider(self._pose(q_h, s_h), len(flips), "play", flips)
+            if d2_none > self._gate_d2:  # a turn is looked for only where the model cannot explain the sample
+                for js in ([[j] for j in turning] + ([list(turning)] if len(turning) > 1 else [])):
+                    # the encoders do not show it yet
+                    consider(self._pose(hist.lerp_q(hist.qt, t), rev.turn_directions(js)), len(js), "turn", js)
+            if best[1] == "turn":
+                self._recompute(rev.turned(best[2], t, a.t_s), list(best[2]), moved_on=False)
+            elif best[1] == "play":
+                self._recompute(rev.confirm(best[2]), list(best[2]), moved_on=True)
+            if best[1] is not None:
+                m, C, Qe = hist.at(t)
+                meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)
+        if later:
+            self.counts.out_of_order += 1
+        new = self._update(self._anchors[k], meas, gate=True)
+        if new is None:
+            if not later:
+                self._maybe_reacquire(meas)
+            return "rejected"
+        self._streak = []
+        anchors = self._anchors[: k + 1] + [new]
+        for mm in later:  # re-apply the samples taken after this one (each was accepted once)
+            anchors.append(self._update(anchors[-1], mm, gate=False))
+        self._anchors = anchors
+        return "used"
+
+    def _update(self, a: Anchor, meas: Measurement, gate: bool) -> Anchor | None:
+        """Transition from anchor ``a`` to the sample, gate, update, adapt: the new anchor (None: rejected)."""
+        x, P = kalman.transition(a, meas.m, meas.C, meas.Qe, self._keep)
+        z, y, d2 = kalman.innovation(x, P, meas)
+        if gate and d2 > self._gate_d2:
+            self.rejected.append(Rejection(meas.t_s, meas.t_arrival_s, "gate", d2))
+            return None
+        x, P = kalman.update(x, P, z, meas.R)
+        lam, num, den = self._adapt(a, meas, y)
+        return Anchor(meas.t_s, meas.C, x, P, lam, num, den, meas)
+
+    def _maybe_reacquire(self, meas: Measurement) -> None:
+        """After ``reacquire_after`` consecutive rejections that agree with each other, the
+        model error has jumped: restart the bias from the newest sample (covariance R + Q_e)."""
+        self._streak.append(meas)
+        n = self.settings.reacquire_after
+        if len(self._streak) < n:
+            return
+        last = self._streak[-1]
+        a = self._anchors[-1]
+        for prev in self._streak[-n:-1]:
+            d = last.z - last.m - (prev.z - prev.m)
+            d[2] = float(wrap_deg(d[2]))
+            S = last.R + prev.R + last.Qe + prev.Qe + np.diag(kalman.bias_noise(prev.C, last.C, np.maximum(a.lam, 1.0), self._keep)[1])
+            if float(d @ np.linalg.solve(S, d)) > self._gate_d2:
+                self._streak = self._streak[-(n - 1):]
+                return
+        x, P = kalman.reacquired(last.z, last.m, last.R + last.Qe)
+        # the jump is evidence that the model error moves faster than lam says: it enters the
+        # noise adaptation (clipped, as every innovation)
+        xp, _ = kalman.transition(a, last.m, last.C, last.Qe, self._keep)
+        y = last.z - xp[:3]
+        y[2] = float(wrap_deg(y[2]))
+        lam, num, den = self._adapt(a, last, y)
+        self._anchors.append(Anchor(last.t_s, last.C, x, P, lam, num, den))
+        self.counts.reacquisitions += 1
+        self._streak = []
+
+    # ---- housekeeping ----------------------------------------------------------------
+    def _trim(self) -> None:
+        t_min = self._hist.t[-1] - self.settings.history_s
+        self._hist.trim(t_min)
+        if len(self._anchors) > 1 and self._anchors[1].t_s <= t_min:
+            k = bisect_right([a.t_s for a in self._anchors], t_min) - 1
+            del self._anchors[:k]
+
+    def _not_ok(self, t_s: float) -> Estimate:
+        self.counts.not_ok += 1
+        last = self._last
+        nan3 = np.full(3, np.nan)
+        return Estimate(
+            t_s=float(t_s) if math.isfinite(t_s) else float("nan"),
+            pose=nan3.copy() if last is None else last.pose.copy(),
+            std=nan3.copy() if last is None else last.std.copy(),
+            model_pose=nan3.copy() if last is None else last.model_pose.copy(),
+            bias=nan3.copy() if last is None else last.bias.copy(),
+            ok=False,
+        )

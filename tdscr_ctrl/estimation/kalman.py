@@ -1,0 +1,135 @@
+"""The filter's algebra: state, anchors and the exact multi-step transition (filterpy's
+``predict``/``update``, Joseph form), with a closed-form prediction of the pose for the
+per-step estimate.
+
+State ``s = [x, y, phi, b_x, b_y, b_phi]`` (mm, mm, deg): the tip pose and the model error
+``b``. ``F = [[0, I], [0, I]]`` is idempotent and the process noise adds up, so the
+transition from any instant to any later one is a single step with the model-error variance
+accumulated in between (docs/estimation.md, "Latency: exact, in closed form").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
+
+from ..conventions import wrap_deg
+
+_Z3 = np.zeros((3, 3))
+_I3 = np.eye(3)
+F = np.block([[_Z3, _I3], [_Z3, _I3]])  # pose_j = m_j + b_i (+ noise); b_j = b_i (+ noise)
+_B = np.eye(6)
+H = np.hstack([_I3, _Z3])
+_ZERO3 = np.zeros(3)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """A camera sample ready to apply: base-frame pose, its noise, and the model at t_taken."""
+
+    t_s: float
+    t_arrival_s: float
+    z: np.ndarray  # (3,) base frame
+    R: np.ndarray  # (3, 3)
+    m: np.ndarray  # (3,) model pose at t_taken
+    C: np.ndarray  # (7,) at t_taken: discounted cumulative model-error variance, random walk (3) and
+    # reversal renewals (3), and the number of reversals so far (see bias_noise)
+    Qe: np.ndarray  # (3, 3) model-pose noise at t_taken
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """Filter state at the t_taken of an applied sample (or at the start / a re-acquisition).
+
+    ``lam`` scales the bias random walk per axis (noise adaptation); ``num``/``den`` are the
+    running sums it is the ratio of.
+    """
+
+    t_s: float
+    C: np.ndarray  # (7,) as Measurement.C
+    x: np.ndarray  # (6,)
+    P: np.ndarray  # (6, 6)
+    lam: np.ndarray  # (3,)
+    num: np.ndarray  # (3,)
+    den: np.ndarray  # (3,)
+    meas: Measurement | None = None  # the sample that produced it (None: start or re-acquisition)
+
+
+def decay(Ca: np.ndarray, Cb: np.ndarray, keep: float) -> float:
+    """Factor by which the model error is kept from Ca to Cb: keep ** (reversals in between)."""
+    n = Cb[6] - Ca[6]
+    return 1.0 if n == 0 else keep**n
+
+
+def bias_noise(Ca: np.ndarray, Cb: np.ndarray, lam: np.ndarray, keep: float) -> tuple[float, np.ndarray]:
+    """(decay, diagonal of the model-error noise) accumulated from Ca to Cb (C = [D_rw, D_rev, N])."""
+    f = decay(Ca, Cb, keep)
+    return f, lam * (Cb[:3] - f * f * Ca[:3]) + (Cb[3:6] - f * f * Ca[3:6])
+
+
+def renewed(C: np.ndarray, reversals: int, keep2: float, rev2: np.ndarray) -> np.ndarray:
+    """Cumulative model-error variance C after ``reversals`` tendon reversals: each keeps the
+    share ``keep2 = reversal_keep^2`` of the model error's variance and renews it by ``rev2``."""
+    C = C.copy()
+    for _ in range(reversals):
+        C[:6] *= keep2
+        C[3:6] += rev2
+        C[6] += 1.0
+    return C
+
+
+def transition(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact multi-step prediction from an anchor to an instant with model pose m, cumulative C."""
+    f, q = bias_noise(a.C, C, a.lam, keep)
+    dC = np.diag(q)
+    Q = np.empty((6, 6))
+    Q[:3, :3] = dC + Qe
+    Q[:3, 3:] = Q[3:, :3] = Q[3:, 3:] = dC
+    Fa = F if f == 1.0 else f * F
+    x, P = kf_predict(a.x, a.P, F=Fa, Q=Q, u=np.concatenate([m, _ZERO3]), B=_B)
+    return x, 0.5 * (P + P.T)
+
+
+def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pose part of :func:`transition` in closed form (the estimate of every control step):
+    (pose, bias, pose covariance). With ``F = f [[0, I], [0, I]]``: pose = m + f b,
+    bias = f b, cov = f^2 P_bb + dC + Q_e."""
+    f, q = bias_noise(a.C, C, a.lam, keep)
+    b = a.x[3:] if f == 1.0 else f * a.x[3:]
+    Pbb = a.P[3:, 3:]
+    cov = (Pbb if f == 1.0 else (f * f) * Pbb) + Qe
+    cov = 0.5 * (cov + cov.T)
+    cov[0, 0] += q[0]
+    cov[1, 1] += q[1]
+    cov[2, 2] += q[2]
+    return m + b, b, cov
+
+
+def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndarray, np.ndarray, float]:
+    """Heading-unwrapped measurement, its innovation, squared Mahalanobis distance."""
+    z = meas.z.copy()
+    z[2] = x[2] + float(wrap_deg(z[2] - x[2]))  # the camera may wrap phi to [-180, 180)
+    y = z - x[:3]
+    d2 = float(y @ np.linalg.solve(P[:3, :3] + meas.R, y))
+    return z, y, d2
+
+
+def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman update with a camera pose ``z`` (filterpy, Joseph form), symmetrised."""
+    x, P = kf_update(x, P, z, R, H)
+    return x, 0.5 * (P + P.T)
+
+
+def reacquired(z: np.ndarray, m: np.ndarray, Pb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A restart on a camera pose ``z`` (model pose ``m``): pose z, model error ``z - m``, both with
+    covariance ``Pb`` (they are one and the same uncertainty)."""
+    return np.concatenate([z, z - m]), np.block([[Pb, Pb], [Pb, Pb]])
+
+
+def prior(m: np.ndarray, Sb: np.ndarray, Qe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The a-priori state: pose = model pose, model error 0 with covariance ``Sb``."""
+    return np.concatenate([m, _ZERO3]), np.block([[Sb + Qe, Sb], [Sb, Sb]])

@@ -1,0 +1,160 @@
+"""The model's tip pose at an encoder reading, fast: Newton on ``q(tau) = q`` carried over the
+control steps, one compiled evaluation of ``model.jac_tau`` per moving step.
+
+The catheter moves a little per control step, so the first-cell angles ``tau`` of the last
+step are a Newton start one step away from the solution. One Newton step from there (the
+Jacobian ``dq/dtau`` is the last evaluation's) and one evaluation of the chain with its
+Jacobians at the new ``tau`` leave a residual ``r = q - q(tau)`` quadratic in the step; the
+pose is then corrected to first order, ``pose(tau) + dpose/dtau (dq/dtau)^-1 r``, whose error
+is of the order ``|r|^3 / |r_prev|^2`` (the quadratic convergence measured on the step just
+taken). The next step starts from there: a Newton iteration spread over the control steps.
+A reading the carried ``tau`` does not reach within ``NEWTON_STEPS`` is solved from scratch
+(``model.fk``). Descriptions with a tip load (whose chain ``jac_tau`` does not hold) use the
+model's ``fk_warm``/``fk`` instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..conventions import DEG_PER_RAD, MM_PER_M
+from ..ik.compiled import compile_function
+from ..model.catheter import CatheterModel
+
+#: Newton steps from the carried solution before a reading is solved from scratch
+NEWTON_STEPS = 4
+
+
+@dataclass(frozen=True)
+class PoseSolution:
+    """The model at a tendon reading ``q_m`` (m) with directions ``s``: the pose (m, m, rad), its
+    Jacobian ``dpose/dq`` (mm/mm, deg/mm), and the evaluation point it was corrected from
+    (``tau``, ``q(tau)``, the Jacobians there) for the next reading's Newton start."""
+
+    q_m: np.ndarray
+    s: np.ndarray
+    pose_si: np.ndarray  # (3,) corrected to q_m
+    tau: np.ndarray
+    q_tau: np.ndarray
+    Jp: np.ndarray  # (3, nseg) dpose/dtau at tau
+    Jq_inv: np.ndarray  # (nseg, nseg) (dq/dtau)^-1 at tau
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Pose in mm, mm, deg."""
+        p = self.pose_si
+        return np.array([p[0] * MM_PER_M, p[1] * MM_PER_M, p[2] * DEG_PER_RAD])
+
+    def jacobian_mm(self) -> np.ndarray:
+        """dpose/dq (mm/mm, deg/mm) at the evaluation point."""
+        J = self.Jp @ self.Jq_inv
+        J[2] *= DEG_PER_RAD / MM_PER_M
+        return J
+
+
+def _inverse(A: np.ndarray) -> np.ndarray:
+    """Inverse of a small square matrix (closed form for 2x2; NaN where singular)."""
+    if A.shape == (2, 2):
+        a, b, c, d = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+        det = a * d - b * c
+        if det == 0.0:
+            return np.full((2, 2), np.nan)
+        return np.array([[d, -b], [-c, a]]) / det
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.full(A.shape, np.nan)
+
+
+class PoseSolver:
+    """Tip pose of ``model`` (parameters ``p``) at tendon readings, warm-started (module docstring).
+
+    ``tol_m``: the accepted error of the pose's tendon residual (m). ``compile``: the chain as
+    compiled C (cached; the CasADi VM without a compiler or with TDSCR_NO_COMPILE).
+    ``cold_solves`` counts the readings solved from scratch.
+    """
+
+    def __init__(self, model: CatheterModel, p: np.ndarray, tol_m: float, compile: bool = True):
+        self.model, self.p, self.tol_m = model, p, float(tol_m)
+        self._fn = None if model.has_tip_load else compile_function(
+            model.jac_tau, purpose=f"the estimator's model ({model.desc.name}/{model.variant})", enabled=compile)
+        self.cold_solves = 0
+        f = model.jac_tau
+        self._nz = [f.sparsity_out(i).get_triplet() for i in range(4)]  # (rows, cols) of the nonzeros
+
+    def _dense(self, i: int, v: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """Output ``i`` of jac_tau as a dense array (the compiled call gives its nonzeros only)."""
+        if v.size == shape[0] * shape[1]:
+            return v.reshape(shape, order="F").copy()
+        out = np.zeros(shape)
+        rows, cols = self._nz[i]
+        out[rows, cols] = v
+        return out
+
+    def _eval(self, tau: np.ndarray, s: np.ndarray, q_m: np.ndarray) -> tuple[PoseSolution, float]:
+        out = self._fn(tau, s, self.p)  # (the output buffers are reused: copied below)
+        n = q_m.size
+        pose, q = self._dense(0, out[0], (3, 1))[:, 0], self._dense(1, out[1], (n, 1))[:, 0]
+        Jp, Jq = self._dense(2, out[2], (3, n)), self._dense(3, out[3], (n, n))
+        Jqi = _inverse(Jq)
+        r = q_m - q
+        pose_c = pose + Jp @ (Jqi @ r)
+        sol = PoseSolution(q_m, s, pose_c, tau, q, Jp, Jqi)
+        return sol, float(np.max(np.abs(r)))
+
+    def _converged(self, r: float, r_prev: float) -> bool:
+        # the corrected pose's error ~ |r|^3 / |r_prev|^2 once in the quadratic regime
+        return r <= self.tol_m or (r <= 0.1 * r_prev and r**3 <= self.tol_m * r_prev**2)
+
+    def solve(self, q_m: np.ndarray, s: np.ndarray, warm: PoseSolution | None) -> PoseSolution | None:
+        """The model at ``q_m`` (m), directions ``s``, Newton from ``warm`` (None: from scratch).
+        None when the model cannot place the reading."""
+        if self._fn is None:
+            return self._solve_fk(q_m, s, warm)
+        sol = None
+        if warm is not None:
+            tau, q_tau, Jqi = warm.tau, warm.q_tau, warm.Jq_inv
+            if not np.array_equal(warm.s, s):  # other friction directions: the chain at the carried tau first
+                sol, _ = self._eval(tau, s, q_m)
+                tau, q_tau, Jqi = sol.tau, sol.q_tau, sol.Jq_inv
+            r_prev = float(np.max(np.abs(q_m - q_tau)))
+            if r_prev <= self.tol_m and sol is not None:
+                return sol if self._ok(sol) else None
+            for _ in range(NEWTON_STEPS):
+                tau = tau + Jqi @ (q_m - q_tau)
+                sol, r = self._eval(tau, s, q_m)
+                if not np.all(np.isfinite(sol.pose_si)):
+                    break
+                if self._converged(r, r_prev):
+                    return sol
+                tau, q_tau, Jqi, r_prev = sol.tau, sol.q_tau, sol.Jq_inv, r
+        self.cold_solves += 1
+        out = self.model.fk(q_m, s, self.p)
+        tau = np.asarray(out[2], dtype=float).ravel()
+        if not np.all(np.isfinite(tau)) or not np.all(np.abs(np.asarray(out[4])) <= self.tol_m):
+            return None
+        sol, _ = self._eval(tau, s, q_m)
+        return sol if self._ok(sol) else None
+
+    @staticmethod
+    def _ok(sol: PoseSolution) -> bool:
+        return bool(np.all(np.isfinite(sol.pose_si)) and np.all(np.isfinite(sol.tau)))
+
+    def _solve_fk(self, q_m: np.ndarray, s: np.ndarray, warm: PoseSolution | None) -> PoseSolution | None:
+        """With a tip load: the model's own warm-started inversion, cold when it does not converge."""
+        out = None
+        if warm is not None:
+            out = self.model.fk_warm(q_m, s, self.p, warm.tau)
+            if not np.all(np.abs(np.asarray(out[4])) <= self.tol_m):
+                out = None
+        if out is None:
+            self.cold_solves += 1
+            out = self.model.fk(q_m, s, self.p)
+            if not np.all(np.abs(np.asarray(out[4])) <= self.tol_m):
+                return None
+        pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
+        jt = self.model.jac_tau(tau, s, self.p)
+        sol = PoseSolution(q_m, s, pose, tau, np.asarray(jt[1]).ravel(), np.asarray(jt[2]), _inverse(np.asarray(jt[3])))
+        return sol if self._ok(sol) else None

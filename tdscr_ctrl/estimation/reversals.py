@@ -1,0 +1,224 @@
+"""Per-tendon friction directions of the estimator's model: rule 8 with the encoders'
+deadband, a reversal whose drive play is unknown held in the play until the camera (or the
+travel) confirms it, the play measured online, and turns inside the deadband
+(docs/estimation.md, "Reversals with an unknown play").
+
+:class:`ReversalTracker` is the state machine; it proposes hypotheses (directions and tendon
+positions) and the estimator scores them with the camera."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ..conventions import DirectionTracker
+from ..errors import InputError
+from .history import StepHistory
+from .settings import TURN_PLAY_FREE, FilterSettings
+
+
+@dataclass(frozen=True)
+class ReversalEvent:
+    """A tendon reversal whose drive play is unknown: the encoders reversed at ``t_detected_s``,
+    the model's friction flipped at ``t_made_s`` after ``travel_mm`` of travel back (an
+    online measurement of the play), ``how``: "camera" (the camera favoured the flipped
+    model), "travel" (REVERSAL_PLAY_MAX_MM reached), "back" (the tendon turned back first) or
+    "turn" (the camera showed the friction flipped while the encoders still stood at the turn:
+    a drive without play that turned inside the direction deadband; ``t_detected_s`` is then
+    the encoders' last recorded motion) or "unturn" (the camera took such a turn back).
+    ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
+    somewhere inside its play: its travel is not the play and is not learned as such."""
+
+    tendon: int
+    t_detected_s: float
+    t_made_s: float
+    travel_mm: float
+    how: Literal["camera", "travel", "back", "turn", "unturn"]
+    from_rest: bool = False
+
+
+class ReversalTracker:
+    """The friction directions the model uses (``committed``) and the tendon positions it uses.
+
+    ``backlash_mm``: the calibrated play of each drive in the model's description (a tendon with
+    one is never tested for a turn inside the deadband: the play operator times its flips).
+    """
+
+    def __init__(self, nseg: int, settings: FilterSettings, backlash_mm: np.ndarray):
+        self.settings = settings
+        self.tracker = DirectionTracker(nseg, settings.direction_deadband_mm)
+        pm = np.asarray(settings.reversal_play_max_mm, dtype=float)
+        if pm.size not in (0, nseg):
+            raise InputError(f"FilterSettings.reversal_play_max_mm needs 0 or {nseg} values, got {pm.size}")
+        self.play_max = pm if pm.size else np.zeros(nseg)
+        self.committed: np.ndarray | None = None  # the directions the model uses (rule 8, confirmed)
+        self.offset = np.zeros(nseg)  # tendon = drive + offset (the play taken up at made reversals)
+        self.rev_q0 = np.full(nseg, np.nan)  # tendon where an unconfirmed reversal began (it sits there)
+        self.rev_d0 = np.full(nseg, np.nan)  # drive position there
+        self.rev_t0 = np.full(nseg, np.nan)
+        self.play_mm = np.full(nseg, np.nan)  # the play of each drive: mean of the camera-measured reversals
+        self.play_lower_mm = np.full(nseg, np.nan)  # the first engagement from rest: a lower bound
+        self.plays: list[list[float]] = [[] for _ in range(nseg)]
+        self.moved = np.zeros(nseg, dtype=bool)  # the drive has left the straight catheter
+        self.rev_rest = np.zeros(nseg, dtype=bool)  # the waiting reversal is the first motion from rest
+        self.t_moved = np.full(nseg, -math.inf)  # each drive's last motion the rule-8 tracker recorded
+        self.early = np.zeros(nseg, dtype=bool)  # flipped by the camera, the encoders still at the turn
+        self.turn_ok = (np.asarray(backlash_mm) <= 0) & (settings.turn_window_s > 0)
+        self.events: list[ReversalEvent] = []
+
+    # ---- every step ----------------------------------------------------------------
+    @property
+    def waiting(self) -> np.ndarray:
+        """Which tendons sit in an unconfirmed play."""
+        return ~np.isnan(self.rev_q0)
+
+    def directions(self, q_drv: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(the directions the model uses at the drive positions ``q_drv``, the tracker's motion test)."""
+        moving = self.tracker.moving(q_drv)  # (the tracker does not change before record() below)
+        s_enc = self.tracker.peek(q_drv)
+        return self._used_directions(s_enc, q_drv, t, moving), moving
+
+    def tendon(self, q_drv: np.ndarray, sub: np.ndarray) -> np.ndarray:
+        """The tendon positions the model uses: where a waiting tendon turned, else the drive
+        plus the play taken up plus the sub-count reading ``sub``."""
+        return np.where(self.waiting, self.rev_q0, q_drv + self.offset + sub)
+
+    def record(self, q_drv: np.ndarray, t: float, moving: np.ndarray) -> None:
+        """The step is accepted: the rule-8 tracker records its motion."""
+        self.t_moved[moving] = t
+        self.tracker.update(q_drv)
+        self.moved |= np.abs(q_drv) > self.tracker.deadband_mm
+
+    def _used_directions(self, s_enc: np.ndarray, q_drv: np.ndarray, t: float, moving: np.ndarray) -> np.ndarray:
+        """The encoders' directions (rule 8), except that a tendon with an unknown drive play
+        (``reversal_play_max_mm`` > 0) is taken to sit in its play after a reversal (old
+        direction, where it turned: the tip does not move) until the camera shows it moving
+        back with the flipped friction, or the drive has moved back the play measured at its
+        last reversal (or ``reversal_play_max_mm``)."""
+        if self.committed is None:
+            self.committed = s_enc.copy()
+        for j in range(s_enc.size):
+            if self.early[j]:  # flipped by the camera at a turn inside the deadband (:meth:`turned`)
+                if s_enc[j] == self.committed[j]:  # the drive now moves the new way, as the camera said
+                    self.early[j] = False
+                elif moving[j]:  # it moved on the old way
+                    self.early[j] = False
+                    self.committed[j] = s_enc[j]
+                continue
+            if s_enc[j] == self.committed[j]:
+                if not math.isnan(self.rev_q0[j]):  # turned back inside the play
+                    self.events.append(ReversalEvent(j + 1, float(self.rev_t0[j]), t,
+                                                     abs(float(q_drv[j] - self.rev_d0[j])), "back",
+                                                     bool(self.rev_rest[j])))
+                    self.offset[j] = self.rev_q0[j] - q_drv[j]
+                    self._end_wait(j)
+                continue
+            if self.play_max[j] <= 0:
+                self.committed[j] = s_enc[j]
+                continue
+            if math.isnan(self.rev_q0[j]):
+                d0 = self.tracker.ref_mm[j]  # where the drive last moved the old way
+                self.rev_d0[j], self.rev_q0[j], self.rev_t0[j] = d0, d0 + self.offset[j], t
+                self.rev_rest[j] = not self.moved[j]
+            if abs(q_drv[j] - self.rev_d0[j]) >= self.play_limit(j):
+                self.made(j, t, float(q_drv[j]), "travel", s_enc[j])
+        return self.committed.copy()
+
+    def made(self, j: int, t: float, q_drv_j: float, how: str, direction: float | None = None) -> None:
+        """Tendon ``j`` leaves its play at ``t`` with the drive at ``q_drv_j``: the model's friction
+        flips, the tendon moves on from where it sat, the play travelled is measured."""
+        back = float(self.rev_d0[j]) - q_drv_j  # signed travel of the drive since the turn
+        travel = abs(back)
+        if how == "travel" and self.play_limit(j) < self.play_max[j]:  # the expected play, not the detection lag
+            back = math.copysign(min(travel, self.play_limit(j)), back)
+        self.committed[j] = self.tracker.dirs[j] if direction is None else direction
+        self.offset[j] = self.rev_q0[j] - self.rev_d0[j] + back  # the tendon moves on from where it sat
+        rest = bool(self.rev_rest[j])
+        if how == "camera":
+            # a real reversal measures the play (averaged over them); the first motion from rest only
+            # bounds it from below (the drive started inside it) and stands in until a real one
+            if not rest:
+                self.plays[j].append(travel)
+                self.play_mm[j] = float(np.mean(self.plays[j]))
+            else:
+                self.play_lower_mm[j] = travel
+                if not self.plays[j]:
+                    self.play_mm[j] = travel  # stands in for the play until a real reversal measures it
+        self.events.append(ReversalEvent(j + 1, float(self.rev_t0[j]), float(t), travel, how, rest))  # type: ignore[arg-type]
+        self._end_wait(j)
+
+    def _end_wait(self, j: int) -> None:
+        self.rev_q0[j] = self.rev_d0[j] = self.rev_t0[j] = np.nan
+
+    def play_limit(self, j: int) -> float:
+        """Drive travel after which an unconfirmed reversal of tendon ``j`` is made (mm): the
+        measured play (the mean over real reversals; before any, the first engagement from
+        rest stands in), else the bound ``reversal_play_max_mm``."""
+        if math.isfinite(self.play_mm[j]):
+            return min(float(self.play_mm[j]), float(self.play_max[j]))
+        return float(self.play_max[j])
+
+    # ---- hypotheses the camera decides --------------------------------------------------
+    def flip_hypothesis(self, hist: StepHistory, t: float, t_prev: float, frac: float
+                        ) -> tuple[np.ndarray, np.ndarray, dict]:
+        """The waiting tendons taken to have left their play at the fraction ``frac`` of the way
+        from the previous camera sample ``t_prev`` (or the turn, if later) to ``t``: (tendon
+        positions, directions) of the model at ``t`` (flipped friction, each tendon moved on from
+        where it sat) and, per tendon, (t_flip, drive at t_flip)."""
+        pend = np.flatnonzero(self.waiting)
+        q = hist.lerp_q(hist.qt, t).copy()
+        q_now = hist.lerp_q(hist.q, t)
+        s = self.committed.copy()
+        flips = {}
+        for j in pend:
+            a = max(t_prev, float(self.rev_t0[j]))
+            t_f = a + frac * (t - a)
+            d_f = float(hist.lerp_q(hist.q, t_f)[j]) if t_f > self.rev_t0[j] else float(self.rev_d0[j])
+            q[j] = self.rev_q0[j] + (q_now[j] - d_f)
+            s[j] = self.tracker.dirs[j]
+            flips[int(j)] = (t_f, d_f)
+        return q, s, flips
+
+    def confirm(self, flips: dict) -> float:
+        """The camera saw the waiting tendons moving back: each left its play at its ``t_flip``.
+        Returns the earliest flip (the buffered model poses from then on are to be recomputed)."""
+        for j, (t_f, d_f) in flips.items():
+            self.made(j, t_f, d_f, "camera")
+        return min(t_f for t_f, _ in flips.values())
+
+    def turn_candidates(self, t: float) -> np.ndarray:
+        """Tendons that may have turned inside the direction deadband by ``t``: no calibrated play,
+        and a play measured by the camera at real reversals of at most TURN_PLAY_FREE deadbands
+        (a drive of unknown play may well have one: a turn there is not looked for), not
+        waiting in a play, and stopped (no recorded motion since) less than ``turn_window_s``
+        before ``t``; or turned by the camera already (then the camera may turn it back)."""
+        since = t - self.t_moved
+        # (play_max 0: the settings say none; play_mm is the mean over the real reversals in plays)
+        free = np.array([pm <= 0 or (bool(p) and float(play) <= TURN_PLAY_FREE * self.tracker.deadband_mm)
+                         for pm, p, play in zip(self.play_max, self.plays, self.play_mm)])
+        ok = self.turn_ok & free & self.moved & np.isnan(self.rev_q0) & (since > 0)
+        return np.flatnonzero(ok & ((since <= self.settings.turn_window_s) | self.early))
+
+    def turn_directions(self, js) -> np.ndarray:
+        """The model's directions with the tendons ``js`` turned (friction flipped)."""
+        s = self.committed.copy()
+        s[list(js)] *= -1.0
+        return s
+
+    def turned(self, js, t: float, t_prev: float) -> float:
+        """The camera saw the tendons ``js`` turned while their encoders stand at the turn: their
+        friction flips halfway between the later of (last recorded motion, previous sample) and
+        ``t``. Returns the earliest flip (the buffered poses from then on are to be recomputed)."""
+        t0 = math.inf
+        for j in js:
+            a = max(t_prev, float(self.t_moved[j]))
+            t_f = a + 0.5 * (t - a)
+            t0 = min(t0, t_f)
+            self.committed[j] = -self.committed[j]
+            self.early[j] = not self.early[j]  # (a turn the camera takes back: the encoders' direction again)
+            self.events.append(ReversalEvent(int(j) + 1, float(self.t_moved[j]), t_f, 0.0,
+                                             "turn" if self.early[j] else "unturn"))
+        return t0
