@@ -32,6 +32,7 @@ from .conventions import DirectionTracker
 from .errors import InputError
 from .mpc import MPC, ControlStep
 from .paths import DEFAULT_PLANT
+from .sensor_spec import believed_sensors
 from .signals import Estimate, Setpoint, SolverStats, StepRecord
 
 #: direction deadband of the controller's own tracker (as the estimator's: 1.5 encoder counts of 1 um)
@@ -63,6 +64,7 @@ class LoopRun:
     est_ok: list = field(default_factory=list)
     truth_world: list = field(default_factory=list)
     truth_rot_ins: list = field(default_factory=list)
+    t_ref_s: list = field(default_factory=list)  # the reference's time at each step (ref_world, phase: sampled at it)
     u_sent: list = field(default_factory=list)
     u_meas: list = field(default_factory=list)
     status: list = field(default_factory=list)
@@ -222,7 +224,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
             speed = supervisor.step(t, est, u_meas[:2], err, dt, trajectory.phase_at(tau))
             for a in supervisor.take_alarms():
                 monitor.alarm(a)
-        hold = monitor.hold_reason()  # a deadline streak or a device fault
+        hold = mon_hold = monitor.hold_reason()  # a deadline streak or a device fault (the monitor raises its alarm)
         if hold is None and getattr(actuator, "encoder_fault", ""):
             hold = "safety: encoders not trusted"  # the safety layer refuses to move on them anyway
         if est.ok and hold is None:  # control
@@ -241,7 +243,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if stop is not None and stop.requested:
             run.stopped = stop.signal_name
             monitor.alarm(f"stop: {stop.signal_name}; the catheter holds and the recording is closed")
-        _alarm_onsets(monitor, ctrl.status, actuator.last_report, onsets, t)
+        _alarm_onsets(monitor, "solved" if mon_hold else ctrl.status, actuator.last_report, onsets, t)
         rejected = tuple(r.t_taken_s for r in getattr(estimator, "rejected", ())[n_rejected:])
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
@@ -253,11 +255,14 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
             break
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             w = time.perf_counter() - wall0
-            progress(f"  t = {t:6.1f} s / {T:.1f} s  ({run.phase[-1]})  wall {w:.1f} s, "
+            progress(f"  t = {t:6.1f} s / {T:.1f} s  ({trajectory.phase_at(tau)})  wall {w:.1f} s, "
                      f"ETA {w * (T - t) / max(t, dt):.0f} s")
         actuator.wait_until(t0 + t + dt)  # time runs on to the next step
     run.wall_s = time.perf_counter() - wall0
     run.timing = monitor.summary()
+    t_ref = np.asarray(run.t_ref_s, dtype=float)  # the reference of every step, sampled once the run is over
+    run.ref_world = list(sample(t_ref)[0]) if t_ref.size else []
+    run.phase = list(trajectory.phases_at(t_ref))
     return run.freeze()
 
 
@@ -281,22 +286,20 @@ def _alarm_onsets(monitor, status: str, rep, onsets: dict, t_s: float) -> None:
 
 def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, rep, truth, score, rejected,
             settings: LoopSettings, sample, monitor=None, t_ref=None) -> None:
-    """Score the truth (simulation only), append to the run, hand the step to the recorder
-    (``t_ref``: the reference's time at this step, when a supervisor slowed it; default ``t``)."""
+    """Append to the run, hand the step to the recorder (``t_ref``: the reference's time at this
+    step, when a supervisor slowed it; default ``t``). Only what the next steps need happens
+    here: the reference and phase of the run are sampled after it (run_loop), and the scoring
+    of the truth (simulation only) and the step record are built by ``build``, on the
+    recorder's writer thread when it has one (``log_deferred``: rig/writer.py)."""
     t_ref = t if t_ref is None else t_ref
     u_meas = enc.as_array()
     tb = drive = tension = None
     tw = np.full(3, np.nan)
-    err = head = inside = None
     if truth is not None:
         tb, drive, tension = truth.now()
         tw = world_from_base(tb, drive[3])
-        if score is not None:
-            err, head, inside = score(t, tw)
-    ref_now = sample(t_ref)[0][0]
     run.t_s.append(t)
-    run.phase.append(trajectory.phase_at(t_ref))
-    run.ref_world.append(ref_now)
+    run.t_ref_s.append(t_ref)
     run.est_world.append(y_est)
     run.est_ok.append(bool(est.ok))
     run.truth_world.append(tw)
@@ -312,18 +315,30 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
     if recorder is None:
         return
     shape = truth.shape_mm() if (truth is not None and settings.shape_every and k % settings.shape_every == 0) else None
-    recorder.log_step(StepRecord(
-        step=k, t_s=t, encoder=enc, sent=rep.sent, requested=rep.requested, safety_clipped=rep.clipped,
-        safety_refused=rep.refused, camera=tuple(samples), estimate=est,
-        reference=np.array([ref_now[0], ref_now[1] - u_meas[3], ref_now[2]]),  # base frame, as the recorder wants
-        truth=None if tb is None else np.asarray(tb, float), shape_mm=shape,
-        tension_N=None if tension is None else np.asarray(tension, float),
-        tip_error_mm=err, heading_error_deg=head, inside_corridor=inside,
-        solver=SolverStats(ctrl.status, int(ctrl.iterations), float(ctrl.step_time_s), float(ctrl.qp_time_s)),
-        camera_rejected_t_taken_s=rejected,
-        timing=monitor.timing() if monitor is not None else None,
-        alarms=monitor.step_alarms() if monitor is not None else (),
-    ))
+    timing = monitor.timing() if monitor is not None else None
+    alarms = monitor.step_alarms() if monitor is not None else ()
+
+    def build() -> StepRecord:
+        err = head = inside = None
+        if truth is not None and score is not None:
+            err, head, inside = score(t, tw)
+        ref_now = sample(np.array([t_ref]))[0][0]
+        return StepRecord(
+            step=k, t_s=t, encoder=enc, sent=rep.sent, requested=rep.requested, safety_clipped=rep.clipped,
+            safety_refused=rep.refused, camera=tuple(samples), estimate=est,
+            reference=np.array([ref_now[0], ref_now[1] - u_meas[3], ref_now[2]]),  # base frame, as the recorder wants
+            truth=None if tb is None else np.asarray(tb, float), shape_mm=shape,
+            tension_N=None if tension is None else np.asarray(tension, float),
+            tip_error_mm=err, heading_error_deg=head, inside_corridor=inside,
+            solver=SolverStats(ctrl.status, int(ctrl.iterations), float(ctrl.step_time_s), float(ctrl.qp_time_s)),
+            camera_rejected_t_taken_s=rejected, timing=timing, alarms=alarms,
+        )
+
+    deferred = getattr(recorder, "log_deferred", None)
+    if deferred is not None:
+        deferred(build)
+    else:
+        recorder.log_step(build())
 
 
 # ---- a whole run: plant, safety layer, estimator, MPC, recorder --------------------------------
@@ -369,6 +384,8 @@ class FollowConfig:
     feedforward_reversals: bool = False  # LoopSettings.feedforward_reversals (tdscr poses: its approach moves)
     record: bool = True  # False: no recording is written (FollowResult.recording is "")
     supervise: bool = True  # graceful degradation (supervisor.py): slow / hold on an uncertain estimate
+    sensors: object = None  # what the filter and supervisor believe about the sensors: a SensorSpec or a sensor
+    #   file (sensor_spec.believed_sensors; None: the plant file's or the rig's own [encoders]/[camera] tables)
 
     def __post_init__(self):
         d = self.duration_s
@@ -464,6 +481,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         if plant is None:
             plant = load_plant(config.plant_path, seed=config.seed, control_rate_hz=rate)
         backend, camera, sensors, truth = plant.actuator, plant.camera, plant.sensors, PlantTruth(plant)
+    sensors = believed_sensors(config.sensors, sensors)  # the plant (or device) keeps its own
     if actuator is None:
         actuator = SafeActuator(backend, model.desc, model=model, settings=session.safety if session else None)
     fs = filter_settings_for(model.desc, sensors, control_rate_hz=rate, variant=model.variant)

@@ -89,6 +89,8 @@ class ClockSync:
             self._win_start, self._win_best = t_dev_s, (t_dev_s, o)
         elif o < self._win_best[1]:
             self._win_best = (t_dev_s, o)
+        else:
+            return  # the envelope's points are unchanged: so is the fit
         self._fit()
 
     def _fit(self) -> None:

@@ -189,8 +189,8 @@ class StepMonitor:
             self._holding = "fault"
             return f"device fault ({self._fault.kind})"
         if self.realtime and self._streak >= self.miss_streak_hold:
-            self._holding = "deadline"
-            return f"deadline: {self._streak} missed in a row"
+            self._holding = "deadline"  # one reason for the whole streak: the loop's alarm is raised once per streak
+            return f"deadline: {self.miss_streak_hold} or more missed in a row"
         return None
 
     def mark(self, stage: str) -> None:
@@ -266,9 +266,10 @@ class TimedBackend:
     """An Actuator in front of a backend that splits the loop's ``send`` stage: the time up
     to the backend's ``send`` is the safety layer's (``safety``), the rest the driver's."""
 
-    def __init__(self, backend, monitor: StepMonitor):
+    def __init__(self, backend, monitor: StepMonitor, writer=None):
         self.backend = backend
         self.monitor = monitor
+        self.writer = writer  # a rig.writer.ThreadedRecorder: it writes while the loop waits for its next period
         self.description = getattr(backend, "description", None)
 
     def send(self, setpoint) -> None:
@@ -283,4 +284,10 @@ class TimedBackend:
         return self.backend.now()
 
     def wait_until(self, t_s: float) -> None:
+        w = self.writer
+        if w is None:
+            self.backend.wait_until(t_s)
+            return
+        w.resume(t_s - self.backend.now())
         self.backend.wait_until(t_s)
+        w.pause()

@@ -236,6 +236,28 @@ def decode(line: bytes | str):
     raise ProtocolError(f"unknown message type {t!r}")
 
 
+_NEWEST_ONLY = {b'{"type":"encoder"': "encoder", b'{"type":"truth"': "truth"}
+
+
+def newest_only(lines: list[bytes]) -> tuple[list[bytes], int]:
+    """The lines of one received chunk without the ``encoder`` and ``truth`` lines that a later
+    one of the same type supersedes (recognised by the prefix :func:`encode` writes; lines of any
+    other layout are all kept), and how many were left out. The host needs only the newest
+    reading; for clock discipline an older line of the chunk carries the same receive time and
+    an earlier device stamp, i.e. a larger delay, so it never lies on the envelope (clock.py)."""
+    last: dict[str, int] = {}
+    kinds = []
+    for i, ln in enumerate(lines):
+        k = _NEWEST_ONLY.get(ln[:17]) or _NEWEST_ONLY.get(ln[:15])
+        kinds.append(k)
+        if k is not None:
+            last[k] = i
+    if not last:
+        return lines, 0
+    out = [ln for i, (ln, k) in enumerate(zip(lines, kinds)) if k is None or last[k] == i]
+    return out, len(lines) - len(out)
+
+
 class LineReader:
     """Splits a byte stream into lines (``feed(bytes) -> [line, ...]``), bounding a line's length."""
 

@@ -73,13 +73,15 @@ class RigSession:
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
-                if rec is not None:
-                    sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps)
+                if rec is not None:  # written while the loop sleeps between its periods (writer.py)
+                    sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gated=True)
                     kw["recorder"] = sink
+                    self.backend.writer = sink
                 sys.setswitchinterval(SWITCH_INTERVAL_S)
             run = run_loop(monitor=self.monitor, **kw)
         finally:
             sys.setswitchinterval(old)
+            self.backend.writer = None
             try:
                 if sink is not None:
                     sink.close()

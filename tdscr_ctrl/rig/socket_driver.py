@@ -131,10 +131,12 @@ class SocketDevice:
                 continue
             t_host = self.clock.now()
             try:
-                lines = reader.feed(data)
+                lines, skipped = P.newest_only(reader.feed(data))
             except P.ProtocolError as exc:
                 self._alarm(f"protocol: {exc}")
                 continue
+            if skipped:
+                self.counts["superseded"] += skipped
             for line in lines:
                 try:
                     self._handle(P.decode(line), t_host)

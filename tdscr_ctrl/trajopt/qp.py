@@ -5,17 +5,29 @@ over the actuator trajectories, re-solved round by round until the true model ag
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Callable
 
 import casadi as ca
 import numpy as np
 
+from ..conventions import DEG_PER_RAD, MM_PER_M
 from ..errors import SolverError
 from ..model.catheter import CatheterModel
 from ..mpc import Linearizer
-from .moves import model_reference, rates_of
+from .moves import rates_of
 from .reversals import monotone_projection, reversal_moves
 from .settings import TrajoptSettings
+
+
+def _problem(model: CatheterModel, K: int, dt_s: float, st: TrajoptSettings, rot_free: bool, contour: bool):
+    """The Opti problem of K knots, built once per model and shape and re-solved with new parameters."""
+    cache = _PROBLEMS.setdefault(model, {})
+    key = (K, float(dt_s), st, bool(rot_free), bool(contour))
+    if key not in cache:
+        cache.clear()  # (one shape at a time: a plan re-solves the same problem; tasks of other sizes rebuild)
+        cache[key] = _LinearisedProblem(model, K, dt_s, st, rot_free, contour=contour)
+    return cache[key]
 
 
 class _LinearisedProblem:
@@ -37,7 +49,6 @@ class _LinearisedProblem:
         self.P_b0 = o.parameter(2, K)
         self.P_Jb = o.parameter(4, K)
         self.P_ref = o.parameter(3, K)
-        self.P_rot = o.parameter(1, K)
         self.P_start = o.parameter(4, 1)  # the knot before the first (at rest there)
         self.P_trust_lo = o.parameter(4, K)
         self.P_trust_hi = o.parameter(4, K)
@@ -63,15 +74,14 @@ class _LinearisedProblem:
         acc = (Uext[:, 2:] - 2 * Uext[:, 1:-1] + Uext[:, :-2]) / dt_s**2
         cost += st.weight_acceleration * ca.sumsqr(acc)
         o.minimize(cost)
-        qlo, qhi = (v * m for v in model.desc.q_range_mm())
-        o.subject_to(o.bounded(qlo, U[:2, :], qhi))
+        # the position limits, the trust region and (rot not free) the held rotation are one box per input,
+        # P_trust_lo/hi (solve: the intersection), one constraint row per variable
+        qlo, qhi = (np.broadcast_to(np.asarray(v, dtype=float) * m, (2,)) for v in model.desc.q_range_mm())
         ilo, ihi = lim.ins_mm
-        o.subject_to(o.bounded(ilo + st.stroke_margin, U[3, :], ihi - st.stroke_margin))
-        if rot_free:
-            rlo, rhi = lim.rot_deg
-            o.subject_to(o.bounded(rlo + st.stroke_margin, U[2, :], rhi - st.stroke_margin))
-        else:
-            o.subject_to(U[2, :] == self.P_rot)
+        rlo, rhi = lim.rot_deg
+        self.rot_free = rot_free
+        self.box_lo = np.array([qlo[0], qlo[1], rlo + st.stroke_margin, ilo + st.stroke_margin])
+        self.box_hi = np.array([qhi[0], qhi[1], rhi - st.stroke_margin, ihi - st.stroke_margin])
         rate = rates_of(model) * st.rate_fraction * dt_s
         accl = np.array([st.q_acc_mm_s2, st.q_acc_mm_s2, st.rot_acc_deg_s2, st.ins_acc_mm_s2])
         vel = Uext[:, 2:] - Uext[:, 1:-1]
@@ -89,9 +99,11 @@ class _LinearisedProblem:
         bl = math.radians(model.desc.bending_limit_deg) * m
         o.subject_to(o.bounded(-bl, b, bl))
         o.subject_to(o.bounded(self.P_trust_lo, U, self.P_trust_hi))
-        o.solver("ipopt", {"print_time": False}, {
+        o.solver("ipopt", {"print_time": False, "expand": True}, {  # expand: the QP as SX, evaluated far faster
             "print_level": st.print_level, "max_iter": st.ipopt_max_iter, "tol": st.ipopt_tol,
             "sb": "yes", "mu_strategy": "adaptive",
+            # a QP: its Hessian and constraint Jacobians do not depend on U (evaluated once per solve)
+            "hessian_constant": "yes", "jac_c_constant": "yes", "jac_d_constant": "yes",
         })
         self.opti = o
 
@@ -110,10 +122,12 @@ class _LinearisedProblem:
         o.set_value(self.P_b0, lin["b"].T)
         o.set_value(self.P_Jb, np.stack([lin["Jb"][:, 0, 0], lin["Jb"][:, 1, 0], lin["Jb"][:, 0, 1], lin["Jb"][:, 1, 1]]))
         o.set_value(self.P_ref, ref.T)
-        o.set_value(self.P_rot, rot.reshape(1, -1))
         o.set_value(self.P_start, start.reshape(4, 1))
-        o.set_value(self.P_trust_lo, (u0 - trust).T)
-        o.set_value(self.P_trust_hi, (u0 + trust).T)
+        lo, hi = np.maximum(u0 - trust, self.box_lo), np.minimum(u0 + trust, self.box_hi)
+        if not self.rot_free:
+            lo[:, 2] = hi[:, 2] = rot
+        o.set_value(self.P_trust_lo, lo.T)
+        o.set_value(self.P_trust_hi, hi.T)
         o.set_value(self.P_w, weights.reshape(1, -1))
         o.set_initial(self.U, u0.T)
         try:
@@ -128,21 +142,101 @@ class _LinearisedProblem:
         return U, pred, status, int(stats.get("iter_count", 0))
 
 
-def _linearise_all(lin_fn, u: np.ndarray, dirs: np.ndarray, p) -> dict:
-    """Model linearisation (mpc.Linearizer, SI Jacobians converted) at every knot: SI angles (rad) for the planner."""
-    K = len(u)
-    out = {"pose": np.empty((K, 3)), "J": np.empty((K, 3, 2)), "T": np.empty((K, 2)), "JT": np.empty((K, 2, 2)),
-           "b": np.empty((K, 2)), "Jb": np.empty((K, 2, 2))}
-    lin_fn.reset()
-    for k in range(K):
-        L = lin_fn(u[k, :2], dirs[k], p)
-        out["pose"][k] = L.pose
-        out["J"][k] = L.J
-        out["T"][k] = L.tension_N
-        out["JT"][k] = L.dT_dq
-        out["b"][k] = np.radians(L.bend_deg)
-        out["Jb"][k] = np.radians(L.dbend_dq)
-    return out
+#: Newton iterations of the exact linearisation at one knot before a full solve of the model (model.fk)
+EXACT_NEWTON_ITERS = 8
+#: the first-cell angles have converged when a Newton step moves them less than this (rad): the step's
+#: second-order error (~1e-14 m) is far below the model's own solve tolerance (model.fk: 1e-9)
+EXACT_TAU_TOL_RAD = 1e-7
+
+_LINEARISERS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_PROBLEMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+class ExactLinearisation:
+    """The model linearised exactly at every knot of a plan (planner units), the way
+    mpc.Linearizer does it at one reading (its compiled ``jac_tau`` Function, the implicit
+    function theorem), but solved to convergence: Newton on ``q(tau) = q`` from a warm start
+    (the same knot's angles in the previous round, else the previous knot's) until a step is
+    below EXACT_TAU_TOL_RAD, else a full solve (``model.fk``). The same answer as a full solve
+    at every knot (what the planner did before) at a small fraction of its cost; the Jacobians
+    of all knots are converted at once."""
+
+    def __init__(self, model: CatheterModel):
+        self.model = model
+        self.lin = Linearizer(model)  # its at_tau Function, compiled once (cached C)
+        self._tau: np.ndarray | None = None  # (K, 2) the last call's angles, the next call's warm start
+        self.full_solves = 0
+
+    @classmethod
+    def of(cls, model: CatheterModel) -> "ExactLinearisation":
+        """One per model (its compiled Function is loaded once per process)."""
+        ex = _LINEARISERS.get(model)
+        if ex is None:
+            ex = _LINEARISERS[model] = cls(model)
+        return ex
+
+    def _solve_tau(self, q_m: np.ndarray, s: np.ndarray, p, tau0) -> tuple[np.ndarray, tuple]:
+        ev = self.lin._eval  # noqa: SLF001  (the Linearizer's compiled Function: one C call)
+        tau = None if tau0 is None or not np.all(np.isfinite(tau0)) else np.array(tau0, dtype=float)
+        for attempt in range(2):
+            if tau is None:
+                self.full_solves += 1
+                _, _, tau_f, _, res = self.model.fk(q_m, s, p)
+                tau = np.asarray(tau_f, dtype=float).ravel()
+                if not (np.all(np.isfinite(tau)) and float(np.max(np.abs(np.asarray(res)))) < 1e-9):
+                    raise SolverError(f"trajectory optimisation: the model cannot place q = {q_m * MM_PER_M} mm",
+                                      problem=(q_m, s), answer=np.asarray(res))
+            for _ in range(EXACT_NEWTON_ITERS):
+                out = ev(tau, s, p)
+                q, Jq = out[1], out[3]  # column-major 2x2
+                dq0, dq1 = q_m[0] - q[0], q_m[1] - q[1]
+                det = Jq[0] * Jq[3] - Jq[2] * Jq[1]
+                if not (math.isfinite(det) and det != 0.0):
+                    break
+                d0, d1 = (Jq[3] * dq0 - Jq[2] * dq1) / det, (Jq[0] * dq1 - Jq[1] * dq0) / det
+                if max(abs(d0), abs(d1)) <= EXACT_TAU_TOL_RAD:  # converged: the values at tau + d to first
+                    pose, q, Jp, Jq_, T, dT, tot, dtot = (np.array(v, dtype=float) for v in out)  # order (O(d^2))
+                    d = np.array([d0, d1])
+                    pose += Jp.reshape((3, 2), order="F") @ d
+                    T += dT.reshape((2, 2), order="F") @ d
+                    tot += dtot.reshape((2, 2), order="F") @ d
+                    return tau + d, (pose, q, Jp, Jq_, T, dT, tot, dtot)
+                if not (math.isfinite(d0) and math.isfinite(d1)):
+                    break
+                tau = tau + np.array([d0, d1])
+            tau = None  # no convergence from the warm start: a full solve
+        raise SolverError(f"trajectory optimisation: no exact linearisation at q = {q_m * MM_PER_M} mm",
+                          problem=(q_m, s))
+
+    def reset(self) -> None:
+        """Forget the warm start (the next call starts along its path from a full solve at the first knot)."""
+        self._tau = None
+
+    def __call__(self, u: np.ndarray, dirs: np.ndarray, p) -> dict:
+        """pose (K, 3) mm, mm, deg; J (K, 3, 2) mm/mm, deg/mm; T (K, 2) N, JT (K, 2, 2) N/mm;
+        b (K, 2) segment angles (rad), Jb (K, 2, 2) rad/mm at the inputs ``u`` (K, 4)."""
+        K = len(u)
+        warm = self._tau if self._tau is not None and len(self._tau) == K else None
+        taus = np.empty((K, 2))
+        pose, Jp, Jq, T, dT, tot, dtot = (np.empty((K, 3)), np.empty((K, 3, 2)), np.empty((K, 2, 2)),
+                                          np.empty((K, 2)), np.empty((K, 2, 2)), np.empty((K, 2)), np.empty((K, 2, 2)))
+        q_all = np.asarray(u, dtype=float)[:, :2] / MM_PER_M
+        s_all = np.asarray(dirs, dtype=float)
+        prev = None
+        for k in range(K):
+            t0 = warm[k] if warm is not None else prev
+            taus[k], out = self._solve_tau(q_all[k], s_all[k], p, t0)
+            prev = taus[k]
+            pose[k], T[k], tot[k] = out[0], out[4], out[6]
+            Jp[k] = out[2].reshape((3, 2), order="F")
+            Jq[k] = out[3].reshape((2, 2), order="F")
+            dT[k] = out[5].reshape((2, 2), order="F")
+            dtot[k] = out[7].reshape((2, 2), order="F")
+        self._tau = taus
+        inv = np.linalg.inv(Jq)
+        return {"pose": pose * np.array([MM_PER_M, MM_PER_M, DEG_PER_RAD]),
+                "J": (Jp @ inv) * np.array([[1.0], [1.0], [DEG_PER_RAD / MM_PER_M]]),
+                "T": T, "JT": (dT @ inv) / MM_PER_M, "b": tot, "Jb": (dtot @ inv) / MM_PER_M}
 
 
 def optimise_knots(model: CatheterModel, ref: np.ndarray, u_warm: np.ndarray, start_u: np.ndarray, dirs: np.ndarray,
@@ -160,28 +254,30 @@ def optimise_knots(model: CatheterModel, ref: np.ndarray, u_warm: np.ndarray, st
     """
     st = settings
     K = len(ref)
-    lin_fn = Linearizer(model, newton_max_mm=0.0, compile=False)  # exact: a full solve at every knot
-    prob = _LinearisedProblem(model, K, dt_s, st, rot_free, contour=tangent is not None)
+    lin_all = ExactLinearisation.of(model)
+    prob = _problem(model, K, dt_s, st, rot_free, tangent is not None)
     u = u_warm.copy()
     u[:, :2] = monotone_projection(u[:, :2], dirs)
     trust = np.array([st.trust_mm, st.trust_mm, 360.0, 5.0 * st.trust_mm])
     status, rounds, iters = "not run", 0, 0
     pp = model.p_nominal if p is None else p
+    lin_all.reset()
+    lin = lin_all(u, dirs, pp)
     for rounds in range(1, st.max_rounds + 1):
-        lin = _linearise_all(lin_fn, u, dirs, pp)
         u_new, pred, status, it = prob.solve(lin, ref, u_warm[:, 2], u, start_u, trust, np.ones(K), dirs, tangent)
         iters += it
         if status != "solved":
             raise SolverError(f"trajectory optimisation: Ipopt did not solve round {rounds} ({status})",
                               problem=prob, answer=u_new)
-        true = model_reference(model, u_new, dirs, p)
+        lin_new = lin_all(u_new, dirs, pp)  # the true model at the new plan, and the next round's linearisation
+        true = np.column_stack([lin_new["pose"][:, 0], lin_new["pose"][:, 1] + u_new[:, 3], lin_new["pose"][:, 2]])
         gap = np.hypot(true[:, 0] - pred[:, 0], true[:, 1] - pred[:, 1]).max()
         step = np.abs(u_new - u).max(axis=0)  # per input: q1, q2 (mm), rot (deg), ins (mm)
         if progress:
             progress(f"  round {rounds}: Ipopt {it} iterations, model vs linear prediction {gap:.2g} mm, "
                      f"largest input change: tendons {step[:2].max():.4f} mm, rotation {step[2]:.3f} deg, "
                      f"insertion {step[3]:.4f} mm")
-        u = u_new
+        u, lin = u_new, lin_new
         if gap <= st.agree_tol_mm:
             status = "converged"
             break

@@ -69,6 +69,11 @@ class Trajectory:
     def phase_at(self, t_s: float) -> str:
         return self.phase[self.index_at(t_s)]
 
+    def phases_at(self, t_s) -> list[str]:
+        """The phase label of the row in force at each of the times ``t_s`` (n,)."""
+        idx = np.clip(np.searchsorted(self.t_s, np.asarray(t_s, dtype=float), side="right") - 1, 0, len(self.t_s) - 1)
+        return [self.phase[i] for i in np.atleast_1d(idx)]
+
     def s_at(self, t_s: float) -> float:
         return float(np.interp(t_s, self.t_s, self.s_mm))
 
