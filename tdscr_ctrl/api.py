@@ -94,10 +94,10 @@ def fk(model: CatheterModel, q1_mm, q2_mm, dirs=None, *, p=None) -> FKResult:
     q = np.column_stack([np.atleast_1d(np.asarray(q1_mm, dtype=float)), np.atleast_1d(np.asarray(q2_mm, dtype=float))])
     if not np.all(np.isfinite(q)):
         raise InputError(f"fk: tendon displacements must be finite, got {q.tolist()}")
-    qb = model.desc.q_bend_limit_mm()
-    if np.any(np.abs(q) > max(qb, *np.abs(model.desc.limits.q_mm)) * 10):
-        raise InputError(f"fk: |q| up to {np.abs(q).max():.4g} mm is far beyond this catheter's stroke "
-                         f"{list(model.desc.limits.q_mm)} mm")
+    lo, hi = model.desc.limits.q_mm
+    if np.any((q < lo) | (q > hi)):
+        bad = q[(q < lo) | (q > hi)][0]
+        raise InputError(f"fk: q = {bad:.6g} mm is outside the stroke [{lo:g}, {hi:g}] mm of {model.desc.name}")
     d = initial_direction(q) if dirs is None else np.broadcast_to(np.asarray(dirs), q.shape)
     if not np.all(np.isin(d, (-1, 1))):
         raise InputError(f"fk: dirs must be +1 (pulled) or -1 (released), got {np.asarray(dirs).tolist()}")

@@ -3,7 +3,8 @@
 Each command module defines ``DESCRIPTION`` (its help text), ``add_arguments(parser)`` and
 ``run(args) -> int``; modules are imported only when their command runs, so
 ``tdscr --help`` stays fast. Project errors (:class:`TdscrError`) end the command
-with their message and exit code 2, never a traceback.
+with their message and exit code 2, never a traceback; so do a bad option (one line, not
+argparse's usage block) and a file the system cannot read or write (:class:`OSError`).
 """
 
 from __future__ import annotations
@@ -44,11 +45,18 @@ def version() -> str:
         return "unknown"
 
 
+class _Parser(argparse.ArgumentParser):
+    """A verb's parser: a bad option is one line on stderr (``tdscr VERB: error: ...``), exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser(name: str):
     """The argument parser of one verb (``tdscr <name>``); tests/test_cli_convention.py walks every verb's."""
     module_name, help_ = COMMANDS[name]
     module = importlib.import_module(module_name)
-    cmd = argparse.ArgumentParser(prog=f"tdscr {name}", description=getattr(module, "DESCRIPTION", help_))
+    cmd = _Parser(prog=f"tdscr {name}", description=getattr(module, "DESCRIPTION", help_))
     module.add_arguments(cmd)
     return module, cmd
 
@@ -77,6 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.run(args) or 0)
     except TdscrError as exc:
         print(f"tdscr {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file the command was told to read or write: the system's reason, one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"tdscr {name}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"tdscr {name}: interrupted", file=sys.stderr)

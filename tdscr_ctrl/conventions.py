@@ -53,6 +53,22 @@ def initial_direction(q_mm) -> np.ndarray:
     return np.where(q < 0.0, RELEASE, PULL).astype(int)
 
 
+#: CONVENTIONS rule 8 on measured encoder readings: a tendon's direction changes after a motion of more
+#: than this many encoder counts (one count of quantisation jitter never flips it)
+DEADBAND_ENCODER_COUNTS = 1.5
+#: rule 8 on exact signals (a plan, the simulated plant's truth, a model's prediction): any real motion counts
+EXACT_DEADBAND_MM = 1e-9
+
+
+def direction_deadband_mm(resolution_mm: float | None = None) -> float:
+    """The motion deadband of rule 8 (mm): ``DEADBAND_ENCODER_COUNTS`` counts of an encoder of
+    ``resolution_mm`` (the encoder description, ``sensor_spec.EncoderSpec.resolution_mm``) on
+    measured readings; ``EXACT_DEADBAND_MM`` on exact signals (``resolution_mm`` None or 0)."""
+    if resolution_mm is None or resolution_mm <= 0.0:
+        return EXACT_DEADBAND_MM
+    return DEADBAND_ENCODER_COUNTS * float(resolution_mm)
+
+
 class DirectionTracker:
     """CONVENTIONS rule 8 one step at a time: the direction of each tendon's last motion.
 

@@ -119,6 +119,17 @@ def _decode(path: Path, raw: bytes) -> str:
         raise DataError(f"{path}: line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x}): a CSV in UTF-8 is expected") from None
 
 
+def read_csv_text(path: str | Path) -> str:
+    """The text of a CSV file, or a :class:`DataError` naming the file (and line) when it cannot be
+    read, is binary or is not UTF-8 (the other CSV readers of the project use it)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return _decode(path, raw)
+
+
 def read_measured(path: str | Path, *, keep_nan_pose: bool = False, bounds: DataBounds | None = None) -> MeasuredData:
     """Read and validate a measured-data CSV.
 

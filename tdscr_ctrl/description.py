@@ -2,9 +2,10 @@
 
 A description is data: geometry, stiffness, friction, actuator limits and (for a
 calibrated model or a simulated plant's truth) the effects beyond the nominal cell
-model, with their parameters. Units are in every key name. The loader rejects a
-missing key, an unknown key, a non-positive length, a bending limit above 180 deg
-and an unknown effect, naming the file, the key and the problem.
+model, with their parameters. Units are in every key name. The loader (with
+:mod:`tdscr_ctrl.schema`) rejects a missing key, an unknown key, a value of the wrong
+kind, a number outside its physical range (the ranges below, each with its reason) and
+an unknown effect, naming the file, the key and the problem (docs/descriptions.md).
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ from typing import Any, Mapping
 
 import tomli_w
 
+from . import schema
 from .errors import DescriptionError
+from .schema import Range
 
 #: The effect library as a file format: effect name -> (parameter keys, per-segment?).
 #: model/effects.py gives each its physics; calibration searches over this list.
@@ -133,117 +136,118 @@ class Description:
 
 
 _TOP = {"name", "description", "catheter", "segment", "limits", "effect", "accuracy"}
-_CATHETER = {"D0_mm", "bending_limit_deg"}
-_SEGMENT_REQ = {"name", "length_mm", "cells", "EI_Nm2", "mu"}
 _SEGMENT_OPT = {"backbone_mm", "tendon_mm", "spring_wire_mm", "pitch_mm"}
-_LIMITS_REQ = {"q_mm", "q_rate_mm_s", "tension_N"}
-_LIMITS_OPT = {"rot_deg", "rot_rate_deg_s", "ins_mm", "ins_rate_mm_s"}
+
+#: Physical ranges of a description's numbers (file units), each with its reason. A value outside
+#: is refused by the loader: beyond them the model's numbers mean nothing (or its cost explodes).
+CATHETER_RANGES: dict[str, Range] = {
+    "D0_mm": Range(0.0, 10.0, "the tendons' moment arm: a catheter's radius, at most 10 mm (30 Fr)", low_open=True),
+    "bending_limit_deg": Range(0.0, 180.0, "a segment's bending limit, at most 180 deg", low_open=True),
+}
+SEGMENT_RANGES: dict[str, Range] = {
+    "length_mm": Range(0.1, 2000.0, "a segment from 0.1 mm to 2 m"),
+    "cells": Range(1, 1000, "cells of the cell model; beyond 1000 the cost grows without a change of result"),
+    "EI_Nm2": Range(1e-10, 100.0, "bending stiffness from a 10 um wire (1e-10 N m^2) to a 10 mm steel rod (100 N m^2)"),
+    "mu": Range(0.0, 2.0, "a Coulomb friction coefficient of a tendon in its sheath: 0 (none) to 2"),
+    "extra": Range(0.0, 100.0, "a wire, backbone or pitch size of a catheter, at most 100 mm", low_open=True),
+}
+LIMIT_RANGES: dict[str, Range] = {
+    "q_mm": Range(-100.0, 100.0, "a tendon drive's stroke, at most 100 mm either way"),
+    "q_rate_mm_s": Range(0.0, 1000.0, "a tendon drive's speed, at most 1 m/s", low_open=True),
+    "tension_N": Range(0.0, 1000.0, "a tendon's rated tension, at most 1 kN", low_open=True),
+    "rot_deg": Range(-720.0, 720.0, "a rotation stroke, at most two turns either way"),
+    "rot_rate_deg_s": Range(0.0, 3600.0, "a rotation speed, at most 10 turns/s"),
+    "ins_mm": Range(-5000.0, 5000.0, "an insertion stroke, at most 5 m"),
+    "ins_rate_mm_s": Range(0.0, 1000.0, "an insertion speed, at most 1 m/s"),
+}
+#: (effect, parameter) -> its physical range; they contain the calibration's fit bounds
+#: (calibration/candidates.FIT_SCALES), so that every calibrated description loads.
+EFFECT_RANGES: dict[tuple[str, str], Range] = {
+    ("backlash", "width_mm"): Range(0.0, 5.0, "a drive's play: not negative, at most 5 mm"),
+    ("compliance", "mm_per_N"): Range(0.0, 100.0, "a tendon/sheath stretch per newton: not negative, at most 100 mm/N"),
+    ("coupling", "mm_per_N"): Range(-100.0, 100.0, "a shift per newton of distal tension, at most 100 mm/N"),
+    ("tip_load", "fx_N"): Range(-10.0, 10.0, "a tip force, at most 10 N"),
+    ("tip_load", "fy_N"): Range(-10.0, 10.0, "a tip force, at most 10 N"),
+    ("drift", "rate_mm_per_s"): Range(-10.0, 10.0, "a tendon zero's drift, at most 10 mm/s"),
+    ("camera_misalignment", "rotation_deg"): Range(-180.0, 180.0, "a camera rotation, within one turn"),
+    ("camera_misalignment", "scale"): Range(0.1, 10.0, "a camera's scale error, a factor of 0.1 to 10"),
+    ("camera_misalignment", "offset_x_mm"): Range(-1000.0, 1000.0, "a camera offset, at most 1 m"),
+    ("camera_misalignment", "offset_y_mm"): Range(-1000.0, 1000.0, "a camera offset, at most 1 m"),
+}
+ACCURACY_RANGES: dict[str, Range] = {
+    "pos_mae_mm": Range(0.0, 1000.0, "a position error, at most 1 m", low_open=True),
+    "ang_mae_deg": Range(0.0, 180.0, "a heading error, at most 180 deg", low_open=True),
+}
 
 
-def _need(path, table: Mapping[str, Any], keys: set[str], where: str) -> None:
-    for k in sorted(keys - set(table)):
-        raise DescriptionError(path, f"{where}{k}", "missing")
-
-
-def _only(path, table: Mapping[str, Any], keys: set[str], where: str) -> None:
-    for k in sorted(set(table) - keys):
-        raise DescriptionError(path, f"{where}{k}", f"unknown key (allowed: {', '.join(sorted(keys))})")
-
-
-def _num(path, key: str, v: Any, *, positive=False, nonneg=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise DescriptionError(path, key, f"must be a number, got {v!r}")
-    v = float(v)
-    if not math.isfinite(v):
-        raise DescriptionError(path, key, f"must be finite, got {v}")
-    if positive and v <= 0:
-        raise DescriptionError(path, key, f"must be > 0, got {v}")
-    if nonneg and v < 0:
-        raise DescriptionError(path, key, f"must be >= 0, got {v}")
-    return v
-
-
-def _pair(path, key: str, v: Any) -> tuple[float, float]:
-    if not isinstance(v, list) or len(v) != 2:
-        raise DescriptionError(path, key, f"must be [low, high], got {v!r}")
-    lo, hi = (_num(path, key, x) for x in v)
-    if lo > hi:
-        raise DescriptionError(path, key, f"low {lo} above high {hi}")
-    return lo, hi
+def check_segment_value(path, key: str, name: str, v: Any) -> float:
+    """One segment number (``name``: ``mu``, ``EI_Nm2``, ``length_mm``) checked against its physical range;
+    plant files use it for their overrides."""
+    return schema.number(path, key, v, SEGMENT_RANGES[name])
 
 
 def parse_description(data: Mapping[str, Any], path: str = "<description>") -> Description:
     """Validate a parsed TOML table and build a :class:`Description`."""
-    _only(path, data, _TOP, "")
-    _need(path, data, {"name", "catheter", "segment", "limits"}, "")
+    schema.keys(path, data, {"name", "catheter", "segment", "limits"}, _TOP - {"name", "catheter", "segment", "limits"})
     cat = data["catheter"]
-    _only(path, cat, _CATHETER, "catheter.")
-    _need(path, cat, _CATHETER, "catheter.")
-    D0 = _num(path, "catheter.D0_mm", cat["D0_mm"], positive=True)
-    blim = _num(path, "catheter.bending_limit_deg", cat["bending_limit_deg"], positive=True)
-    if blim > 180.0:
-        raise DescriptionError(path, "catheter.bending_limit_deg", f"{blim} deg is above 180 deg")
+    schema.keys(path, cat, CATHETER_RANGES, (), "catheter.")
+    D0 = schema.number(path, "catheter.D0_mm", cat["D0_mm"], CATHETER_RANGES["D0_mm"])
+    blim = schema.number(path, "catheter.bending_limit_deg", cat["bending_limit_deg"], CATHETER_RANGES["bending_limit_deg"])
     raw_segs = data["segment"]
     if not isinstance(raw_segs, list) or not 1 <= len(raw_segs) <= 2:
         raise DescriptionError(path, "segment", "must be one or two [[segment]] tables")
     segs = []
     for j, s in enumerate(raw_segs, start=1):
         w = f"segment[{j}]."
-        _only(path, s, _SEGMENT_REQ | _SEGMENT_OPT, w)
-        _need(path, s, _SEGMENT_REQ, w)
-        cells = s["cells"]
-        if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
-            raise DescriptionError(path, w + "cells", f"must be a whole number >= 1, got {cells!r}")
+        schema.keys(path, s, {"name", "length_mm", "cells", "EI_Nm2", "mu"}, _SEGMENT_OPT, w)
         segs.append(
             Segment(
-                name=str(s["name"]),
-                length_mm=_num(path, w + "length_mm", s["length_mm"], positive=True),
-                cells=cells,
-                EI_Nm2=_num(path, w + "EI_Nm2", s["EI_Nm2"], positive=True),
-                mu=_num(path, w + "mu", s["mu"], nonneg=True),
-                extra={k: _num(path, w + k, s[k], positive=True) for k in _SEGMENT_OPT if k in s},
+                name=schema.text(path, w + "name", s["name"]),
+                length_mm=check_segment_value(path, w + "length_mm", "length_mm", s["length_mm"]),
+                cells=schema.whole(path, w + "cells", s["cells"], SEGMENT_RANGES["cells"]),
+                EI_Nm2=check_segment_value(path, w + "EI_Nm2", "EI_Nm2", s["EI_Nm2"]),
+                mu=check_segment_value(path, w + "mu", "mu", s["mu"]),
+                extra={k: schema.number(path, w + k, s[k], SEGMENT_RANGES["extra"]) for k in _SEGMENT_OPT if k in s},
             )
         )
     lim = data["limits"]
-    _only(path, lim, _LIMITS_REQ | _LIMITS_OPT, "limits.")
-    _need(path, lim, _LIMITS_REQ, "limits.")
+    schema.keys(path, lim, {"q_mm", "q_rate_mm_s", "tension_N"}, {"rot_deg", "rot_rate_deg_s", "ins_mm", "ins_rate_mm_s"},
+                "limits.")
     tens = lim["tension_N"]
     if not isinstance(tens, list) or len(tens) != len(segs):
         raise DescriptionError(path, "limits.tension_N", f"must list one tension per segment ({len(segs)})")
+    R = LIMIT_RANGES
     limits = Limits(
-        q_mm=_pair(path, "limits.q_mm", lim["q_mm"]),
-        q_rate_mm_s=_num(path, "limits.q_rate_mm_s", lim["q_rate_mm_s"], positive=True),
-        tension_N=tuple(_num(path, "limits.tension_N", t, positive=True) for t in tens),
-        rot_deg=_pair(path, "limits.rot_deg", lim.get("rot_deg", [-180.0, 180.0])),
-        rot_rate_deg_s=_num(path, "limits.rot_rate_deg_s", lim.get("rot_rate_deg_s", 90.0), nonneg=True),
-        ins_mm=_pair(path, "limits.ins_mm", lim.get("ins_mm", [0.0, 0.0])),
-        ins_rate_mm_s=_num(path, "limits.ins_rate_mm_s", lim.get("ins_rate_mm_s", 0.0), nonneg=True),
+        q_mm=schema.pair(path, "limits.q_mm", lim["q_mm"], R["q_mm"]),
+        q_rate_mm_s=schema.number(path, "limits.q_rate_mm_s", lim["q_rate_mm_s"], R["q_rate_mm_s"]),
+        tension_N=schema.numbers(path, "limits.tension_N", tens, R["tension_N"]),
+        rot_deg=schema.pair(path, "limits.rot_deg", lim.get("rot_deg", [-180.0, 180.0]), R["rot_deg"]),
+        rot_rate_deg_s=schema.number(path, "limits.rot_rate_deg_s", lim.get("rot_rate_deg_s", 90.0), R["rot_rate_deg_s"]),
+        ins_mm=schema.pair(path, "limits.ins_mm", lim.get("ins_mm", [0.0, 0.0]), R["ins_mm"]),
+        ins_rate_mm_s=schema.number(path, "limits.ins_rate_mm_s", lim.get("ins_rate_mm_s", 0.0), R["ins_rate_mm_s"]),
     )
-    effects = tuple(parse_effect(e, path, i, len(segs)) for i, e in enumerate(data.get("effect", []), 1))
+    raw_effects = schema.tables(path, data.get("effect", []), "effect")
+    effects = tuple(parse_effect(e, path, i, len(segs)) for i, e in enumerate(raw_effects, 1))
     accuracy = {}
-    for variant, table in data.get("accuracy", {}).items():
+    for variant, table in schema.table(path, data.get("accuracy", {}), "accuracy").items():
         w = f"accuracy.{variant}."
         if variant not in MODEL_VARIANTS:
             raise DescriptionError(path, f"accuracy.{variant}", f"unknown model variant (known: {', '.join(MODEL_VARIANTS)})")
         if not isinstance(table, dict):
             raise DescriptionError(path, f"accuracy.{variant}", "must be a table with pos_mae_mm and ang_mae_deg")
-        _only(path, table, {"pos_mae_mm", "ang_mae_deg"}, w)
-        _need(path, table, {"pos_mae_mm", "ang_mae_deg"}, w)
-        accuracy[variant] = (
-            _num(path, w + "pos_mae_mm", table["pos_mae_mm"], positive=True),
-            _num(path, w + "ang_mae_deg", table["ang_mae_deg"], positive=True),
-        )
+        schema.keys(path, table, ACCURACY_RANGES, (), w)
+        accuracy[variant] = tuple(schema.number(path, w + k, table[k], r) for k, r in ACCURACY_RANGES.items())
     keys = [e.key() for e in effects]
     if len(set(keys)) != len(keys):
         raise DescriptionError(path, "effect", f"an effect is listed twice: {keys}")
     return Description(
-        name=str(data["name"]),
+        name=schema.text(path, "name", data["name"]),
         D0_mm=D0,
         bending_limit_deg=blim,
         segments=tuple(segs),
         limits=limits,
         effects=effects,
-        text=str(data.get("description", "")),
+        text=schema.text(path, "description", data.get("description", "")),
         source=str(path),
         accuracy=accuracy,
     )
@@ -252,6 +256,7 @@ def parse_description(data: Mapping[str, Any], path: str = "<description>") -> D
 def parse_effect(e: Mapping[str, Any], path: str, i: int, n_segments: int) -> Effect:
     """Validate one ``[[effect]]`` table against :data:`EFFECT_PARAMS`."""
     w = f"effect[{i}]."
+    schema.table(path, e, w.rstrip("."))
     if "name" not in e:
         raise DescriptionError(path, w + "name", "missing")
     name = e["name"]
@@ -262,8 +267,7 @@ def parse_effect(e: Mapping[str, Any], path: str, i: int, n_segments: int) -> Ef
         raise DescriptionError(path, w + "name", f"unknown effect {name!r} (known: {known})")
     keys, per_segment = EFFECT_PARAMS[name]
     allowed = {"name", *keys} | ({"segment"} if per_segment else set())
-    _only(path, e, allowed, w)
-    _need(path, e, allowed, w)
+    schema.keys(path, e, allowed, (), w)
     seg = None
     if per_segment:
         seg = e["segment"]
@@ -271,11 +275,7 @@ def parse_effect(e: Mapping[str, Any], path: str, i: int, n_segments: int) -> Ef
             raise DescriptionError(path, w + "segment", f"must be 1..{n_segments}, got {seg!r}")
     if name == "coupling" and n_segments < 2:
         raise DescriptionError(path, w + "name", "coupling needs two segments")
-    params = {k: _num(path, w + k, e[k]) for k in keys}
-    if name == "backlash":
-        _num(path, w + "width_mm", params["width_mm"], nonneg=True)
-    if name == "camera_misalignment":
-        _num(path, w + "scale", params["scale"], positive=True)
+    params = {k: schema.number(path, w + k, e[k], EFFECT_RANGES[name, k]) for k in keys}
     return Effect(name=name, segment=seg, params=params)
 
 
@@ -283,21 +283,16 @@ def _parse_data_driven(e: Mapping[str, Any], path: str, w: str, n_segments: int)
     """Validate a data-driven ``[[effect]]`` (``DATA_DRIVEN_EFFECTS``): keys, value kinds, then its model's check."""
     name = e["name"]
     spec = DATA_DRIVEN_EFFECTS[name]
-    _only(path, e, {"name", *spec}, w)
-    _need(path, e, {"name", *spec}, w)
+    schema.keys(path, e, {"name", *spec}, (), w)
     params: dict[str, Any] = {}
     for k, kind in spec.items():
         v = e[k]
         if kind == "number":
-            params[k] = _num(path, w + k, v)
+            params[k] = schema.number(path, w + k, v)
         elif kind == "count":
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise DescriptionError(path, w + k, f"must be a whole number >= 1, got {v!r}")
-            params[k] = v
+            params[k] = schema.whole(path, w + k, v, Range(1, None))
         elif kind == "name":
-            if not isinstance(v, str):
-                raise DescriptionError(path, w + k, f"must be a string, got {v!r}")
-            params[k] = v
+            params[k] = schema.text(path, w + k, v)
         elif kind == "names":
             if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
                 raise DescriptionError(path, w + k, f"must be a list of names, got {v!r}")
@@ -305,11 +300,11 @@ def _parse_data_driven(e: Mapping[str, Any], path: str, w: str, n_segments: int)
         elif kind == "numbers":
             if not isinstance(v, list):
                 raise DescriptionError(path, w + k, f"must be a list of numbers, got {v!r}")
-            params[k] = [_num(path, w + k, x) for x in v]
+            params[k] = list(schema.numbers(path, w + k, v))
         else:  # pairs
             if not isinstance(v, list):
                 raise DescriptionError(path, w + k, f"must be a list of [low, high] pairs, got {v!r}")
-            params[k] = [list(_pair(path, w + k, x)) for x in v]
+            params[k] = [list(schema.pair(path, w + k, x)) for x in v]
     from .model import residual_map  # the term's own check (a leaf module: numpy only)
 
     why = residual_map.check(residual_map.from_params(params), n_segments)

@@ -20,18 +20,19 @@ file (models/plants/*.toml) or of a standalone sensor file (same two tables):
     outlier_prob = 0.01       # probability that a frame is a wild point
     outlier_scale = 30.0      # an outlier's error, in noise sigmas
 
-A missing key takes the default below; an unknown key, a non-number, a negative value,
-a probability outside [0, 1] or a non-positive rate is a :class:`DescriptionError`.
+A missing key takes the default below; an unknown key, a non-number or a value outside
+its physical range (``_CAMERA_CHECKS``, with the reason) is a :class:`DescriptionError`.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import DescriptionError
+from . import schema
+from .errors import DescriptionError, InputError
+from .schema import PROBABILITY, Range
 
 
 @dataclass(frozen=True)
@@ -61,40 +62,26 @@ class SensorSpec:
     camera: CameraSpec = field(default_factory=CameraSpec)
 
 
-#: key -> check ("positive", "nonneg", "prob") of each table
-_ENCODER_CHECKS = {"resolution_mm": "nonneg", "resolution_deg": "nonneg"}
+#: key -> physical range of each table (tdscr_ctrl.schema: one validator, one error format)
+_ENCODER_CHECKS = {
+    "resolution_mm": Range(0.0, 1.0, "an encoder count of a tendon or insertion drive, at most 1 mm"),
+    "resolution_deg": Range(0.0, 10.0, "an encoder count of the rotation drive, at most 10 deg"),
+}
 _CAMERA_CHECKS = {
-    "rate_hz": "positive",
-    "latency_s": "nonneg",
-    "noise_xy_mm": "nonneg",
-    "noise_phi_deg": "nonneg",
-    "dropout_prob": "prob",
-    "outlier_prob": "prob",
-    "outlier_scale": "nonneg",
+    "rate_hz": Range(0.0, 10000.0, "a camera's frame rate, at most 10 kHz", low_open=True),
+    "latency_s": Range(0.0, 10.0, "a camera's latency, at most 10 s"),
+    "noise_xy_mm": Range(0.0, 100.0, "a camera's position noise (1-sigma), at most 100 mm"),
+    "noise_phi_deg": Range(0.0, 90.0, "a camera's heading noise (1-sigma), at most 90 deg"),
+    "dropout_prob": PROBABILITY,
+    "outlier_prob": PROBABILITY,
+    "outlier_scale": Range(0.0, 1000.0, "an outlier's error in noise sigmas, at most 1000"),
 }
 
 
-def _table(cls, table: Mapping[str, Any] | None, checks: Mapping[str, str], path: str, where: str):
+def _table(cls, table: Mapping[str, Any] | None, checks: Mapping[str, Range], path: str, where: str):
     table = {} if table is None else table
-    if not isinstance(table, Mapping):
-        raise DescriptionError(path, where.rstrip("."), f"must be a table, got {table!r}")
-    allowed = {f.name for f in fields(cls)}
-    for k in sorted(set(table) - allowed):
-        raise DescriptionError(path, where + k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    values = {}
-    for k, v in table.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-            raise DescriptionError(path, where + k, f"must be a finite number, got {v!r}")
-        v = float(v)
-        rule = checks[k]
-        if rule == "positive" and v <= 0:
-            raise DescriptionError(path, where + k, f"must be > 0, got {v}")
-        if rule in ("nonneg", "prob") and v < 0:
-            raise DescriptionError(path, where + k, f"must be >= 0, got {v}")
-        if rule == "prob" and v > 1:
-            raise DescriptionError(path, where + k, f"is a probability: must be <= 1, got {v}")
-        values[k] = v
-    return cls(**values)
+    schema.keys(path, table, (), checks, where)
+    return cls(**{k: schema.number(path, where + k, v, checks[k]) for k, v in table.items()})
 
 
 def parse_sensor_spec(
@@ -122,3 +109,17 @@ def sensor_spec_to_tables(spec: SensorSpec) -> dict[str, dict[str, float]]:
         "encoders": {f.name: getattr(spec.encoder, f.name) for f in fields(EncoderSpec)},
         "camera": {f.name: getattr(spec.camera, f.name) for f in fields(CameraSpec)},
     }
+
+
+def believed_sensors(sensors: "SensorSpec | str | Path | None", default: SensorSpec) -> SensorSpec:
+    """What the controller (the filter, the supervisor) believes about the sensors: ``sensors`` as
+    given (a :class:`SensorSpec`, or a sensor or plant file whose ``[encoders]``/``[camera]``
+    tables are read), else ``default`` (the plant file's or the rig's own tables). The simulated
+    plant draws its data from its own tables whatever is believed, so that the two can differ."""
+    if sensors is None:
+        return default
+    if isinstance(sensors, SensorSpec):
+        return sensors
+    if isinstance(sensors, (str, Path)):
+        return load_sensor_spec(sensors)
+    raise InputError(f"the believed sensors must be a SensorSpec or a sensor file, got {type(sensors).__name__}")

@@ -67,8 +67,10 @@ def test_fk_matches_the_model_and_refuses_bad_input(model):
     assert many.x_mm[1] != pytest.approx(one.x_mm)  # other q, other directions: another pose
     with pytest.raises(td.InputError, match="finite"):
         td.fk(model, float("nan"), 0.0)
-    with pytest.raises(td.InputError, match="beyond"):
+    with pytest.raises(td.InputError, match="outside the stroke"):
         td.fk(model, 1e308, 0.0)
+    with pytest.raises(td.InputError, match=r"q = 49 mm is outside the stroke \[-3.8, 3.8\]"):
+        td.fk(model, 0.0, 49.0)
     with pytest.raises(td.InputError, match="dirs"):
         td.fk(model, 0.1, 0.1, dirs=(2, 1))
 

@@ -36,6 +36,7 @@ def run(args) -> int:
     from ..description import load_description
     from ..errors import InputError
     from ..model import build_model
+    from ..outputs import staged_dir
     from ..workspace import (
         PAPER_BEST_BAND_MM,
         PAPER_BEST_RANGE_DEG,
@@ -49,10 +50,6 @@ def run(args) -> int:
     from ._options import model_path, out_dir
 
     out = Path(out_dir(args))
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"--out-dir: cannot create {out}: {exc.strerror or exc}") from None
     desc = load_description(model_path(args))
     model = build_model(desc, args.variant)
     t0 = time.perf_counter()
@@ -69,8 +66,12 @@ def run(args) -> int:
     dt = time.perf_counter() - t0
     stem = f"workspace_{desc.name}_{args.variant}"
     png, csv_path = out / f"{stem}.png", out / f"{stem}.csv"
-    write_csv(ws, csv_path)
-    plot(ws, png)
+    try:
+        with staged_dir(out) as tmp:  # the folder and its files appear only when both are written
+            write_csv(ws, tmp / csv_path.name)
+            plot(ws, tmp / png.name)
+    except OSError as exc:
+        raise InputError(f"--out-dir: cannot write into {out}: {exc.strerror or exc}") from None
     s, sn = ws.summary(), nowrap.summary()
     a, b = PAPER_BEST_BAND_MM
     print(f"tdscr workspace: {desc.name} ({args.variant}), each segment <= {desc.bending_limit_deg:g} deg, "

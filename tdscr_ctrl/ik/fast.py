@@ -157,7 +157,7 @@ def build_loop(model) -> ca.Function:
     xs, phis, m2, qh = (ca.SX.sym(n) for n in ("x_mm", "phi_deg", "mode2", "q_held_mm"))
     tmax = float(np.radians(desc.bending_limit_deg))
     L1, L2 = (seg.length_mm for seg in desc.segments)
-    theta_pcc = pcc_guess_function()(xs, phis, tmax, L1, L2)[0]
+    theta_pcc = pcc_guess_function()(x_mm=xs, phi_deg=phis, theta_max_rad=tmax, L1_mm=L1, L2_mm=L2)["theta"]
     th1_hold = qh / desc.D0_mm
     theta_hold = ca.vertcat(th1_hold, phis * np.pi / 180.0 - th1_hold)
     theta = ca.if_else(m2, theta_hold, theta_pcc)

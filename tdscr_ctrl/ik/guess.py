@@ -87,9 +87,10 @@ def compiled_pcc_guess(desc, enabled: bool = True):
     f = _COMPILED.get(key)
     if f is None:
         xs, ps = ca.SX.sym("x_mm"), ca.SX.sym("phi_deg")
-        th = pcc_guess_function()(xs, ps, float(np.radians(key[0])), key[1], key[2])[0]
-        f = _COMPILED[key] = compile_function(ca.Function("pcc_guess_c", [xs, ps], [th]), purpose="PCC guess",
-                                              enabled=enabled)
+        th = pcc_guess_function()(x_mm=xs, phi_deg=ps, theta_max_rad=float(np.radians(key[0])), L1_mm=key[1],
+                                  L2_mm=key[2])["theta"]
+        f = _COMPILED[key] = compile_function(ca.Function("pcc_guess_c", [xs, ps], [th], ["x_mm", "phi_deg"], ["theta"]),
+                                              purpose="PCC guess", enabled=enabled)
     return f
 
 

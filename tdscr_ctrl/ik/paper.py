@@ -83,7 +83,7 @@ class PaperIK:
         if prob.mode == "II":
             # proximal first-cell angle fixed by the held tendon (displacement-control FK)
             q = np.array([prob.q_held_mm / MM_PER_M, 0.0])
-            pk[0] = float(np.asarray(self.model.fk(q, s, p)[2]).ravel()[0])
+            pk[0] = float(np.asarray(self.model.fk(q=q, s=s, p=p)["tau"]).ravel()[0])
         k = 0
         while True:
             pose, q, tension, total = (np.array(v, dtype=float).ravel() for v in fkm(pk, s, p))  # copies

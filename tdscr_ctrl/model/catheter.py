@@ -30,6 +30,7 @@ import numpy as np
 from ..conventions import MM_PER_M, m_to_mm, mm_to_m, rad_to_deg
 from ..description import MODEL_VARIANTS, Description, Effect
 from ..errors import InputError
+from . import param_names
 from .geometry import chain_step_cs
 from .propagation import improved_ratio, simplified_ratio
 
@@ -42,6 +43,10 @@ FK_NEWTON_ITERATIONS = 5  #: unrolled Newton steps of q(tau) = q_cmd from the ca
 TIP_LOAD_FIXED_POINT = 8  #: shape <-> load-moment passes with a tip load (5 mN: ~1e-7 mm; 20 mN: ~1e-3 mm)
 FK_WARM_ITERATIONS = 3  #: Newton steps of fk_warm from a nearby tau
 CSE = False  #: common-subexpression elimination when building Functions
+#: Output names of the model's Functions, in their order (read results by these names, e.g.
+#: ``model.fk(q=q, s=s, p=p)["tau"]``, or unpack all of them in this order)
+CHAIN_OUTPUTS = ("pose", "q", "tension", "points", "phis", "total_angle")
+FK_OUTPUTS = ("pose", "tension", "tau", "total_angle", "q_residual")
 
 
 @dataclass(frozen=True)
@@ -65,16 +70,16 @@ class ParamLayout:
 
 
 def effect_param_name(effect: Effect, key: str) -> str:
-    return f"{effect.key()}.{key}"
+    return param_names.effect(effect.key(), key)
 
 
 def param_layout(desc: Description) -> ParamLayout:
     names, vals = [], []
     for j, s in enumerate(desc.segments, start=1):
-        names.append(f"mu_{j}")
+        names.append(param_names.mu(j))
         vals.append(s.mu)
     for j, s in enumerate(desc.segments, start=1):
-        names.append(f"EI_{j}_Nm2")
+        names.append(param_names.EI(j))
         vals.append(s.EI_Nm2)
     for e in desc.effects:
         if e.name in MECHANICAL_EFFECTS:
@@ -126,8 +131,8 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p, m_in=None) -> C
     nseg = desc.n_segments
     l0 = [seg.l0_mm / MM_PER_M for seg in desc.segments]
     n = [seg.cells for seg in desc.segments]
-    EI = [P(f"EI_{j}_Nm2") for j in range(1, nseg + 1)]
-    mu = [0.0 if variant == "pcc" else P(f"mu_{j}") for j in range(1, nseg + 1)]
+    EI = [P(param_names.EI(j)) for j in range(1, nseg + 1)]
+    mu = [0.0 if variant == "pcc" else P(param_names.mu(j)) for j in range(1, nseg + 1)]
     k = [D0 * l0[j] / EI[j] for j in range(nseg)]
     load = next((e for e in desc.effects if e.name == "tip_load"), None)
     if m_in is not None:
@@ -221,40 +226,43 @@ class CatheterModel:
         opts = {"cse": CSE}
         self.chain = ca.Function(
             "chain", [tau, s, p], [c.pose, c.q, c.tension, c.points, c.phis, c.total_angle],
-            ["tau", "s", "p"], ["pose", "q", "tension", "points", "phis", "total_angle"], opts,
+            ["tau", "s", "p"], list(CHAIN_OUTPUTS), opts,
         )
         # Displacement control: unrolled Newton on q(tau) = q_cmd. With a tip load, the load
         # angles m are held during Newton steps and updated from the shape between them.
-        q_of_tau = ca.Function("q_of_tau", [tau, s, p], [c.q, ca.jacobian(c.q, tau)], opts)
+        q_of_tau = ca.Function("q_of_tau", [tau, s, p], [c.q, ca.jacobian(c.q, tau)], ["tau", "s", "p"],
+                               ["q", "dq_dtau"], opts)
         q_cmd = ca.SX.sym("q", nseg)
         n_cells = ca.DM([seg.cells for seg in self.desc.segments])
         t = self.capstan_start(q_cmd, s, p, n_cells)
         if self.has_tip_load:
             mm = ca.SX.sym("m", self.ncells)
             cm = _build_chain(self.desc, self.variant, tau, s, p, m_in=mm)
-            q_of_tau_m = ca.Function("q_of_tau_m", [tau, s, p, mm], [cm.q, ca.jacobian(cm.q, tau)], opts)
-            m_of = ca.Function("m_next", [tau, s, p, mm], [cm.m_next], opts)
+            q_of_tau_m = ca.Function("q_of_tau_m", [tau, s, p, mm], [cm.q, ca.jacobian(cm.q, tau)],
+                                     ["tau", "s", "p", "m"], ["q", "dq_dtau"], opts)
+            m_of = ca.Function("m_next", [tau, s, p, mm], [cm.m_next], ["tau", "s", "p", "m"], ["m_next"], opts)
             m_val = ca.DM.zeros(self.ncells)
             for k_pass in range(TIP_LOAD_FIXED_POINT):
                 for _ in range(FK_NEWTON_ITERATIONS if k_pass == 0 else 2):
                     qm, J = q_of_tau_m(t, s, p, m_val)
                     t = t - ca.solve(J, qm - q_cmd)
-                m_val = m_of(t, s, p, m_val)
+                m_val = m_of(tau=t, s=s, p=p, m=m_val)["m_next"]
             for _ in range(2):
                 qm, J = q_of_tau_m(t, s, p, m_val)
                 t = t - ca.solve(J, qm - q_cmd)
-            c_at = ca.Function("chain_m", [tau, s, p, mm], [cm.pose, cm.q, cm.tension, cm.points, cm.phis, cm.total_angle], opts)(t, s, p, m_val)
-            q_res = q_of_tau_m(t, s, p, m_val)[0] - q_cmd
+            c_at = ca.Function("chain_m", [tau, s, p, mm], [cm.pose, cm.q, cm.tension, cm.points, cm.phis, cm.total_angle],
+                               ["tau", "s", "p", "m"], list(CHAIN_OUTPUTS), opts)(tau=t, s=s, p=p, m=m_val)
+            q_res = q_of_tau_m(tau=t, s=s, p=p, m=m_val)["q"] - q_cmd
         else:
             for _ in range(FK_NEWTON_ITERATIONS):
                 qm, J = q_of_tau(t, s, p)
                 t = t - ca.solve(J, qm - q_cmd)
-            q_res = q_of_tau(t, s, p)[0] - q_cmd
-            c_at = self.chain(t, s, p)
-        pose, tension, points, total = c_at[0], c_at[2], c_at[3], c_at[5]
+            q_res = q_of_tau(tau=t, s=s, p=p)["q"] - q_cmd
+            c_at = self.chain(tau=t, s=s, p=p)
+        pose, tension, points, total = c_at["pose"], c_at["tension"], c_at["points"], c_at["total_angle"]
         self.fk = ca.Function(
             "fk", [q_cmd, s, p], [pose, tension, t, total, q_res],
-            ["q", "s", "p"], ["pose", "tension", "tau", "total_angle", "q_residual"], opts,
+            ["q", "s", "p"], list(FK_OUTPUTS), opts,
         )
         # Exact Jacobian through the implicit function theorem at the converged tau:
         # dpose/dq = dpose/dtau (dq/dtau)^-1, which is what the unrolled graph converges to.
@@ -268,10 +276,12 @@ class CatheterModel:
         if self.has_tip_load:
             # Jacobian with the load angles held at their converged values (dm/dq neglected:
             # first order in the load); exact for every description without a tip load.
-            Jm = ca.Function("jac_m", [tau, s, p, mm], [ca.jacobian(cm.pose, tau), ca.jacobian(cm.q, tau)], opts)
-            Jp_t, Jq_t = Jm(t, s, p, m_val)
+            Jm = ca.Function("jac_m", [tau, s, p, mm], [ca.jacobian(cm.pose, tau), ca.jacobian(cm.q, tau)],
+                             ["tau", "s", "p", "m"], ["dpose_dtau", "dq_dtau"], opts)
+            J_t = Jm(tau=t, s=s, p=p, m=m_val)
         else:
-            _, _, Jp_t, Jq_t, _, _ = self.jac_tau(t, s, p)
+            J_t = self.jac_tau(tau=t, s=s, p=p)
+        Jp_t, Jq_t = J_t["dpose_dtau"], J_t["dq_dtau"]
         self.fk_jac = ca.Function(
             "fk_jac", [q_cmd, s, p], [pose, ca.mtimes(Jp_t, ca.inv(Jq_t))],
             ["q", "s", "p"], ["pose", "dpose_dq"], opts,
@@ -281,27 +291,28 @@ class CatheterModel:
         # (With a tip load the load fixed point is restarted anyway: fk_warm is fk.)
         tw = ca.SX.sym("tau_guess", nseg)
         if self.has_tip_load:
-            fw = self.fk(q_cmd, s, p)
+            f = self.fk(q=q_cmd, s=s, p=p)
+            fw = [f[k] for k in FK_OUTPUTS]
         else:
             t2 = tw
             for _ in range(FK_WARM_ITERATIONS):
                 qm, J = q_of_tau(t2, s, p)
                 t2 = t2 - ca.solve(J, qm - q_cmd)
-            cw = self.chain(t2, s, p)
-            fw = [cw[0], cw[2], t2, cw[5], q_of_tau(t2, s, p)[0] - q_cmd]
+            cw = self.chain(tau=t2, s=s, p=p)
+            fw = [cw["pose"], cw["tension"], t2, cw["total_angle"], q_of_tau(tau=t2, s=s, p=p)["q"] - q_cmd]
         self.fk_warm = ca.Function(
             "fk_warm", [q_cmd, s, p, tw], list(fw),
-            ["q", "s", "p", "tau_guess"], ["pose", "tension", "tau", "total_angle", "q_residual"], opts,
+            ["q", "s", "p", "tau_guess"], list(FK_OUTPUTS), opts,
         )
         self.shape = ca.Function("shape", [q_cmd, s, p], [points], ["q", "s", "p"], ["points"], opts)
         T = ca.SX.sym("T", nseg)
         k = ca.vertcat(*[
-            self._D0_m * seg.l0_mm / MM_PER_M / p[self.layout.index(f"EI_{j}_Nm2")]
+            self._D0_m * seg.l0_mm / MM_PER_M / p[self.layout.index(param_names.EI(j))]
             for j, seg in enumerate(self.desc.segments, start=1)
         ])
-        ct = self.chain(k * T, s, p)
+        ct = self.chain(tau=k * T, s=s, p=p)
         self.fk_tension = ca.Function(
-            "fk_tension", [T, s, p], [ct[0], ct[1], ct[3]], ["T", "s", "p"], ["pose", "q", "points"], opts
+            "fk_tension", [T, s, p], [ct["pose"], ct["q"], ct["points"]], ["T", "s", "p"], ["pose", "q", "points"], opts
         )
 
     def capstan_start(self, q_cmd, s, p, n_cells):
@@ -316,7 +327,7 @@ class CatheterModel:
         for j in range(self.nseg):
             n = self.desc.segments[j].cells
             mean = q_cmd[j] / (self._D0_m * n)
-            mu = p[self.layout.index(f"mu_{j + 1}")]
+            mu = p[self.layout.index(param_names.mu(j + 1))]
             x = 2.0 * s[j] * mu * ca.sin(mean / 2.0)  # 1 - rho
             small = ca.fabs(x) < 1e-9
             xs = ca.if_else(small, 1.0, x)

@@ -42,14 +42,15 @@ filed is kept as ``nominal``: what a lab's controller believes before calibratio
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..description import Description, load_description, parse_effect, read_toml
+from .. import schema
+from ..description import Description, check_segment_value, load_description, parse_effect, read_toml
 from ..errors import DescriptionError
+from ..schema import Range
 from ..model.catheter import VARIANTS, Variant
 from ..sensor_spec import SensorSpec, parse_sensor_spec
 from .faults import Fault, parse_faults
@@ -92,29 +93,23 @@ class PlantConfig:
         return replace(self, seed=int(seed))
 
 
-def _num(path, key, v, *, positive=False, nonneg=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise DescriptionError(path, key, f"must be a finite number, got {v!r}")
-    v = float(v)
-    if positive and v <= 0:
-        raise DescriptionError(path, key, f"must be > 0, got {v}")
-    if nonneg and v < 0:
-        raise DescriptionError(path, key, f"must be >= 0, got {v}")
-    return v
+#: physical ranges of the [servo] table (tdscr_ctrl.schema)
+_SERVO_RANGES = {
+    "time_constant_s": Range(0.0, 10.0, "a position loop's lag, at most 10 s", low_open=True),
+    "q_rate_mm_s": Range(0.0, 1000.0, "a tendon drive's speed, at most 1 m/s", low_open=True),
+    "rot_rate_deg_s": Range(0.0, 3600.0, "a rotation drive's speed, at most 10 turns/s", low_open=True),
+    "ins_rate_mm_s": Range(0.0, 1000.0, "an insertion drive's speed, at most 1 m/s", low_open=True),
+}
 
 
 def _servo(path, table: Mapping[str, Any] | None) -> ServoSettings:
     table = table or {}
-    allowed = set(ServoSettings.__dataclass_fields__)
-    for k in sorted(set(table) - allowed):
-        raise DescriptionError(path, f"servo.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    vals = {k: _num(path, f"servo.{k}", v, positive=True) for k, v in table.items()}
-    return ServoSettings(**vals)
+    schema.keys(path, table, (), _SERVO_RANGES, "servo.")
+    return ServoSettings(**{k: schema.number(path, f"servo.{k}", v, _SERVO_RANGES[k]) for k, v in table.items()})
 
 
 def _apply_overrides(path, desc: Description, table: Mapping[str, Any]) -> tuple[Description, dict]:
-    for k in sorted(set(table) - _OVERRIDES):
-        raise DescriptionError(path, f"overrides.{k}", f"unknown key (allowed: {', '.join(sorted(_OVERRIDES))})")
+    schema.keys(path, table, (), _OVERRIDES, "overrides.")
     out = {}
     segs = list(desc.segments)
     for key, attr in (("mu", "mu"), ("EI_Nm2", "EI_Nm2")):
@@ -123,7 +118,7 @@ def _apply_overrides(path, desc: Description, table: Mapping[str, Any]) -> tuple
         v = table[key]
         if not isinstance(v, list) or len(v) != desc.n_segments:
             raise DescriptionError(path, f"overrides.{key}", f"must list one value per segment ({desc.n_segments}), got {v!r}")
-        vals = tuple(_num(path, f"overrides.{key}", x, nonneg=(key == "mu"), positive=(key != "mu")) for x in v)
+        vals = tuple(check_segment_value(path, f"overrides.{key}", key, x) for x in v)
         segs = [replace(s, **{attr: x}) for s, x in zip(segs, vals)]
         out[key] = vals
     return replace(desc, segments=tuple(segs)), out
