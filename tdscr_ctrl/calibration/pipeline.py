@@ -42,6 +42,7 @@ from .noise_floor import NoiseFloor, noise_floor, verdict
 from .locate import InputTest, Location, locate
 from .residual_fit import choose_map, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
 from .structure import StructureTest, held_out_gain
+from .hysteresis_shape import ShapeTest, shape_test
 from ..description import Effect
 from ..model import residual_map as rm
 from ..sensor_spec import SensorSpec
@@ -345,6 +346,7 @@ def calibrate(
     timings["structure_s"] = time.perf_counter() - t0
     search = _free_stiffness_ratio(ev, search, split, nominal_free, fixed, has_T, unident, fs, info, say)
     structure = search.structure
+    shapes = _hysteresis_shapes(ev, search, split, usable, fs, settings, say)
 
     # -- 6. refit on all usable rows
     t0 = time.perf_counter()
@@ -396,7 +398,7 @@ def calibrate(
     info["held_out_rows"] = int(split.held_out.size)
     info["held_out_outliers_excluded"] = int(wild.sum())
 
-    effects = _effect_reports(structure, final, search.final_test, search.noise, loc, map_info)
+    effects = _effect_reports(structure, final, search.final_test, search.noise, loc, map_info, shapes)
     if final_map is not None:
         map_info.update(inputs=list(final_map.inputs), kind=final_map.kind, range=[list(r) for r in final_map.range],
                         period=final_map.period or None, n_coefficients=int(np.asarray(final_map.coef).size),
@@ -582,13 +584,39 @@ def search_dirs(ev: Evaluator) -> np.ndarray:
     return directions_from_sequence(ev.q_enc_mm, deadband_mm=1e-9)
 
 
+def _hysteresis_shapes(ev: Evaluator, search: SearchResult, split: Split, usable: np.ndarray, fs: FitSettings,
+                       settings: CalibrationSettings, say: Progress) -> dict[str, ShapeTest]:
+    """For every backlash found: a play, or a smooth (Dahl-like) hysteresis? (``hysteresis_shape.py``)"""
+    out: dict[str, ShapeTest] = {}
+    r_on = _residual_all(ev, search.fit.values, usable)
+    for c in search.structure:
+        if c.name != "backlash":
+            continue
+        j = c.segment - 1
+        off = dict(search.fit.values)
+        for n in c.param_names:
+            off[n] = ev.table[n].neutral
+        r_off = _residual_all(ev, off, usable)
+        sigma = search.noise.vector(False, ev.nseg)
+        rows = np.flatnonzero(usable)  # wild points: off the calibrated model (with the backlash)
+        rows = rows[np.all(np.abs(r_on[rows] / sigma) <= settings.search.wild_z, axis=1)]
+        blocks = [rows[(rows >= a) & (rows <= b)] for a, b, _ in split.blocks]
+        u = ev.tendon_mm(off)[:, j]
+        J = ev.pose_q_jacobian(off)[:, :, j]
+        out[c.key] = shape_test(u, r_off, J, sigma, [b for b in blocks if b.size], search.fit.values[c.param_names[0]],
+                                c.segment, fs.f_scale, fs.loss, settings.search.t_min)
+        say(f"   {c.key}: {out[c.key].note()}")
+    return out
+
+
 def _effect_reports(structure, final: FitResult, test: StructureTest, noise: Noise, loc: Location | None = None,
-                    map_info: dict | None = None) -> tuple[EffectReport, ...]:
+                    map_info: dict | None = None, shapes: dict | None = None) -> tuple[EffectReport, ...]:
     out = []
     for c in structure:
         params = {k: float(final.values[n]) for k, n in zip(c.param_keys, c.param_names)}
         unc = {k: float(final.sd.get(n, math.nan)) for k, n in zip(c.param_keys, c.param_names)}
-        out.append(EffectReport(c.name, c.segment, params, unc))
+        extra = {"shape": shapes[c.key].as_dict()} if shapes and c.key in shapes else {}
+        out.append(EffectReport(c.name, c.segment, params, unc, extra))
     if loc is not None and loc.best is not None:
         short = [n.split("_")[0] for n in loc.best.inputs]
         corr = (test.correlates_with() if test is not None and test.all.significant else []) or short

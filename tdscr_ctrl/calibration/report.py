@@ -292,6 +292,10 @@ def report_markdown(rep: dict, figures: dict[str, str]) -> str:
         for e in found:
             ps = ", ".join(f"{k} = {_fmt(v, e['uncertainty'].get(k))}" for k, v in e["params"].items())
             L.append(f"| {e['name']} | {e['segment'] if e['segment'] is not None else '-'} | {ps} |")
+        for e in found:
+            if e.get("shape"):
+                L.append("")
+                L.append(f"Shape of {e['name']} {e['segment']}: **{e['shape']['shape']}**: {e['shape']['note']}.")
     un = [e for e in rep["effects"] if e["name"] == "unexplained"]
     for e in un:
         L.append("")

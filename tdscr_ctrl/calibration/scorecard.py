@@ -11,7 +11,9 @@ with the plant's sensor description as the noise floor, and the score:
 
 - **named**: the library effects found equal the plant's (a case may list an effect that is
   the library's projection of an unmodelled one, e.g. the camera scale of a lens distortion,
-  as *tolerated*: reported, not counted wrong);
+  as *tolerated*: reported, not counted wrong; a backlash standing for a smooth sheath
+  hysteresis counts only when its shape test, ``hysteresis_shape.py``, does not call it a
+  play, and a plant's own backlash must not be called smooth);
 - **unexplained**: present exactly when the plant has an unmodelled effect, with the
   expected input (and kind);
 - **x floor**: the held-out residual's robust 1-sigma per axis over the camera's described
@@ -25,6 +27,8 @@ distribution, never the best seed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 import sys
 import time
@@ -52,6 +56,8 @@ class Expected:
     kind: str | None = None  # its kind (None: any)
     tolerated: frozenset = frozenset()  # library effects that are the projection of an unmodelled one
     note: str = ""
+    stand_in: frozenset = frozenset()  # a backlash that may stand for a smooth hysteresis when its shape test
+    #                                    does not call it a play (then no unexplained is needed)
 
 
 @dataclass(frozen=True)
@@ -130,6 +136,7 @@ def _stiffness_off(rng):
 
 
 CAM = ("camera_misalignment", None)
+DAHL = frozenset({("backlash", 2)})
 LENS_NOTE = "a radial distortion about an off-centre point is, to first order, a camera scale and offset"
 
 CASES: tuple[Case, ...] = (
@@ -146,9 +153,9 @@ CASES: tuple[Case, ...] = (
     Case("transmission error 1 + backlash_1 + compliance_2",
          _with(_transmission, lambda r: _backlash(r, 1), lambda r: _compliance(r, 2)),
          Expected(frozenset({("backlash", 1), ("compliance", 2)}), ("q1_mm",), "periodic")),
-    Case("sheath hysteresis 2", _with(_sheath), Expected(frozenset(), ("q2_mm",), "hysteretic")),
+    Case("sheath hysteresis 2", _with(_sheath), Expected(frozenset(), ("q2_mm",), "hysteretic", stand_in=DAHL)),
     Case("sheath hysteresis 2 + coupling", _with(_sheath, _coupling),
-         Expected(frozenset({("coupling", None)}), ("q2_mm",), "hysteretic")),
+         Expected(frozenset({("coupling", None)}), ("q2_mm",), "hysteretic", stand_in=DAHL)),
     Case("lens distortion", _with(_lens),
          Expected(frozenset(), ("x_mm", "y_mm"), None, frozenset({CAM}), LENS_NOTE)),
     Case("lens distortion + camera", _with(_lens, _camera),
@@ -174,6 +181,7 @@ class Run:
     mae_after_mm: float  # calibrated (with the map when kept)
     map_kept: bool
     map_on: str
+    shapes: dict = field(default_factory=dict)  # backlash key -> play | smooth | undecided (hysteresis_shape.py)
     notes: tuple = field(default_factory=tuple)
     seconds: float = 0.0
 
@@ -216,8 +224,15 @@ def run_case(case: Case, seed: int, n_poses: int = 150, progress: Callable[[str]
         un_d = {k: un.extra[k] for k in ("inputs", "kind", "size_mm") if k in un.extra}
         if "period" in un.extra:
             un_d["period"] = un.extra["period"]
-    named_right = set(found) - ex.tolerated == set(ex.library) - ex.tolerated
-    if ex.unexplained is None:
+    shapes = {f"{e.name}_{e.segment}": e.extra["shape"]["shape"] for e in res.effects if "shape" in e.extra}
+    # a stand-in backlash counts when its shape test does not call it a play; a plant's own backlash
+    # must not be called smooth
+    standing = {k for k in set(found) & ex.stand_in if shapes.get(f"{k[0]}_{k[1]}") != "play"}
+    named_right = (set(found) - ex.tolerated - standing == set(ex.library) - ex.tolerated
+                   and not any(shapes.get(f"{k[0]}_{k[1]}") == "smooth" for k in ex.library if k[0] == "backlash"))
+    if standing:
+        un_right = un_d is None or tuple(un_d.get("inputs", ())) == ex.unexplained
+    elif ex.unexplained is None:
         un_right = un_d is None
     else:
         un_right = (un_d is not None and tuple(un_d.get("inputs", ())) == ex.unexplained
@@ -230,13 +245,14 @@ def run_case(case: Case, seed: int, n_poses: int = 150, progress: Callable[[str]
                float(res.residual_vs_noise.get("pos_ratio") or math.nan), float(floor),
                float(res.before.pos_mae_mm), float(physics), float(res.after.pos_mae_mm),
                bool(rmap.get("kept", False)), str(rmap.get("acts_on", "") if rmap.get("kept") else ""),
-               seconds=time.perf_counter() - t0)
+               shapes, seconds=time.perf_counter() - t0)
 
 
 # ---- table -------------------------------------------------------------------------------------
-def _key(k) -> str:
+def _key(k, shapes: dict | None = None) -> str:
     name, seg = k
-    return f"{name}_{seg}" if seg is not None else ("camera" if name == "camera_misalignment" else name)
+    s = f"{name}_{seg}" if seg is not None else ("camera" if name == "camera_misalignment" else name)
+    return f"{s} ({shapes[s]})" if shapes and s in shapes else s
 
 
 def _truth_text(truth: dict) -> str:
@@ -313,7 +329,7 @@ def table(runs: list[Run], n_poses: int, command: str) -> str:
               "|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         ok = "yes" if r.right else ("named wrong" if not r.named_right else "unexplained wrong")
-        lines.append(f"| {r.case} | {r.seed} | {_truth_text(r.truth)} | {', '.join(_key(k) for k in r.found) or '-'} |"
+        lines.append(f"| {r.case} | {r.seed} | {_truth_text(r.truth)} | {', '.join(_key(k, r.shapes) for k in r.found) or '-'} |"
                      f" {_un_text(r.unexplained)} | {ok} | {r.pos_ratio:.2f} |"
                      f" {r.mae_before_mm:.3f} -> {r.mae_physics_mm:.3f} -> {r.mae_after_mm:.3f} |"
                      f" {r.map_on or '-'} | {r.seconds:.0f} |")
@@ -334,14 +350,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument("--poses", type=int, default=150, help="settled poses per case (default 150)")
     p.add_argument("--only", nargs="*", default=None, metavar="CASE",
-                   help="cases whose name contains any of these words (default: all): "
+                   help="cases named so, or whose name contains one of these words (default: all): "
                         + "; ".join(c.name for c in CASES))
     p.add_argument("--out", default=None, metavar="FILE", help="write the markdown table here (default: stdout only)")
     p.add_argument("--quiet", action="store_true", help="no line per run on stderr")
+    p.add_argument("--runs-json", default=None, metavar="FILE", help="also save the runs as JSON here")
+    p.add_argument("--from-json", nargs="+", default=None, metavar="FILE",
+                   help="no calibration: write the table of runs saved by --runs-json (e.g. of parallel parts)")
     a = p.parse_args(argv)
+    cmd = "python -m tdscr_ctrl.calibration.scorecard " + " ".join(argv if argv is not None else sys.argv[1:])
+    if a.from_json:
+        saved = [json.loads(Path(f).read_text()) for f in a.from_json]
+        runs = [Run(**{**r, "found": tuple(tuple(k) for k in r["found"])}) for s in saved for r in s["runs"]]
+        text = table(runs, saved[0]["poses"], " + ".join(s["command"] for s in saved))
+        if a.out:
+            Path(a.out).write_text(text)
+        print(text)
+        return 0
     if a.seeds < 1 or a.poses < 60:
         p.error("--seeds must be >= 1 and --poses >= 60")
-    cases = [c for c in CASES if not a.only or any(w in c.name for w in a.only)]
+    names = {c.name for c in CASES}
+    cases = [c for c in CASES if not a.only or any(w == c.name if w in names else w in c.name for w in a.only)]
     if not cases:
         p.error(f"no case matches {a.only}")
     runs = []
@@ -350,11 +379,13 @@ def main(argv: list[str] | None = None) -> int:
             r = run_case(c, s, a.poses)
             runs.append(r)
             if not a.quiet:
-                print(f"[scorecard] {c.name} seed {s}: found {', '.join(_key(k) for k in r.found) or '-'},"
+                print(f"[scorecard] {c.name} seed {s}: found {', '.join(_key(k, r.shapes) for k in r.found) or '-'},"
                       f" unexplained {_un_text(r.unexplained)}, {'right' if r.right else 'WRONG'},"
                       f" x floor {r.pos_ratio:.2f}, MAE {r.mae_before_mm:.3f} -> {r.mae_physics_mm:.3f} ->"
                       f" {r.mae_after_mm:.3f} mm ({r.seconds:.0f} s)", file=sys.stderr, flush=True)
-    cmd = "python -m tdscr_ctrl.calibration.scorecard " + " ".join(argv if argv is not None else sys.argv[1:])
+    if a.runs_json:
+        Path(a.runs_json).write_text(json.dumps({"command": cmd.strip(), "poses": a.poses,
+                                                 "runs": [dataclasses.asdict(r) for r in runs]}, indent=1))
     text = table(runs, a.poses, cmd.strip())
     if a.out:
         Path(a.out).write_text(text)
