@@ -50,7 +50,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from functools import cached_property
 from typing import Literal
 
 import casadi as ca
@@ -105,9 +106,14 @@ class MPCSettings:
     max_iter: int = 1000
     qpsolvers_max_iter: int = 20000  # a cold start (qpsolvers: a new problem each call) needs far more ADMM iterations
     polishing: bool = False
+    check_termination: int = 25  # OSQP checks convergence every this many ADMM iterations
     answer_tol: float = 1e-3  # a solved answer may exceed its constraints by this (mm, deg, N) + ANSWER_TOL_FACTOR x OSQP's tolerance
     answer_cost_tol: float = 1e-3  # ... and cost this much more than holding (x (1 + |hold cost|)), else it is not used
     compile: bool = True  # the linearisation as compiled C (cached; falls back to the CasADi VM)
+    relin_error_mm: float = 2e-3  # linearise again when a standing one could mislead the prediction by more (0: every step)
+    relin_max_mm: float = 0.02  # ... or the tendons moved more than this since it was taken
+    relin_max_steps: int = 50  # ... or it is this many control steps old
+    reweight_deg: float = 1.0  # contouring weights recomputed when a reference heading turned by more
 
     def __post_init__(self) -> None:
         ok = {
@@ -126,9 +132,14 @@ class MPCSettings:
             "eps_abs": self.eps_abs > 0,
             "eps_rel": self.eps_rel >= 0,
             "max_iter": self.max_iter >= 1,
+            "check_termination": isinstance(self.check_termination, int) and self.check_termination >= 1,
             "qpsolvers_max_iter": self.qpsolvers_max_iter >= 1,
             "answer_tol": self.answer_tol > 0,
             "answer_cost_tol": self.answer_cost_tol >= 0,
+            "relin_error_mm": self.relin_error_mm >= 0,
+            "relin_max_mm": self.relin_max_mm >= 0,
+            "relin_max_steps": isinstance(self.relin_max_steps, int) and self.relin_max_steps >= 1,
+            "reweight_deg": self.reweight_deg >= 0,
         }
         for name, good in ok.items():
             if not good:
@@ -251,19 +262,32 @@ class Linearizer:
 # ---- the QP ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class QPData:
-    """One QP ``min 1/2 z'Pz + q'z  s.t.  l <= A z <= u`` (P upper-triangular CSC).
+    """One QP ``min 1/2 z'Pz + q'z  s.t.  l <= A z <= u`` (P upper-triangular).
 
-    ``row_kind`` names each constraint row (``bound``, ``rate``, ``tension``, ``bend``);
-    ``n_steps`` x ``NU`` variables ordered step by step (q1, q2, rot, ins).
+    ``P_dense`` (n, n, upper part) and ``A_dense`` (m, n) are the dense matrices the MPC
+    fills (small: n = 4 N); :attr:`P` and :attr:`A` are their CSC forms in the fixed
+    pattern of ``structure`` (built on first use: the persistent OSQP problem reads the
+    pattern's values straight from the dense arrays). ``row_kind`` names each constraint
+    row (``bound``, ``rate``, ``tension``, ``bend``); ``n_steps`` x ``NU`` variables
+    ordered step by step (q1, q2, rot, ins).
     """
 
-    P: sp.csc_matrix
+    P_dense: np.ndarray
     q: np.ndarray
-    A: sp.csc_matrix
+    A_dense: np.ndarray
     l: np.ndarray
     u: np.ndarray
     row_kind: tuple[str, ...]
     n_steps: int
+    structure: "QPStructure"
+
+    @cached_property
+    def P(self) -> sp.csc_matrix:
+        return self.structure.csc(self.P_dense, "P")
+
+    @cached_property
+    def A(self) -> sp.csc_matrix:
+        return self.structure.csc(self.A_dense, "A")
 
 
 class QPStructure:
@@ -271,6 +295,9 @@ class QPStructure:
 
     Every entry that can ever be non-zero is in the pattern (explicit zeros included), so
     the persistent solver can be updated with ``Px``/``Ax`` in place, never set up again.
+    ``A_base`` is the constant part of A (the bound and rate rows); ``diag_rows/diag_cols``
+    index the N full 4x4 diagonal blocks of P, ``model_rows/model_cols`` the (q1, q2)
+    entries of the tension and bending rows, both in (step, row, column) order.
     """
 
     def __init__(self, n_steps: int):
@@ -323,6 +350,23 @@ class QPStructure:
         self.rate_rows = np.array([k == "rate" for k in kinds])
         self.tension_rows = np.flatnonzero([k == "tension" for k in kinds])
         self.bend_rows = np.flatnonzero([k == "bend" for k in kinds])
+        # constant part of A and the index maps of what changes
+        A = np.zeros((r, n))
+        for i in range(N):
+            for a in range(NU):
+                A[i * NU + a, NU * i + a] = 1.0
+                A[n + i * NU + a, NU * i + a] = 1.0
+                if i > 0:
+                    A[n + i * NU + a, NU * (i - 1) + a] = -1.0
+        self.A_base = A
+        blk = np.arange(NU)
+        self.diag_rows = (NU * np.arange(N)[:, None, None] + blk[None, :, None] + 0 * blk[None, None, :]).ravel()
+        self.diag_cols = (NU * np.arange(N)[:, None, None] + 0 * blk[None, :, None] + blk[None, None, :]).ravel()
+        two = np.arange(2)
+        model_rows = np.concatenate([self.tension_rows, self.bend_rows]).reshape(2, N, 2)  # (kind, step, j)
+        self.model_rows = np.broadcast_to(model_rows[..., None], (2, N, 2, 2)).ravel()
+        self.model_cols = np.broadcast_to((NU * np.arange(N))[None, :, None, None] + two[None, None, None, :],
+                                          (2, N, 2, 2)).ravel()
 
     @staticmethod
     def _csc(rows, cols, shape) -> sp.csc_matrix:
@@ -335,10 +379,14 @@ class QPStructure:
         cols = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
         return M.indices.copy(), cols
 
+    def values(self, dense: np.ndarray, which: str) -> np.ndarray:
+        """The pattern's values (CSC order) read from a dense matrix."""
+        r, c = (self.P_rows, self.P_cols) if which == "P" else (self.A_rows, self.A_cols)
+        return dense[r, c]
+
     def csc(self, dense: np.ndarray, which: str) -> sp.csc_matrix:
         pat = self.P_pattern if which == "P" else self.A_pattern
-        r, c = (self.P_rows, self.P_cols) if which == "P" else (self.A_rows, self.A_cols)
-        return sp.csc_matrix((dense[r, c], pat.indices.copy(), pat.indptr.copy()), shape=pat.shape)
+        return sp.csc_matrix((self.values(dense, which), pat.indices.copy(), pat.indptr.copy()), shape=pat.shape)
 
 
 @dataclass(frozen=True)
@@ -363,38 +411,64 @@ class PersistentOSQP:
         self.solver: osqp.OSQP | None = None
         self.setups = 0
         self.warm_starts = 0
+        self.matrix_updates = 0  # calls that changed P or A (OSQP refactors its KKT matrix)
         self._x_prev: np.ndarray | None = None
         self._y_prev: np.ndarray | None = None
+        self._P_last: np.ndarray | None = None
+        self._A_last: np.ndarray | None = None
 
     def _options(self) -> dict:
         s = self.settings
         return dict(verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-                    polishing=s.polishing, warm_starting=True)
+                    polishing=s.polishing, warm_starting=True, check_termination=s.check_termination)
 
     def solve(self, qp: QPData, P_dense: np.ndarray, A_dense: np.ndarray) -> QPAnswer:
-        st = self.structure
+        """Update the problem in place and solve it, warm-started. ``P_dense``/``A_dense`` are
+        passed to OSQP only when they are not the very arrays of the last call (the MPC
+        reuses them while its linearisation and weights stand): OSQP then keeps its KKT
+        factorisation and only ``q``, ``l``, ``u`` change."""
         t0 = time.perf_counter()
         if self.solver is None:
             self.solver = self._osqp.OSQP()
             self.solver.setup(qp.P, qp.q, qp.A, qp.l, qp.u, **self._options())
             self.setups += 1
         else:
-            self.solver.update(q=qp.q, l=qp.l, u=qp.u, Px=P_dense[st.P_rows, st.P_cols],
-                               Ax=A_dense[st.A_rows, st.A_cols])
+            st = self.structure
+            kw = {}
+            if P_dense is not self._P_last:
+                kw["Px"] = st.values(P_dense, "P")
+                self.matrix_updates += 1
+            if A_dense is not self._A_last:
+                kw["Ax"] = st.values(A_dense, "A")
+                self.matrix_updates += "Px" not in kw
+            ext = getattr(self.solver, "_solver", None)  # the extension's solver: osqp.OSQP.update less its
+            if ext is not None and not kw:  # bookkeeping for derivatives (the bounds are finite: no clamping)
+                ext.update_data_vec(q=qp.q, l=qp.l, u=qp.u)
+            else:
+                self.solver.update(q=qp.q, l=qp.l, u=qp.u, **kw)
             if self._x_prev is not None:
                 x = np.concatenate([self._x_prev[NU:], self._x_prev[-NU:]])  # shift by one step
                 self.solver.warm_start(x=x, y=self._y_prev)
                 self.warm_starts += 1
-        res = self.solver.solve(raise_error=False)
+        self._P_last, self._A_last = P_dense, A_dense
+        ext = getattr(self.solver, "_solver", None)
+        if ext is not None:  # osqp.OSQP.solve less building a results namespace of every info field
+            ext.solve()
+            info, sol = ext.info, ext.solution
+            status_val, iters, status = info.status_val, int(info.iter), info.status
+            x_sol, y_sol = sol.x, sol.y
+        else:
+            res = self.solver.solve(raise_error=False)
+            status_val, iters, status, x_sol, y_sol = (res.info.status_val, int(res.info.iter), res.info.status,
+                                                       res.x, res.y)
         dt = time.perf_counter() - t0
-        ok = res.info.status_val == self._osqp.SolverStatus.OSQP_SOLVED
-        if ok and np.all(np.isfinite(res.x)):
-            self._x_prev, self._y_prev = np.array(res.x), np.array(res.y)
-            return QPAnswer(np.array(res.x), "solved", int(res.info.iter), dt, "osqp")
+        if status_val == self._osqp.SolverStatus.OSQP_SOLVED and np.isfinite(x_sol).all():
+            self._x_prev, self._y_prev = np.array(x_sol), np.array(y_sol)
+            return QPAnswer(self._x_prev.copy(), "solved", iters, dt, "osqp")
         self._x_prev = self._y_prev = None
-        if res.info.status_val == self._osqp.SolverStatus.OSQP_SIGINT:
-            return QPAnswer(None, INTERRUPTED, int(res.info.iter), dt, "osqp")
-        return QPAnswer(None, str(res.info.status), int(res.info.iter), dt, "osqp")
+        if status_val == self._osqp.SolverStatus.OSQP_SIGINT:
+            return QPAnswer(None, INTERRUPTED, iters, dt, "osqp")
+        return QPAnswer(None, str(status), iters, dt, "osqp")
 
     def reset_warm_start(self) -> None:
         self._x_prev = self._y_prev = None
@@ -480,12 +554,83 @@ class InputLimits:
         )
 
 
+class RelinearisePolicy:
+    """When the MPC must linearise the model again, with a bound on what a standing
+    linearisation costs the prediction.
+
+    The prediction over the horizon is ``y_i = y_est + G (u_i - u_meas)``. With the
+    Jacobian taken at ``q_lin`` instead of the reading ``q``, the predicted position is
+    off by ``|J(q) - J(q_lin)| |u_i - u_meas| <= kappa d travel`` (mm), where
+    ``d = |q - q_lin|_inf``, ``travel`` the largest tendon move of the last plan over the
+    horizon (the rate limit's bound before a plan exists) and ``kappa`` the Jacobian's rate
+    of change (mm/mm per mm, row-sum norm of the position rows), measured between the
+    linearisations themselves (the largest of the last ``KAPPA_MEMORY``; ``KAPPA_START``
+    before the first measurement). The standing linearisation is used while that bound
+    is within ``relin_error_mm``, the directions are the same, ``d`` is within
+    ``relin_max_mm`` and it is younger than ``relin_max_steps`` steps; else the model is
+    linearised again. ``relin_error_mm = 0`` linearises at every step.
+    """
+
+    KAPPA_START = 100.0  #: mm/mm^2 before a measurement (the paper prototype measures 19 median, 43 max on its path)
+    KAPPA_MEMORY = 8
+    MIN_MEASURE_MM = 1e-4  #: moves shorter than this do not measure kappa (round-off)
+
+    def __init__(self, settings: MPCSettings, travel_bound_mm: np.ndarray):
+        self.settings = settings
+        self.travel_bound_mm = float(np.max(travel_bound_mm))
+        self.kappas: list[float] = []
+        self.reset()
+
+    def reset(self) -> None:
+        self.base: Linearisation | None = None
+        self.q_mm: np.ndarray | None = None
+        self.dirs: np.ndarray | None = None
+        self.age = 0
+        self.travel_mm = self.travel_bound_mm
+
+    @property
+    def kappa(self) -> float:
+        return max(self.kappas) if self.kappas else self.KAPPA_START
+
+    def bound_mm(self, q_mm: np.ndarray) -> float:
+        """The bound on the extra prediction error of the standing linearisation at ``q_mm``."""
+        d = float(np.max(np.abs(q_mm - self.q_mm)))
+        return self.kappa * d * self.travel_mm
+
+    def may_reuse(self, q_mm: np.ndarray, dirs: np.ndarray) -> bool:
+        st = self.settings
+        if self.base is None or st.relin_error_mm <= 0 or not np.array_equal(dirs, self.dirs):
+            return False
+        self.age += 1
+        d = float(np.max(np.abs(q_mm - self.q_mm)))
+        return (self.age < st.relin_max_steps and d <= st.relin_max_mm
+                and self.kappa * d * self.travel_mm <= st.relin_error_mm)
+
+    def linearised(self, q_mm: np.ndarray, dirs: np.ndarray, lin: Linearisation) -> None:
+        """A new linearisation at ``q_mm``: measure kappa against the last one (same directions)."""
+        if self.base is not None and np.array_equal(dirs, self.dirs):
+            d = float(np.max(np.abs(q_mm - self.q_mm)))
+            if d >= self.MIN_MEASURE_MM:
+                k = float(np.max(np.sum(np.abs(lin.J[:2] - self.base.J[:2]), axis=1))) / d
+                self.kappas = (self.kappas + [k])[-self.KAPPA_MEMORY:]
+        self.base, self.q_mm, self.dirs, self.age = lin, np.array(q_mm, dtype=float), np.array(dirs, dtype=float), 0
+
+    def planned(self, moves_mm: np.ndarray) -> None:
+        """The tendon moves (N, 2) of the plan just made, from the reading: the next bound's travel."""
+        self.travel_mm = max(float(np.max(np.abs(moves_mm))), 1e-6)
+
+
 class MPC:
     """Linearised MPC of the tip (module docstring). ``model`` is the controller's model.
 
     Build once (CasADi Functions and the QP structure), then call :meth:`step` every
     control period. :attr:`last_qp` is the last QP built (for inspection and tests),
     :attr:`osqp` the persistent solver (its ``setups``/``warm_starts`` counters).
+
+    The model is linearised again only when the stale linearisation's extra prediction
+    error could exceed ``relin_error_mm`` (:class:`RelinearisePolicy`); between times the
+    Jacobians stand, the tensions and bending angles are carried to the reading to first
+    order, and P and A are the same arrays, so OSQP keeps its factorisation.
     """
 
     def __init__(self, model: CatheterModel, settings: MPCSettings | None = None, *, control_rate_hz: float,
@@ -507,14 +652,35 @@ class MPC:
         wz = s.weight_position if s.weight_axial is None else s.weight_axial
         wy = np.array([s.weight_position, wz, s.weight_heading])
         self._step_factor = np.where(np.arange(N) == N - 1, s.terminal_factor, 1.0)  # tracking weight per step
-        self._Wy = [np.diag(wy * f) for f in self._step_factor]
-        wf = np.array([s.weight_feedforward[0], s.weight_feedforward[0], s.weight_feedforward[1], s.weight_feedforward[2]])
-        self._Wf = np.diag(wf)
+        self._Wy = np.array([np.diag(wy * f) for f in self._step_factor])  # (N, 3, 3)
+        self._wf = np.array([s.weight_feedforward[0], s.weight_feedforward[0], s.weight_feedforward[1],
+                             s.weight_feedforward[2]])
+        self._Wf = np.diag(self._wf)
         wr = np.array([s.weight_rate[0], s.weight_rate[0], s.weight_rate[1], s.weight_rate[2]])
-        self._Wd = [np.diag(wr / dt**2) for dt in self.dt_steps]
+        self._wd = wr[None, :] / self.dt_steps[:, None] ** 2  # (N, 4): the rate weight of each move
+        self._Wd = [np.diag(w) for w in self._wd]
+        # the constant part of P (full, both triangles): feed-forward and rate terms
+        Pc = np.zeros((NU * N, NU * N))
+        for i in range(N):
+            sl = slice(NU * i, NU * i + NU)
+            Pc[sl, sl] = self._Wf + self._Wd[i] + (self._Wd[i + 1] if i + 1 < N else 0.0)
+            if i + 1 < N:
+                nxt = slice(NU * (i + 1), NU * (i + 1) + NU)
+                Pc[sl, nxt] = Pc[nxt, sl] = -self._Wd[i + 1]
+        self._P_const = Pc
+        self._step_move = self.limits.rate[None, :] * self.dt_steps[:, None]  # (N, 4) rate x dt
+        self._wf_t = np.tile(self._wf, N)
+        self._model_limit = np.array([self.limits.tension_N, [self.limits.bend_deg] * 2])  # (kind, j)
+        self._bound_rows = slice(0, NU * N)
+        self._rate_rows = slice(NU * N, 2 * NU * N)
+        self._model_rows = slice(2 * NU * N, self.structure.m)
+        self.relin = RelinearisePolicy(self.settings, self.limits.rate[:2] * float(self.horizon_s[-1]))
+        self._cache_P: tuple | None = None  # (J, weights, P, P full)
+        self._cache_A: tuple | None = None  # (dT_dq, dbend_dq, A)
+        self._cache_W: tuple | None = None  # (reference headings, weights)
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
-        self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0}
+        self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0}
         self.hold_reasons: dict[str, int] = {}
 
     # ---- public ------------------------------------------------------------------------
@@ -538,13 +704,15 @@ class MPC:
             N = self.settings.horizon
             if y_est.shape != (3,) or u_meas.shape != (4,) or ref_y.shape != (N, 3) or ref_u.shape != (N, 4):
                 return self._hold(u_prev, "bad input shapes", t0)
-            if not np.all(np.isfinite(u_prev)):
-                return self._hold(u_prev, "non-finite last command", t0)
-            for name, v in (("estimate", y_est), ("encoders", u_meas), ("reference", ref_y), ("feed-forward", ref_u)):
-                if not np.all(np.isfinite(v)):
-                    return self._hold(u_prev, f"non-finite {name}", t0)
+            if not np.isfinite(np.concatenate([u_prev, y_est, u_meas, ref_y.ravel(), ref_u.ravel()])).all():
+                if not np.all(np.isfinite(u_prev)):
+                    return self._hold(u_prev, "non-finite last command", t0)
+                for name, v in (("estimate", y_est), ("encoders", u_meas), ("reference", ref_y),
+                                ("feed-forward", ref_u)):
+                    if not np.all(np.isfinite(v)):
+                        return self._hold(u_prev, f"non-finite {name}", t0)
             try:
-                lin = self.lin(u_meas[:2], dirs, self.p)
+                lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
             self.last_lin = lin
@@ -571,18 +739,36 @@ class MPC:
             if wrong:
                 return self._hold(u_prev, wrong, t0, qp_time=qp_time, iterations=ans.iterations, backend=ans.backend)
             lo1, hi1 = self.first_move_box(u_prev, ref_dirs)
-            u_cmd = np.clip(ans.x[:NU], lo1, hi1)
+            u_cmd = np.minimum(np.maximum(ans.x[:NU], lo1), hi1)
             Z = ans.x.reshape(N, NU)
-            G = self._G(lin)
+            G = self._cache_P[4] if self._cache_P is not None and self._cache_P[0] is lin.J else self._G(lin)
             pred = y_est + (Z - u_meas) @ G.T
+            self.relin.planned(Z[:, :2] - u_meas[:2])
             self.counts["solved"] += 1
             return ControlStep(u_cmd, "solved", ans.iterations, time.perf_counter() - t0, qp_time, ans.backend, pred)
         except Exception as exc:  # never let the hot loop die: anything unforeseen is a hold
             return self._hold(u_prev, f"unexpected {type(exc).__name__}: {exc}", t0)
 
+    def linearise(self, q_mm, dirs) -> Linearisation:
+        """The linearisation at the tendon reading ``q_mm`` (2,): the model's anew when
+        :attr:`relin` says the standing one could mislead the prediction by more than
+        ``relin_error_mm``, else the standing Jacobians with the values carried to ``q_mm``."""
+        q = np.asarray(q_mm, dtype=float)
+        s = np.asarray(dirs, dtype=float)
+        base = self.relin.base
+        if base is not None and self.relin.may_reuse(q, s):
+            dq = q - self.relin.q_mm
+            return replace(base, pose=base.pose + base.J @ dq, tension_N=base.tension_N + base.dT_dq @ dq,
+                           bend_deg=base.bend_deg + base.dbend_dq @ dq)
+        lin = self.lin(q, s, self.p)
+        self.counts["linearisations"] += 1
+        self.relin.linearised(q, s, lin)
+        return lin
+
     def reset(self) -> None:
         """Forget warm starts (after a pause or a jump of the state)."""
         self.lin.reset()
+        self.relin.reset()
         self.osqp.reset_warm_start()
 
     # ---- QP ----------------------------------------------------------------------------
@@ -593,20 +779,30 @@ class MPC:
 
     def step_bounds(self, u_prev, ref_dirs, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Bounds of the move u_i - u_{i-1}: the rate limit, one-sided for the tendons when keeping directions."""
-        step = self.limits.rate * self.dt_steps[i]
-        lo, hi = -step.copy(), step.copy()
+        hi = self._step_move[i].copy()
+        lo = -hi
         if self.settings.keep_directions and ref_dirs is not None:
             d = np.asarray(ref_dirs[i], dtype=float)
-            lo[:2] = np.where(d > 0, 0.0, lo[:2])
-            hi[:2] = np.where(d < 0, 0.0, hi[:2])
+            lo[:2][d > 0] = 0.0
+            hi[:2][d < 0] = 0.0
+        return lo, hi
+
+    def all_step_bounds(self, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 4) bounds of every move of the horizon (:meth:`step_bounds`); new arrays."""
+        hi = self._step_move.copy()
+        lo = -hi
+        if self.settings.keep_directions and ref_dirs is not None:
+            d = np.asarray(ref_dirs, dtype=float)
+            lo[:, :2][d > 0] = 0.0
+            hi[:, :2][d < 0] = 0.0
         return lo, hi
 
     def first_move_box(self, u_prev, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
         """Where the first move may go: the input box intersected with its step bounds."""
         box_lo, box_hi = self.box(u_prev)
         lo, hi = self.step_bounds(u_prev, ref_dirs, 0)
-        lo1 = np.clip(u_prev + lo, box_lo, box_hi)
-        hi1 = np.clip(u_prev + hi, box_lo, box_hi)
+        lo1 = np.minimum(np.maximum(u_prev + lo, box_lo), box_hi)
+        hi1 = np.minimum(np.maximum(u_prev + hi, box_lo), box_hi)
         return lo1, hi1
 
     @staticmethod
@@ -617,65 +813,71 @@ class MPC:
         return G
 
     def build_qp(self, lin: Linearisation, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs=None):
-        """The QP of one step (module docstring) and its dense P (upper) and A for in-place updates."""
-        st, N, L = self.structure, self.settings.horizon, self.limits
-        G = self._G(lin)
+        """The QP of one step (module docstring) and its dense P (upper) and A for in-place updates.
+
+        P depends only on the Jacobian and the tracking weights, A only on the model rows'
+        Jacobians: while those are the same objects as at the last call, the same P and A
+        arrays are returned (the persistent solver then keeps its factorisation)."""
+        st, N, n = self.structure, self.settings.horizon, self.structure.n
         ref = ref_y.copy()
         ref[:, 2] = y_est[2] + ((ref[:, 2] - y_est[2] + 180.0) % 360.0 - 180.0)  # unwrap headings
+        Wy = self._weights(ref)
+        c = self._cache_P
+        if c is not None and c[0] is lin.J and c[1] is Wy:
+            P, GW, G = c[2], c[3], c[4]
+        else:
+            G = self._G(lin)
+            GW = np.matmul(G.T[None, :, :], Wy)  # (N, 4, 3): G' Wy_i
+            Pf = self._P_const.copy()
+            Pf[st.diag_rows, st.diag_cols] += np.matmul(GW, G).ravel()
+            P = 2.0 * np.triu(Pf)  # the upper part (OSQP's form), x2 for the 1/2 z'Pz convention
+            self._cache_P = (lin.J, Wy, P, GW, G, 2.0 * Pf)  # 2 Pf: the objective's full matrix
         e0 = y_est - G @ u_meas  # y_i = G u_i + e0
-        n = st.n
-        P = np.zeros((n, n))
-        qv = np.zeros(n)
-        Wy = self.tracking_weights(ref)
-        for i in range(N):
-            sl = slice(NU * i, NU * i + NU)
-            GW = G.T @ Wy[i]
-            H = GW @ G + self._Wf + self._Wd[i]
-            if i + 1 < N:
-                H = H + self._Wd[i + 1]
-                nxt = slice(NU * (i + 1), NU * (i + 1) + NU)
-                P[sl, nxt] = -self._Wd[i + 1]
-            P[sl, sl] = H
-            qv[sl] = GW @ (e0 - ref[i]) - self._Wf @ ref_u[i]
-        qv[:NU] -= self._Wd[0] @ u_prev
-        P = 2.0 * np.triu(P)  # the upper part (OSQP's form), x2 for the 1/2 z'Pz convention
+        qv = np.matmul(GW, (e0 - ref)[:, :, None]).ravel() - self._wf_t * ref_u.ravel()
+        qv[:NU] -= self._wd[0] * u_prev
         qv *= 2.0
         # constraints
-        A = np.zeros((st.m, n))
+        c = self._cache_A
+        if c is not None and c[0] is lin.dT_dq and c[1] is lin.dbend_dq:
+            A, jac = c[2], c[3]
+        else:
+            A = st.A_base.copy()
+            jac = np.stack([lin.dT_dq, lin.dbend_dq])  # (kind, j, a)
+            A[st.model_rows, st.model_cols] = np.broadcast_to(jac[:, None], (2, N, 2, 2)).ravel()
+            self._cache_A = (lin.dT_dq, lin.dbend_dq, A, jac)
         lo, hi = np.empty(st.m), np.empty(st.m)
-        box_lo, box_hi = self.box(u_prev)
-        r = 0
-        for i in range(N):
-            for a in range(NU):
-                A[r, NU * i + a] = 1.0
-                lo[r], hi[r] = box_lo[a], box_hi[a]
-                r += 1
-        for i in range(N):
-            slo, shi = self.step_bounds(u_prev, ref_dirs, i)
-            for a in range(NU):
-                A[r, NU * i + a] = 1.0
-                if i == 0:
-                    lo[r], hi[r] = u_prev[a] + slo[a], u_prev[a] + shi[a]
-                else:
-                    A[r, NU * (i - 1) + a] = -1.0
-                    lo[r], hi[r] = slo[a], shi[a]
-                r += 1
-        qm = u_meas[:2]
-        for value, jac, limit in ((lin.tension_N, lin.dT_dq, L.tension_N),
-                                  (lin.bend_deg, lin.dbend_dq, np.array([L.bend_deg, L.bend_deg]))):
-            c0 = value - jac @ qm  # value(q) ~ c0 + jac q
-            top = np.maximum(limit, value)  # already beyond a limit: do not get worse
-            bot = np.minimum(-limit, value)
-            for i in range(N):
-                for j in range(2):
-                    A[r, NU * i : NU * i + 2] = jac[j]
-                    lo[r], hi[r] = bot[j] - c0[j], top[j] - c0[j]
-                    r += 1
-        qp = QPData(st.csc(P, "P"), qv, st.csc(A, "A"), lo, hi, st.row_kind, N)
+        lo[:n].reshape(N, NU)[:] = np.minimum(self.limits.lo, u_prev)  # the box (self.box)
+        hi[:n].reshape(N, NU)[:] = np.maximum(self.limits.hi, u_prev)
+        slo, shi = self.all_step_bounds(ref_dirs)
+        lo[n:2 * n] = slo.ravel()
+        hi[n:2 * n] = shi.ravel()
+        lo[n:n + NU] += u_prev
+        hi[n:n + NU] += u_prev
+        value = np.stack([lin.tension_N, lin.bend_deg])  # (kind, j) at the reading
+        c0 = value - jac @ u_meas[:2]  # value(q) ~ c0 + jac q
+        top = np.maximum(self._model_limit, value)  # already beyond a limit: do not get worse
+        bot = np.minimum(-self._model_limit, value)
+        lo[2 * n:].reshape(2, N, 2)[:] = (bot - c0)[:, None, :]
+        hi[2 * n:].reshape(2, N, 2)[:] = (top - c0)[:, None, :]
+        qp = QPData(P, qv, A, lo, hi, st.row_kind, N, st)
         return qp, P, A
 
-    def tracking_weights(self, ref_y: np.ndarray) -> list[np.ndarray]:
-        """The 3x3 tracking weight of each horizon step. With ``weight_tangential`` (contouring),
+    def _weights(self, ref_y: np.ndarray) -> np.ndarray:
+        """The tracking weights of this step: :meth:`tracking_weights`, kept (the same array)
+        while no reference heading has turned by more than ``reweight_deg`` since they were
+        computed (a weight turned by 1 deg moves 3 % of the along/across split)."""
+        if self.settings.weight_tangential is None:
+            return self._Wy
+        c = self._cache_W
+        h = ref_y[:, 2]
+        if c is not None and float(np.max(np.abs((h - c[0] + 180.0) % 360.0 - 180.0))) <= self.settings.reweight_deg:
+            return c[1]
+        W = self.tracking_weights(ref_y)
+        self._cache_W = (h.copy(), W)
+        return W
+
+    def tracking_weights(self, ref_y: np.ndarray) -> np.ndarray:
+        """The 3x3 tracking weight of each horizon step, (N, 3, 3). With ``weight_tangential`` (contouring),
         the position block is ``w_n n n' + w_t t t'`` with ``t = (sin phi_ref, cos phi_ref)`` the
         reference heading's direction in (x, z) and ``n`` its normal: an error *along* the path
         (the tip ahead of or behind the time-indexed reference, e.g. after a friction jump) costs
@@ -683,14 +885,13 @@ class MPC:
         wt = self.settings.weight_tangential
         if wt is None:
             return self._Wy
-        out = []
-        for i, (W, f) in enumerate(zip(self._Wy, self._step_factor)):
-            a = math.radians(float(ref_y[i, 2]))
-            t = np.array([math.sin(a), math.cos(a)])
-            nrm = np.array([t[1], -t[0]])
-            Wi = W.copy()
-            Wi[:2, :2] = f * (self.settings.weight_position * np.outer(nrm, nrm) + wt * np.outer(t, t))
-            out.append(Wi)
+        a = np.radians(np.asarray(ref_y[:, 2], dtype=float))
+        t = np.stack([np.sin(a), np.cos(a)], axis=1)  # (N, 2)
+        nrm = np.stack([t[:, 1], -t[:, 0]], axis=1)
+        out = self._Wy.copy()
+        f = self._step_factor[:, None, None]
+        out[:, :2, :2] = f * (self.settings.weight_position * nrm[:, :, None] * nrm[:, None, :]
+                              + wt * t[:, :, None] * t[:, None, :])
         return out
 
     def check_answer(self, qp: QPData, P: np.ndarray, x, u_prev) -> str:
@@ -698,22 +899,25 @@ class MPC:
         QP's own constraints by more than ``answer_tol``, or costlier under the linearised
         prediction than holding ``u_prev`` over the horizon (when holding is feasible)."""
         x = np.asarray(x, dtype=float)
-        if x.shape != (self.structure.n,) or not np.all(np.isfinite(x)):
+        if x.shape != (self.structure.n,) or not np.isfinite(x).all():
             return "answer non-finite"
-        Ax = qp.A @ x
-        bounds = np.concatenate([qp.l[np.isfinite(qp.l)], qp.u[np.isfinite(qp.u)]])
-        scale = max(float(np.max(np.abs(Ax))), float(np.max(np.abs(bounds))) if bounds.size else 0.0)
+        A = qp.A_dense
+        Ax = A @ x
+        b = np.concatenate([qp.l, qp.u])
+        fin = np.isfinite(b)
+        scale = max(float(np.abs(Ax).max()), float(np.abs(b[fin]).max()) if fin.any() else 0.0)
         st = self.settings  # OSQP's own residual test is eps_abs + eps_rel x this scale (inf-norms)
         tol = st.answer_tol + ANSWER_TOL_FACTOR * (st.eps_abs + st.eps_rel * scale)
         over = np.maximum(qp.l - Ax, Ax - qp.u)
-        if np.any(over > tol):
+        if (over > tol).any():
             i = int(np.argmax(over))
             return f"answer outside the {qp.row_kind[i]} constraints"
-        hold = np.tile(np.asarray(u_prev, dtype=float), qp.n_steps)
-        Ah = qp.A @ hold
-        if np.all(Ah >= qp.l - tol) and np.all(Ah <= qp.u + tol):
-            Pf = P + np.triu(P, k=1).T  # P is the upper part; the objective is 1/2 z'Pf z + q'z
-            c_x = 0.5 * x @ Pf @ x + qp.q @ x
+        hold = np.broadcast_to(np.asarray(u_prev, dtype=float), (qp.n_steps, NU)).ravel()
+        Ah = A @ hold
+        if (Ah >= qp.l - tol).all() and (Ah <= qp.u + tol).all():
+            c = self._cache_P
+            Pf = c[5] if (c is not None and c[2] is P) else P + np.triu(P, k=1).T  # P is the upper part
+            c_x = 0.5 * x @ Pf @ x + qp.q @ x  # the objective is 1/2 z'Pf z + q'z
             c_h = 0.5 * hold @ Pf @ hold + qp.q @ hold
             if c_x > c_h + self.settings.answer_cost_tol * (1.0 + abs(c_h)):
                 return "answer worse than holding"

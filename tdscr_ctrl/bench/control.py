@@ -1,13 +1,17 @@
 """``tdscr bench`` section "control": the MPC step, its QP, and the trajectory optimisation.
 
-The MPC is timed at 1 kHz settings (one control period = 1 ms) on states along the
-planned paper path (planners/paper_path.toml): at each sampled knot the encoders are the
-plan's inputs, the estimate is the model's tip with a model error of a few tenths of a
-mm (what the filter reports on the default plant), the reference and the feed-forward
-are the plan's over the horizon. Rows:
+The MPC step is timed in CPU time (``time.thread_time``: the machine is shared) on
+consecutive control periods of the planned paper path's follow phase
+(planners/paper_path.toml), at 1 kHz and at the demo's 250 Hz: the encoders are the
+plan's inputs at each period, the estimate is the plan's tip reference plus a model
+error of a few tenths of a mm and a slowly wandering filter error (what the filter
+reports on the default plant), the reference and the feed-forward are the plan's over
+the horizon, the last command is the MPC's own. Rows:
 
-- the whole MPC step (linearisation + building the QP + the QP), with the persistent
-  OSQP problem (set up once, updated in place, warm-started) and its QP share;
+- the whole MPC step (linearisation when due + building the QP + the QP + the answer
+  check), with the persistent OSQP problem (set up once, updated in place,
+  warm-started), its p99 and how often the model was linearised; targets (issue 13):
+  median < 0.5 ms, p99 < 2 ms;
 - the linearisation alone: compiled C (the default) vs the CasADi VM;
 - the same QPs solved by the persistent OSQP problem and by qpsolvers (which sets up a
   new OSQP problem on every call): the ratio is qpsolvers / persistent;
@@ -43,6 +47,46 @@ def _states(model, plan, n: int, horizon_s, lead_s: float, rng):
     return out
 
 
+def _sequence(traj, mpc, rate_hz: float, duration_s: float, rng):
+    """(y_est, u_meas, dirs, ref_y, ref_u, ref_dirs) at consecutive control periods of the follow phase."""
+    t_start = traj.t_s[np.flatnonzero([p == "follow" for p in traj.phase])[0]]
+    look = mpc.horizon_s + mpc.settings.lead_s
+    bias, wander = np.array([0.2, -0.1, 1.0]), np.zeros(3)
+    out = []
+    for k in range(int(duration_s * rate_hz)):
+        t = t_start + k / rate_hz
+        ref, u = traj.sample(np.array([t]))
+        wander = 0.99 * wander + rng.normal(0.0, [0.003, 0.003, 0.02])
+        ry, ru = traj.sample(t + look)
+        out.append((ref[0] + bias + wander, u[0], traj.dirs_at(np.array([t]))[0], ry, ru, traj.dirs_at(t + look)))
+    return out
+
+
+def _run_sequence(mpc, seq):
+    """CPU seconds of every MPC step and of its QP (the QP's share timed inside the persistent solver)."""
+    qp_cpu = []
+    solve = mpc.osqp.solve
+
+    def timed(qp, P, A):
+        c0 = time.thread_time()
+        ans = solve(qp, P, A)
+        qp_cpu.append(time.thread_time() - c0)
+        return ans
+
+    mpc.osqp.solve = timed
+    step_t, iters = [], []
+    u_prev = seq[0][1]
+    for y, u, d, ry, ru, rd in seq:
+        c0 = time.thread_time()
+        r = mpc.step(y_est=y, u_meas=u, dirs=d, u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=rd)
+        step_t.append(time.thread_time() - c0)
+        iters.append(r.iterations)
+        u_prev = r.u
+    mpc.osqp.solve = solve
+    k = max(1, len(seq) // 10)  # the first tenth warms up (compiled code loaded, caches)
+    return np.array(step_t[k:]), np.array(qp_cpu[k:]), np.array(iters[k:])
+
+
 def run(quick: bool) -> list[Row]:
     from ..description import load_description
     from ..model import build_model
@@ -68,27 +112,24 @@ def run(quick: bool) -> list[Row]:
     rows.append(timing_row(SECTION, "trajectory optimisation, paper path (IK + Opti/Ipopt)", np.array(times), "s",
                            note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, target < 5 s"))
 
-    # the MPC step at 1 kHz settings, persistent OSQP
-    mpc = MPC(model, mpc_settings_for(task), control_rate_hz=1000.0)
+    # the MPC step on consecutive periods, persistent OSQP, CPU time
     n_states = 60 if quick else 300
+    for rate in (1000.0, 250.0):
+        mpc = MPC(model, mpc_settings_for(task), control_rate_hz=rate)
+        seq = _sequence(plan.trajectory, mpc, rate, 1.5 if quick else 6.0, np.random.default_rng(0))
+        step_t, qp_t, iters = _run_sequence(mpc, seq)
+        share = float(np.median(qp_t) / np.median(step_t))
+        lin_share = mpc.counts["linearisations"] / mpc.counts["steps"]
+        rows.append(timing_row(SECTION, f"MPC step at {rate:g} Hz (linearisation when due + QP + check), CPU",
+                               step_t, "ms",
+                               note=f"target median < 0.5 ms, p99 < 2 ms; p99 {np.percentile(step_t, 99) * 1e3:.3f} ms; "
+                                    f"linearised at {100 * lin_share:.0f} % of the steps; N = {mpc.settings.horizon}, "
+                                    f"{mpc.structure.n} variables, {mpc.structure.m} constraints",
+                               extra={"holds": int(mpc.counts["hold"]), "p99_ms": float(np.percentile(step_t, 99) * 1e3),
+                                      "linearised_share": lin_share, "matrix_updates": int(mpc.osqp.matrix_updates)}))
+        rows.append(timing_row(SECTION, "  of which the QP (OSQP update + warm-started solve), CPU", qp_t, "ms",
+                               note=f"{100 * share:.0f} % of the step; OSQP iterations median {np.median(iters):.0f}"))
     states = _states(model, plan, n_states, mpc.horizon_s, mpc.settings.lead_s, rng)
-    step_t, qp_t, iters = [], [], []
-    for rep in range(2 if quick else 5):
-        for y, u, d, up, ry, ru, rd in states:
-            r = mpc.step(y_est=y, u_meas=u, dirs=d, u_prev=up, ref_y=ry, ref_u=ru, ref_dirs=rd)
-            if rep == 0:
-                continue  # warm-up pass (compiled code loaded, caches)
-            step_t.append(r.step_time_s)
-            qp_t.append(r.qp_time_s)
-            iters.append(r.iterations)
-    step_t, qp_t = np.array(step_t), np.array(qp_t)
-    share = float(np.median(qp_t) / np.median(step_t))
-    rows.append(timing_row(SECTION, "MPC step (linearisation + QP), persistent OSQP", step_t, "ms",
-                           note=f"target median < 2 ms (1 kHz: < 1 ms); N = {mpc.settings.horizon}, "
-                                f"{mpc.structure.n} variables, {mpc.structure.m} constraints",
-                           extra={"holds": int(mpc.counts['hold'])}))
-    rows.append(timing_row(SECTION, "  of which the QP (OSQP update + warm-started solve)", qp_t, "ms",
-                           note=f"{100 * share:.0f} % of the step; OSQP iterations median {np.median(iters):.0f}"))
 
     # linearisation alone: compiled vs CasADi VM
     lin_c = Linearizer(model, compile=True)
