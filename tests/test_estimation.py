@@ -23,7 +23,7 @@ from tdscr_ctrl.estimation import (
     model_accuracy_sigma,
 )
 from tdscr_ctrl.model.effects import camera_from_base, effect
-from tdscr_ctrl.sensor_spec import CameraSpec, SensorSpec
+from tdscr_ctrl.sensor_spec import CameraSpec, SensorSpec, believed_sensors
 from tdscr_ctrl.signals import CameraSample, EncoderState
 
 RATE = 200.0
@@ -614,3 +614,35 @@ def test_the_sub_count_fit_reads_a_moving_encoder_between_its_counts(paper_model
     got = run(est, t, np.repeat(q[:1], n, axis=0), {})
     raw = model_poses(paper_model, q[:1], 1.5 * RES)[0]
     np.testing.assert_allclose(got[-1].model_pose, raw, atol=1e-9)
+
+
+# ---- believed sensors -------------------------------------------------------------------
+def test_the_filter_believes_its_sensors_description_not_the_truth(paper_model, paper_desc, tmp_path):
+    """The filter is sized from a sensors description (default: the plant file's own tables), so
+    believed and true sensors can differ: the truth's camera noise is SIGMA here; a filter that
+    believes it 4x cleaner is overconfident (larger NEES), one that believes it 4x noisier is
+    conservative (smaller NEES)."""
+    own = SensorSpec()
+    assert believed_sensors(None, own) is own
+    f = tmp_path / "believed.toml"
+    f.write_text("[camera]\nnoise_xy_mm = 0.4\nnoise_phi_deg = 2.0\n")
+    from_file = believed_sensors(f, own)
+    assert (from_file.camera.noise_xy_mm, from_file.camera.noise_phi_deg) == (0.4, 2.0)
+    assert from_file.encoder == own.encoder and from_file.camera.rate_hz == own.camera.rate_hz
+    with pytest.raises(InputError):
+        believed_sensors(3.0, own)
+    # at rest and without noise adaptation, so that the camera noise alone sets the covariance
+    t = np.arange(400) / RATE
+    q = np.tile([1.2, -0.8], (400, 1))
+    truth = model_poses(paper_model, q, 1.5 * RES) + [0.3, 0.2, -1.0]
+    stream = camera_stream(truth, t, every=6, latency_steps=10, sigma=SIGMA, seed=8)
+    nees = {}
+    for k in (0.25, 1.0, 4.0):
+        spec = SensorSpec(camera=dataclasses.replace(CameraSpec(), noise_xy_mm=0.1 * k, noise_phi_deg=0.5 * k))
+        st = dataclasses.replace(filter_settings_for(paper_desc, spec, control_rate_hz=RATE), adapt_updates=0)
+        assert st.camera_sigma == pytest.approx((0.1 * k, 0.1 * k, 0.5 * k))
+        res = run(TipEstimator(paper_model, st), t, q, stream)
+        nees[k] = np.mean([np.sum(((e.pose - truth[i]) / e.std) ** 2) for i, e in enumerate(res) if i >= 100])
+    # 3 if consistent; the believed noise variance 16x too small / too large
+    assert 0.3 < nees[1.0] < 9.0
+    assert nees[0.25] > 4.0 * nees[1.0] and nees[4.0] < nees[1.0] / 4.0

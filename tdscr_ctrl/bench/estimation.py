@@ -43,6 +43,7 @@ from scipy.stats import chi2
 from ..actuator import SafeActuator
 from ..conventions import directions_from_sequence
 from ..estimation import ENCODER_FIT_STEPS, TipEstimator, filter_settings_for
+from ..sensor_spec import believed_sensors
 from ..signals import Setpoint
 from . import Row
 
@@ -150,8 +151,11 @@ def evaluate_plant(
     calibrated_camera: bool = False,
     warmup_s: float = 0.5,
     keep_series: bool = False,
+    sensors=None,
 ) -> EvaluationCase:
-    """Drive one plant along :func:`sinusoid_setpoint` and score model, camera and filter."""
+    """Drive one plant along :func:`sinusoid_setpoint` and score model, camera and filter.
+    ``sensors``: what the filter believes about the sensors (sensor_spec.believed_sensors; None:
+    the plant file's own tables)."""
     from ..model.effects import base_from_camera
     from ..plant import load_plant
 
@@ -164,7 +168,8 @@ def evaluate_plant(
     if calibrated_camera:
         filter_desc = nominal.with_effects(nominal.effects + calibrated_camera_effects(path))
     model = plant.nominal_model
-    settings = filter_settings_for(filter_desc, plant.sensors, control_rate_hz=control_rate_hz, variant=model.variant)
+    believed = believed_sensors(sensors, plant.sensors)
+    settings = filter_settings_for(filter_desc, believed, control_rate_hz=control_rate_hz, variant=model.variant)
     est = TipEstimator(model, settings)
     # the model alone: at the raw encoder readings with rule 8 (no camera, no sub-count fit)
     alone = TipEstimator(model, replace(settings, reversal_play_max_mm=(), encoder_fit_steps=0))

@@ -269,12 +269,12 @@ class TipEstimator:
     def _renewed(self, C: np.ndarray, reversals: int) -> np.ndarray:
         return kalman.renewed(C, reversals, self._keep2, self._rev2)
 
-    def _pose(self, q_mm: np.ndarray, s: np.ndarray) -> np.ndarray | None:
-        """Model pose (mm, deg) at tendon positions ``q_mm`` with directions ``s`` (None: not placed),
-        Newton from the newest step's solution (which it leaves as it is)."""
-        sol = self._solver.solve(np.asarray(q_mm, dtype=float) / MM_PER_M, np.asarray(s, dtype=float), self._sol)
+    def _solve(self, q_mm: np.ndarray, s: np.ndarray, warm: PoseSolution | None) -> PoseSolution | None:
+        """The model at tendon positions ``q_mm`` with directions ``s`` (None: not placed), Newton
+        from ``warm``."""
+        sol = self._solver.solve(np.asarray(q_mm, dtype=float) / MM_PER_M, np.asarray(s, dtype=float), warm)
         self.counts.fk_fallbacks = self._solver.cold_solves
-        return None if sol is None else sol.pose
+        return sol
 
     def _recompute(self, t0: float, js: list, moved_on: bool) -> None:
         """Buffered model poses after ``t0`` with the committed directions (tendons ``js`` just
@@ -288,8 +288,7 @@ class TipEstimator:
             if moved_on:
                 for j in js:
                     q[j] = hist.q[i][j] + rev.offset[j]
-            got = self._solver.solve(q / MM_PER_M, s, sol)
-            self.counts.fk_fallbacks = self._solver.cold_solves
+            got = self._solve(q, s, sol)
             if got is not None:
                 sol = got
                 hist.m[i], hist.qt[i] = got.pose, q
@@ -329,8 +328,7 @@ class TipEstimator:
             a = self._anchors[k]
 
             def score(pose, Ch):  # squared Mahalanobis distance of the sample from a model pose
-                xh, Ph = kalman.transition(a, pose, Ch, Qe, self._keep)
-                return kalman.innovation(xh, Ph, Measurement(t, t_arr, z_base, self._R, pose, Ch, Qe))[2]
+                return kalman.distance2(a, Measurement(t, t_arr, z_base, self._R, pose, Ch, Qe), self._keep)
 
             # a flip is made where it explains the sample better than "no flip" by the margin (the
             # same covariance: a likelihood ratio), and the sample passes the gate under the
@@ -347,13 +345,17 @@ class TipEstimator:
                     best = (d2, kind, what)
 
             if np.any(waiting):  # a tendon sits in its play: still?
+                warm = self._sol
                 for frac in FLIP_FRACTIONS:  # when did it leave the play, if it did?
                     q_h, s_h, flips = rev.flip_hypothesis(hist, t, a.t_s, frac)
-                    consider(self._pose(q_h, s_h), len(flips), "play", flips)
+                    hyp = self._solve(q_h, s_h, warm)
+                    warm = hyp or warm  # (the fractions' poses are close: each starts from the last)
+                    consider(None if hyp is None else hyp.pose, len(flips), "play", flips)
             if d2_none > self._gate_d2:  # a turn is looked for only where the model cannot explain the sample
                 for js in ([[j] for j in turning] + ([list(turning)] if len(turning) > 1 else [])):
                     # the encoders do not show it yet
-                    consider(self._pose(hist.lerp_q(hist.qt, t), rev.turn_directions(js)), len(js), "turn", js)
+                    hyp = self._solve(hist.lerp_q(hist.qt, t), rev.turn_directions(js), self._sol)
+                    consider(None if hyp is None else hyp.pose, len(js), "turn", js)
             if best[1] == "turn":
                 self._recompute(rev.turned(best[2], t, a.t_s), list(best[2]), moved_on=False)
             elif best[1] == "play":

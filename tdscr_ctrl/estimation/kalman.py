@@ -1,6 +1,5 @@
-"""The filter's algebra: state, anchors and the exact multi-step transition (filterpy's
-``predict``/``update``, Joseph form), with a closed-form prediction of the pose for the
-per-step estimate.
+"""The filter's algebra: state, anchors, the exact multi-step transition (written out: F is
+a block pattern) and the update (filterpy's ``update``, Joseph form).
 
 State ``s = [x, y, phi, b_x, b_y, b_phi]`` (mm, mm, deg): the tip pose and the model error
 ``b``. ``F = [[0, I], [0, I]]`` is idempotent and the process noise adds up, so the
@@ -13,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import predict as kf_predict
 from filterpy.kalman import update as kf_update
 
 from ..conventions import wrap_deg
@@ -21,7 +19,6 @@ from ..conventions import wrap_deg
 _Z3 = np.zeros((3, 3))
 _I3 = np.eye(3)
 F = np.block([[_Z3, _I3], [_Z3, _I3]])  # pose_j = m_j + b_i (+ noise); b_j = b_i (+ noise)
-_B = np.eye(6)
 H = np.hstack([_I3, _Z3])
 _ZERO3 = np.zeros(3)
 
@@ -82,22 +79,27 @@ def renewed(C: np.ndarray, reversals: int, keep2: float, rev2: np.ndarray) -> np
 
 
 def transition(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact multi-step prediction from an anchor to an instant with model pose m, cumulative C."""
+    """Exact multi-step prediction from an anchor to an instant with model pose m, cumulative C:
+    ``x = F x_a + [m, 0]``, ``P = F P_a F^T + Q`` with ``F = f [[0, I], [0, I]]`` (f: the decay of
+    the reversals in between) and ``Q = [[dC + Q_e, dC], [dC, dC]]``, written out (F P F^T has
+    the one block ``f^2 P_bb`` four times)."""
     f, q = bias_noise(a.C, C, a.lam, keep)
-    dC = np.diag(q)
-    Q = np.empty((6, 6))
-    Q[:3, :3] = dC + Qe
-    Q[:3, 3:] = Q[3:, :3] = Q[3:, 3:] = dC
-    Fa = F if f == 1.0 else f * F
-    x, P = kf_predict(a.x, a.P, F=Fa, Q=Q, u=np.concatenate([m, _ZERO3]), B=_B)
+    b = a.x[3:] if f == 1.0 else f * a.x[3:]
+    Pbb = a.P[3:, 3:] if f == 1.0 else (f * f) * a.P[3:, 3:]
+    blk = Pbb + np.diag(q)
+    P = np.empty((6, 6))
+    P[:3, :3] = blk + Qe
+    P[:3, 3:] = P[3:, :3] = P[3:, 3:] = blk
+    x = np.empty(6)
+    x[:3] = m + b
+    x[3:] = b
     return x, 0.5 * (P + P.T)
 
 
 def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The pose part of :func:`transition` in closed form (the estimate of every control step):
-    (pose, bias, pose covariance). With ``F = f [[0, I], [0, I]]``: pose = m + f b,
-    bias = f b, cov = f^2 P_bb + dC + Q_e."""
+    """The pose part of :func:`transition` (the estimate of every control step): (pose, bias,
+    pose covariance) = (m + f b, f b, f^2 P_bb + dC + Q_e)."""
     f, q = bias_noise(a.C, C, a.lam, keep)
     b = a.x[3:] if f == 1.0 else f * a.x[3:]
     Pbb = a.P[3:, 3:]
@@ -107,6 +109,15 @@ def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: 
     cov[1, 1] += q[1]
     cov[2, 2] += q[2]
     return m + b, b, cov
+
+
+def distance2(a: Anchor, meas: Measurement, keep: float) -> float:
+    """Squared Mahalanobis distance of a sample from the prediction of anchor ``a`` (the gate's and
+    the hypothesis tests' measure), from the pose part of the prediction only."""
+    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep)
+    y = meas.z - pose
+    y[2] = float(wrap_deg(y[2]))
+    return float(y @ np.linalg.solve(cov + meas.R, y))
 
 
 def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndarray, np.ndarray, float]:

@@ -25,6 +25,8 @@ from ..model.catheter import CatheterModel
 
 #: Newton steps from the carried solution before a reading is solved from scratch
 NEWTON_STEPS = 4
+#: the outputs of ``model.jac_tau`` used (by name)
+JAC_OUTPUTS = ("pose", "q", "dpose_dtau", "dq_dtau")
 
 
 @dataclass(frozen=True)
@@ -82,7 +84,9 @@ class PoseSolver:
             model.jac_tau, purpose=f"the estimator's model ({model.desc.name}/{model.variant})", enabled=compile)
         self.cold_solves = 0
         f = model.jac_tau
-        self._nz = [f.sparsity_out(i).get_triplet() for i in range(4)]  # (rows, cols) of the nonzeros
+        self._out = [f.index_out(name) for name in JAC_OUTPUTS]  # (the outputs by name)
+        self._nz = {i: f.sparsity_out(i).get_triplet() for i in self._out}  # (rows, cols) of the nonzeros
+        self._fk_tau, self._fk_res = model.fk.index_out("tau"), model.fk.index_out("q_residual")
 
     def _dense(self, i: int, v: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """Output ``i`` of jac_tau as a dense array (the compiled call gives its nonzeros only)."""
@@ -96,8 +100,9 @@ class PoseSolver:
     def _eval(self, tau: np.ndarray, s: np.ndarray, q_m: np.ndarray) -> tuple[PoseSolution, float]:
         out = self._fn(tau, s, self.p)  # (the output buffers are reused: copied below)
         n = q_m.size
-        pose, q = self._dense(0, out[0], (3, 1))[:, 0], self._dense(1, out[1], (n, 1))[:, 0]
-        Jp, Jq = self._dense(2, out[2], (3, n)), self._dense(3, out[3], (n, n))
+        ip, iq, ijp, ijq = self._out
+        pose, q = self._dense(ip, out[ip], (3, 1))[:, 0], self._dense(iq, out[iq], (n, 1))[:, 0]
+        Jp, Jq = self._dense(ijp, out[ijp], (3, n)), self._dense(ijq, out[ijq], (n, n))
         Jqi = _inverse(Jq)
         r = q_m - q
         pose_c = pose + Jp @ (Jqi @ r)
@@ -132,8 +137,8 @@ class PoseSolver:
                 tau, q_tau, Jqi, r_prev = sol.tau, sol.q_tau, sol.Jq_inv, r
         self.cold_solves += 1
         out = self.model.fk(q_m, s, self.p)
-        tau = np.asarray(out[2], dtype=float).ravel()
-        if not np.all(np.isfinite(tau)) or not np.all(np.abs(np.asarray(out[4])) <= self.tol_m):
+        tau = np.asarray(out[self._fk_tau], dtype=float).ravel()
+        if not np.all(np.isfinite(tau)) or not np.all(np.abs(np.asarray(out[self._fk_res])) <= self.tol_m):
             return None
         sol, _ = self._eval(tau, s, q_m)
         return sol if self._ok(sol) else None
@@ -146,15 +151,16 @@ class PoseSolver:
         """With a tip load: the model's own warm-started inversion, cold when it does not converge."""
         out = None
         if warm is not None:
-            out = self.model.fk_warm(q_m, s, self.p, warm.tau)
-            if not np.all(np.abs(np.asarray(out[4])) <= self.tol_m):
+            out = self.model.fk_warm(q=q_m, s=s, p=self.p, tau_guess=warm.tau)
+            if not np.all(np.abs(np.asarray(out["q_residual"])) <= self.tol_m):
                 out = None
         if out is None:
             self.cold_solves += 1
-            out = self.model.fk(q_m, s, self.p)
-            if not np.all(np.abs(np.asarray(out[4])) <= self.tol_m):
+            out = self.model.fk(q=q_m, s=s, p=self.p)
+            if not np.all(np.abs(np.asarray(out["q_residual"])) <= self.tol_m):
                 return None
-        pose, tau = np.asarray(out[0]).ravel(), np.asarray(out[2]).ravel()
-        jt = self.model.jac_tau(tau, s, self.p)
-        sol = PoseSolution(q_m, s, pose, tau, np.asarray(jt[1]).ravel(), np.asarray(jt[2]), _inverse(np.asarray(jt[3])))
+        pose, tau = np.asarray(out["pose"]).ravel(), np.asarray(out["tau"]).ravel()
+        jt = self.model.jac_tau(tau=tau, s=s, p=self.p)
+        sol = PoseSolution(q_m, s, pose, tau, np.asarray(jt["q"]).ravel(), np.asarray(jt["dpose_dtau"]),
+                           _inverse(np.asarray(jt["dq_dtau"])))
         return sol if self._ok(sol) else None
