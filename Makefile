@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export RERUN_ANALYTICS := false
 export MPLBACKEND := Agg
 
-.PHONY: setup demo demo-calibrated demo-hil test test-all lock bench clean
+.PHONY: setup demo demo-calibrated demo-hil hil-results test test-all lock bench clean
 
 # Exact versions of every package (requirements.lock), then the project itself without
 # resolving anything again: a fresh clone gets the numbers the docs quote.
@@ -39,8 +39,12 @@ demo-hil: $(STAMP)
 	$(BIN)/python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port $(HIL_PORT) --max-s 1200 & \
 	dev=$$!; \
 	TDSCR_DEVICE_PORT=$(HIL_PORT) $(BIN)/tdscr follow planners/paper_path.toml --rig rigs/hil_socket.toml \
-		--rate-hz $(HIL_RATE_HZ); rc=$$?; \
+		--rate-hz $(HIL_RATE_HZ) --strict; rc=$$?; \
 	kill $$dev 2>/dev/null; wait $$dev 2>/dev/null; exit $$rc
+
+# The HIL figures (docs/results/hil.md): the paper path through the device process at 250 and 500 Hz.
+hil-results: $(STAMP)
+	$(BIN)/python -m tdscr_ctrl.rig.measure --rates 250 500 --out docs/results/hil.md
 
 # The fast suite (slow-marked tests skipped); test-all runs every test.
 # Tests run on $(TEST_WORKERS) workers (pytest-xdist), one test file per worker at a time, so a

@@ -280,3 +280,65 @@ def test_a_repeated_encoder_reading_keeps_the_estimate(paper_model):
     assert a.ok and b.ok and not c.ok
     np.testing.assert_allclose(b.pose, a.pose)
 
+
+
+def test_a_dropped_connection_holds_and_the_loop_resumes_after_reconnect(paper_model, short_plan, tmp_path, device):
+    """The device closes the connection (no bye) mid-run: the loop holds on the connection fault,
+    the driver reconnects (a new hello clears it) and the loop controls again, in the same run."""
+    task, traj = short_plan
+    after_setpoints(device, 40, device.drop_connection)
+    res = follow_on(paper_model, task, traj, tmp_path, socket_rig(device.port), 50.0, 2.5)
+    t = res.run.timing
+    status = list(res.run.status)
+    held = [k for k, s in enumerate(status) if s == "hold:device fault (connection)"]
+    assert held, status
+    assert any(s == "solved" for s in status[held[-1] + 1:])  # control resumed after the reconnect
+    assert any("device fault: connection" in a for _, a in t.alarms)
+    assert any("cleared" in a and "connection" in a for _, a in t.alarms)
+    assert t.stop == "" and t.fault_holds >= len(held)  # (under load a late heartbeat may hold too)
+    assert device.connections >= 2  # it really reconnected
+
+
+def test_closed_loop_api_runs_on_a_rig_file(paper_model, short_plan, tmp_path, device):
+    """td.closed_loop(..., rig=RIG.toml): the run goes through the rig's driver (the socket device
+    received its setpoints) on the wall clock, with deadline statistics and a scored path."""
+    import tdscr_ctrl as td
+
+    task, traj = short_plan
+    rig = tmp_path / "socket.toml"
+    rig.write_text('driver = "tdscr_ctrl.rig.socket_driver:open_socket"\nrealtime = true\n'
+                   f'[settings]\nport = {device.port}\nconnect_timeout_s = 10.0\n'
+                   '[deadline]\nmiss_streak_hold = 1000\n')
+    before = device.setpoints
+    res = td.closed_loop(paper_model, traj, task=task, rig=str(rig), duration_s=1.0, logs=tmp_path,
+                         control_rate_hz=50.0, compile=False)
+    t = res.follow.run.timing
+    assert t.realtime and t.steps == res.steps >= 51
+    assert device.setpoints - before >= res.steps  # every step's setpoint went to the device
+    assert res.follow.plant_name == device.name
+    assert np.all(np.isfinite(np.asarray(res.follow.run.truth_world)[-10:]))  # scored on the device's truth
+
+
+def test_miss_streaks_close_together_are_one_alarm_episode():
+    """Streaks of missed deadlines less than episode_gap_s apart give one alarm (an overloaded
+    machine: one alarm, not one per streak); a streak after a quiet second is a new episode."""
+    from tdscr_ctrl.rig.monitor import StepMonitor
+
+    dt = 0.01
+    clock = [0.0]
+    mon = StepMonitor(dt, lambda: clock[0], realtime=True, miss_streak_hold=2, episode_gap_s=1.0)
+    late = {10, 11, 12, 21, 22, 23, 200, 201, 202}
+    t0 = 0.0
+    for k in range(260):
+        clock[0] = t0 + k * dt  # each step starts on time
+        t0 = mon.begin(k, t0, k * dt)
+        for s in ("read", "estimate", "mpc", "safety"):
+            mon.mark(s)
+        clock[0] = t0 + (k + 1) * dt + (0.3 if k in late else -0.3) * dt  # the send is late or on time
+        mon.mark("send")
+        mon.mark("record")
+        mon.end()
+    t = mon.summary()
+    assert t.misses == len(late) and t.longest_streak == 3
+    assert t.streaks == 3 and t.streak_episodes == 2
+    assert [k for k, a in t.alarms if a.startswith("deadline:")] == [12, 202]

@@ -14,7 +14,9 @@ positive lateness is a deadline miss. In simulated time the actuator's clock doe
 while the loop computes, so there is no lateness (NaN) and no miss: one loop body serves both.
 
 Holds: ``miss_streak_hold`` misses in a row make ``hold_reason()`` say so (the loop holds
-the catheter, an alarm is raised once per streak) until a step meets its deadline again;
+the catheter) until a step meets its deadline again; an alarm is raised once per *episode*
+(a streak that begins less than ``episode_gap_s`` after the last one ended belongs to its
+episode: an overloaded machine gives one alarm, not one per streak; counted in the summary);
 a device fault (the driver's ``health()``) holds until it clears (alarm at the onset and
 at the clearing), and one lasting ``fault_abort_s`` sets ``stop`` (the loop ends the run).
 """
@@ -65,13 +67,16 @@ class TimingSummary:
     record_written: int = 0
     slips: int = 0  # steps that started a period or more late and re-based the schedule
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
+    streaks: int = 0  # miss streaks that held the catheter
+    streak_episodes: int = 0  # ... grouped into episodes (one alarm each: streaks less than episode_gap_s apart)
 
     def lines(self) -> list[str]:
         ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
         out = []
         if self.realtime:
             out.append(f"deadline misses: {self.misses} of {self.steps} steps (period {self.period_s * 1e3:.3f} ms; "
-                       f"longest streak {self.longest_streak}; {self.streak_holds} steps held on a streak; "
+                       f"longest streak {self.longest_streak}; {self.streak_holds} steps held on {self.streaks} "
+                       f"streaks in {self.streak_episodes} episodes; "
                        f"schedule re-based {self.slips} times, {self.slip_s:.3f} s in all)")
             out.append("lateness at send vs the deadline (ms): median {}, p99 {}, max {}".format(*map(ms, self.lateness_s)))
         parts = [f"{s} {ms(v[0])}/{ms(v[1])}/{ms(v[2])}" for s, v in self.stage_s.items() if np.isfinite(v[0])]
@@ -111,6 +116,7 @@ class StepMonitor:
     health: Callable | None = None  # () -> Fault | None
     alarms_source: Callable | None = None  # () -> list[str]
     fault_abort_s: float = 2.0
+    episode_gap_s: float = 1.0  # a miss streak within this long of the last one's end is the same episode (no alarm)
     stop: object = None  # the Fault that ended the run
     _stages: list = field(default_factory=list)
     _lateness: list = field(default_factory=list)
@@ -124,6 +130,9 @@ class StepMonitor:
         self._longest = 0
         self._streak_alarmed = False
         self._streak_holds = 0
+        self._episodes = 0  # deadline episodes: streaks closer than episode_gap_s to the last one are one
+        self._streaks = 0
+        self._last_streak_end = -math.inf  # the actuator clock when the last streak ended
         self._fault = None
         self._fault_since = math.nan
         self._fault_holds = 0
@@ -161,7 +170,10 @@ class StepMonitor:
             self._check_health(now)
         if self.realtime and self._streak >= self.miss_streak_hold:
             if not self._streak_alarmed:
-                self.alarm(f"deadline: {self._streak} missed in a row; holding the catheter")
+                self._streaks += 1
+                if now - self._last_streak_end >= self.episode_gap_s:  # a new episode: one alarm
+                    self._episodes += 1
+                    self.alarm(f"deadline: {self._streak} missed in a row; holding the catheter")
                 self._streak_alarmed = True
         self._t_mark = time.perf_counter()
         self.last_mark = "begin"
@@ -235,6 +247,8 @@ class StepMonitor:
             self._streak += 1
             self._longest = max(self._longest, self._streak)
         else:
+            if self._streak_alarmed:
+                self._last_streak_end = self.clock()
             self._streak = 0
             self._streak_alarmed = False
 
@@ -253,7 +267,7 @@ class StepMonitor:
             lateness_s=_pct(self._lateness), alarms=tuple(self._alarms), hold_latency_s=tuple(self._hold_latency),
             stop=str(self.stop) if self.stop is not None else "", stop_kind=getattr(self.stop, "kind", "") or "",
             record_dropped=int(record_dropped), record_written=int(record_written),
-            slips=self._slips, slip_s=self._slip_s,
+            slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
         )
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -131,7 +131,10 @@ class SocketDevice:
                 continue
             t_host = self.clock.now()
             try:
-                lines, skipped = P.newest_only(reader.feed(data))
+                lines = reader.feed(data)
+                skipped = 0
+                if self.sync.ready:  # (until the clocks are related, every stamped line counts)
+                    lines, skipped = P.newest_only(lines)
             except P.ProtocolError as exc:
                 self._alarm(f"protocol: {exc}")
                 continue
@@ -159,8 +162,11 @@ class SocketDevice:
             self.counts["encoder"] += 1
             self._got_first.set()
         elif isinstance(m, P.CameraMsg):
-            c = CameraSample(min(self.sync.to_host(m.t_taken_dev_s), t_host), t_host, m.x_mm, m.y_mm, m.phi_deg,
-                             m.valid)
+            t_taken = self.sync.to_host(m.t_taken_dev_s)
+            if not math.isfinite(t_taken):  # no encoder or heartbeat stamp yet: the frame's time is unknown
+                self.counts["camera_unstamped"] += 1
+                return
+            c = CameraSample(min(t_taken, t_host), t_host, m.x_mm, m.y_mm, m.phi_deg, m.valid)
             with self._lock:
                 self._frames.append(c)
             self.counts["camera"] += 1

@@ -1,0 +1,192 @@
+"""The hardware-in-the-loop figures as one command: the paper path through the simulated device.
+
+``python -m tdscr_ctrl.rig.measure [--rates 250 500] [--out docs/results/hil.md]`` plans the
+paper path once, then for each control rate starts the simulated device process
+(``python -m tdscr_ctrl.rig.device``, its own process on a free port), follows the path
+through the socket driver (rigs/hil_socket.toml, as ``make demo-hil``) and collects what the
+run measured: deadline misses N of M, lateness, every stage's median / p99 / max, the whole
+step, % inside the corridor and the peak distance to the centre line (the device's truth),
+alarms, recording drops, and the machine's load (``uptime`` before and after each run:
+deadline figures are only meaningful on an idle machine). It writes a Markdown page with the
+targets of issue 15 beside each figure and prints it. Exit status 0 when every run met its
+targets (``--strict``: otherwise 1; default 0, the verdict is in the page).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..paths import DEFAULT_PLANT
+
+ROOT = Path(__file__).resolve().parents[2]
+RIG = ROOT / "rigs" / "hil_socket.toml"
+TASK = ROOT / "planners" / "paper_path.toml"
+
+#: issue 15's targets (the 250 Hz ones; the 500 Hz figures are reported against the same)
+TARGET_MISSES = 0
+TARGET_INSIDE_PCT = 100.0
+TARGET_PEAK_MM = 0.5
+TARGET_STAGE_P99_MS = 2.0
+CONTROLLER_STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
+
+
+@dataclass(frozen=True)
+class HilRun:
+    """One rate's run: the timing summary (rig.monitor.TimingSummary), the path score, the load."""
+
+    rate_hz: float
+    timing: object
+    inside_pct: float
+    peak_mm: float
+    real_time_factor: float
+    uptime_before: str
+    uptime_after: str
+    recording: str
+
+    @property
+    def stage_p99_max_ms(self) -> float:
+        v = [self.timing.stage_s[s][1] for s in CONTROLLER_STAGES if np.isfinite(self.timing.stage_s[s][1])]
+        return 1e3 * max(v) if v else float("nan")
+
+    @property
+    def met(self) -> dict[str, bool]:
+        return {"deadline misses": self.timing.misses <= TARGET_MISSES,
+                "inside": self.inside_pct >= TARGET_INSIDE_PCT,
+                "peak": self.peak_mm < TARGET_PEAK_MM,
+                "stage p99": self.stage_p99_max_ms < TARGET_STAGE_P99_MS}
+
+
+def uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "load " + Path("/proc/loadavg").read_text().strip()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) -> HilRun:
+    """Start the device process, follow the plan through it at ``rate_hz``, stop the device."""
+    from ..api import closed_loop
+    from .socket_driver import PORT_ENV
+
+    port = free_port()
+    dev = subprocess.Popen([sys.executable, "-m", "tdscr_ctrl.rig.device", "--plant", str(DEFAULT_PLANT),
+                            "--port", str(port), "--max-s", "3600"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    old = os.environ.get(PORT_ENV)
+    os.environ[PORT_ENV] = str(port)
+    try:
+        before = uptime()
+        res = closed_loop(model, plan, rig=str(RIG), control_rate_hz=rate_hz, logs=logs, duration_s=duration_s)
+        after = uptime()
+    finally:
+        if old is None:
+            os.environ.pop(PORT_ENV, None)
+        else:
+            os.environ[PORT_ENV] = old
+        try:
+            dev.wait(10.0)  # the host said bye: the device ends by itself
+        except subprocess.TimeoutExpired:
+            dev.terminate()
+            dev.wait(10.0)
+    sc = res.path_score
+    r = res.follow.run
+    return HilRun(rate_hz, r.timing, float(sc.inside_pct) if sc else float("nan"),
+                  float(sc.centre_max_mm) if sc else float("nan"),
+                  res.simulated_s / r.wall_s if r.wall_s > 0 else float("nan"), before, after, res.follow.recording)
+
+
+def _ms(v: float) -> str:
+    return f"{1e3 * v:.2f}" if np.isfinite(v) else "-"
+
+
+def page(runs: list[HilRun], plan_s: float, command: str) -> str:
+    """The Markdown page of the runs."""
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    out = ["# Hardware in the loop: the paper path through the simulated device", "",
+           f"Measured by `{command}` (commit {commit or 'unknown'}): the paper path (planners/paper_path.toml) "
+           "followed through the socket driver (rigs/hil_socket.toml) against the simulated device process "
+           "(`python -m tdscr_ctrl.rig.device`, models/plants/default.toml), on the wall clock. Scored on the "
+           "device's truth (the controller saw encoders and camera only). Deadline figures depend on the load "
+           "of the machine: its `uptime` before and after each run is given.", "",
+           f"Planning the path (before the runs): {plan_s:.2f} s.", "",
+           "| | " + " | ".join(f"{r.rate_hz:g} Hz" for r in runs) + " | target |",
+           "|---|" + "---|" * len(runs) + "---|"]
+
+    def row(name, cells, target):
+        out.append(f"| {name} | " + " | ".join(cells) + f" | {target} |")
+
+    row("deadline misses", [f"{r.timing.misses} of {r.timing.steps}" for r in runs], f"{TARGET_MISSES}")
+    row("longest miss streak / steps held on a streak", [f"{r.timing.longest_streak} / {r.timing.streak_holds}"
+                                                          for r in runs], "")
+    row("schedule re-based (slips)", [f"{r.timing.slips} ({r.timing.slip_s:.2f} s)" for r in runs], "")
+    row("lateness at send p50 / p99 / max (ms)", ["{} / {} / {}".format(*map(_ms, r.timing.lateness_s)) for r in runs],
+        "< 0")
+    for s in CONTROLLER_STAGES:
+        row(f"stage {s} p50 / p99 / max (ms)", ["{} / {} / {}".format(*map(_ms, r.timing.stage_s[s])) for r in runs],
+            f"p99 < {TARGET_STAGE_P99_MS:g}")
+    row("whole step p50 / p99 / max (ms)", ["{} / {} / {}".format(*map(_ms, r.timing.step_s)) for r in runs],
+        "< period")
+    row("inside the corridor (follow phase)", [f"{r.inside_pct:.2f} %" for r in runs], f"{TARGET_INSIDE_PCT:g} %")
+    row("peak distance to the centre line", [f"{r.peak_mm:.3f} mm" for r in runs], f"< {TARGET_PEAK_MM:g} mm")
+    row("alarms", [str(len(r.timing.alarms)) for r in runs], "")
+    row("recording: written / dropped steps", [f"{r.timing.record_written} / {r.timing.record_dropped}"
+                                                for r in runs], "")
+    row("simulated / wall time", [f"{r.real_time_factor:.2f} x" for r in runs], "1 x")
+    row("verdict", ["MET" if all(r.met.values()) else "NOT MET (" + ", ".join(k for k, v in r.met.items() if not v)
+                    + ")" for r in runs], "")
+    out += ["", "Load of the machine (`uptime`):", ""]
+    for r in runs:
+        out.append(f"- {r.rate_hz:g} Hz: before `{r.uptime_before}`; after `{r.uptime_after}`")
+    out.append("")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tdscr_ctrl.rig.measure", description=__doc__.split("\n\n")[0])
+    p.add_argument("--rates", type=float, nargs="+", default=[250.0, 500.0], help="control rates [Hz]")
+    p.add_argument("--out", default=str(ROOT / "docs" / "results" / "hil.md"), help="the page to write")
+    p.add_argument("--logs", default="logs", help="folder of the runs' recordings")
+    p.add_argument("--duration", type=float, default=None, help="stop each run after this long [s] (default: the path)")
+    p.add_argument("--strict", action="store_true", help="exit 1 when a run misses a target")
+    args = p.parse_args(argv)
+    from ..api import load_model, plan
+    from ..tasks import load_task
+
+    model = load_model()
+    t0 = time.perf_counter()
+    pl = plan(model, load_task(TASK))
+    plan_s = time.perf_counter() - t0
+    runs = []
+    for rate in args.rates:
+        print(f"[hil] {rate:g} Hz ...", file=sys.stderr, flush=True)
+        runs.append(run_at(rate, model, pl, Path(args.logs), args.duration))
+    cmd = "python -m tdscr_ctrl.rig.measure" + ("" if argv is None else " " + " ".join(argv))
+    text = page(runs, plan_s, cmd if argv is not None else "python -m tdscr_ctrl.rig.measure " + " ".join(sys.argv[1:]))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+    print(f"written: {args.out}", file=sys.stderr)
+    return 0 if (not args.strict or all(all(r.met.values()) for r in runs)) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
