@@ -110,7 +110,7 @@ class MPCSettings:
     answer_tol: float = 1e-3  # a solved answer may exceed its constraints by this (mm, deg, N) + ANSWER_TOL_FACTOR x OSQP's tolerance
     answer_cost_tol: float = 1e-3  # ... and cost this much more than holding (x (1 + |hold cost|)), else it is not used
     compile: bool = True  # the linearisation as compiled C (cached; falls back to the CasADi VM)
-    relin_error_mm: float = 2e-3  # linearise again when a standing one could mislead the prediction by more (0: every step)
+    relin_error_mm: float = 5e-3  # linearise again when a standing one could mislead the prediction by more (mm; 0: every step)
     relin_max_mm: float = 0.02  # ... or the tendons moved more than this since it was taken
     relin_max_steps: int = 50  # ... or it is this many control steps old
     reweight_deg: float = 1.0  # contouring weights recomputed when a reference heading turned by more
@@ -167,6 +167,7 @@ class Linearisation:
     bend_deg: np.ndarray
     dbend_dq: np.ndarray
     tau: np.ndarray
+    q_jac_mm: np.ndarray | None = None  # (2,) the reading at which J, dT_dq, dbend_dq are exact (the carried tau's)
 
 
 class Linearizer:
@@ -247,6 +248,7 @@ class Linearizer:
             bend_deg=(total.ravel() + Jb @ dq) * DEG_PER_RAD,
             dbend_dq=Jb * DEG_PER_RAD / MM_PER_M,
             tau=tau + dtau,
+            q_jac_mm=(q_m - dq) * MM_PER_M,
         )
         if not all(np.all(np.isfinite(v)) for v in (lin.pose, lin.J, lin.tension_N, lin.dT_dq, lin.bend_deg,
                                                      lin.dbend_dq, lin.tau)):
@@ -583,7 +585,8 @@ class RelinearisePolicy:
 
     def reset(self) -> None:
         self.base: Linearisation | None = None
-        self.q_mm: np.ndarray | None = None
+        self.q_mm: np.ndarray | None = None  # where the base's Jacobians are exact
+        self.q_read_mm: np.ndarray | None = None  # the reading its values are at
         self.dirs: np.ndarray | None = None
         self.age = 0
         self.travel_mm = self.travel_bound_mm
@@ -606,8 +609,10 @@ class RelinearisePolicy:
         return (self.age < st.relin_max_steps and d <= st.relin_max_mm
                 and self.kappa * d * self.travel_mm <= st.relin_error_mm)
 
-    def linearised(self, q_mm: np.ndarray, dirs: np.ndarray, lin: Linearisation) -> None:
-        """A new linearisation at ``q_mm``: measure kappa against the last one (same directions)."""
+    def linearised(self, q_mm: np.ndarray, dirs: np.ndarray, lin: Linearisation, q_read_mm=None) -> None:
+        """A new linearisation, its Jacobians exact at ``q_mm`` (its values at the reading
+        ``q_read_mm``, default ``q_mm``): measure kappa against the last one (same directions)."""
+        self.q_read_mm = np.array(q_mm if q_read_mm is None else q_read_mm, dtype=float)
         if self.base is not None and np.array_equal(dirs, self.dirs):
             d = float(np.max(np.abs(q_mm - self.q_mm)))
             if d >= self.MIN_MEASURE_MM:
@@ -757,12 +762,14 @@ class MPC:
         s = np.asarray(dirs, dtype=float)
         base = self.relin.base
         if base is not None and self.relin.may_reuse(q, s):
-            dq = q - self.relin.q_mm
+            dq = q - self.relin.q_read_mm  # the values are the model's at the base's reading
             return replace(base, pose=base.pose + base.J @ dq, tension_N=base.tension_N + base.dT_dq @ dq,
                            bend_deg=base.bend_deg + base.dbend_dq @ dq)
         lin = self.lin(q, s, self.p)
+        if float(np.max(np.abs(q - lin.q_jac_mm))) > self.relin.MIN_MEASURE_MM:
+            lin = self.lin(q, s, self.p)  # the Jacobians at the reading itself (the first call's are at the carried tau)
         self.counts["linearisations"] += 1
-        self.relin.linearised(q, s, lin)
+        self.relin.linearised(lin.q_jac_mm, s, lin, q_read_mm=q)
         return lin
 
     def reset(self) -> None:

@@ -276,3 +276,32 @@ def test_an_interrupted_qp_is_a_stop_not_a_fallback(paper_model):
     mpc.osqp.solve = lambda qp, P, A: QPAnswer(None, INTERRUPTED, 2, 0.0, "osqp")
     r = mpc.step(**inp)
     assert r.status == "stop:interrupted" and mpc.counts["fallback"] == 0
+
+
+def test_a_standing_linearisation_is_reused_only_within_its_error_bound(paper_model):
+    """Between linearisations the MPC keeps the Jacobians; the prediction error that costs
+    (|J(q) - J(q_lin)| x the horizon's travel) stays within relin_error_mm (kappa is measured
+    between linearisations, so allow it 50 % more), and the values are carried to the reading."""
+    mpc = _mpc(paper_model)
+    fresh = Linearizer(paper_model, compile=False)
+    d = np.array([1.0, -1.0])
+    q0 = np.array([0.8, 1.2])
+    mpc.relin.planned(np.full((mpc.settings.horizon, 2), 0.05))  # the horizon's travel (mm)
+    worst = 0.0
+    for k in range(120):
+        q = q0 + k * np.array([4e-4, -2e-4])  # 0.1 mm/s at 250 Hz
+        lin = mpc.linearise(q, d)
+        ref = fresh(q, d, paper_model.p_nominal)
+        err = float(np.max(np.sum(np.abs(lin.J[:2] - ref.J[:2]), axis=1))) * mpc.relin.travel_mm
+        worst = max(worst, err)
+        np.testing.assert_allclose(lin.tension_N, ref.tension_N, atol=1e-3)  # carried to first order
+    assert worst <= 1.5 * mpc.settings.relin_error_mm
+    assert 3 <= mpc.counts["linearisations"] <= 60  # reused, but linearised again as the bound demands
+    every = _mpc(paper_model, relin_error_mm=0.0)
+    for k in range(5):
+        every.linearise(q0 + k * 4e-4, d)
+    assert every.counts["linearisations"] == 5
+    # a change of direction always linearises again
+    n = mpc.counts["linearisations"]
+    mpc.linearise(q, -d)
+    assert mpc.counts["linearisations"] == n + 1
