@@ -145,7 +145,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
             f"p99 < {TARGET_STAGE_P99_MS:g}")
     row("whole step p50 / p99 / max (ms)", ["{} / {} / {}".format(*map(_ms, r.timing.step_s)) for r in runs],
         "< period")
-    row("inside the corridor (follow phase)", [f"{r.inside_pct:.2f} %" for r in runs], f"{TARGET_INSIDE_PCT:g} %")
+    row("inside the corridor (follow phase)", [f"{r.inside_pct:.2f} %" if np.isfinite(r.inside_pct) else "no follow phase"
+                                               for r in runs], f"{TARGET_INSIDE_PCT:g} %")
     row("peak distance to the centre line", [f"{r.peak_mm:.3f} mm" for r in runs], f"< {TARGET_PEAK_MM:g} mm")
     row("alarms", [str(len(r.timing.alarms)) for r in runs], "")
     row("recording: written / dropped steps", [f"{r.timing.record_written} / {r.timing.record_dropped}"
