@@ -104,13 +104,15 @@ def run(quick: bool) -> list[Row]:
     # trajectory optimisation of the paper path (the first call also builds the IK's compiled code)
     plan_path(task, model, TrajoptSettings())
     reps = 1 if quick else 3
-    times, plan = [], None
+    times, cpu, plan = [], [], None
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan = plan_path(task, model, TrajoptSettings())
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     rows.append(timing_row(SECTION, "trajectory optimisation, paper path (IK + Opti/Ipopt)", np.array(times), "s",
-                           note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, target < 5 s"))
+                           note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, CPU median "
+                                f"{np.median(cpu):.2f} s, target < 3 s (issue 13)"))
 
     # the MPC step on consecutive periods, persistent OSQP, CPU time
     n_states = 60 if quick else 300
