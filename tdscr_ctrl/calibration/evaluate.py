@@ -30,13 +30,15 @@ import numpy as np
 from ..conventions import DEG_PER_RAD, MM_PER_M, directions_from_sequence
 from ..data import MeasuredData
 from ..description import Description, description_to_toml
-from ..model.catheter import CatheterModel, build_model
+from ..model.catheter import CatheterModel, build_model, param_layout
+from ..model.catheter import _build_chain as build_chain
 from ..model.effects import camera_from_base, drive_to_tendon
 from .candidates import library, param_table
 from .sampling import Sampling, with_holds
 
 #: directions follow the tendon sequence with the deadband predict_measured uses
 DIRECTION_DEADBAND_MM = 1e-9
+DRIVE_CACHE = 32  #: drive sequences (tendon displacement and directions) kept per evaluator
 WARM_TOLERANCE_M = 1e-11  #: a warm-started row whose q residual is above this is solved cold
 _POSE_SCALE = np.array([MM_PER_M, MM_PER_M, DEG_PER_RAD])  # m, m, rad -> mm, mm, deg
 
@@ -68,27 +70,79 @@ class SuperModel:
         nseg, npar = m.nseg, len(m.layout.names)
         ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
         out = m.chain(ts, ss, pp)
-        pose, q, tension = out[0], out[1], out[2]
-        Binv = ca.inv(ca.jacobian(q, ts))
-        Jq = ca.mtimes(ca.jacobian(pose, ts), Binv)
-        Jp = ca.jacobian(pose, pp) - ca.mtimes(Jq, ca.jacobian(q, pp))
-        JTq = ca.mtimes(ca.jacobian(tension, ts), Binv)
-        JTp = ca.jacobian(tension, pp) - ca.mtimes(JTq, ca.jacobian(q, pp))
-        self.jac = ca.Function("pose_jac", [ts, ss, pp], [Jq, Jp, JTq, JTp])
+        outs = _ift(out[0], out[1], out[2], ts, pp)
+        # common subexpressions once (bitwise the same outputs, ~1.5x faster); not for the
+        # tip-load model, whose graph of load passes takes minutes to factor
+        cse = not m.has_tip_load
+        self.jac = ca.Function("pose_jac", [ts, ss, pp], ca.cse(outs) if cse else outs, {"cse": cse})
+        self.warm = _with_cse(m.fk_warm) if cse else m.fk_warm
+        self.cold = _with_cse(m.fk) if cse else m.fk
         self._maps: dict[tuple[str, int], ca.Function] = {}
 
     def mapped(self, which: str, n: int) -> ca.Function:
         f = self._maps.get((which, n))
         if f is None:
-            if which == "cold":
-                f = self.model.fk_batch(n)
-            else:
-                f = {"warm": self.model.fk_warm, "jac": self.jac}[which].map(n, "serial")
-            self._maps[(which, n)] = f
+            f = self._maps[(which, n)] = {"cold": self.cold, "warm": self.warm, "jac": self.jac}[which].map(n, "serial")
         return f
 
 
+def _with_cse(f: ca.Function) -> ca.Function:
+    """``f`` with its common subexpressions evaluated once: the same operations on the same
+    values (outputs bitwise equal), ~1.3-1.9x fewer instructions for the model's chain."""
+    ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    return ca.Function(f.name(), ins, ca.cse(f.call(ins)), f.name_in(), f.name_out(), {"cse": True})
+
+
+class ZeroLoadTangent:
+    """Jacobians of the tip-load super model's chain at a zero tip load, without building it.
+
+    At ``F = 0`` the load angles of every fixed-point pass are 0 and their derivative with
+    respect to ``F`` is the lever arms of the unloaded shape, so two passes of the chain
+    (``model/catheter.py``: the load angles its own shape implies, then the chain with
+    them) have the exact first derivatives of the converged fixed point with respect to
+    every parameter and the tendon angle. The screening of the effect search asks for the
+    tip load's column at the unloaded point only: this gives it at about the cost of the
+    unloaded Jacobian instead of the tip-load model's.
+    """
+
+    def __init__(self, desc: Description, variant: str):
+        self.layout = param_layout(desc)
+        nseg, npar, ncells = desc.n_segments, len(self.layout.names), sum(s.cells for s in desc.segments)
+        ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
+        first = build_chain(desc, variant, ts, ss, pp, m_in=ca.SX.zeros(ncells))
+        c = build_chain(desc, variant, ts, ss, pp, m_in=first.m_next)
+        self.jac = ca.Function("pose_jac_zero_load", [ts, ss, pp], ca.cse(_ift(c.pose, c.q, c.tension, ts, pp)),
+                               {"cse": True})
+        self._maps: dict[int, ca.Function] = {}
+
+    def mapped(self, n: int) -> ca.Function:
+        f = self._maps.get(n)
+        if f is None:
+            f = self._maps[n] = self.jac.map(n, "serial")
+        return f
+
+
+def _ift(pose, q, tension, ts, pp) -> list:
+    """d pose / d q, d pose / d p, d T / d q, d T / d p at fixed q (implicit function theorem in tau)."""
+    Binv = ca.inv(ca.jacobian(q, ts))
+    Jq = ca.mtimes(ca.jacobian(pose, ts), Binv)
+    Jp = ca.jacobian(pose, pp) - ca.mtimes(Jq, ca.jacobian(q, pp))
+    JTq = ca.mtimes(ca.jacobian(tension, ts), Binv)
+    JTp = ca.jacobian(tension, pp) - ca.mtimes(JTq, ca.jacobian(q, pp))
+    return [Jq, Jp, JTq, JTp]
+
+
 _SUPER: dict[tuple[str, str], SuperModel] = {}
+_TANGENT: dict[tuple[str, str], ZeroLoadTangent] = {}
+
+
+def zero_load_tangent(desc: Description, variant: str) -> ZeroLoadTangent:
+    """The zero-load Jacobians of a tip-load super description (built once per process and content)."""
+    key = (description_to_toml(desc), variant)
+    tg = _TANGENT.get(key)
+    if tg is None:
+        tg = _TANGENT[key] = ZeroLoadTangent(desc, variant)
+    return tg
 
 
 def super_model(desc: Description, variant: str) -> SuperModel:
@@ -139,6 +193,8 @@ class Evaluator:
         else:
             self._drive_q, self._drive_t, self._pick = self.q_enc_mm, self.t_s, slice(None)
         self._drive = [c for c in self.library if c.where == "drive"]
+        self._drive_names = tuple(n for c in self._drive for n in c.param_names)
+        self._drive_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._mech = [c for c in self.library if c.where == "mechanics"]
         self._camera = next((c for c in self.library if c.where == "camera"), None)
         self._tau: dict[bool, np.ndarray] = {}
@@ -163,12 +219,22 @@ class Evaluator:
 
     def tendon_mm(self, values: dict[str, float], with_dirs: bool = False):
         """Tendon displacement at the catheter (N, nseg) through the drive effects of ``values``
-        (and, with ``with_dirs``, the motion directions), for the data's sampling."""
-        q = drive_to_tendon(self.drive_description(values), self._drive_q, self._drive_t)
-        if not with_dirs:
-            return q[self._pick]
-        dirs = directions_from_sequence(q, deadband_mm=DIRECTION_DEADBAND_MM)
-        return q[self._pick], dirs[self._pick]
+        (and, with ``with_dirs``, the motion directions), for the data's sampling.
+
+        The sequence depends on the drive parameters only (most fits move others): it is kept
+        for the last ``DRIVE_CACHE`` sets of drive values (read-only arrays)."""
+        key = tuple(values[n] for n in self._drive_names)
+        hit = self._drive_cache.pop(key, None)
+        if hit is None:
+            q = drive_to_tendon(self.drive_description(values), self._drive_q, self._drive_t)
+            dirs = directions_from_sequence(q, deadband_mm=DIRECTION_DEADBAND_MM)
+            hit = (q[self._pick], dirs[self._pick])
+            for a in hit:
+                a.flags.writeable = False
+            if len(self._drive_cache) >= DRIVE_CACHE:
+                self._drive_cache.pop(next(iter(self._drive_cache)))
+        self._drive_cache[key] = hit  # most recent last
+        return hit if with_dirs else hit[0]
 
     def camera(self, values: dict[str, float]) -> tuple[float, ...]:
         return () if self._camera is None else tuple(values[n] for n in self._camera.param_names)
@@ -206,15 +272,21 @@ class Evaluator:
         base = pose_si.T * _POSE_SCALE
         cam = self.camera(values)
         pose = np.column_stack(camera_from_base(base[:, 0], base[:, 1], base[:, 2], *cam))
-        state = dict(sm=sm, q_t=q_t, dirs=dirs, p=p, s=s, tau=tau, base=base, cam=cam, pose=pose, T=T.T)
+        state = dict(values=dict(values), sm=sm, q_t=q_t, dirs=dirs, p=p, s=s, tau=tau, base=base, cam=cam, pose=pose, T=T.T)
         self._last = (key, state)
         return state
 
-    def _chain_jacobians(self, st: dict, n: int):
-        """d pose / d q (n, 3, nseg; mm or deg per mm), d pose / d p (n, 3, npar), and the same of the tension."""
-        sm: SuperModel = st["sm"]
-        nseg, npar = self.nseg, len(sm.model.layout.names)
-        Jq, Jp, JTq, JTp = (np.asarray(a) for a in sm.mapped("jac", n)(st["tau"], st["s"], st["p"].reshape(-1, 1)))
+    def _chain_jacobians(self, st: dict, n: int, tangent: ZeroLoadTangent | None = None):
+        """d pose / d q (n, 3, nseg; mm or deg per mm), d pose / d p (n, 3, npar), and the same of the tension
+        (``tangent``: at a zero tip load, in the tip-load model's parameters)."""
+        if tangent is None:
+            sm: SuperModel = st["sm"]
+            names, f = sm.model.layout.names, sm.mapped("jac", n)
+        else:
+            names, f = tangent.layout.names, tangent.mapped(n)
+        nseg, npar = self.nseg, len(names)
+        p = np.array([st["values"][nm] for nm in names])
+        Jq, Jp, JTq, JTp = (np.asarray(a) for a in f(st["tau"], st["s"], p.reshape(-1, 1)))
         # a mapped Function puts the per-row matrices side by side: (r, c*n) -> (n, r, c)
         Jq = Jq.reshape(3, n, nseg).transpose(1, 0, 2) * _POSE_SCALE[None, :, None] / MM_PER_M
         Jp = Jp.reshape(3, n, npar).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
@@ -245,16 +317,22 @@ class Evaluator:
     def predict(self, values: dict[str, float], rows=None, jac_names: tuple[str, ...] = ()) -> Prediction:
         """Predicted camera pose at ``rows`` (all rows if None) and, for ``jac_names``, its Jacobian."""
         rows = np.arange(self.n_rows) if rows is None else np.asarray(rows)
-        loaded = self.needs_load(values, jac_names)
+        loaded = self.needs_load(values)
+        # a tip load's column at zero load: the unloaded solution and the zero-load tangent
+        tangent = not loaded and self.needs_load(values, jac_names)
         st = self._state(values, rows, loaded)
         q_t, base, cam = st["q_t"], st["base"], st["cam"]
         if not jac_names:
             return Prediction(rows, st["pose"], st["T"], q_t[rows], st["dirs"][rows])
         self.jacobian_evaluations += 1
-        sm: SuperModel = st["sm"]
-        layout = sm.model.layout
         n, k, nseg = rows.size, len(jac_names), self.nseg
-        Jq, Jp, JTq, JTp = self._chain_jacobians(st, n)
+        if tangent:
+            tg = zero_load_tangent(self.super_description(True), self.variant)
+            layout = tg.layout
+            Jq, Jp, JTq, JTp = self._chain_jacobians(st, n, tg)
+        else:
+            layout = st["sm"].model.layout
+            Jq, Jp, JTq, JTp = self._chain_jacobians(st, n)
         Jbase, JT, Jcam = np.zeros((n, 3, k)), np.zeros((n, nseg, k)), np.zeros((n, 3, k))
         cam_of = lambda b, c: np.column_stack(camera_from_base(b[:, 0], b[:, 1], b[:, 2], *c))  # noqa: E731
         for i, name in enumerate(jac_names):
