@@ -204,3 +204,40 @@ def test_a_plant_whose_truth_has_a_residual_map_shows_it_to_its_camera(tmp_path)
     expect = map_correction(m, a.q_mm, dirs)
     np.testing.assert_allclose(b.pose() - a.pose(), expect, atol=2e-3)  # encoders quantised to 1 um
     assert np.max(np.abs(expect[:, 0])) > 0.1
+
+
+# ---- play or smooth hysteresis (calibration/hysteresis_shape.py) ------------------------------
+def _shape_case(truth: str, seed: int, step_mm: float):
+    """A tendon swept back and forth (reversals every 2 mm) at ``step_mm`` per row; the pose sees
+    its hysteresis offset through a constant Jacobian, plus camera noise."""
+    from tdscr_ctrl.calibration.hysteresis_shape import shape_test
+    from tdscr_ctrl.model.effects import backlash_sequence
+    from tdscr_ctrl.plant.unmodelled import hysteresis_sequence
+
+    rng = np.random.default_rng(seed)
+    n = int(round(12 * 2.0 / step_mm))
+    u = 2.0 * np.abs(((np.arange(n) * step_mm / 4.0) % 1.0) * 2 - 1) - 1.0  # triangle, 2 mm strokes
+    off = (backlash_sequence(u[:, None], 0.2)[:, 0] - u) if truth == "play" else (hysteresis_sequence(u, 0.1, 0.2) - u)
+    J = np.tile([1.0, 0.5, 20.0], (n, 1))  # mm / mm, mm / mm, deg / mm
+    sigma = np.array([0.05, 0.05, 0.25])
+    r_off = -J * off[:, None] + rng.normal(size=(n, 3)) * sigma
+    blocks = np.array_split(np.arange(n), 12)
+    return shape_test(u, r_off, J, sigma, blocks, 0.2, 1, 2.0, "soft_l1", 3.0)
+
+
+@pytest.mark.parametrize("truth", ["play", "smooth"])
+def test_dense_rows_after_reversals_tell_a_play_from_a_dahl_loop(truth):
+    st = _shape_case(truth, 1, 0.04)
+    assert st.shape == truth, st.note()
+    if truth == "smooth":  # the loop's own lag and length come back
+        assert st.dahl_lag_mm == pytest.approx(0.1, rel=0.2) and st.dahl_length_mm == pytest.approx(0.2, rel=0.35)
+    else:
+        assert st.play_width_mm == pytest.approx(0.2, rel=0.15)
+
+
+@pytest.mark.parametrize("truth", ["play", "smooth"])
+def test_rows_far_apart_after_reversals_leave_the_shape_undecided(truth):
+    # one row every 0.5 mm: the ~0.3 mm after a reversal where the shapes differ is not sampled
+    st = _shape_case(truth, 2, 0.5)
+    assert st.shape in ("undecided", truth), st.note()
+    assert st.shape != ({"play": "smooth", "smooth": "play"}[truth])

@@ -69,10 +69,6 @@ class ShapeTest:
                 "rows_near_reversal": self.rows_near_reversal, "note": self.note()}
 
 
-def _ls(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.linalg.lstsq(A, b, rcond=None)[0]
-
-
 def travel_since_reversal(u: np.ndarray) -> np.ndarray:
     """Drive travel (mm) since the last reversal of a sequence ``u`` (N,); inf before the first."""
     s = np.full(u.shape, np.inf)
@@ -101,37 +97,51 @@ def shape_test(u_mm: np.ndarray, r_off: np.ndarray, J_j: np.ndarray, sigma: np.n
     z_off = r_off / sigma
     Jz = J_j / sigma
     w0 = max(float(width_mm), 1e-4)
-    plays = [(w, backlash_sequence(u_mm[:, None], w)[:, 0] - u_mm) for w in w0 * np.geomspace(0.25, 4.0, 25)]
-    dahls = [(L, hysteresis_sequence(u_mm, 1.0, L) - u_mm) for L in w0 * np.geomspace(0.05, 20.0, 30)]
-
-    def fit(train: np.ndarray):
-        """Best play (its amplitude is its width: slope 1 after the play is taken up; only a constant
-        tendon shift free) and best Dahl loop (lag linear, plus the constant) on ``train``."""
-        best_p = best_d = None
-        Jt = Jz[train].reshape(-1, 1)
-        for w, off in plays:
-            rem = z_off + Jz * off[:, None]
-            c0 = _ls(Jt, -rem[train].ravel())[0]
-            sse = float(((rem[train] + c0 * Jz[train]) ** 2).sum())
-            if best_p is None or sse < best_p[0]:
-                best_p = (sse, w, off, c0)
-        for L, unit in dahls:
-            A = np.column_stack([(Jz * unit[:, None])[train].ravel(), Jz[train].ravel()])
-            lag, c0 = _ls(A, -z_off[train].ravel())
-            sse = float(((z_off[train] + Jz[train] * (lag * unit[train] + c0)[:, None]) ** 2).sum())
-            if best_d is None or sse < best_d[0]:
-                best_d = (sse, L, unit, lag, c0)
-        return best_p, best_d
-
     rows = np.concatenate(blocks)
+    label = np.concatenate([np.full(b.size, i) for i, b in enumerate(blocks)])
+    nb = len(blocks)
+    zr, Jr = z_off[rows], Jz[rows]
+
+    def per_block(v: np.ndarray) -> np.ndarray:
+        """Sum over the channels and the rows of each block -> (nb,)."""
+        return np.bincount(label, weights=v.sum(axis=1), minlength=nb)
+
+    def folds(stats: list[np.ndarray]) -> list[np.ndarray]:
+        """Per block: the statistics of all other blocks (the fit that predicts it), then of all."""
+        return [np.append(st.sum() - st, st.sum()) for st in stats]
+
+    # play: its amplitude is its width (slope 1 after the play is taken up): only a constant tendon
+    # shift c is free; z = rem + c J. Dahl: z = z_off + (lag unit + c) J, lag and c linear.
+    bb = folds([per_block(Jr * Jr)])[0]
+    best_p = best_d = None  # per fold (nb + 1: the last is the fit on all rows)
+    widths, lengths = w0 * np.geomspace(0.25, 4.0, 25), w0 * np.geomspace(0.05, 20.0, 30)
+    plays = list((backlash_sequence(np.repeat(u_mm[:, None], widths.size, axis=1), widths) - u_mm[:, None]).T)
+    dahls = list((hysteresis_sequence(np.repeat(u_mm[:, None], lengths.size, axis=1), 1.0, lengths)
+                  - u_mm[:, None]).T)
+    for k, off in enumerate(plays):
+        rem = zr + Jr * off[rows, None]
+        br, rr = folds([per_block(Jr * rem), per_block(rem * rem)])
+        c = -br / bb
+        sse = rr + 2 * c * br + c * c * bb
+        cand = (sse, np.full(nb + 1, k), c)
+        best_p = cand if best_p is None else tuple(np.where(sse < best_p[0], x, y) for x, y in zip(cand, best_p))
+    for k, unit_all in enumerate(dahls):
+        unit = unit_all[rows]
+        a = Jr * unit[:, None]
+        aa, ab, az, bz, zz = folds([per_block(a * a), per_block(a * Jr), per_block(a * zr), per_block(Jr * zr),
+                                    per_block(zr * zr)])
+        det = aa * bb - ab * ab
+        lag = -(bb * az - ab * bz) / det
+        c = -(aa * bz - ab * az) / det
+        sse = zz + 2 * (lag * az + c * bz) + lag * lag * aa + 2 * lag * c * ab + c * c * bb
+        cand = (sse, np.full(nb + 1, k), lag, c)
+        best_d = cand if best_d is None else tuple(np.where(sse < best_d[0], x, y) for x, y in zip(cand, best_d))
     z_p = np.full_like(z_off, np.nan)
     z_d = np.full_like(z_off, np.nan)
-    for b in blocks:
-        train = rows[~np.isin(rows, b)]
-        (_, _, off, c_p), (_, _, unit, lag, c_d) = fit(train)
-        z_p[b] = z_off[b] + Jz[b] * (off[b] + c_p)[:, None]
-        z_d[b] = z_off[b] + Jz[b] * (lag * unit[b] + c_d)[:, None]
-    (_, w, _, _), (_, L, _, lag, _) = fit(rows)
+    for i, b in enumerate(blocks):  # each block predicted by the fits on the others
+        z_p[b] = z_off[b] + Jz[b] * (plays[int(best_p[1][i])][b] + best_p[2][i])[:, None]
+        z_d[b] = z_off[b] + Jz[b] * (best_d[2][i] * dahls[int(best_d[1][i])][b] + best_d[3][i])[:, None]
+    w, L, lag = widths[int(best_p[1][-1])], lengths[int(best_d[1][-1])], best_d[2][-1]
     g = held_out_gain(z_p[rows], z_d[rows], f_scale, loss, ("x", "y", "phi"), t_min, 0.0)
     Sp = float(robust_loss(z_p[rows], f_scale, loss).sum())
     Sd = float(robust_loss(z_d[rows], f_scale, loss).sum())
