@@ -1,6 +1,6 @@
 """report.json, report.md and the residual plots of a calibration.
 
-report.json (schema ``tdscr-calibration-report/1``, documented in README.md):
+report.json (schema ``tdscr-calibration-report/1``, documented in docs/calibration.md):
 ``effects`` is a list of ``{name, segment, params, uncertainty}`` (names from the library
 or ``unexplained``; segment 1, 2 or null); ``before`` / ``after`` hold the held-out
 ``pos_mae_mm, ang_mae_deg, pos_max_mm, ang_max_deg``; the rest documents how the result

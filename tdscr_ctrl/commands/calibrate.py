@@ -1,7 +1,7 @@
 """``tdscr calibrate DATA.csv|RUN.rrd --model MODEL.toml --out-dir DIR``: fit, diagnose, extend, report.
 
 Writes DIR/model.toml (the calibrated description, with a provenance header naming the
-data), DIR/report.json (schema in README.md), DIR/report.md and its PNG figures.
+data), DIR/report.json (schema in docs/calibration.md), DIR/report.md and its PNG figures.
 Progress goes to stderr, the summary to stdout.
 """
 
@@ -27,7 +27,7 @@ def add_arguments(p) -> None:
     add_out_dir(p, "output folder for model.toml, report.json, report.md and figures", required=True, old_out=True)
     add_variant(p)
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
-                   help="how the rows were sampled (default: detect; matters only for drift, see README.md)")
+                   help="how the rows were sampled (default: detect; matters only for drift, see docs/calibration.md)")
     p.add_argument("--no-tension", action="store_true", help="ignore T1_N, T2_N columns even if present")
     p.add_argument("--sensors", metavar="FILE", default=None,
                    help="sensor, plant or rig file whose [camera] table gives the camera noise (the noise floor)")

@@ -30,7 +30,7 @@ def add_arguments(p) -> None:
     add_variant(p)
     p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
                    help="how the rows were sampled: one per settled pose, or a stream of frames (default: detect;"
-                        " matters only for a drift effect, see README.md)")
+                        " matters only for a drift effect, see docs/calibration.md)")
 
 
 def run(args) -> int:

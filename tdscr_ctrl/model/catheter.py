@@ -62,12 +62,6 @@ class ParamLayout:
         except ValueError:
             raise KeyError(f"no parameter {name!r}; the model has {', '.join(self.names)}") from None
 
-    def with_values(self, **values: float) -> np.ndarray:
-        p = self.nominal.copy()
-        for k, v in values.items():
-            p[self.index(k)] = v
-        return p
-
 
 def effect_param_name(effect: Effect, key: str) -> str:
     return param_names.effect(effect.key(), key)

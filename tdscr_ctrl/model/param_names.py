@@ -69,8 +69,3 @@ def parse(name: str) -> ParamName:
 def is_friction(name: str) -> bool:
     """True for a segment's friction coefficient ``mu_<j>``."""
     return _MU.match(name) is not None
-
-
-def is_stiffness(name: str) -> bool:
-    """True for a segment's bending stiffness ``EI_<j>_Nm2``."""
-    return _EI.match(name) is not None

@@ -2,7 +2,7 @@
 
 Every curve is simulated when the figure is made: each effect plant of models/plants/
 (one effect alone) against the ideal plant, driven through the raw simulated drive
-with slow ramps (quasi-static), truth read from the plant. Used in README.md.
+with slow ramps (quasi-static), truth read from the plant. Used in docs/plant.md.
 """
 
 from __future__ import annotations

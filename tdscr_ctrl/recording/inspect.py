@@ -17,7 +17,7 @@ import numpy as np
 
 from ..conventions import wrap_deg
 from ..data import write_measured
-from .read import RunData, measured_data, read_run
+from .read import RunData, measured_data
 
 
 @dataclass(frozen=True)
@@ -250,10 +250,6 @@ def summarize(run: RunData) -> RunSummary:
         notes=run.notes, report=report, phases=phase_stats(run, report),
         task_kind=str((run.task or {}).get("kind", "")),
     )
-
-
-def inspect_run(path: str | Path) -> RunSummary:
-    return summarize(read_run(path))
 
 
 def export_csv(run: RunData | str | Path, out: str | Path) -> Path:

@@ -1,4 +1,4 @@
-"""Entity paths, timelines and series names of a tdscr recording (README.md lists them).
+"""Entity paths, timelines and series names of a tdscr recording (docs/recording.md lists them).
 
 The writer (sink.py) and the reader (read.py) both take every path from here, so a
 recording's layout is defined once. Per-step numeric data are rerun ``Scalars``

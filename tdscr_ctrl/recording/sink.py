@@ -8,7 +8,7 @@ rerun's component types and descriptors in the field metadata;
 ``RecordingStream.send_record_batch``) and flushed to the file before ``log_step``
 returns. Each step's ``/loop`` row carries a manifest (which entities it has, how many
 camera samples and rejections) so read.py can tell a complete step from one cut off by
-a crash. Entity paths: schema.py and README.md.
+a crash. Entity paths: schema.py and docs/recording.md.
 
 Why batches: a step touches ~25 entities; ``rr.log`` row by row costs about a
 millisecond per step, a batch of 50 steps a few milliseconds in all (``tdscr bench
