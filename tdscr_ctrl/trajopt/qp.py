@@ -104,8 +104,15 @@ class _LinearisedProblem:
             "sb": "yes", "mu_strategy": "adaptive",
             # a QP: its Hessian and constraint Jacobians do not depend on U (evaluated once per solve)
             "hessian_constant": "yes", "jac_c_constant": "yes", "jac_d_constant": "yes",
+            # each round starts from the last round's multipliers (the problem changes little between rounds)
+            "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+            "mu_init": 1e-4,
         })
+        self._lam: np.ndarray | None = None  # the last solve's constraint multipliers (None: start from zero)
         self.opti = o
+
+    def forget_multipliers(self) -> None:
+        self._lam = None
 
     def solve(self, lin: dict, ref: np.ndarray, rot: np.ndarray, u0: np.ndarray, start: np.ndarray,
               trust: np.ndarray, weights: np.ndarray, dirs: np.ndarray, tangent: np.ndarray | None = None):
@@ -130,6 +137,7 @@ class _LinearisedProblem:
         o.set_value(self.P_trust_hi, hi.T)
         o.set_value(self.P_w, weights.reshape(1, -1))
         o.set_initial(self.U, u0.T)
+        o.set_initial(o.lam_g, self._lam if self._lam is not None else np.zeros(o.ng))
         try:
             sol = o.solve()
             status = "solved"
@@ -137,6 +145,7 @@ class _LinearisedProblem:
             sol = o.debug
             status = str(sol.stats().get("return_status", "failed"))
         stats = sol.stats()
+        self._lam = np.asarray(sol.value(o.lam_g)).ravel() if status == "solved" else None
         U = np.asarray(sol.value(self.U)).reshape(4, self.K).T
         pred = np.asarray(sol.value(self.pred)).reshape(3, self.K).T
         return U, pred, status, int(stats.get("iter_count", 0))
@@ -262,6 +271,7 @@ def optimise_knots(model: CatheterModel, ref: np.ndarray, u_warm: np.ndarray, st
     status, rounds, iters = "not run", 0, 0
     pp = model.p_nominal if p is None else p
     lin_all.reset()
+    prob.forget_multipliers()  # (a plan starts cold: its result does not depend on the one before)
     lin = lin_all(u, dirs, pp)
     for rounds in range(1, st.max_rounds + 1):
         u_new, pred, status, it = prob.solve(lin, ref, u_warm[:, 2], u, start_u, trust, np.ones(K), dirs, tangent)
