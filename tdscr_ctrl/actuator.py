@@ -26,7 +26,11 @@ it is given: not the caller's setpoints, not the backend's clock, not its encode
    can only tighten the geometric limits, never loosen them.
 3. The actuator's clock is checked on every call: a non-finite time, or one earlier than
    a time it already gave (backwards), refuses the setpoint (``refused = "clock: ..."``)
-   and holds; the rate limits are measured on the last valid time only.
+   and holds; the rate limits are measured on the last valid time only. So does a clock
+   that jumps *forward*: later than the loop's schedule (the time it last waited for,
+   ``wait_until``) by more than ``clock_jump_periods`` control periods (the schedule's
+   own step) and at least ``max_step_s`` (a smaller jump widens one rate step by at
+   most ``max_step_s``, as a pause does).
 4. The encoders are checked on every ``read``: a non-finite reading, or a jump no drive
    can make (faster than ``encoder_rate_factor`` x the rate limit, plus
    ``encoder_tol_mm``, since the last plausible reading), makes ``encoder_fault`` name
@@ -102,9 +106,10 @@ class SafetySettings:
     residual_tol_mm: float = 1e-6  # fk_warm answer accepted below this q residual, else a full fk
     encoder_rate_factor: float = 2.0  # an encoder moving faster than this x the rate limit is a glitch
     encoder_tol_mm: float = 0.01  # plus this much (mm, deg for rot): quantisation and noise
+    clock_jump_periods: float = 10.0  # the clock ahead of the loop's schedule by more periods than this: a fault
 
     def __post_init__(self):
-        for name in ("watchdog_timeout_s", "max_step_s", "encoder_rate_factor", "encoder_tol_mm"):
+        for name in ("watchdog_timeout_s", "max_step_s", "encoder_rate_factor", "encoder_tol_mm", "clock_jump_periods"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"SafetySettings.{name} must be a positive number, got {v!r}")
@@ -214,6 +219,8 @@ class SafeActuator:
         self._t_sent = self._t_sent_next = t
         self._t_command = t
         self._t_clock = t  # the latest valid time the clock gave
+        self._t_wait: float | None = None  # the time the loop last waited for (its schedule)
+        self._period_s: float | None = None  # the schedule's step
         self._enc_ok = enc.as_array()  # the last plausible encoder reading and its time
         self._t_enc_ok = t
         self.encoder_fault = ""
@@ -242,6 +249,10 @@ class SafeActuator:
         return enc
 
     def wait_until(self, t_s: float) -> None:
+        t_s = float(t_s)
+        if self._t_wait is not None and t_s > self._t_wait:
+            self._period_s = t_s - self._t_wait
+        self._t_wait = t_s if self._t_wait is None else max(self._t_wait, t_s)
         deadline = self._t_command + self.settings.watchdog_timeout_s
         if not self.holding and t_s > deadline:
             self.backend.wait_until(deadline)
@@ -317,6 +328,11 @@ class SafeActuator:
             return None, f"clock: the actuator's clock reads {t}"
         if t < self._t_clock:
             return None, f"clock: the actuator's clock went back by {self._t_clock - t:.6g} s"
+        if self._t_wait is not None and self._period_s is not None:
+            tol = max(self.settings.clock_jump_periods * self._period_s, self.settings.max_step_s)
+            if t > self._t_wait + tol:
+                return None, (f"clock: the actuator's clock jumped {t - self._t_wait:.6g} s ahead of the loop's "
+                              f"schedule (control period {self._period_s:.6g} s)")
         self._t_clock = t
         return t, ""
 

@@ -730,7 +730,7 @@ class MPC:
                                   backend=ans.backend, kind="stop")
             if ans.x is None and self.settings.backend == "osqp" and self.settings.fallback:
                 self.counts["fallback"] += 1
-                fb = solve_with_qpsolvers(qp, self.settings)
+                fb = self.solve_fallback(qp)
                 qp_time += fb.qp_time_s
                 if fb.x is not None:
                     ans = QPAnswer(fb.x, "solved", ans.iterations + fb.iterations, qp_time, f"osqp->{fb.backend}")
@@ -933,6 +933,10 @@ class MPC:
     def solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
         """The QP through the chosen backend (the seam a fault injection wraps: plant/faults.py)."""
         return self._solve(qp, P, A)
+
+    def solve_fallback(self, qp: QPData) -> QPAnswer:
+        """The same QP through qpsolvers once, after the persistent problem failed (a seam, as :meth:`solve`)."""
+        return solve_with_qpsolvers(qp, self.settings)
 
     def _solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
         if self.settings.backend == "osqp":

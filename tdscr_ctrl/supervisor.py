@@ -19,6 +19,13 @@ stops at ``hold_fraction m``: no
 travel, no growth, the tip waits where it is. When the camera is back the travel resets
 and the speed ramps up again (at most ``resume_per_s`` per second).
 
+Re-acquisition: when the filter restarts on the camera (consecutive consistent samples
+showed that the model error jumped) its covariance restarts wide (the 2-sigma bound
+jumped from ~0.1 to 3.3 mm on a healthy demo run) although the camera is seeing the tip.
+While the camera is fresh, a jump of the filter's sigma by more than ``jump_factor`` is
+therefore judged on the sigma before the jump for up to ``reacquire_grace_s`` (an alarm
+says so); a jump while the camera is stale is judged as it is.
+
 Time base: a camera sample's latency ``t_arrival_s - t_taken_s`` must be the sensor
 spec's ``latency_s`` within ``latency_tol_s``; the arrival time is the loop's own clock,
 so a sample whose stamp disagrees is re-stamped ``t_arrival_s - latency_s`` and an alarm
@@ -56,6 +63,8 @@ class SupervisorSettings:
     hold_fraction: float = 0.85  # hold when it reaches this fraction
     resume_per_s: float = 1.0  # the speed comes back at most this fast (1/s)
     phases: tuple[str, ...] | None = None  # act only in these phases of the trajectory (None: all)
+    jump_factor: float = 3.0  # a sigma this many times the last one, with the camera fresh: a re-acquisition
+    reacquire_grace_s: float = 1.0  # ... judged on the sigma before it for this long
 
     @classmethod
     def for_run(cls, sensors, task=None, **kw) -> "SupervisorSettings":
@@ -83,6 +92,9 @@ class Supervisor:
     _growth: deque = field(default_factory=lambda: deque(maxlen=2000))
     _t_timebase_alarm: float = -math.inf
     restamped: int = 0
+    _sig_prev: float = math.nan  # the sigma judged at the last step
+    _sig_hold: float = math.nan  # the sigma before a re-acquisition's jump
+    _t_jump: float = -math.inf
     alarms: list = field(default_factory=list)  # (t_s, text) of this step, taken by the loop
 
     def check_samples(self, t_s: float, samples: list[CameraSample]) -> list[CameraSample]:
@@ -124,6 +136,7 @@ class Supervisor:
             self._alarm(f"camera lost: no sample for {t_s - self._t_fix:.2f} s; the bound grows with tendon travel")
         std = np.asarray(getattr(est, "std", np.zeros(3)), dtype=float)
         sig = float(np.hypot(std[0], std[1])) if np.all(np.isfinite(std[:2])) else math.inf
+        sig = self._judged_sigma(t_s, sig, stale)
         u = s.k_sigma * sig + (self.growth_mm_per_mm() * self._travel_mm if stale else 0.0)
         self.bound_mm = u
         # while the camera sees the tip, the estimate's error is the filter's alone (the tracking
@@ -162,6 +175,23 @@ class Supervisor:
         return out
 
     # ---- internals ---------------------------------------------------------------------
+    def _judged_sigma(self, t_s: float, sig: float, stale: bool) -> float:
+        """The filter's sigma, or while the camera is fresh and a re-acquisition made it jump,
+        the sigma before the jump (for at most ``reacquire_grace_s``)."""
+        s = self.settings
+        if stale:
+            self._t_jump = -math.inf
+        elif (math.isfinite(sig) and math.isfinite(self._sig_prev) and sig > s.jump_factor * self._sig_prev
+              and t_s - self._t_jump > s.reacquire_grace_s):
+            self._t_jump, self._sig_hold = t_s, self._sig_prev
+            self._alarm(f"filter re-acquired on the camera: its 2-sigma bound jumped to {s.k_sigma * sig:.2f} mm; "
+                        f"judged on the bound before ({s.k_sigma * self._sig_hold:.2f} mm) for up to "
+                        f"{s.reacquire_grace_s:g} s while the camera sees the tip")
+        if not stale and t_s - self._t_jump <= s.reacquire_grace_s:
+            sig = min(sig, self._sig_hold)
+        self._sig_prev = sig
+        return sig
+
     def _fix(self, t_s: float, est) -> None:
         b = np.asarray(getattr(est, "bias", ()), dtype=float).ravel()[:2]
         if self.camera_lost:

@@ -131,7 +131,8 @@ def _violations(res, desc, model):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode, reason", [("wild", "hold:answer outside the"), ("nan", "hold:answer non-finite")])
+@pytest.mark.parametrize("mode, reason", [("wild", "hold:answer outside the"), ("nan", "hold:answer non-finite"),
+                                          ("fail", "hold:QP fault: solver failed")])
 def test_a_solver_answering_wrong_is_a_named_hold(paper_model, tmp_path, mode, reason):
     """The prior loop took a 'solved' wild answer (clipped to the rate box: 28 mm off in 1 s) and
     recorded a NaN answer as 'holds: 0'."""
@@ -192,3 +193,64 @@ def test_a_wrong_camera_time_base_is_flagged_not_followed(paper_model, tmp_path,
     assert any(a.startswith("camera time base") for _, a in res.run.alarms)
     tw, ref = np.asarray(res.run.truth_world), np.asarray(res.run.ref_world)
     assert np.hypot(*(tw[-1, :2] - ref[-1, :2])) < 0.5
+
+
+def test_a_forward_jumping_clock_is_refused_and_held(paper_model):
+    """A drive clock that jumps ahead of the loop's schedule (by more than 10 periods and max_step_s)
+    refuses the setpoints with a named reason (the prior layer capped it at max_step_s and moved on)."""
+    from tdscr_ctrl.actuator import SafeActuator
+    from tdscr_ctrl.signals import Setpoint
+
+    plant = _plant((Fault("actuator_clock", 0.2, 0.1, {"mode": "forward", "forward_s": 0.5, "back_s": 0.5}),))
+    safe = SafeActuator(plant.actuator, paper_model.desc, model=paper_model)
+    refused = {}
+    for k in range(1, 120):
+        t = k / RATE_HZ
+        safe.wait_until(t)
+        safe.read()
+        safe.send(Setpoint.from_array(np.array([0.001 * k, 0.0, 0.0, 10.0])))
+        refused[t] = safe.last_report.refused
+    win = [t for t in refused if 0.2 + 1e-9 < t < 0.3 - 1e-9]
+    assert all(refused[t].startswith("clock:") and "jumped" in refused[t] for t in win)
+    assert not any(refused[t] for t in refused if t < 0.2 - 1e-9 or t > 0.3 + 2 / RATE_HZ)
+
+
+def test_a_failing_solver_holds_with_a_named_reason(paper_model):
+    """mode 'fail' fails the qpsolvers fallback too: the step holds, named (before, the fallback answered)."""
+    from tdscr_ctrl.mpc import MPC, MPCSettings
+    from tdscr_ctrl.plant.faults import attach_solver_faults
+
+    plant = _plant((Fault("solver", 0.0, math.inf, {"mode": "fail"}),))
+    mpc = MPC(paper_model, MPCSettings(compile=False), control_rate_hz=RATE_HZ)
+    attach_solver_faults(mpc, plant)
+    u = np.array([0.5, 0.5, 0.0, 10.0])
+    o = paper_model.tip_pose(u[:2], [1, 1])
+    y = np.array([o["x_mm"], o["y_mm"] + u[3], o["phi_deg"]])
+    N = mpc.settings.horizon
+    r = mpc.step(y_est=y, u_meas=u, dirs=[1, 1], u_prev=u, ref_y=np.tile(y + 0.1, (N, 1)), ref_u=np.tile(u, (N, 1)))
+    assert r.held and r.status == "hold:QP fault: solver failed; fallback fault: solver failed"
+    np.testing.assert_array_equal(r.u, u)
+    assert mpc.counts["fallback"] == 1
+
+
+def test_a_reacquisition_jump_of_the_filter_bound_does_not_hold_while_the_camera_sees_the_tip():
+    """A healthy demo run held ~1 s when the filter re-acquired (its 2-sigma bound 0.1 -> 3.3 mm);
+    with the camera fresh the jump is judged on the bound before it; with the camera stale, as it is."""
+    from tdscr_ctrl.signals import Estimate
+    from tdscr_ctrl.supervisor import Supervisor, SupervisorSettings
+
+    def est(std, used):
+        return Estimate(0.0, np.zeros(3), np.array([std, std, 1.0]), np.zeros(3), np.zeros(6), camera_used=used)
+
+    sup = Supervisor(SupervisorSettings(margin_mm=1.5))
+    dt = 1 / RATE_HZ
+    speeds = []
+    for k in range(200):
+        jumped = 100 <= k < 130  # the re-acquisition's wide restart, shrinking as the camera comes in
+        speeds.append(sup.step(k * dt, est(1.65 if jumped else 0.05, 1 if k % 8 == 0 else 0), [0.0, 0.0], 0.1, dt))
+    assert min(speeds) == 1.0
+    assert any("re-acquired" in a for a in sup.take_alarms())
+    stale = Supervisor(SupervisorSettings(margin_mm=1.5))  # the camera silent since k = 50: the jump counts
+    out = [stale.step(k * dt, est(1.65 if k >= 150 else 0.05, 1 if k < 50 and k % 8 == 0 else 0), [0.0, 0.0], 0.1, dt)
+           for k in range(200)]
+    assert out[-1] == 0.0

@@ -25,8 +25,8 @@ reproduce it without patching code::
     duration_s = 1.0
 
     [[fault]]
-    kind = "actuator_clock"       # the drive's clock reads NaN, or back_s in the past ("backwards")
-    mode = "nan"
+    kind = "actuator_clock"       # the drive's clock reads NaN, back_s in the past ("backwards"),
+    mode = "nan"                  # or forward_s ahead ("forward")
 
 Random draws (which read glitches, the wild answers) come from the plant's seed. The
 wrappers keep the protocols (``Actuator``, ``Camera``, ``MPC.solve``): what sits above
@@ -50,9 +50,9 @@ FAULT_KEYS: dict[str, dict[str, Any]] = {
     "camera_time_offset": {"offset_s": None},
     "encoder_glitch": {"probability": None, "size_mm": 3.6},
     "solver": {"mode": None},
-    "actuator_clock": {"mode": None, "back_s": 0.5},
+    "actuator_clock": {"mode": None, "back_s": 0.5, "forward_s": 0.5},
 }
-MODES = {"solver": ("fail", "nan", "wild"), "actuator_clock": ("nan", "backwards")}
+MODES = {"solver": ("fail", "nan", "wild"), "actuator_clock": ("nan", "backwards", "forward")}
 WILD_MM = 30.0  #: scale of a wild solver answer (mm / deg per input)
 
 
@@ -153,6 +153,8 @@ class FaultyDrive:
         t = self.inner.now()
         for f in self.faults:
             if f.kind == "actuator_clock" and f.active(self._clock()):
+                if f["mode"] == "forward":
+                    return t + f["forward_s"]
                 return math.nan if f["mode"] == "nan" else t - f["back_s"]
         return t
 
@@ -201,7 +203,9 @@ def apply_plant_faults(plant) -> None:
 
 
 def attach_solver_faults(mpc, plant) -> None:
-    """Make ``mpc.solve`` (the MPC's seam to its QP solver) answer as the plant's solver faults say."""
+    """Make ``mpc.solve`` (the MPC's seam to its QP solver) answer as the plant's solver faults say;
+    mode "fail" fails the qpsolvers fallback too (``mpc.solve_fallback``), so the step holds
+    with ``hold:QP fault: solver failed; fallback fault: solver failed``."""
     faults = tuple(f for f in (getattr(getattr(plant, "config", None), "faults", ()) or ()) if f.kind == "solver")
     if not faults:
         return
@@ -221,4 +225,13 @@ def attach_solver_faults(mpc, plant) -> None:
         x = np.full(n, np.nan) if f["mode"] == "nan" else rng.normal(0.0, WILD_MM, n)
         return QPAnswer(x, "solved", ans.iterations, ans.qp_time_s, ans.backend)
 
+    real_fallback = mpc.solve_fallback
+
+    def solve_fallback(qp):  # a failing solver fails its fallback too: the step holds, named
+        f = next((f for f in faults if f.active(plant.t_s)), None)
+        if f is not None and f["mode"] == "fail":
+            return QPAnswer(None, "fault: solver failed", 0, 0.0, "qpsolvers")
+        return real_fallback(qp)
+
     mpc.solve = solve
+    mpc.solve_fallback = solve_fallback
