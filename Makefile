@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export RERUN_ANALYTICS := false
 export MPLBACKEND := Agg
 
-.PHONY: setup demo demo-calibrated demo-hil hil-results test test-all lock bench clean
+.PHONY: setup demo demo-calibrated demo-hil hil-results test test-all lock bench loop-seeds clean
 
 # Exact versions of every package (requirements.lock), then the project itself without
 # resolving anything again: a fresh clone gets the numbers the docs quote.
@@ -67,6 +67,11 @@ lock:
 
 bench: $(STAMP)
 	$(BIN)/tdscr bench
+
+# The paper path over camera seeds on every plant, nominal and calibrated description (docs/control.md).
+SEEDS ?= 1-20
+loop-seeds: $(STAMP)
+	$(BIN)/python -m tdscr_ctrl.bench.loop_seeds --seeds $(SEEDS) --out docs/results/loop_seeds.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info
