@@ -241,3 +241,44 @@ def test_rows_far_apart_after_reversals_leave_the_shape_undecided(truth):
     st = _shape_case(truth, 2, 0.5)
     assert st.shape in ("undecided", truth), st.note()
     assert st.shape != ({"play": "smooth", "smooth": "play"}[truth])
+
+
+def test_the_estimator_takes_a_camera_map_off_the_frames(paper_model):
+    """A calibrated description with a camera residual_map: the filter using it estimates the
+    physics' pose from frames that carry the map (what a calibrated plant's camera shows); the
+    same filter without the map is pulled off by it."""
+    import copy
+    import dataclasses
+
+    from tdscr_ctrl.estimation import TipEstimator, filter_settings_for
+    from tdscr_ctrl.sensor_spec import SensorSpec
+    from tdscr_ctrl.signals import CameraSample, EncoderState
+
+    m, *_ = _periodic_map()
+    desc = load_description(MODEL)
+    mapped = desc.with_effects((Effect(rm.NAME, None, rm.to_params(m)),))
+    rate, n = 200.0, 300
+    t = np.arange(n) / rate
+    q = np.round(np.c_[2.0 * np.sin(2 * np.pi * 0.5 * t), 1.5 * np.sin(2 * np.pi * 0.8 * t + 0.7)] / 1e-3) * 1e-3
+    # a camera map is outside the symbolic chain: the built chain is the same (as build_model shares
+    # it between equal chains), only the description the estimator reads differs
+    plain_model = paper_model
+    mapped_model = copy.copy(paper_model)
+    mapped_model.desc = mapped
+    st = dataclasses.replace(filter_settings_for(desc, SensorSpec(), control_rate_hz=rate), reversal_play_max_mm=())
+    dirs = directions_from_sequence(q, st.direction_deadband_mm)
+    tip = plain_model.tip_pose(q, dirs)
+    physics = np.c_[tip["x_mm"], tip["y_mm"], tip["phi_deg"]]
+    seen = physics + map_correction(m, q, dirs)  # the camera of a plant whose truth has the map
+    rng = np.random.default_rng(5)
+    errors = {}
+    for name, model in (("with", mapped_model), ("without", plain_model)):
+        est = TipEstimator(model, st)
+        out = []
+        for k in range(n):
+            z = seen[k] + rng.normal(size=3) * [0.02, 0.02, 0.1] if k % 5 == 0 else None
+            cams = [CameraSample(float(t[k]), float(t[k]), *z)] if z is not None else []
+            out.append(est.step(EncoderState(float(t[k]), (float(q[k, 0]), float(q[k, 1]))), cams).pose)
+        errors[name] = np.sqrt(np.mean((np.asarray(out)[n // 4:, 0] - physics[n // 4:, 0]) ** 2))
+    assert errors["without"] > 0.1, errors  # the map's 0.4 mm in x pulls the plain filter off
+    assert errors["with"] < 0.3 * errors["without"], errors
