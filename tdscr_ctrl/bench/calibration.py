@@ -5,7 +5,9 @@ simulation itself is not timed). Timed: ``calibration.calibrate`` from the measu
 the calibrated description (nominal fit, every round of the effect search, the final refit;
 not the report's plots). The first calibration in a process also builds the model's
 CasADi Functions (the super models, cached for later calibrations); it is reported as
-"cold", the following ones as "warm". Accuracy rows: held-out errors before/after and
+"cold", the following ones as "warm" (median of ``WARM_REPEATS``). Each time is given as wall time
+and as the process's CPU time (with the load average: other work on the machine inflates the
+wall time, not the CPU time). Accuracy rows: held-out errors before/after and
 whether the plant's effects (and only those) were found. Budget (issue 12): under 30 s.
 
 A long stream (full runs only): the frames of the same excitation with the camera at
@@ -30,6 +32,7 @@ N_POSES = 240
 BUDGET_S = 30.0
 STREAM_BUDGET_S = 60.0
 STREAM_CAMERA_HZ = 120.0  #: 240 poses of frames at this rate: ~9k rows
+WARM_REPEATS = 2  #: full runs: warm calibrations of the first plant (their median is reported)
 
 
 def _data(plant_name: str, seed: int):
@@ -52,13 +55,15 @@ def _stream_data(seed: int):
 
 def _stream_rows(desc) -> list[Row]:
     plant, data = _stream_data(seed=1)
-    dt, res = _one("default", desc, data)
+    dt, cpu, res = _one("default", desc, data)
     truth = {(e.name, e.segment) for e in plant.config.truth.effects}
     found = {(e.name, e.segment) for e in res.effects if e.name not in ("unexplained", "residual_map")}
     note = next((n for n in res.data_info["notes"] if n.startswith("long run reduced")), "not reduced")
     return [
         timing_row("calibration", f"calibrate a {len(data)}-row stream (frames at {STREAM_CAMERA_HZ:g} Hz), default plant",
                    np.array([dt]), "s", note=f"budget {STREAM_BUDGET_S:.0f} s; {note}"),
+        timing_row("calibration", f"calibrate a {len(data)}-row stream: CPU time (user + sys of this process)",
+                   np.array([cpu]), "s", note=_load_note()),
         Row("calibration", "stream: effects found == the plant's", float(found == truth), "bool",
             note=", ".join(sorted(f"{n}{'_' + str(s) if s else ''}" for n, s in found)) or "none"),
         Row("calibration", "stream: held-out position MAE before -> after", res.after.pos_mae_mm, "mm",
@@ -67,11 +72,19 @@ def _stream_rows(desc) -> list[Row]:
 
 
 def _one(plant_name: str, desc, data):
+    """(wall s, CPU s, result) of one calibration: the CPU time is what the machine's other load does not inflate."""
     from ..calibration import calibrate
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = calibrate(data, desc)
-    return time.perf_counter() - t0, res
+    return time.perf_counter() - t0, time.process_time() - c0, res
+
+
+def _load_note() -> str:
+    try:
+        return f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores while timed"
+    except OSError:
+        return ""
 
 
 def run(quick: bool) -> list[Row]:
@@ -84,18 +97,24 @@ def run(quick: bool) -> list[Row]:
     for k, name in enumerate(plants):
         plant, data = _data(name, seed=1)
         truth = {(e.name, e.segment) for e in plant.config.truth.effects}
-        times = []
+        times, cpus = [], []
         res = None
-        for rep in range(1 if quick or k else 2):
-            dt, res = _one(name, desc, data)
+        for rep in range(1 if quick or k else WARM_REPEATS + 1):
+            dt, cpu, res = _one(name, desc, data)
             times.append(dt)
+            cpus.append(cpu)
         found = {(e.name, e.segment) for e in res.effects if e.name != "unexplained"}
         label = "cold: builds the model Functions" if k == 0 else "model Functions cached"
         rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant ({label})", np.array(times[:1]), "s",
                                note=f"budget {BUDGET_S:.0f} s; {len(res.search.rounds)} search rounds,"
                                     f" {res.data_info['evaluations']} evaluations"))
+        rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant ({label}): CPU time",
+                               np.array(cpus[:1]), "s", note=_load_note()))
         if len(times) > 1:
-            rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant (warm)", np.array(times[1:]), "s"))
+            rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant (warm)", np.array(times[1:]), "s",
+                                   note=f"budget {BUDGET_S:.0f} s; median of {len(times) - 1}"))
+            rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant (warm): CPU time",
+                                   np.array(cpus[1:]), "s", note=_load_note()))
         rows.append(Row("calibration", f"{name}: effects found == the plant's", float(found == truth), "bool",
                         note=", ".join(sorted(f"{n}{'_' + str(s) if s else ''}" for n, s in found)) or "none"))
         rows.append(Row("calibration", f"{name}: held-out position MAE before -> after", res.after.pos_mae_mm, "mm",
