@@ -140,3 +140,35 @@ def test_the_recording_writer_never_blocks_and_counts_what_it_drops():
     release.set()
     w.close()
     assert got == [0, 1, 2] and w.written == 3
+
+
+def test_the_writer_builds_and_writes_only_while_the_loop_sleeps():
+    """With an idle gate the writer leaves queued steps alone while the loop computes and builds
+    (log_deferred) and writes them once it sleeps; close() drains without the gate."""
+    import time
+
+    from tdscr_ctrl.rig.idle import IdleGate
+    from tdscr_ctrl.rig.writer import ThreadedRecorder
+
+    got = []
+
+    class Recorder:
+        def log_step(self, rec):
+            got.append(rec)
+
+    gate = IdleGate()
+    gate.enabled = True
+    gate.working()  # the loop computes
+    w = ThreadedRecorder(Recorder(), gate=gate, starve_s=30.0)
+    w.log_deferred(lambda: "built 0")
+    time.sleep(0.2)
+    assert got == []  # not while the loop computes
+    gate.sleeping(10.0)  # the loop sleeps
+    end = time.monotonic() + 10.0
+    while not got and time.monotonic() < end:
+        time.sleep(0.01)
+    assert got == ["built 0"]
+    gate.working()
+    w.log_step("step 1")
+    w.close()  # drains
+    assert got == ["built 0", "step 1"] and w.written == 2 and w.dropped == 0

@@ -227,7 +227,7 @@ def after_setpoints(device, n: int, action, timeout_s: float = 60.0) -> None:
 
 def socket_rig(port, abort_s=2.0):
     return parse_rig({"driver": "tdscr_ctrl.rig.socket_driver:open_socket", "realtime": True,
-                      "settings": {"port": port, "connect_timeout_s": 10.0, "heartbeat_timeout_s": 0.15},
+                      "settings": {"port": port, "connect_timeout_s": 10.0, "heartbeat_timeout_s": 0.3},
                       "deadline": {"fault_abort_s": abort_s, "miss_streak_hold": 1000}},
                      str(ROOT / "rigs" / "test_socket.toml"))
 

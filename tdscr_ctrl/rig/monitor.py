@@ -280,10 +280,10 @@ class TimedBackend:
     """An Actuator in front of a backend that splits the loop's ``send`` stage: the time up
     to the backend's ``send`` is the safety layer's (``safety``), the rest the driver's."""
 
-    def __init__(self, backend, monitor: StepMonitor, writer=None):
+    def __init__(self, backend, monitor: StepMonitor, gate=None):
         self.backend = backend
         self.monitor = monitor
-        self.writer = writer  # a rig.writer.ThreadedRecorder: it writes while the loop waits for its next period
+        self.gate = gate  # a rig.idle.IdleGate: helper threads work while the loop waits for its next period
         self.description = getattr(backend, "description", None)
 
     def send(self, setpoint) -> None:
@@ -298,10 +298,10 @@ class TimedBackend:
         return self.backend.now()
 
     def wait_until(self, t_s: float) -> None:
-        w = self.writer
-        if w is None:
+        g = self.gate
+        if g is None:
             self.backend.wait_until(t_s)
             return
-        w.resume(t_s - self.backend.now())
+        g.sleeping(t_s - self.backend.now())
         self.backend.wait_until(t_s)
-        w.pause()
+        g.working()

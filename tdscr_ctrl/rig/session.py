@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .config import RigConfig
+from .idle import IdleGate
 from .monitor import StepMonitor, TimedBackend
 from .plugin import RigDriver, open_rig
 from .writer import ThreadedRecorder
@@ -73,15 +74,22 @@ class RigSession:
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
-                if rec is not None:  # written while the loop sleeps between its periods (writer.py)
-                    sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gated=True)
+                gate = IdleGate()  # the writer and the driver's receiver work while the loop sleeps (idle.py)
+                gate.enabled = True
+                self.backend.gate = gate
+                attach = getattr(self.driver.actuator, "attach_idle_gate", None)
+                if attach is not None:
+                    attach(gate)
+                if rec is not None:
+                    sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gate=gate)
                     kw["recorder"] = sink
-                    self.backend.writer = sink
                 sys.setswitchinterval(SWITCH_INTERVAL_S)
             run = run_loop(monitor=self.monitor, **kw)
         finally:
             sys.setswitchinterval(old)
-            self.backend.writer = None
+            if self.backend.gate is not None:
+                self.backend.gate.release()
+                self.backend.gate = None
             try:
                 if sink is not None:
                     sink.close()

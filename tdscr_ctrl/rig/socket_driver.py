@@ -8,6 +8,10 @@ mapped to host time, arriving when they were received. ``read()`` is the newest 
 ``poll(t)`` the frames received by ``t``, ``send`` writes a setpoint line, ``now`` and
 ``wait_until`` are the host's wall clock.
 
+During a real-time run the receiver reads the socket while the loop sleeps between its
+periods (rig/idle.py; what arrives while the loop computes waits at most GATE_WAIT_S in
+the socket's buffer): its work then does not stretch the loop's steps.
+
 Faults (``health()``, the loop holds while there is one): the connection is lost (EOF, a
 socket error; the receiver reconnects every ``reconnect_s`` and a new ``hello`` clears
 it), the device reports an ``error`` (cleared by a heartbeat with status "ok"), the
@@ -31,6 +35,8 @@ from .clock import ClockSettings, ClockSync
 from .plugin import Fault, RigContext, RigDriver
 from .wallclock import WallClock
 
+#: the receiver waits at most this long for the loop to sleep before it reads what came (s)
+GATE_WAIT_S = 0.005
 PORT_ENV = "TDSCR_DEVICE_PORT"  #: set: the device's port instead of the rig file's settings.port
 _KEYS = {"host", "port", "connect_timeout_s", "heartbeat_timeout_s", "reconnect_s", "use_truth"}
 
@@ -63,6 +69,7 @@ class SocketDevice:
         self._seq = 0
         self._closed = threading.Event()
         self._got_first = threading.Event()
+        self._gate = None  # rig.idle.IdleGate of a run: the receiver reads while the loop sleeps
         deadline = self.clock.now() + connect_timeout_s
         while not self._connect(timeout_s=max(0.05, deadline - self.clock.now())):  # the device may be starting
             if self.clock.now() >= deadline:
@@ -108,9 +115,17 @@ class SocketDevice:
                 self._conn_fault = Fault("connection", f"{self.host}:{self.port}: {why}", self.clock.now())
                 self.counts["connection_lost"] += 1
 
+    def attach_idle_gate(self, gate) -> None:
+        """Read the socket while the loop sleeps between its periods (rig/idle.py): what arrives
+        while it computes waits in the socket's buffer, at most GATE_WAIT_S."""
+        self._gate = gate
+
     def _receive(self) -> None:
         reader = P.LineReader()
         while not self._closed.is_set():
+            g = self._gate
+            if g is not None:
+                g.wait(GATE_WAIT_S)
             s = self._sock
             if s is None:
                 if self._closed.wait(self.reconnect_s):
@@ -122,6 +137,8 @@ class SocketDevice:
                 r, _, _ = select.select([s], [], [], 0.05)
                 if not r:
                     continue
+                if g is not None and not g.is_open:  # the loop woke up meanwhile: read once it sleeps again
+                    g.wait(GATE_WAIT_S)
                 data = s.recv(65536)
             except (OSError, ValueError) as exc:
                 self._lost(f"receive failed: {exc}")

@@ -10,15 +10,11 @@ counted (``dropped``); the recording then lacks that step (its reader sees a gap
 step numbers). ``close()`` drains the queue and joins the thread; an error of the writer
 is raised there, on the control thread, once the run is over.
 
-*Idle gating.* Python threads share one interpreter lock: a writer that works while the
-control thread computes a step takes turns with it (every ``sys.getswitchinterval()``)
-and stretches the step. So the control thread tells the writer when it sleeps until its
-next period (:meth:`resume` with the time it wakes, :meth:`pause` when it is up again:
-rig/monitor.TimedBackend.wait_until); the writer takes a step out of the queue only
-while the control thread sleeps and the time left before it wakes is longer than the
-writer's typical (median of the last 64) time per step. A writer paused for longer than
-``starve_s`` works anyway (the loop never sleeps when every step is late: the queue
-would only fill and drop).
+*Idle gating* (rig/idle.py): with a ``gate``, the writer takes a step out of the queue only
+while the control thread sleeps until its next period and the time left before it wakes
+is longer than the writer's typical (median of the last 64) time per step; paused for
+longer than ``starve_s`` it works anyway (a loop that never sleeps, every step late, would
+only fill the queue and drop). ``close()`` drains the queue without the gate.
 """
 
 from __future__ import annotations
@@ -36,17 +32,14 @@ _STOP = object()
 class ThreadedRecorder:
     """A non-blocking front of ``recorder`` (anything with ``log_step(StepRecord)``)."""
 
-    def __init__(self, recorder, max_queue_steps: int = 4096, *, gated: bool = False, starve_s: float = 0.25):
+    def __init__(self, recorder, max_queue_steps: int = 4096, *, gate=None, starve_s: float = 0.25):
         self.recorder = recorder
         self._q: queue.Queue = queue.Queue(maxsize=int(max_queue_steps))
         self.dropped = 0
         self.written = 0
         self.error: BaseException | None = None
-        self.gated = bool(gated)
+        self.gate = gate  # a rig.idle.IdleGate (None: write at once)
         self.starve_s = float(starve_s)
-        self._idle = threading.Event()
-        self._idle.set()
-        self._wake_perf = float("inf")  # perf_counter time the control thread wakes (inf: not sleeping on a schedule)
         self._cost = deque([0.0], maxlen=64)  # the writer's recent times per step (s)
         self._thread = threading.Thread(target=self._run, name="tdscr-recording-writer", daemon=True)
         self._thread.start()
@@ -66,32 +59,21 @@ class ThreadedRecorder:
         """Queue ``build() -> StepRecord``: it is called on the writer thread."""
         self.log_step(_Deferred(build))
 
-    def resume(self, sleep_s: float) -> None:
-        """The control thread sleeps for about ``sleep_s``: the writer may work until it wakes."""
-        if self.gated:
-            self._wake_perf = time.perf_counter() + max(0.0, float(sleep_s))
-            self._idle.set()
-
-    def pause(self) -> None:
-        """The control thread is computing: the writer waits (after the step it is writing)."""
-        if self.gated:
-            self._idle.clear()
-
     # ---- writer thread ------------------------------------------------------------------------
     def _wait_for_idle(self) -> None:
-        if not self.gated:
+        g = self.gate
+        if g is None:
             return
         t_start = time.perf_counter()
         while not self._closed:
             left = self.starve_s - (time.perf_counter() - t_start)
-            if left <= 0 or (self._idle.wait(left) and self._room()):
+            if left <= 0:
                 return
-            if self._idle.is_set():  # asleep, but too little time left before it wakes: wait for the next sleep
-                time.sleep(min(max(self._wake_perf - time.perf_counter(), 0.0), 0.01) + 1e-4)
-
-    def _room(self) -> bool:
-        cost = sorted(self._cost)[len(self._cost) // 2]
-        return time.perf_counter() + cost < self._wake_perf
+            if g.wait(left):
+                cost = sorted(self._cost)[len(self._cost) // 2]
+                if g.time_left_s() > cost:
+                    return
+                time.sleep(min(max(g.time_left_s(), 0.0), 0.01) + 1e-4)  # too little time left: the next sleep
 
     def _run(self) -> None:
         while True:
@@ -117,8 +99,7 @@ class ThreadedRecorder:
         if self._closed:
             return
         self._closed = True
-        self.gated = False
-        self._idle.set()
+        self.gate = None
         self._q.put(_STOP)
         self._thread.join(timeout_s)
         if self._thread.is_alive():
