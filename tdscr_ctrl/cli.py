@@ -49,6 +49,7 @@ class _Parser(argparse.ArgumentParser):
     """A verb's parser: a bad option is one line on stderr (``tdscr VERB: error: ...``), exit status 2."""
 
     def error(self, message: str):
+        message = message.removeprefix("argument ")  # "--seed: must be ..." names the option first
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 

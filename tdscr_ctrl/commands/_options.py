@@ -18,9 +18,11 @@ spellings are added as hidden aliases (``help=argparse.SUPPRESS``) writing to th
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..errors import InputError
 from ..paths import project_file
+from ..schema import Range
 
 SUPPRESS = argparse.SUPPRESS
 VARIANTS = ("improved", "simplified", "pcc")
@@ -71,6 +73,48 @@ def add_variant(p, *, what: str = "the model's") -> None:
                         f"(constant curvature) (default: %(default)s)")
 
 
+#: physical ranges of the numeric options (a value outside is refused by the parser, one line, exit 2)
+OPTION_RANGES: dict[str, Range] = {
+    "rate_hz": Range(0.0, 10000.0, "a control rate, at most 10 kHz", low_open=True),
+    "seed": Range(0, 2**32 - 1, "a seed of numpy's random generator"),
+    "duration_s": Range(0.0, 1e6, "a run's simulated time, at most 1e6 s", low_open=True),
+    "ins_stroke_mm": Range(0.0, 5000.0, "an insertion stroke, at most 5 m", low_open=True),
+    "x_mm": Range(-1000.0, 1000.0, "a tip's lateral offset, within 1 m"),
+    "phi_deg": Range(-360.0, 360.0, "a tip heading, within one turn either way"),
+    "position_mm": Range(-10000.0, 10000.0, "a tip position, within 10 m"),
+    "direction": Range(-1e6, 1e6, "a direction's component"),
+    "q_mm": Range(-100.0, 100.0, "a tendon displacement, within 100 mm"),
+    "rot_deg": Range(-720.0, 720.0, "a rotation, within two turns"),
+    "knot_dt_s": Range(0.0, 10.0, "a time between knots, at most 10 s", low_open=True),
+    "dwell_s": Range(0.0, 3600.0, "a dwell, at most an hour", low_open=True),
+    "poses": Range(1, 100000, "a number of poses"),
+    "speed_mm_s": Range(0.0, 1000.0, "a tendon speed, at most 1 m/s", low_open=True),
+    "heading_step_deg": Range(0.0, 360.0, "a heading step that divides 360 deg", low_open=True),
+    "samples": Range(5, 100000, "samples per heading line"),
+    "offset_step_mm": Range(0.0, 1000.0, "an offset bin, at most 1 m", low_open=True),
+}
+
+
+def number(kind: str, whole: bool = False):
+    """An argparse ``type``: a finite number inside ``OPTION_RANGES[kind]`` (a whole number with ``whole``)."""
+    rng = OPTION_RANGES[kind]
+
+    def parse(text: str):
+        try:
+            v = int(text) if whole else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a {'whole ' if whole else ''}number: {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+        why = rng.problem(v)
+        if why:
+            raise argparse.ArgumentTypeError(why)
+        return v
+
+    parse.__name__ = "whole number" if whole else "number"
+    return parse
+
+
 def add_logs(p) -> None:
     """``--logs DIR`` (old: ``--logs-dir``)."""
     p.add_argument("--logs", metavar="DIR", default="logs", help="folder of the run's recordings (default: %(default)s)")
@@ -79,13 +123,13 @@ def add_logs(p) -> None:
 
 def add_rate_hz(p, default: float = 250.0) -> None:
     """``--rate-hz HZ`` (old: ``--rate``)."""
-    p.add_argument("--rate-hz", type=float, metavar="HZ", default=default,
+    p.add_argument("--rate-hz", type=number("rate_hz"), metavar="HZ", default=default,
                    help="control rate (setpoints, encoders, MPC steps) [Hz] (default: %(default)s)")
-    p.add_argument("--rate", type=float, dest="rate_hz", help=SUPPRESS)
+    p.add_argument("--rate", type=number("rate_hz"), dest="rate_hz", help=SUPPRESS)
 
 
 def add_seed(p) -> None:
-    p.add_argument("--seed", type=int, metavar="S", default=None,
+    p.add_argument("--seed", type=number("seed", whole=True), metavar="S", default=None,
                    help="seed of the plant's sensor noise [integer] (default: the plant file's)")
 
 

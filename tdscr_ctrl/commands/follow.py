@@ -21,14 +21,14 @@ DESCRIPTION = (
 
 def add_arguments(p) -> None:
     from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz,
-                           add_seed, add_strict, add_variant)
+                           add_seed, add_strict, add_variant, number)
 
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_plant(p)
     p.add_argument("--rig", metavar="RIG.toml",
                    help="run on a rig (rigs/*.toml: a driver plug-in, e.g. rigs/hil_socket.toml) instead of --plant")
     add_model(p, help_="the controller's catheter description")
-    p.add_argument("--ins-stroke", type=float, metavar="MM",
+    p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
                    help="insertion stroke of the controller's description, [0, MM] instead of the file's "
                         "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
     add_variant(p, what="the controller's model")
@@ -37,7 +37,7 @@ def add_arguments(p) -> None:
     add_seed(p)
     p.add_argument("--qp", choices=("osqp", "qpsolvers"), default="osqp",
                    help="QP backend: one persistent OSQP problem, or qpsolvers (a new problem every step)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after this much simulated time [s]")
+    p.add_argument("--duration", type=number("duration_s"), metavar="S", help="stop after this much simulated time [s]")
     add_logs(p)
     add_no_compile(p)
     add_plot(p, "the run (path tasks: the true tip in the corridor; rings, arch: tip pose and errors over time)")
@@ -61,6 +61,20 @@ def with_ins_stroke(desc, stroke_mm):
     return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, float(stroke_mm))))
 
 
+def check_plant_or_rig(args) -> None:
+    """Read the plant file (or the rig file with ``--rig``): a bad one is refused before anything runs."""
+    if getattr(args, "rig", None):
+        from ..rig.config import load_rig
+        from ..rig.plugin import load_factory
+
+        rig = load_rig(args.rig)
+        load_factory(rig.driver, rig.path)  # its driver can be imported
+    else:
+        from ..plant.config import load_plant_config
+
+        load_plant_config(args.plant)
+
+
 def run(args) -> int:
     from ..description import load_description
     from ..loop import FollowConfig, follow, mpc_settings_for
@@ -81,6 +95,7 @@ def run(args) -> int:
     args.model, args.plant = model_path(args), plant_path(args)
     task = load_task(args.task)
     desc = with_ins_stroke(load_description(args.model), args.ins_stroke)
+    check_plant_or_rig(args)  # every input file is checked before the planning's seconds are spent
     t0 = time.perf_counter()
     model = build_model(desc, args.variant)
     say(f"tdscr follow {args.task}: task {task.name!r} ({type(task).__name__}); controller model {desc.name} "

@@ -15,16 +15,16 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_out, add_quiet, add_variant
+    from ._options import add_model, add_out, add_quiet, add_variant, number
 
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_model(p)
-    p.add_argument("--ins-stroke", type=float, metavar="MM",
+    p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
                    help="insertion stroke of the controller's description, [0, MM] instead of the file's "
                         "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
     add_variant(p)
     add_out(p, "FILE.csv", "trajectory file (default: logs/<task>_trajectory.csv; the plot beside it, .png)")
-    p.add_argument("--knot-dt", type=float, default=0.1, metavar="S",
+    p.add_argument("--knot-dt", type=number("knot_dt_s"), default=0.1, metavar="S",
                    help="time between knots [s] (default: %(default)s)")
     add_quiet(p)
 

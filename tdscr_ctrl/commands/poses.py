@@ -25,7 +25,7 @@ DESCRIPTION = (
 
 def add_arguments(p) -> None:
     from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed,
-                           add_strict)
+                           add_strict, number)
 
     p.add_argument("task", nargs="?", metavar="TASK", default="planners/pose_grid.toml",
                    help="pose set (default: %(default)s)")
@@ -33,8 +33,8 @@ def add_arguments(p) -> None:
     add_model(p, help_="catheter description of the models")
     add_rate_hz(p)
     add_seed(p)
-    p.add_argument("--settle", type=float, default=2.0, metavar="S", help="dwell at each pose [s] (default: %(default)s)")
-    p.add_argument("--average", type=float, default=0.5, metavar="S",
+    p.add_argument("--settle", type=number("dwell_s"), default=2.0, metavar="S", help="dwell at each pose [s] (default: %(default)s)")
+    p.add_argument("--average", type=number("dwell_s"), default=0.5, metavar="S",
                    help="the tip is averaged over the last this much of each dwell [s] (default: %(default)s)")
     add_logs(p)
     p.add_argument("--only", choices=("open", "closed"), help="run only the open- or the closed-loop part")
@@ -52,6 +52,7 @@ def run(args) -> int:
     from ..model import build_model
     from ..mpc import MPCSettings
     from ..plant import load_plant
+    from ..plant.config import load_plant_config
     from ..tasks import load_task
     from ..tasks.pose_set import PoseSet
     from ..errors import InputError
@@ -62,11 +63,15 @@ def run(args) -> int:
     from ._progress import Progress
 
     say = Progress("poses", args.quiet)  # progress: stderr (results: stdout)
+    if args.average > args.settle:
+        raise InputError(f"--average {args.average:g} s must not exceed --settle {args.settle:g} s (it averages the "
+                         "end of each dwell)")
     args.model, args.plant = model_path(args), plant_path(args)
     task = load_task(args.task)
     if not isinstance(task, PoseSet):
         raise InputError(f"{args.task}: tdscr poses takes a pose_set task, this one is {type(task).__name__}")
     desc = fixed_axially(load_description(args.model))
+    load_plant_config(args.plant)  # a bad plant file is refused before the IK and the runs
     st = TrajoptSettings()
     poses = task.as_array()
     t_all = time.perf_counter()

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ._options import SUPPRESS
+from ._options import SUPPRESS, number
 
 DESCRIPTION = (
     "Drive a simulated plant (models/plants/*.toml) through a quasi-static excitation of N poses "
@@ -24,13 +24,13 @@ def add_arguments(p) -> None:
     from ._options import add_logs, add_model, add_out, add_plant, add_quiet, add_rate_hz, add_seed
 
     add_plant(p, positional_alias=True)
-    p.add_argument("--excite", metavar="N", type=int, required=True, help="number of excitation poses [poses]")
+    p.add_argument("--excite", metavar="N", type=number("poses", whole=True), required=True, help="number of excitation poses [poses]")
     add_out(p, "DATA.csv", "measured-data CSV to write", required=True)
     add_seed(p)
     add_rate_hz(p, default=200.0)
     p.add_argument("--sample", choices=("settled", "frames"), default="settled",
                    help="one row per settled pose (default) or one row per camera frame")
-    p.add_argument("--speed-mm-s", type=float, default=None, metavar="MM_S",
+    p.add_argument("--speed-mm-s", type=number("speed_mm_s"), default=None, metavar="MM_S",
                    help="tendon setpoint speed between poses [mm/s] (default: 2)")
     add_model(p, default=None, help_="description whose limits the safety layer enforces "
                                      "(default: the plant's nominal one)")

@@ -13,16 +13,16 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_no_compile, add_out_dir, add_quiet, add_variant
+    from ._options import add_model, add_no_compile, add_out_dir, add_quiet, add_variant, number
 
     add_model(p, default=None, positional_alias=True)
     add_out_dir(p, "folder for the PNG and the CSV", required=True, old_out=True)
     add_variant(p)
-    p.add_argument("--heading-step", type=float, default=0.5, metavar="DEG",
+    p.add_argument("--heading-step", type=number("heading_step_deg"), default=0.5, metavar="DEG",
                    help="heading resolution, divides 360 [deg] (default: %(default)s)")
-    p.add_argument("--samples", type=int, default=61, metavar="N",
+    p.add_argument("--samples", type=number("samples", whole=True), default=61, metavar="N",
                    help="samples per heading line [samples] (default: %(default)s)")
-    p.add_argument("--offset-step", type=float, default=1.0, metavar="MM",
+    p.add_argument("--offset-step", type=number("offset_step_mm"), default=1.0, metavar="MM",
                    help="offset bin width [mm] (default: %(default)s)")
     add_no_compile(p)
     add_quiet(p)

@@ -38,7 +38,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .. import schema
 from ..errors import DescriptionError, InputError
+from ..schema import Range
 from ..trajopt.path import plan_path
 
 _TOP = {"kind", "name", "description", "corridor_width_mm", "speed_mm_s", "start", "segment", "layout"}
@@ -254,31 +256,34 @@ def points_in_polygon(pts: np.ndarray, poly: np.ndarray, chunk: int = 2048) -> n
 
 
 # ---- parsing -------------------------------------------------------------------------------
-def _num(path: str, key: str, v: Any, *, positive: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise DescriptionError(path, key, f"must be a finite number, got {v!r}")
-    v = float(v)
-    if positive and v <= 0:
-        raise DescriptionError(path, key, f"must be > 0, got {v}")
-    return v
+#: physical ranges of a path task's numbers (tdscr_ctrl.schema: one validator, one error format)
+_LENGTH = Range(0.0, 10000.0, "a length along a catheter's path, at most 10 m", low_open=True)
+_COORD = Range(-10000.0, 10000.0, "a position in the base frame, within 10 m")
+_ANGLE = Range(-3600.0, 3600.0, "a heading, within ten turns")
+_SPEED = Range(0.0, 1000.0, "a tip speed, at most 1 m/s", low_open=True)
+
+
+#: the rings' and the arch's sizes (mm, mm/s, deg) and their other numbers
+_TASK_SIZE = Range(0.0, 10000.0, "a size of a task (mm, mm/s, deg), at most 1e4", low_open=True)
+_TASK_NUMBER = Range(-10000.0, 10000.0, "a number of a task (mm, deg), within 1e4 in size")
+
+
+def _num(path: str, key: str, v: Any, rng: Range | None = None, *, positive: bool = False) -> float:
+    """A finite number of a task file inside ``rng`` (default: a size with ``positive``, else a number)."""
+    return schema.number(path, key, v, rng or (_TASK_SIZE if positive else _TASK_NUMBER))
 
 
 def _keys(path: str, table: Any, allowed: set[str], where: str, required: set[str]) -> None:
-    if not isinstance(table, Mapping):
-        raise DescriptionError(path, where.rstrip(".") or "-", "must be a table")
-    for k in sorted(set(table) - allowed):
-        raise DescriptionError(path, where + k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    for k in sorted(required - set(table)):
-        raise DescriptionError(path, where + k, "missing")
+    schema.keys(path, table, required, allowed - required, where)
 
 
 def parse(data: Mapping[str, Any], path: str = "<path>") -> PathTask:
     _keys(path, data, _TOP, "", {"kind", "name", "corridor_width_mm", "speed_mm_s", "start", "segment"})
-    width = _num(path, "corridor_width_mm", data["corridor_width_mm"], positive=True)
-    speed = _num(path, "speed_mm_s", data["speed_mm_s"], positive=True)
+    width = _num(path, "corridor_width_mm", data["corridor_width_mm"], _LENGTH)
+    speed = _num(path, "speed_mm_s", data["speed_mm_s"], _SPEED)
     st = data["start"]
     _keys(path, st, _START, "start.", _START)
-    x, z = _num(path, "start.x_mm", st["x_mm"]), _num(path, "start.z_mm", st["z_mm"])
+    x, z = _num(path, "start.x_mm", st["x_mm"], _COORD), _num(path, "start.z_mm", st["z_mm"], _COORD)
     segs = data["segment"]
     if not isinstance(segs, list) or not segs:
         raise DescriptionError(path, "segment", "a path needs at least one [[segment]] table")
@@ -291,17 +296,17 @@ def parse(data: Mapping[str, Any], path: str = "<path>") -> PathTask:
             raise DescriptionError(path, w + "type", "missing (\"line\" or \"arc\")")
         if sg["type"] == "line":
             _keys(path, sg, _LINE, w, _LINE)
-            L = _num(path, w + "length_mm", sg["length_mm"], positive=True)
-            h = _num(path, w + "heading_deg", sg["heading_deg"])
+            L = _num(path, w + "length_mm", sg["length_mm"], _LENGTH)
+            h = _num(path, w + "heading_deg", sg["heading_deg"], _ANGLE)
             e = PathElement("line", x, z, h, L, 0.0, s0)
         elif sg["type"] == "arc":
             _keys(path, sg, _ARC, w, {"type", "radius_mm", "turn_deg"})
-            R = _num(path, w + "radius_mm", sg["radius_mm"], positive=True)
-            turn = _num(path, w + "turn_deg", sg["turn_deg"])
+            R = _num(path, w + "radius_mm", sg["radius_mm"], _LENGTH)
+            turn = _num(path, w + "turn_deg", sg["turn_deg"], _ANGLE)
             if turn == 0.0 or abs(turn) >= 360.0:
                 raise DescriptionError(path, w + "turn_deg", f"must be non-zero and below 360 deg in size, got {turn}")
             if "start_heading_deg" in sg:
-                h = _num(path, w + "start_heading_deg", sg["start_heading_deg"])
+                h = _num(path, w + "start_heading_deg", sg["start_heading_deg"], _ANGLE)
             elif heading is None:
                 raise DescriptionError(path, w + "start_heading_deg", "the first segment's heading must be given")
             else:

@@ -7,14 +7,15 @@ Poses are in the bending-plane base frame (CONVENTIONS), mm and degrees.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
 
+from .. import schema
 from ..errors import DescriptionError
+from ..schema import Range
 from ..ik import solve_ik_any_directions
 from ..trajopt import PoseTarget, TrajoptSettings, plan_poses
 
@@ -66,10 +67,15 @@ def fixed_axially(desc):
     return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, 0.0)))
 
 
+#: physical ranges of a pose (tdscr_ctrl.schema)
+_POSE_RANGES = {
+    "x_mm": Range(-1000.0, 1000.0, "a tip's lateral offset, within 1 m"),
+    "phi_deg": Range(-360.0, 360.0, "a tip heading, within one turn either way"),
+}
+
+
 def _number(path: str, key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise DescriptionError(path, key, f"must be a finite number, got {v!r}")
-    return float(v)
+    return schema.number(path, key, v, _POSE_RANGES[key.rsplit(".", 1)[-1]])
 
 
 def _numbers(path: str, key: str, v: Any) -> list[float]:
