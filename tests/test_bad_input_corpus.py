@@ -310,13 +310,22 @@ def good_files(tmp_path_factory):
 
 
 def _short_recording(d: Path) -> Path:
-    from tdscr_ctrl.recording.sink import RunRecorder  # noqa: F401  (import check: the writer exists)
+    """A real recording of 40 steps with the filter's settings (what replay and inspect read), written
+    by the project's recorder; no simulation needed."""
+    from tdscr_ctrl.description import load_description
+    from tdscr_ctrl.estimation import filter_settings_for
+    from tdscr_ctrl.recording.sink import RunRecorder
+    from tdscr_ctrl.sensor_spec import SensorSpec
+    from tdscr_ctrl.signals import EncoderState, Setpoint, StepRecord
 
-    logs = d / "logs"
-    rc = cli.main(["simulate", "--excite", "1", "--out", str(d / "sim.csv"), "--logs", str(logs), "--quiet"])
-    assert rc == 0
-    (rrd,) = sorted(logs.glob("*.rrd"))
-    return rrd
+    desc = load_description(MODEL)
+    settings = filter_settings_for(desc, SensorSpec(), control_rate_hz=100.0)
+    with RunRecorder("corpus", d) as rec:
+        rec.log_static(desc, filter_settings=settings.to_dict(), task={"kind": "test"})
+        for k in range(40):
+            q = (0.01 * k, -0.005 * k)
+            rec.log_step(StepRecord(step=k, t_s=0.01 * k, encoder=EncoderState(0.01 * k, q), sent=Setpoint(q)))
+    return rec.path
 
 
 def _run_in_process(argv: list[str]) -> tuple[int, str, str]:

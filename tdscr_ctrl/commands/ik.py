@@ -34,7 +34,7 @@ def add_arguments(p) -> None:
                    help="IK solver (default: %(default)s; all = each in turn)")
     p.add_argument("--mode", choices=("I", "II"), default="I", help="I: both segments; II: distal only (default: I)")
     p.add_argument("--q-held", type=number("q_mm"), metavar="MM", help="mode II: held proximal tendon displacement [mm]")
-    p.add_argument("--dirs", type=int, nargs=2, metavar=("D1", "D2"),
+    p.add_argument("--dirs", type=int, nargs=2, choices=(-1, 1), metavar=("D1", "D2"),
                    help="fixed tendon motion directions, +1 pulled / -1 released [dimensionless]")
     p.add_argument("--any-dirs", action="store_true",
                    help="where a target is out of reach from the straight catheter, try the other tendon directions "
