@@ -59,7 +59,8 @@ class HilRun:
 
     @property
     def met(self) -> dict[str, bool]:
-        return {"deadline misses": self.timing.misses <= TARGET_MISSES,
+        return {"ran to the end": not self.timing.stop,
+                "deadline misses": self.timing.misses <= TARGET_MISSES,
                 "inside": self.inside_pct >= TARGET_INSIDE_PCT,
                 "peak": self.peak_mm < TARGET_PEAK_MM,
                 "stage p99": self.stage_p99_max_ms < TARGET_STAGE_P99_MS}
@@ -134,6 +135,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     def row(name, cells, target):
         out.append(f"| {name} | " + " | ".join(cells) + f" | {target} |")
 
+    row("run", [f"ended by a device fault: {r.timing.stop}" if r.timing.stop else "to the end of the path"
+                for r in runs], "to the end")
     row("deadline misses", [f"{r.timing.misses} of {r.timing.steps}" for r in runs], f"{TARGET_MISSES}")
     row("longest miss streak / steps held on a streak", [f"{r.timing.longest_streak} / {r.timing.streak_holds}"
                                                           for r in runs], "")
@@ -148,7 +151,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     row("inside the corridor (follow phase)", [f"{r.inside_pct:.2f} %" if np.isfinite(r.inside_pct) else "no follow phase"
                                                for r in runs], f"{TARGET_INSIDE_PCT:g} %")
     row("peak distance to the centre line", [f"{r.peak_mm:.3f} mm" for r in runs], f"< {TARGET_PEAK_MM:g} mm")
-    row("alarms", [str(len(r.timing.alarms)) for r in runs], "")
+    row("alarms (deadline episodes / streaks)", [f"{len(r.timing.alarms)} ({r.timing.streak_episodes} / "
+                                                 f"{r.timing.streaks})" for r in runs], "")
     row("recording: written / dropped steps", [f"{r.timing.record_written} / {r.timing.record_dropped}"
                                                 for r in runs], "")
     row("simulated / wall time", [f"{r.real_time_factor:.2f} x" for r in runs], "1 x")
