@@ -111,8 +111,8 @@ class ZeroLoadTangent:
         ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
         first = build_chain(desc, variant, ts, ss, pp, m_in=ca.SX.zeros(ncells))
         c = build_chain(desc, variant, ts, ss, pp, m_in=first.m_next)
-        self.jac = ca.Function("pose_jac_zero_load", [ts, ss, pp], ca.cse(_ift(c.pose, c.q, c.tension, ts, pp)),
-                               {"cse": True})
+        # (no common-subexpression pass: it would cost more than the few calls of a search save)
+        self.jac = ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp))
         self._maps: dict[int, ca.Function] = {}
 
     def mapped(self, n: int) -> ca.Function:
