@@ -167,3 +167,23 @@ def test_a_tip_load_frees_the_stiffness_ratio():
     assert res.data_info["stiffness_ratio"]["kept"]
     assert "EI_2_Nm2" not in res.nominal["fixed"] and "EI_1_Nm2" in res.nominal["fixed"]
     assert res.nominal["params"]["EI_2_Nm2"] == pytest.approx(seg[1].EI_Nm2, rel=0.1)
+
+
+#: the scorecard's clean and in-library cases (calibration/scorecard.py), through the simulated plant
+PLANT_CASES = ("clean", "backlash_2", "compliance_1", "coupling", "camera", "drift_1", "tip_load, EI off",
+               "backlash_1 + compliance_2")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", PLANT_CASES)
+def test_through_the_plant_unexplained_at_most_once_in_20_seeds(name):
+    """The real plant (servo lag, 1 um encoders, camera dropouts and wild points), sizes drawn per
+    seed: over 20 noise seeds at most one spurious ``unexplained``, and the effects named right in
+    at least 18."""
+    from tdscr_ctrl.calibration.scorecard import CASES, run_case
+
+    case = next(c for c in CASES if c.name == name)
+    runs = [run_case(case, 200 + seed, n_poses=120) for seed in range(20)]
+    alarms = [r.seed for r in runs if r.unexplained is not None]
+    assert len(alarms) <= 1, (alarms, [r.unexplained for r in runs if r.unexplained])
+    assert sum(r.named_right for r in runs) >= 18, [(r.seed, r.found) for r in runs if not r.named_right]
