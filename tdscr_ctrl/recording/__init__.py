@@ -2,13 +2,14 @@
 
 Data flow::
 
-    loop --StepRecord--> sink.RunRecorder --(send_columns, batched)--> logs/<UTC>_<task>.rrd
+    loop --StepRecord--> sink.RunRecorder --encode (Arrow record batches)--> logs/<UTC>_<task>.rrd
     .rrd --rerun.chunk.RrdReader--> read.read_run -> RunData --> inspect.summarize / export_csv
                                                            \\--> replay.replay_run (estimator) -> new .rrd
     .rrd --> viewer.open_viewer (the rerun viewer, analytics off)
 
 ``schema`` holds the entity paths and timelines (one source of truth for writer and
-reader). Only ``sink`` writes with rerun; ``read`` reads through rerun's own API.
+reader). Only ``sink`` (the recorder's lifecycle) and ``encode`` (its batch encoding and
+writers) write with rerun; ``read`` reads through rerun's own API.
 
 Rerun analytics: the project never writes them. rerun 0.41's Python SDK does not start
 its analytics pipeline when it only writes and reads files (tests/test_recording.py
