@@ -28,15 +28,16 @@ from typing import Callable
 
 import numpy as np
 
-from .conventions import DirectionTracker
+from .conventions import DirectionTracker, direction_deadband_mm
 from .errors import InputError
 from .mpc import MPC, ControlStep
 from .paths import DEFAULT_PLANT
-from .sensor_spec import believed_sensors
+from .sensor_spec import EncoderSpec, believed_sensors
 from .signals import Estimate, Setpoint, SolverStats, StepRecord
 
-#: direction deadband of the controller's own tracker (as the estimator's: 1.5 encoder counts of 1 um)
-DIRECTION_DEADBAND_MM = 1.5e-3
+#: direction deadband of the controller's own tracker when the estimator has no settings to give it
+#: (conventions.direction_deadband_mm of the default 1 um encoder: 1.5 counts)
+DIRECTION_DEADBAND_MM = direction_deadband_mm(EncoderSpec().resolution_mm)
 
 
 @dataclass(frozen=True)
@@ -185,7 +186,9 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     n_max = n_steps + (int(MAX_EXTENSION_S / dt) if supervisor is not None else 0)
     lag, speed = 0.0, 1.0  # how far the reference's time is behind the run's, and how fast it runs (supervisor)
     run, wall0 = LoopRun(), time.perf_counter()
-    tracker = DirectionTracker(2, DIRECTION_DEADBAND_MM)
+    # the estimator's deadband (derived from its sensors' encoder description): one rule-8 deadband per run
+    tracker = DirectionTracker(2, getattr(getattr(estimator, "settings", None), "direction_deadband_mm",
+                                          DIRECTION_DEADBAND_MM))
     u_prev = actuator.read().as_array()
     actuator.send(Setpoint.from_array(u_prev))  # start: hold where the drives are (sets the rate limits' clock)
     u_prev = actuator.last_report.sent.as_array()

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..conventions import directions_from_sequence, planar_rotation
+from ..conventions import EXACT_DEADBAND_MM, directions_from_sequence, planar_rotation
 from ..description import Description, Effect
 from . import residual_map
 
@@ -80,7 +80,7 @@ def drive_to_tendon(desc: Description, q_enc_mm, t_s) -> np.ndarray:
     q = np.atleast_2d(np.asarray(q_enc_mm, dtype=float))
     t = np.asarray(t_s, dtype=float).reshape(-1, 1)
     if any(e.name == residual_map.NAME for e in desc.effects):  # a data-driven drive-side shift (tendon map)
-        dirs = directions_from_sequence(q, deadband_mm=1e-9)
+        dirs = directions_from_sequence(q, deadband_mm=EXACT_DEADBAND_MM)
         q = q + residual_map.tendon_offset(desc, q, dirs)
     q = q + eff.drift_mm_s * t
     if np.any(eff.backlash_mm > 0):
@@ -122,7 +122,7 @@ def predict_measured(desc: Description, model, q_enc_mm, t_s, p=None) -> dict[st
     Returns x_mm, y_mm, phi_deg (camera frame), q_tendon_mm, dirs, T_N.
     """
     q_t = drive_to_tendon(desc, q_enc_mm, t_s)
-    dirs = directions_from_sequence(q_t, deadband_mm=1e-9)
+    dirs = directions_from_sequence(q_t, deadband_mm=EXACT_DEADBAND_MM)
     out = model.tip_pose(q_t, dirs, p)
     xc, yc, phic = camera_from_base(out["x_mm"], out["y_mm"], out["phi_deg"], *camera_params(desc))
     if any(e.name == residual_map.NAME for e in desc.effects):  # the data-driven term, if the description has one

@@ -37,7 +37,7 @@ from ..model.catheter import MECHANICAL_EFFECTS, CatheterModel
 from ..model.effects import DriveEffects, base_from_camera, camera_from_base, camera_params, play_step
 from ..sensor_spec import SensorSpec
 from ..signals import EncoderState, Setpoint
-from ..conventions import DirectionTracker
+from ..conventions import EXACT_DEADBAND_MM, DirectionTracker
 from .config import PlantConfig
 from .faults import apply_plant_faults
 from .sensors import SimCamera, encoder_resolutions, quantise
@@ -46,7 +46,7 @@ from .unmodelled import UnmodelledSet, distort, hysteresis_step
 from ..model import residual_map
 
 SHAPE_TOL_MM = 1e-9  #: tendon motion below which the catheter shape is not re-evaluated
-DIRECTION_DEADBAND_MM = 1e-9  #: as effects.predict_measured: any real tendon motion sets the direction
+DIRECTION_DEADBAND_MM = EXACT_DEADBAND_MM  #: the truth is exact: any real tendon motion sets the direction
 WARM_RESIDUAL_TOL_M = 1e-12  #: fk_warm accepted below this q residual, else a full fk
 
 _TRUTH_MODELS: dict[tuple[str, str], CatheterModel] = {}
