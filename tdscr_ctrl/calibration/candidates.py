@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from ..description import EFFECT_NEUTRAL, EFFECT_PARAMS, Description, Effect
+from ..model import param_names
 from ..model.catheter import MECHANICAL_EFFECTS
 from ..model.effects import DRIVE_EFFECTS, MEASUREMENT_EFFECTS
 
@@ -69,7 +70,7 @@ class Candidate:
 
     @property
     def param_names(self) -> tuple[str, ...]:
-        return tuple(f"{self.key}.{k}" for k in self.param_keys)
+        return tuple(param_names.effect(self.key, k) for k in self.param_keys)
 
     @property
     def n_params(self) -> int:
@@ -87,7 +88,7 @@ class Candidate:
 
     def effect(self, values: dict[str, float]) -> Effect:
         """The description entry of this candidate with parameters from ``values`` (full table)."""
-        return Effect(self.name, self.segment, {k: float(values[f"{self.key}.{k}"]) for k in self.param_keys})
+        return Effect(self.name, self.segment, {k: float(values[param_names.effect(self.key, k)]) for k in self.param_keys})
 
 
 def library(desc: Description) -> tuple[Candidate, ...]:
@@ -112,10 +113,10 @@ def param_table(desc: Description) -> dict[str, ParamSpec]:
     specs: dict[str, ParamSpec] = {}
     for j, s in enumerate(desc.segments, start=1):
         typ, lo, hi = MU_SCALE
-        specs[f"mu_{j}"] = ParamSpec(f"mu_{j}", "nominal", None, s.mu, typ, lo, hi)
+        specs[param_names.mu(j)] = ParamSpec(param_names.mu(j), "nominal", None, s.mu, typ, lo, hi)
     for j, s in enumerate(desc.segments, start=1):
         typ, lo, hi = EI_REL_SCALE
-        specs[f"EI_{j}_Nm2"] = ParamSpec(f"EI_{j}_Nm2", "nominal", None, s.EI_Nm2, typ * s.EI_Nm2, lo * s.EI_Nm2, hi * s.EI_Nm2)
+        specs[param_names.EI(j)] = ParamSpec(param_names.EI(j), "nominal", None, s.EI_Nm2, typ * s.EI_Nm2, lo * s.EI_Nm2, hi * s.EI_Nm2)
     for c in library(desc):
         for k, name in zip(c.param_keys, c.param_names):
             typ, lo, hi = FIT_SCALES[(c.name, k)]
@@ -138,8 +139,8 @@ def initial_values(desc: Description) -> dict[str, float]:
 def description_with(desc: Description, values: dict[str, float], structure: tuple[Candidate, ...], name: str | None = None) -> Description:
     """``desc`` with friction/stiffness from ``values`` and exactly the effects of ``structure``."""
     nseg = desc.n_segments
-    out = desc.with_friction(tuple(values[f"mu_{j}"] for j in range(1, nseg + 1)))
-    segs = tuple(replace(s, EI_Nm2=float(values[f"EI_{j}_Nm2"])) for j, s in enumerate(out.segments, start=1))
+    out = desc.with_friction(tuple(values[param_names.mu(j)] for j in range(1, nseg + 1)))
+    segs = tuple(replace(s, EI_Nm2=float(values[param_names.EI(j)])) for j, s in enumerate(out.segments, start=1))
     out = replace(out, segments=segs)
     order = {c.key: i for i, c in enumerate(library(desc))}
     effects = tuple(c.effect(values) for c in sorted(structure, key=lambda c: order[c.key]))

@@ -36,6 +36,7 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import lsq_linear
 
+from ..model import param_names
 from .candidates import Candidate
 from .evaluate import Evaluator
 from .fit import FitResult, FitSettings, Noise, estimate_noise, fit, residuals, robust_loss
@@ -151,7 +152,7 @@ class Search:
     def _mu_variants(self, values: dict[str, float]) -> list[dict[str, float]]:
         """The current values, and the same with the free friction coefficients as filed."""
         out = [dict(values)]
-        mus = [n for n in self.nominal_free if n.startswith("mu_")]
+        mus = [n for n in self.nominal_free if param_names.is_friction(n)]
         if self.filed and any(abs(values[n] - self.filed[n]) > 0.02 for n in mus):
             v = dict(values)
             for n in mus:

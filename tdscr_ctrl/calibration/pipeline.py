@@ -44,6 +44,7 @@ from .residual_fit import choose_map, fit_map, fit_tendon_map, map_correction, m
 from .structure import StructureTest, held_out_gain
 from .hysteresis_shape import ShapeTest, shape_test
 from ..description import Effect
+from ..model import param_names
 from ..model import residual_map as rm
 from ..sensor_spec import SensorSpec
 
@@ -216,13 +217,13 @@ def calibrate(
     # -- 1. nominal fit of the identifiable parameters
     t0 = time.perf_counter()
     nseg = desc.n_segments
-    nominal_free = [f"mu_{j}" for j in range(1, nseg + 1)]
+    nominal_free = [param_names.mu(j) for j in range(1, nseg + 1)]
     fixed: dict[str, str] = {}
     if has_T:
-        nominal_free += [f"EI_{j}_Nm2" for j in range(1, nseg + 1)]
+        nominal_free += [param_names.EI(j) for j in range(1, nseg + 1)]
     else:
         for j in range(1, nseg + 1):
-            fixed[f"EI_{j}_Nm2"] = (
+            fixed[param_names.EI(j)] = (
                 "not identifiable from tip poses under displacement control (the shape does not depend on EI);"
                 " tension readings (T1_N, T2_N) make it identifiable; kept at the filed value"
             )
@@ -237,12 +238,12 @@ def calibrate(
     # fixed only when the data cannot determine it even with a right model (conditioning at the
     # noise level); whether the data then did determine it is checked again after the search
     for j in range(1, nseg + 1):
-        name = f"mu_{j}"
+        name = param_names.mu(j)
         sd = fr.sd_conditioning.get(name, 0.0)
         if not sd <= settings.mu_sd_limit:
             fixed[name] = _mu_note(j, sd, settings.mu_sd_limit)
             nominal_free.remove(name)
-    if any(n not in nominal_free for n in fr.free if n.startswith("mu_")):
+    if any(n not in nominal_free for n in fr.free if param_names.is_friction(n)):
         v = dict(fr.values)
         for n in fixed:
             v[n] = values0[n]
@@ -254,7 +255,7 @@ def calibrate(
     # -- 2-4. effect search on the held-out residuals
     t0 = time.perf_counter()
     say("2-4. effect search (held-out blocks score every candidate) ...")
-    filed = {n: values0[n] for n in values0 if n.startswith("mu_")}
+    filed = {n: values0[n] for n in values0 if param_names.is_friction(n)}
     search = Search(ev, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal_fit)
     if settings.sampling is None and sampling == "settled" and any(c.name == "drift" for c in search.structure):
         # Whether a drifting tendon's friction follows its creep at a settled row is a question of
@@ -355,7 +356,7 @@ def calibrate(
     say(f"6. refit of {len(free)} parameters on all {rows_all.size} usable rows ...")
     fs_final = FitSettings(fs.loss, fs.f_scale, min(fs.max_nfev, 15), fs.xtol, fs.ftol, fs.use_tension)
     final = fit(ev, search.fit.values, free, rows_all, noise_of(ev, search.fit.values, rows_all, fs), fs_final)
-    unsure = [n for n in nominal_free if n.startswith("mu_") and not final.sd.get(n, 0.0) <= settings.mu_sd_limit]
+    unsure = [n for n in nominal_free if param_names.is_friction(n) and not final.sd.get(n, 0.0) <= settings.mu_sd_limit]
     if unsure:
         v = dict(final.values)
         for n in unsure:
@@ -551,8 +552,8 @@ def _unidentifiable(desc: Description, data: MeasuredData, usable: np.ndarray, e
         if span[j] < HELD_STILL_SHARE * (hi - lo):
             why = (f"not identifiable from this data: tendon {j + 1} moved over {span[j]:.3g} mm only"
                    f" (< {HELD_STILL_SHARE:.0%} of its {hi - lo:.3g} mm range); kept at the filed value")
-            nominal[f"mu_{j + 1}"] = why
-            nominal[f"EI_{j + 1}_Nm2"] = why
+            nominal[param_names.mu(j + 1)] = why
+            nominal[param_names.EI(j + 1)] = why
             for name in ("backlash", "compliance"):
                 effects[f"{name}_{j + 1}"] = why
             if j == 1:
@@ -566,8 +567,8 @@ def _unidentifiable(desc: Description, data: MeasuredData, usable: np.ndarray, e
                   f" predicts {pred_span:.3g} mm for these readings (a frozen camera); every parameter kept at"
                   f" its filed value, no effect searched")
         for j in range(1, nseg + 1):
-            nominal[f"mu_{j}"] = frozen
-            nominal[f"EI_{j}_Nm2"] = frozen
+            nominal[param_names.mu(j)] = frozen
+            nominal[param_names.EI(j)] = frozen
         for c in library(desc):
             effects[c.key] = frozen
     return {"nominal": nominal, "effects": effects, "frozen_camera": frozen}
