@@ -39,6 +39,7 @@ from .sampling import Sampling, with_holds
 #: directions follow the tendon sequence with the deadband predict_measured uses
 DIRECTION_DEADBAND_MM = 1e-9
 DRIVE_CACHE = 32  #: drive sequences (tendon displacement and directions) kept per evaluator
+WARM_MAX_STEP_M = 0.5e-3  #: fk_warm from a guess this close converges (measured: 0.3 mm yes, 1 mm no)
 WARM_TOLERANCE_M = 1e-11  #: a warm-started row whose q residual is above this is solved cold
 _POSE_SCALE = np.array([MM_PER_M, MM_PER_M, DEG_PER_RAD])  # m, m, rad -> mm, mm, deg
 
@@ -198,6 +199,7 @@ class Evaluator:
         self._mech = [c for c in self.library if c.where == "mechanics"]
         self._camera = next((c for c in self.library if c.where == "camera"), None)
         self._tau: dict[bool, np.ndarray] = {}
+        self._tau_q: dict[bool, np.ndarray] = {}  #: the tendon displacement (m) each stored tau solves
         self._last: tuple | None = None
         self.evaluations = 0
         self.jacobian_evaluations = 0
@@ -243,19 +245,29 @@ class Evaluator:
         n = rows.size
         P = p.reshape(-1, 1)
         tau_all = self._tau.setdefault(loaded, np.full((self.nseg, self.n_rows), np.nan))
+        q_all = self._tau_q.setdefault(loaded, np.full((self.nseg, self.n_rows), np.nan))
         guess = tau_all[:, rows]
         nseg = self.nseg
-        if np.all(np.isfinite(guess)):
+        # a guess solved for a tendon displacement far from this one (a probe of a wide play or a
+        # drift) would not converge in fk_warm's steps: those rows are solved cold at once
+        near = np.all(np.abs(q_all[:, rows] - q_m) <= WARM_MAX_STEP_M, axis=0)  # False where no guess
+        if near.all():
             pose, T, tau, _, res = (np.asarray(a) for a in sm.mapped("warm", n)(q_m, s, P, guess))
             bad = np.any(~np.isfinite(res) | (np.abs(res) > WARM_TOLERANCE_M), axis=0)
         else:
-            bad = np.ones(n, dtype=bool)
+            bad = ~near
             pose, T, tau = np.empty((3, n)), np.empty((nseg, n)), np.empty((nseg, n))
+            if near.any():
+                w = np.flatnonzero(near)
+                pw, Tw, tw, _, rw = (np.asarray(a) for a in sm.mapped("warm", w.size)(q_m[:, w], s[:, w], P, guess[:, w]))
+                pose[:, w], T[:, w], tau[:, w] = pw, Tw, tw
+                bad[w] = np.any(~np.isfinite(rw) | (np.abs(rw) > WARM_TOLERANCE_M), axis=0)
         if bad.any():
             idx = np.flatnonzero(bad)
             pc, Tc, tc, _, _ = sm.mapped("cold", idx.size)(q_m[:, idx], s[:, idx], P)
             pose[:, idx], T[:, idx], tau[:, idx] = np.asarray(pc), np.asarray(Tc), np.asarray(tc)
         tau_all[:, rows] = tau
+        q_all[:, rows] = q_m
         return pose, T, tau
 
     def _state(self, values: dict[str, float], rows: np.ndarray, loaded: bool):
