@@ -646,3 +646,60 @@ def test_the_filter_believes_its_sensors_description_not_the_truth(paper_model, 
     # 3 if consistent; the believed noise variance 16x too small / too large
     assert 0.3 < nees[1.0] < 9.0
     assert nees[0.25] > 4.0 * nees[1.0] and nees[4.0] < nees[1.0] / 4.0
+
+
+# ---- honest uncertainty over a camera loss ------------------------------------------------
+@pytest.mark.parametrize("loss_s", [1.0, 3.0])
+def test_the_covariance_grows_with_the_true_error_over_a_camera_loss(tmp_path, loss_s):
+    """The default plant (backlash, compliance, friction and stiffness off: a model error of
+    millimetres that changes along the motion) driven along the bench's sines, the camera lost
+    (a [[fault]] camera_loss, as models/plants/faults/) for 1 s and 3 s: over the loss the NEES of
+    the filter's pose against the plant's truth stays below the chi-square(3) 99.9 % point
+    (before the gap noise: up to 26 at the end of a 1 s loss, the 1-sigma 1.25 mm for a 4 mm error)."""
+    from tdscr_ctrl.actuator import SafeActuator
+    from tdscr_ctrl.bench.estimation import PLANTS_DIR, sinusoid_setpoint
+    from tdscr_ctrl.plant import load_plant
+    from scipy.stats import chi2
+
+    start_s, rate = 1.5, 50.0
+    f = tmp_path / "loss.toml"
+    f.write_text(f'name = "loss"\nbase = "{(PLANTS_DIR / "default.toml").as_posix()}"\n[[fault]]\n'
+                 f'kind = "camera_loss"\nstart_s = {start_s}\nduration_s = {loss_s}\n')
+    plant = load_plant(f, control_rate_hz=rate)
+    model = plant.nominal_model
+    est = TipEstimator(model, filter_settings_for(plant.nominal, plant.sensors, control_rate_hz=rate))
+    safe = SafeActuator(plant.actuator, plant.nominal, model=model)
+    nees, used_in_loss = [], 0
+    for k in range(int((start_s + loss_s) * rate)):
+        enc = safe.read()
+        e = est.step(enc, plant.camera.poll(enc.t_s))
+        err = plant.truth_pose() - e.pose
+        if enc.t_s > start_s + est.settings.gap_after_s:
+            nees.append(float(err @ np.linalg.solve(est.pose_cov, err)))
+            used_in_loss += e.camera_used
+        safe.send(sinusoid_setpoint(plant.nominal, (k + 1) / rate))
+        safe.wait_until((k + 1) / rate)
+    assert used_in_loss == 0 and len(nees) > 0.8 * loss_s * rate
+    assert max(nees) < chi2.ppf(0.999, 3)
+
+
+# ---- the camera's time base against the encoders' motion ------------------------------------
+@pytest.mark.parametrize("stamp_error_s", [0.0, 0.1, -0.1])
+def test_a_wrong_camera_time_base_is_measured_from_the_motion_and_not_followed(paper_model, settings, stamp_error_s):
+    """The camera's stamps are off by 0 / +100 / -100 ms (its latency as the stream says, 50 ms):
+    the time-base check finds the offset from the encoders' motion (to 10 ms), flags the wrong
+    ones, and the filter applies the samples at the corrected instants: its error then is as
+    small as with right stamps."""
+    t, q = sinus_q(800)
+    truth = model_poses(paper_model, q, settings.direction_deadband_mm) + [0.3, 0.2, -1.0]
+    stream = camera_stream(truth, t, every=6, latency_steps=10, sigma=SIGMA, seed=9)
+    stream = {k: [dataclasses.replace(s, t_taken_s=s.t_taken_s + stamp_error_s) for s in v] for k, v in stream.items()}
+    est = TipEstimator(paper_model, dataclasses.replace(settings, restamp=True))
+    res = run(est, t, q, stream)
+    tb = est.time_base
+    assert tb.informed
+    assert tb.offset_s == pytest.approx(-stamp_error_s, abs=0.01)
+    assert tb.wrong == (stamp_error_s != 0.0)
+    assert (est.counts.restamped > 0) == (stamp_error_s != 0.0)
+    err = np.mean([np.hypot(*(e.pose - truth[i])[:2]) for i, e in enumerate(res) if i >= 600])
+    assert err < 0.1

@@ -98,6 +98,7 @@ class EvaluationCase:
     reacquisitions: int
     not_ok: int  # steps whose estimate was not usable
     step_time_s: np.ndarray  # wall time of each filter step
+    step_cpu_s: float = math.nan  # CPU time of the filter's steps over the run, per step
     series: dict | None = None  # t_s, truth, model, camera, filter, std (each (n, 3)) when kept
     camera_frame: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 0.0)  # the filter's: rot, scale, offsets
 
@@ -192,12 +193,13 @@ def evaluate_plant(
     Q = np.empty((n, 2))
     held = None
     frame = settings.camera_frame
+    cpu = 0.0
     for k in range(n):
         enc = safe.read()
         samples = plant.camera.poll(enc.t_s)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         e = est.step(enc, samples)
-        times[k] = time.perf_counter() - t0
+        times[k], cpu = time.perf_counter() - t0, cpu + time.process_time() - c0
         truth[k] = plant.truth_pose()
         E[k], M[k], T[k], Sd[k] = e.pose, alone.step(enc, ()).model_pose, enc.t_s, e.std
         Q[k] = enc.q_mm
@@ -245,6 +247,7 @@ def evaluate_plant(
         reacquisitions=c.reacquisitions,
         not_ok=c.not_ok,
         step_time_s=times,
+        step_cpu_s=cpu / n,
         series=dict(t_s=T, truth=truth, model=M, camera=Cam, filter=E, std=Sd) if keep_series else None,
         camera_frame=tuple(float(v) for v in frame),
     )
@@ -306,9 +309,12 @@ def run(quick: bool) -> list[Row]:
     rows: list[Row] = []
     sec = "estimation"
     all_times = np.concatenate([c.step_time_s for c in cases])
+    p99, cpu = float(np.percentile(all_times, 99) * 1e3), float(np.mean([c.step_cpu_s for c in cases]) * 1e3)
     rows.append(Row(sec, "filter step (encoder predict + camera updates)", float(np.median(all_times) * 1e3), "ms",
                     float(np.percentile(all_times, 95) * 1e3), int(all_times.size),
-                    note=f"{len(cases)} runs at {cases[0].control_rate_hz:.0f} Hz"))
+                    note=f"{len(cases)} runs at {cases[0].control_rate_hz:.0f} Hz; wall p99 {p99:.3g} ms; CPU "
+                         f"{cpu:.3g} ms per step (process time over the runs: what load from other processes "
+                         f"does not inflate)", extra={"p99_ms": p99, "cpu_ms_per_step": cpu}))
     for c in cases:
         for what, unit in (("pos_mae_mm", "mm"), ("phi_mae_deg", "deg")):
             fv, mv, cv = getattr(c.filter, what), getattr(c.model, what), getattr(c.camera, what)

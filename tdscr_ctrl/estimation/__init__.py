@@ -8,11 +8,13 @@
 - adaptation.py: the noise adaptation (covariance matching);
 - subcount.py: the optional sub-count encoder reading;
 - model_pose.py: the model's pose at each encoder reading (compiled, warm-started);
+- timebase.py: the camera's stamps checked against the encoders' motion;
 - estimator.py: :class:`TipEstimator`, composing them.
 """
 
 from .estimator import EstimatorCounts, Rejection, TipEstimator
 from .reversals import ReversalEvent
+from .timebase import TimeBaseState
 from .settings import (
     ENCODER_FIT_STEPS,
     FLIP_FRACTIONS,
@@ -29,5 +31,5 @@ from .settings import (
 __all__ = [
     "ENCODER_FIT_STEPS", "FLIP_FRACTIONS", "GATE_PROBABILITY", "MODEL_ERROR_REST_TIME_S", "REVERSAL_PLAY_MAX_MM",
     "TURN_PLAY_FREE", "TURN_WINDOW_S", "EstimatorCounts", "FilterSettings", "Rejection", "ReversalEvent",
-    "TipEstimator", "filter_settings_for", "model_accuracy_sigma",
+    "TimeBaseState", "TipEstimator", "filter_settings_for", "model_accuracy_sigma",
 ]

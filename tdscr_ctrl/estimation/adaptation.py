@@ -29,10 +29,12 @@ class NoiseAdaptation:
         d0 = sb2 * self.settings.adapt_prior_travel_mm / self.settings.bias_travel_mm
         return d0 * d0 / (np.diag(R) + d0) ** 2
 
-    def __call__(self, a: Anchor, meas: Measurement, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lam, num, den) after the innovation ``y`` of ``meas`` applied from anchor ``a``."""
-        if self.alpha <= 0.0 or meas.C[6] != a.C[6]:
-            # (a reversal renewal in the interval: its innovation says nothing clean about lam)
+    def __call__(self, a: Anchor, meas: Measurement, y: np.ndarray, gap: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lam, num, den) after the innovation ``y`` of ``meas`` applied from anchor ``a``
+        (``gap``: the interval is a camera gap, kalman.gap_noise)."""
+        if self.alpha <= 0.0 or meas.C[6] != a.C[6] or gap:
+            # (a reversal renewal or a camera gap in the interval: its innovation says nothing clean about lam)
             return a.lam, a.num, a.den
         dC = meas.C[:3] - a.C[:3]
         base = np.diag(a.P[3:, 3:]) + np.diag(meas.Qe) + np.diag(meas.R)

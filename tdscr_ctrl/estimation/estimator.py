@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Sequence
 
 import numpy as np
@@ -35,6 +35,7 @@ from .model_pose import PoseSolution, PoseSolver
 from .reversals import ReversalEvent, ReversalTracker
 from .settings import FLIP_FRACTIONS, FilterSettings
 from .subcount import SubcountFit
+from .timebase import TimeBase, TimeBaseState
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class EstimatorCounts:
     out_of_order: int = 0
     fk_fallbacks: int = 0
     resets: int = 0
+    restamped: int = 0  # camera samples applied at their stamp corrected by the time-base check
 
 
 class TipEstimator:
@@ -99,6 +101,7 @@ class TipEstimator:
         self._rev = ReversalTracker(model.nseg, settings, self._drive.backlash_mm)
         self._fit = SubcountFit(settings.encoder_fit_steps, settings.encoder_sigma_mm * math.sqrt(12.0))
         self._hist = StepHistory()
+        self._timebase = TimeBase(np.diag(self._R))
         self.rejected: list[Rejection] = []
         self.counts = EstimatorCounts()
         self.pose_cov = np.full((3, 3), np.nan)
@@ -107,6 +110,7 @@ class TipEstimator:
         self._s_prev: np.ndarray | None = None
         self._tendon_prev: np.ndarray | None = None
         self._sol: PoseSolution | None = None  # the model at the newest step (the next step's Newton start)
+        self._jump_sol: PoseSolution | None = None  # the no-play hypothesis in a camera gap (_unconfirmed_jump2)
         self._fk_key: tuple[np.ndarray, np.ndarray] | None = None  # (q_t, s) of self._sol's pose
         self._J: np.ndarray | None = None
         self._t_J = -math.inf
@@ -148,6 +152,14 @@ class TipEstimator:
         return self._rev
 
     @property
+    def time_base(self) -> TimeBaseState:
+        """The camera's stamps checked against the encoders' motion (timebase.py): their offset
+        (s), whether enough motion was seen, and whether they are off by more than the tolerance
+        (``wrong``: the filter then applies each sample at its stamp plus the measured offset, and
+        the loop should alarm)."""
+        return self._timebase.state
+
+    @property
     def noise_scale(self) -> np.ndarray:
         """Current adapted scale of the model-error random walk (x, y, phi); 1 = as derived."""
         return self._anchors[-1].lam.copy() if self._anchors else np.ones(3)
@@ -158,7 +170,7 @@ class TipEstimator:
         on bad data: ``ok=False`` then (see docs/estimation.md)."""
         self.counts.steps += 1
         if camera:
-            self._pending.extend(camera)
+            self._pending.extend(self._time_base(camera))
         if not self._model_step(encoder):
             return self._not_ok(encoder.t_s)
         used = rejected = dropouts = 0
@@ -178,7 +190,11 @@ class TipEstimator:
             self.counts.camera_rejected += rejected
             self.counts.camera_dropouts += dropouts
         m, C, Qe = self._hist.last  # (a confirmed reversal rewrites them)
-        pose, bias, cov = kalman.predict_pose(self._anchors[-1], m, C, Qe, self._keep)
+        a = self._anchors[-1]
+        gap = self._gap(a, self._hist.t[-1], C)
+        if gap is not kalman.ZERO3 and self._rev.waiting.any():
+            gap = gap + self._unconfirmed_jump2(m)
+        pose, bias, cov = kalman.predict_pose(a, m, C, Qe, self._keep, gap)
         if not (np.isfinite(pose).all() and np.isfinite(cov).all() and np.isfinite(bias).all()):
             self.counts.resets += 1
             self._anchors = [self._prior_anchor(self._hist.t[-1], m, C, Qe)]
@@ -226,6 +242,7 @@ class TipEstimator:
             prev = np.zeros_like(q_t) if self._tendon_prev is None else self._tendon_prev
             q_t = play_step(prev, q_t, self._drive.backlash_mm)
         q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
+        n_events = len(self._rev.events)
         s, moving = self._rev.directions(q_drv, t)
         sub, qvar = self._fit(q_enc, t)
         q_t = self._rev.tendon(q_drv, sub)
@@ -256,15 +273,62 @@ class TipEstimator:
             n_rev = int(np.count_nonzero(s != self._s_prev))
             C = kalman.renewed(hist.C[-1], n_rev, self._keep2, self._rev2) if n_rev else hist.C[-1].copy()
             C[:3] += self._sb2 * (travel / self.settings.bias_travel_mm + dt / self.settings.bias_time_s)
+            C[7] += travel
+            if self._J is not None:
+                C[3:6] += self._assumed_play2(self._rev.events[n_events:])
         else:
-            C = np.zeros(7)
+            C = np.zeros(8)
         self._s_prev = s
         self._q_enc_last = q_enc.copy()
         hist.append(t, m, C, Qe, q_drv, q_t)
+        self._timebase.add_model(t, m)
         self._tendon_prev = q_t
         if not self._anchors:  # first good reading: the prior is anchored here
             self._anchors = [self._prior_anchor(t, m, C, Qe)]
         return True
+
+    def _time_base(self, camera: Sequence[CameraSample]) -> list[CameraSample]:
+        """Every finite sample goes to the time-base check at its own stamp; while that says the
+        stamps are wrong, the samples are applied at their stamp plus the measured offset."""
+        frame = self.settings.camera_frame
+        for smp in camera:
+            if smp.valid and math.isfinite(smp.t_taken_s) and math.isfinite(smp.x_mm + smp.y_mm + smp.phi_deg):
+                self._timebase.add_sample(smp.t_taken_s, np.array(base_from_camera(smp.x_mm, smp.y_mm, smp.phi_deg, *frame),
+                                                                  dtype=float))
+        tb = self._timebase.state
+        if not (tb.wrong and self.settings.restamp):
+            return list(camera)
+        self.counts.restamped += len(camera)
+        return [replace(smp, t_taken_s=smp.t_taken_s + tb.offset_s) for smp in camera]
+
+    def _gap(self, a: Anchor, t: float, C: np.ndarray) -> np.ndarray:
+        """Model-error variance a camera gap adds from anchor ``a`` to time ``t`` (kalman.gap_noise)."""
+        return kalman.gap_noise(a, t, C, self._sb2, self.settings.bias_travel_mm, self.settings.gap_after_s)
+
+    def _assumed_play2(self, events: list) -> np.ndarray:
+        """Model-error variance (mm^2, deg^2) of reversals made after the assumed play without the
+        camera (``how == "travel"``): the true play is anywhere in [0, L] (L the play assumed), the
+        tendon's position after the flip off by up to L: variance L^2 / 3 through the Jacobian."""
+        out = kalman.ZERO3
+        for ev in events:
+            if ev.how == "travel":
+                j = ev.tendon - 1
+                out = out + np.square(self._J[:, j]) * ev.travel_mm**2 / 3.0
+        return out
+
+    def _unconfirmed_jump2(self, m: np.ndarray) -> np.ndarray:
+        """In a camera gap, with a tendon waiting in its unknown play: the square of the jump (mm^2, deg^2)
+        the model would make had the tendon left its play at once (no play), which no camera can
+        decide now: the estimate's variance takes it in."""
+        hist = self._hist
+        t = hist.t[-1]
+        q_h, s_h, _ = self._rev.flip_hypothesis(hist, t, -math.inf, 0.0)
+        sol = self._solve(q_h, s_h, self._jump_sol or self._sol)
+        if sol is None:
+            return kalman.ZERO3
+        self._jump_sol = sol
+        d = sol.pose - m
+        return d * d
 
     def _renewed(self, C: np.ndarray, reversals: int) -> np.ndarray:
         return kalman.renewed(C, reversals, self._keep2, self._rev2)
@@ -327,8 +391,10 @@ class TipEstimator:
         if not later and (np.any(waiting) or len(turning)):  # a flip the encoders do not show?
             a = self._anchors[k]
 
+            gap = self._gap(a, t, C)
+
             def score(pose, Ch):  # squared Mahalanobis distance of the sample from a model pose
-                return kalman.distance2(a, Measurement(t, t_arr, z_base, self._R, pose, Ch, Qe), self._keep)
+                return kalman.distance2(a, Measurement(t, t_arr, z_base, self._R, pose, Ch, Qe), self._keep, gap)
 
             # a flip is made where it explains the sample better than "no flip" by the margin (the
             # same covariance: a likelihood ratio), and the sample passes the gate under the
@@ -379,13 +445,14 @@ class TipEstimator:
 
     def _update(self, a: Anchor, meas: Measurement, gate: bool) -> Anchor | None:
         """Transition from anchor ``a`` to the sample, gate, update, adapt: the new anchor (None: rejected)."""
-        x, P = kalman.transition(a, meas.m, meas.C, meas.Qe, self._keep)
+        gap = self._gap(a, meas.t_s, meas.C)
+        x, P = kalman.transition(a, meas.m, meas.C, meas.Qe, self._keep, gap)
         z, y, d2 = kalman.innovation(x, P, meas)
         if gate and d2 > self._gate_d2:
             self.rejected.append(Rejection(meas.t_s, meas.t_arrival_s, "gate", d2))
             return None
         x, P = kalman.update(x, P, z, meas.R)
-        lam, num, den = self._adapt(a, meas, y)
+        lam, num, den = self._adapt(a, meas, y, gap=bool(np.any(gap > 0)))
         return Anchor(meas.t_s, meas.C, x, P, lam, num, den, meas)
 
     def _maybe_reacquire(self, meas: Measurement) -> None:
@@ -407,10 +474,11 @@ class TipEstimator:
         x, P = kalman.reacquired(last.z, last.m, last.R + last.Qe)
         # the jump is evidence that the model error moves faster than lam says: it enters the
         # noise adaptation (clipped, as every innovation)
-        xp, _ = kalman.transition(a, last.m, last.C, last.Qe, self._keep)
+        gap = self._gap(a, last.t_s, last.C)
+        xp, _ = kalman.transition(a, last.m, last.C, last.Qe, self._keep, gap)
         y = last.z - xp[:3]
         y[2] = float(wrap_deg(y[2]))
-        lam, num, den = self._adapt(a, last, y)
+        lam, num, den = self._adapt(a, last, y, gap=bool(np.any(gap > 0)))
         self._anchors.append(Anchor(last.t_s, last.C, x, P, lam, num, den))
         self.counts.reacquisitions += 1
         self._streak = []

@@ -11,7 +11,7 @@ import numpy as np
 
 class StepHistory:
     """Buffered control steps (time-ordered): ``t`` (s), model pose ``m`` (mm, deg), cumulative
-    model-error variance ``C`` (7,), model-pose noise ``Qe`` (3x3), drive-side tendon position
+    model-error variance ``C`` (8,), model-pose noise ``Qe`` (3x3), drive-side tendon position
     ``q`` and the tendon position the model used ``qt`` (mm)."""
 
     def __init__(self) -> None:

@@ -20,7 +20,7 @@ _Z3 = np.zeros((3, 3))
 _I3 = np.eye(3)
 F = np.block([[_Z3, _I3], [_Z3, _I3]])  # pose_j = m_j + b_i (+ noise); b_j = b_i (+ noise)
 H = np.hstack([_I3, _Z3])
-_ZERO3 = np.zeros(3)
+ZERO3 = np.zeros(3)  # (not to be written to)
 
 
 @dataclass(frozen=True)
@@ -32,8 +32,8 @@ class Measurement:
     z: np.ndarray  # (3,) base frame
     R: np.ndarray  # (3, 3)
     m: np.ndarray  # (3,) model pose at t_taken
-    C: np.ndarray  # (7,) at t_taken: discounted cumulative model-error variance, random walk (3) and
-    # reversal renewals (3), and the number of reversals so far (see bias_noise)
+    C: np.ndarray  # (8,) at t_taken: discounted cumulative model-error variance, random walk (3) and
+    # reversal renewals (3), the number of reversals so far (see bias_noise), the tendon travel so far (mm)
     Qe: np.ndarray  # (3, 3) model-pose noise at t_taken
 
 
@@ -46,7 +46,7 @@ class Anchor:
     """
 
     t_s: float
-    C: np.ndarray  # (7,) as Measurement.C
+    C: np.ndarray  # (8,) as Measurement.C
     x: np.ndarray  # (6,)
     P: np.ndarray  # (6, 6)
     lam: np.ndarray  # (3,)
@@ -67,6 +67,19 @@ def bias_noise(Ca: np.ndarray, Cb: np.ndarray, lam: np.ndarray, keep: float) -> 
     return f, lam * (Cb[:3] - f * f * Ca[:3]) + (Cb[3:6] - f * f * Ca[3:6])
 
 
+def gap_noise(a: Anchor, t: float, C: np.ndarray, sb2: np.ndarray, travel_mm: float, gap_after_s: float) -> np.ndarray:
+    """Extra model-error variance (diagonal) at time ``t`` (cumulative C) when the camera has been
+    silent since anchor ``a`` for longer than ``gap_after_s``: the tendon travel after that
+    allowance, ``d`` (the travel since the anchor, the allowance's share taken out in proportion
+    to time), moves a smooth model error of a-priori size ``sb2`` per ``travel_mm`` of travel
+    by ``sb2 (d / travel_mm)^2``. Zero when off (``gap_after_s`` = 0) or within the allowance."""
+    dt = t - a.t_s
+    if gap_after_s <= 0.0 or dt <= gap_after_s:
+        return ZERO3
+    d = (C[7] - a.C[7]) * (1.0 - gap_after_s / dt) / travel_mm
+    return sb2 * (d * d)
+
+
 def renewed(C: np.ndarray, reversals: int, keep2: float, rev2: np.ndarray) -> np.ndarray:
     """Cumulative model-error variance C after ``reversals`` tendon reversals: each keeps the
     share ``keep2 = reversal_keep^2`` of the model error's variance and renews it by ``rev2``."""
@@ -78,12 +91,14 @@ def renewed(C: np.ndarray, reversals: int, keep2: float, rev2: np.ndarray) -> np
     return C
 
 
-def transition(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float) -> tuple[np.ndarray, np.ndarray]:
+def transition(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float, extra: np.ndarray = ZERO3
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Exact multi-step prediction from an anchor to an instant with model pose m, cumulative C:
     ``x = F x_a + [m, 0]``, ``P = F P_a F^T + Q`` with ``F = f [[0, I], [0, I]]`` (f: the decay of
     the reversals in between) and ``Q = [[dC + Q_e, dC], [dC, dC]]``, written out (F P F^T has
-    the one block ``f^2 P_bb`` four times)."""
+    the one block ``f^2 P_bb`` four times). ``extra``: more model-error variance (:func:`gap_noise`)."""
     f, q = bias_noise(a.C, C, a.lam, keep)
+    q = q + extra
     b = a.x[3:] if f == 1.0 else f * a.x[3:]
     Pbb = a.P[3:, 3:] if f == 1.0 else (f * f) * a.P[3:, 3:]
     blk = Pbb + np.diag(q)
@@ -96,11 +111,12 @@ def transition(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: fl
     return x, 0.5 * (P + P.T)
 
 
-def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float
+def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: float, extra: np.ndarray = ZERO3
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pose part of :func:`transition` (the estimate of every control step): (pose, bias,
     pose covariance) = (m + f b, f b, f^2 P_bb + dC + Q_e)."""
     f, q = bias_noise(a.C, C, a.lam, keep)
+    q = q + extra
     b = a.x[3:] if f == 1.0 else f * a.x[3:]
     Pbb = a.P[3:, 3:]
     cov = (Pbb if f == 1.0 else (f * f) * Pbb) + Qe
@@ -111,10 +127,10 @@ def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: 
     return m + b, b, cov
 
 
-def distance2(a: Anchor, meas: Measurement, keep: float) -> float:
+def distance2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZERO3) -> float:
     """Squared Mahalanobis distance of a sample from the prediction of anchor ``a`` (the gate's and
     the hypothesis tests' measure), from the pose part of the prediction only."""
-    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep)
+    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
     y = meas.z - pose
     y[2] = float(wrap_deg(y[2]))
     return float(y @ np.linalg.solve(cov + meas.R, y))
@@ -143,4 +159,4 @@ def reacquired(z: np.ndarray, m: np.ndarray, Pb: np.ndarray) -> tuple[np.ndarray
 
 def prior(m: np.ndarray, Sb: np.ndarray, Qe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The a-priori state: pose = model pose, model error 0 with covariance ``Sb``."""
-    return np.concatenate([m, _ZERO3]), np.block([[Sb + Qe, Sb], [Sb, Sb]])
+    return np.concatenate([m, ZERO3]), np.block([[Sb + Qe, Sb], [Sb, Sb]])

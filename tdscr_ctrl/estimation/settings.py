@@ -46,6 +46,9 @@ TURN_WINDOW_S = 0.5
 TURN_PLAY_FREE = 3.0
 #: where between two camera samples a confirmed flip is placed: the likeliest of these fractions
 FLIP_FRACTIONS = (0.0, 0.25, 0.5, 0.75)
+#: frame periods (after the latency) without an applied camera sample that make a gap: two, so that a
+#: single lost or rejected frame is not one
+GAP_FRAMES = 2.0
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,10 @@ class FilterSettings:
     encoder_fit_steps: int = 0  # sub-count reading: a line through this many readings (< 3: off; ENCODER_FIT_STEPS)
     turn_window_s: float = TURN_WINDOW_S  # a drive without calibrated play whose encoders stopped within this
     #   time may have turned inside the direction deadband: the camera may show the flip first (0: off)
+    restamp: bool = False  # a time base the encoders' motion shows wrong (timebase.py): apply the samples at
+    #   their stamp plus the measured offset (False: only report it, est.time_base)
+    gap_after_s: float = 0.0  # no camera sample applied for longer than this (s after the newest one's t_taken):
+    #   the model error grows with the square of the tendon travel since (a smooth error drifting away; 0: off)
 
     def __post_init__(self) -> None:
         try:
@@ -112,6 +119,7 @@ class FilterSettings:
             "reversal_confirm_d2": self.reversal_confirm_d2 > 0,
             "turn_window_s": self.turn_window_s >= 0,
             "encoder_fit_steps": self.encoder_fit_steps >= 0,
+            "gap_after_s": self.gap_after_s >= 0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -155,7 +163,9 @@ class FilterSettings:
         for k in ints & set(kw):
             kw[k] = int(kw[k])
         kw["variant"] = str(kw["variant"])
-        for k in (names - tuples - ints - {"variant"}) & set(kw):
+        for k in {"restamp"} & set(kw):
+            kw[k] = bool(kw[k])
+        for k in (names - tuples - ints - {"variant", "restamp"}) & set(kw):
             kw[k] = float(kw[k])
         return cls(**kw)
 
@@ -208,7 +218,11 @@ def filter_settings_for(
     - gate: chi-square at :data:`GATE_PROBABILITY`; re-acquisition after the smallest
       n >= 2 with ``outlier_prob ** n < REACQUIRE_FALSE_ALARM``;
     - history: three times (latency + camera period), at least 0.25 s; the Jacobian of
-      the quantisation noise is refreshed once per camera period (it only scales Q_e).
+      the quantisation noise is refreshed once per camera period (it only scales Q_e);
+    - a camera gap (no sample applied for latency + :data:`GAP_FRAMES` periods): the model
+      error is a smooth function of the configuration, not a random walk, so over a gap it
+      drifts by up to its a-priori size per stroke, ``bias_sigma * travel / bias_travel_mm``,
+      and its variance grows with the square of the travel (see :func:`kalman.gap_noise`).
     """
     if not (isinstance(control_rate_hz, (int, float)) and math.isfinite(control_rate_hz) and control_rate_hz > 0):
         raise InputError(f"control_rate_hz must be a positive number, got {control_rate_hz!r}")
@@ -242,5 +256,6 @@ def filter_settings_for(
         adapt_range=ADAPT_RANGE,
         adapt_prior_travel_mm=desc.limits.q_rate_mm_s / cam.rate_hz,
         reversal_play_max_mm=tuple(0.0 if w > 0 else REVERSAL_PLAY_MAX_MM for w in DriveEffects.of(desc).backlash_mm),
+        gap_after_s=cam.latency_s + GAP_FRAMES / cam.rate_hz,
     )
 
