@@ -86,7 +86,8 @@ def build_loop(model) -> ca.Function:
 
     # --- one model evaluation: residual rows and their Jacobian --------------------------
     tau = ca.SX.sym("tau", 2)
-    pose, q, Jp, Jq, total, tension = model.jac_tau(tau, s, p)
+    j = model.jac_tau(tau=tau, s=s, p=p)  # outputs by name
+    pose, q, Jp, Jq, total, tension = (j[k] for k in ("pose", "q", "dpose_dtau", "dq_dtau", "total_angle", "tension"))
     r = ca.mtimes(A, ca.vertcat(pose, q)) - b
     Jr = ca.mtimes(A, ca.vertcat(Jp, Jq))
     ev = ca.Function("fastik_eval", [tau, P],

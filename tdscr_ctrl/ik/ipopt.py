@@ -35,7 +35,8 @@ class IpoptIK:
         tau = ca.SX.sym("tau", 2)
         P = ca.SX.sym("P", 2 + npar + 10 + 2)
         s, p, A, b = P[0:2], P[2:2 + npar], ca.reshape(P[2 + npar:12 + npar], 2, 5), P[12 + npar:]
-        pose, q, tension, _, _, total = model.chain(tau, s, p)
+        c = model.chain(tau=tau, s=s, p=p)  # outputs by name
+        pose, q, tension, total = c["pose"], c["q"], c["tension"], c["total_angle"]
         r = ca.mtimes(A, ca.vertcat(pose, q)) - b
         self._nlp = {"x": tau, "p": P, "f": ca.dot(r, r), "g": ca.vertcat(total, q, tension)}
         self._out = ca.Function("ipopt_tip", [tau, s, p], [pose, q, tension, total])

@@ -50,7 +50,8 @@ class PaperIK:
         self.limits = LimitBox(model)
         self.limits.prepare(model.p_nominal)
         tau, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", len(model.p_nominal))
-        pose, q, tension, _, _, total = model.chain(tau, s, p)
+        c = model.chain(tau=tau, s=s, p=p)  # outputs by name
+        pose, q, tension, total = c["pose"], c["q"], c["tension"], c["total_angle"]
         #: the forward kinematics in first-cell angles: the model's chain, tip outputs only
         fkm = ca.Function("paper_fkm", [tau, s, p], [pose, q, tension, total])
         fkm_pose = ca.Function("paper_fkm_pose", [tau, s, p], [pose])  # the perturbed poses of eq. (20)

@@ -120,7 +120,8 @@ class LimitBox:
         self.q_lo_m, self.q_hi_m = (v / MM_PER_M for v in desc.limits.q_mm)
         self.T_max = np.asarray(desc.limits.tension_N, dtype=float)
         tau, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", len(model.p_nominal))
-        _, q, tension, _, _, total = model.chain(tau, s, p)
+        c = model.chain(tau=tau, s=s, p=p)  # outputs by name
+        q, tension, total = c["q"], c["tension"], c["total_angle"]
         self._fn = ca.Function(
             "limit_terms", [tau, s, p],
             [total, ca.diag(ca.jacobian(total, tau)), q, ca.diag(ca.jacobian(q, tau)), tension,
