@@ -271,7 +271,7 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
                 record: bool = True, duration_s: float | None = None, logs: str | Path = "logs",
                 seed: int | None = None, control_rate_hz: float | None = None, mpc=None, average_s: float = 0.5,
                 progress: Callable[[str], None] | None = None, rig: str | Path | None = None,
-                compile: bool = True) -> LoopResult:
+                compile: bool = True, finish: Callable[[FollowResult], dict | None] | None = None) -> LoopResult:
     """Follow ``trajectory`` (a Trajectory, or a :func:`plan` result) in closed loop: MPC on
     ``model``, Kalman filter on encoders + camera, safety layer, on ``plant`` (None: the default
     simulated plant; a plant file; or a :func:`load_plant` plant, whose rate is then the loop's).
@@ -282,7 +282,9 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
     ``compile``: the MPC's linearisation as compiled C (once per model structure, cached; a
     new description, e.g. a calibrated one, compiles again) or, False, in the CasADi VM.
     ``seed`` replaces the plant file's seed (plant files only). ``rig``: a rig file (rigs/*.toml,
-    docs/hardware.md) whose driver runs instead of ``plant`` (e.g. rigs/hil_socket.toml)."""
+    docs/hardware.md) whose driver runs instead of ``plant`` (e.g. rigs/hil_socket.toml).
+    ``finish(follow_result) -> dict``: called when the loop has ended; its task report is
+    written into the recording (``/run/report``, as ``tdscr follow`` does) before it closes."""
     if isinstance(trajectory, PlanResult):
         task = trajectory.task if task is None else task
         trajectory = trajectory.trajectory
@@ -310,7 +312,7 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
                           mpc=mpc or mpc_settings_for(task, compile=compile), duration_s=duration_s, record=record,
                           shape_every=10 if record else 0)
     res = follow(task, trajectory, model, config, score=scorer.step if scorer else None, static=static,
-                 progress=progress, plant=plant, rig=rig)
+                 progress=progress, plant=plant, rig=rig, finish=finish)
     return _result(res, trajectory, task, scorer, average_s)
 
 

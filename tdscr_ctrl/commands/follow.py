@@ -77,7 +77,8 @@ def check_plant_or_rig(args) -> None:
 
 def run(args) -> int:
     from ..description import load_description
-    from ..loop import FollowConfig, follow, mpc_settings_for
+    from ..api import closed_loop
+    from ..loop import mpc_settings_for
     from ..model import build_model
     from ..tasks import load_task
     from ..trajopt import plan_task, read_trajectory
@@ -112,8 +113,6 @@ def run(args) -> int:
         for n in plan.notes:
             say(f"  note: {n}")
     scorer = task_scorer(task)
-    config = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate_hz, seed=args.seed, logs_dir=args.logs,
-                          mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile), duration_s=args.duration)
     say(f"closed loop at {args.rate_hz:g} Hz for {traj.duration_s if args.duration is None else args.duration:.1f} s "
         f"of simulated time ...")
     reports = []
@@ -122,14 +121,16 @@ def run(args) -> int:
         """The task report of the finished run (printed below and written into the recording)."""
         from ..verdict import alarms_of, task_report
 
-        rep = task_report(task, scorer, res.run, lines=_result_lines(task, scorer, res, config, t0, args),
+        rep = task_report(task, scorer, res.run, lines=_result_lines(task, scorer, res, args.seed, t0, args),
                           alarms=alarms_of(res.run))
         reports.append(rep)
         return rep.to_dict()
 
-    with say.working("the closed loop"):
-        res = follow(task, traj, model, config, score=scorer.step, static=scorer.static(), progress=say,
-                     finish=finish, rig=getattr(args, "rig", None))
+    with say.working("the closed loop"):  # the library's closed loop (td.closed_loop): the CLI only prints
+        res = closed_loop(model, traj, plant=args.plant, task=task, duration_s=args.duration, logs=args.logs,
+                          seed=args.seed, control_rate_hz=args.rate_hz, progress=say, rig=getattr(args, "rig", None),
+                          mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile),
+                          finish=finish).follow
     report = reports[0]
     if args.json:
         import json
@@ -161,11 +162,11 @@ def run(args) -> int:
     return 1 if args.strict and not report.verdict.ok else 0
 
 
-def _result_lines(task, scorer, res, config, t0: float, args) -> list[str]:
+def _result_lines(task, scorer, res, seed, t0: float, args) -> list[str]:
     """The results block ``tdscr follow`` prints (and the recording keeps): task scores, solver, safety, filter."""
     wall = res.run.wall_s
     sim = float(res.run.t_s[-1]) if len(res.run.t_s) else 0.0
-    lines = [f"== results ({task.name}, plant {res.plant_name}, seed {config.seed if config.seed is not None else 'file'}) ==",
+    lines = [f"== results ({task.name}, plant {res.plant_name}, seed {seed if seed is not None else 'file'}) ==",
              "scored on the simulation's TRUE tip pose (plant truth); the controller saw only encoders + camera"]
     lines += scorer.report(res.run)
     lines += res.solver_lines()
