@@ -47,6 +47,7 @@ class SeedRun:
     holds: int  # control steps the MPC held
     alarms: int
     cpu_s: float
+    alarm_texts: tuple[str, ...] = ()
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -109,7 +110,8 @@ def run_one(task, traj, model, plant_path: Path, seed: int, desc_name: str, rate
     sc = scorer.score(res.run)
     holds = sum(res.run.holds.values())
     return SeedRun(plant_path.stem, desc_name, seed, float(sc.inside_pct), float(sc.centre_max_mm),
-                   float(sc.centre_mae_mm), int(holds), len(res.run.alarms), time.process_time() - c0)
+                   float(sc.centre_mae_mm), int(holds), len(res.run.alarms), time.process_time() - c0,
+                   tuple(str(a) for _, a in res.run.alarms))
 
 
 def table(runs: list[SeedRun], command: str) -> str:
