@@ -225,6 +225,8 @@ def test_report_json_has_the_documented_schema(case):
         assert set(e) >= {"name", "segment", "params", "uncertainty"}
         assert e["name"] in LIBRARY_NAMES and e["segment"] in (1, 2, None)
         assert set(e["uncertainty"]) <= set(e["params"])
+        if e["name"] == "backlash":  # a plant's play is never called a smooth hysteresis
+            assert e["shape"]["shape"] in ("play", "undecided") and e["shape"]["note"], e["shape"]
     for k in ("before", "after"):
         assert set(rep[k]) == {"pos_mae_mm", "ang_mae_deg", "pos_max_mm", "ang_max_deg"}
         assert all(np.isfinite(v) and v >= 0 for v in rep[k].values())

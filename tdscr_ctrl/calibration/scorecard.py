@@ -342,6 +342,11 @@ def table(runs: list[Run], n_poses: int, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _save(path: str, command: str, poses: int, runs: list[Run]) -> None:
+    Path(path).write_text(json.dumps({"command": command.strip(), "poses": poses,
+                                      "runs": [dataclasses.asdict(r) for r in runs]}, indent=1))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tdscr_ctrl.calibration.scorecard",
                                 description="Calibrate mixed simulated cases (in-library, unmodelled, both) over"
@@ -378,14 +383,13 @@ def main(argv: list[str] | None = None) -> int:
         for s in range(a.first_seed, a.first_seed + a.seeds):
             r = run_case(c, s, a.poses)
             runs.append(r)
+            if a.runs_json:  # after every run: a part stopped early keeps what it did
+                _save(a.runs_json, cmd, a.poses, runs)
             if not a.quiet:
                 print(f"[scorecard] {c.name} seed {s}: found {', '.join(_key(k, r.shapes) for k in r.found) or '-'},"
                       f" unexplained {_un_text(r.unexplained)}, {'right' if r.right else 'WRONG'},"
                       f" x floor {r.pos_ratio:.2f}, MAE {r.mae_before_mm:.3f} -> {r.mae_physics_mm:.3f} ->"
                       f" {r.mae_after_mm:.3f} mm ({r.seconds:.0f} s)", file=sys.stderr, flush=True)
-    if a.runs_json:
-        Path(a.runs_json).write_text(json.dumps({"command": cmd.strip(), "poses": a.poses,
-                                                 "runs": [dataclasses.asdict(r) for r in runs]}, indent=1))
     text = table(runs, a.poses, cmd.strip())
     if a.out:
         Path(a.out).write_text(text)
