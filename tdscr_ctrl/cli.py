@@ -81,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         parser.error(f"unknown command {name!r}; see 'tdscr --help'")
     module, cmd = build_parser(name)
-    args = cmd.parse_args(argv[1:])
+    try:
+        args = cmd.parse_args(argv[1:])
+    except SystemExit as exc:  # --help (0) or a bad option (2, its one line already printed): a status, not an exit
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         return int(module.run(args) or 0)
     except TdscrError as exc:
