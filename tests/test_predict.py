@@ -77,5 +77,4 @@ def test_predict_rejects_a_bad_model_file(tmp_path, capsys):
     data = write_measured(tmp_path / "d.csv", synthesize(load_description(MODEL), 10, seed=1))
     assert cli.main(["predict", str(data), "--model", str(bad), "--out", str(tmp_path / "p.csv")]) == 2
     assert "missing" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli.main(["predict", str(bad)])
+    assert cli.main(["predict", str(bad)]) == 2  # the parser's one-line error (no --out), as a status
