@@ -342,3 +342,32 @@ def test_miss_streaks_close_together_are_one_alarm_episode():
     assert t.misses == len(late) and t.longest_streak == 3
     assert t.streaks == 3 and t.streak_episodes == 2
     assert [k for k, a in t.alarms if a.startswith("deadline:")] == [12, 202]
+
+
+def test_a_flapping_device_fault_is_one_alarm_episode():
+    """A fault of the kind that cleared less than episode_gap_s ago holds again but raises no new
+    alarm; one after a quiet second (or one that lasts episode_gap_s) is alarmed."""
+    from tdscr_ctrl.rig.monitor import StepMonitor
+    from tdscr_ctrl.rig.plugin import Fault
+
+    dt = 0.01
+    clock = [0.0]
+    down = set(range(10, 13)) | set(range(15, 17)) | set(range(200, 203)) | set(range(220, 350))
+    step = [0]
+    mon = StepMonitor(dt, lambda: clock[0], realtime=True, fault_abort_s=100.0, episode_gap_s=1.0,
+                      health=lambda: Fault("heartbeat", "late", clock[0]) if step[0] in down else None)
+    t0 = 0.0
+    for k in range(400):
+        step[0] = k
+        clock[0] = t0 + k * dt
+        t0 = mon.begin(k, t0, k * dt)
+        held = mon.hold_reason() is not None
+        assert held == (k in down)
+        for s in ("read", "estimate", "mpc", "safety", "send", "record"):
+            mon.mark(s)
+        mon.end()
+    t = mon.summary()
+    assert t.faults == 4 and t.fault_episodes == 3
+    onsets = [k for k, a in t.alarms if a.startswith("device fault: heartbeat")]
+    assert onsets == [10, 200, 320]  # 15: same episode as 10; 220: within 1 s of 203, alarmed once it lasts 1 s
+    assert [k for k, a in t.alarms if "cleared" in a] == [13, 203, 350]

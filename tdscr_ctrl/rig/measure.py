@@ -151,8 +151,9 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     row("inside the corridor (follow phase)", [f"{r.inside_pct:.2f} %" if np.isfinite(r.inside_pct) else "no follow phase"
                                                for r in runs], f"{TARGET_INSIDE_PCT:g} %")
     row("peak distance to the centre line", [f"{r.peak_mm:.3f} mm" for r in runs], f"< {TARGET_PEAK_MM:g} mm")
-    row("alarms (deadline episodes / streaks)", [f"{len(r.timing.alarms)} ({r.timing.streak_episodes} / "
-                                                 f"{r.timing.streaks})" for r in runs], "")
+    row("alarms (deadline episodes / streaks; device fault episodes / onsets)",
+        [f"{len(r.timing.alarms)} ({r.timing.streak_episodes} / {r.timing.streaks}; {r.timing.fault_episodes} / "
+         f"{r.timing.faults})" for r in runs], "")
     row("recording: written / dropped steps", [f"{r.timing.record_written} / {r.timing.record_dropped}"
                                                 for r in runs], "")
     row("simulated / wall time", [f"{r.real_time_factor:.2f} x" for r in runs], "1 x")

@@ -18,7 +18,9 @@ the catheter) until a step meets its deadline again; an alarm is raised once per
 (a streak that begins less than ``episode_gap_s`` after the last one ended belongs to its
 episode: an overloaded machine gives one alarm, not one per streak; counted in the summary);
 a device fault (the driver's ``health()``) holds until it clears (alarm at the onset and
-at the clearing), and one lasting ``fault_abort_s`` sets ``stop`` (the loop ends the run).
+at the clearing; a fault of the kind that cleared less than ``episode_gap_s`` ago continues
+that episode without alarms, unless it lasts ``episode_gap_s`` itself), and one lasting
+``fault_abort_s`` sets ``stop`` (the loop ends the run).
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ class TimingSummary:
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
     streaks: int = 0  # miss streaks that held the catheter
     streak_episodes: int = 0  # ... grouped into episodes (one alarm each: streaks less than episode_gap_s apart)
+    faults: int = 0  # device fault onsets
+    fault_episodes: int = 0  # ... alarmed: an onset of the kind that cleared less than episode_gap_s ago is not
 
     def lines(self) -> list[str]:
         ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
@@ -86,7 +90,8 @@ class TimingSummary:
             out.append(f"recording: {self.record_written} steps written, {self.record_dropped} dropped (writer queue full)")
         if self.fault_holds or self.hold_latency_s:
             lat = ", ".join(f"{v * 1e3:.2f}" for v in self.hold_latency_s)
-            out.append(f"device faults: {self.fault_holds} steps held; fault -> hold out (ms): {lat or '-'}")
+            out.append(f"device faults: {self.faults} onsets in {self.fault_episodes} alarmed episodes, "
+                       f"{self.fault_holds} steps held; fault -> hold out (ms): {lat or '-'}")
         if self.alarms:
             out.append(f"alarms: {len(self.alarms)}")
             out += [f"  step {k}: {a}" for k, a in self.alarms[:10]]
@@ -136,6 +141,10 @@ class StepMonitor:
         self._fault = None
         self._fault_since = math.nan
         self._fault_holds = 0
+        self._fault_alarmed = False
+        self._cleared_kind, self._cleared_at = "", -math.inf
+        self.faults = 0  # device fault onsets
+        self.fault_episodes = 0  # ... that raised an alarm (a flapping fault is one episode)
         self._pending_hold_latency = None  # fault detection time awaiting its first hold command
         self._k = -1
         self._holding = ""
@@ -185,11 +194,23 @@ class StepMonitor:
             self._fault, self._fault_since = f, now
             t_f = getattr(f, "t_s", math.nan)
             self._pending_hold_latency = now if math.isnan(t_f) else t_f
-            self.alarm(f"device fault: {f}; holding the catheter")
+            self.faults += 1
+            # a fault of the kind that cleared less than episode_gap_s ago continues its episode: no alarm
+            # (unless it lasts episode_gap_s itself)
+            self._fault_alarmed = not (f.kind == self._cleared_kind and now - self._cleared_at < self.episode_gap_s)
+            if self._fault_alarmed:
+                self.fault_episodes += 1
+                self.alarm(f"device fault: {f}; holding the catheter")
         elif f is None and self._fault is not None:
-            self.alarm(f"device fault cleared ({self._fault}); resuming")
+            if self._fault_alarmed:
+                self.alarm(f"device fault cleared ({self._fault}); resuming")
+            self._cleared_kind, self._cleared_at = self._fault.kind, now
             self._fault = None
         elif f is not None:
+            if not self._fault_alarmed and now - self._fault_since >= self.episode_gap_s:
+                self._fault_alarmed = True
+                self.fault_episodes += 1
+                self.alarm(f"device fault: {f}; holding the catheter")
             self._fault = f
             if now - self._fault_since >= self.fault_abort_s and self.stop is None:
                 self.stop = f
@@ -268,6 +289,7 @@ class StepMonitor:
             stop=str(self.stop) if self.stop is not None else "", stop_kind=getattr(self.stop, "kind", "") or "",
             record_dropped=int(record_dropped), record_written=int(record_written),
             slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
+            faults=self.faults, fault_episodes=self.fault_episodes,
         )
 
     def arrays(self) -> dict[str, np.ndarray]:
