@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: trial offsets of the camera's stamps (s): +-0.2 s in 5 ms steps
+#: trial offsets of the camera's stamps (s): +-0.2 s in 5 ms steps (refined by a parabola)
 OFFSETS_S = np.round(np.arange(-0.2, 0.2001, 0.005), 6)
 #: memory of the comparison (camera frame pairs, exponential forgetting)
 MEMORY_FRAMES = 90
@@ -53,8 +53,9 @@ class TimeBase:
     def __init__(self, noise_var: np.ndarray, history_s: float = 1.0):
         self._w = 1.0 / np.maximum(np.asarray(noise_var, dtype=float), NOISE_FLOOR)
         self._history_s = float(history_s) + float(np.max(np.abs(OFFSETS_S)))
-        self._t: deque[float] = deque()
-        self._m: deque[np.ndarray] = deque()
+        self._ts = np.empty(1024)  # model poses in time order, compacted when full (amortised O(1))
+        self._ms = np.empty((1024, 3))
+        self._n = 0
         self._pending: deque[tuple[float, np.ndarray]] = deque()
         self._prev: tuple[float, np.ndarray] | None = None
         self._cost = np.zeros(OFFSETS_S.size)
@@ -64,11 +65,16 @@ class TimeBase:
 
     def add_model(self, t_s: float, m: np.ndarray) -> None:
         """The model's pose (mm, deg, base frame) at a control step."""
-        self._t.append(t_s)
-        self._m.append(m)
-        while self._t and self._t[0] < t_s - self._history_s:
-            self._t.popleft()
-            self._m.popleft()
+        if self._n == self._ts.size:  # keep what the history needs, at the front
+            k = int(np.searchsorted(self._ts, t_s - self._history_s))
+            if k == 0:  # (a control rate above 1024 poses per history: grow)
+                self._ts, self._ms = np.resize(self._ts, 2 * self._n), np.resize(self._ms, (2 * self._n, 3))
+            else:
+                keep = self._n - k
+                self._ts[:keep], self._ms[:keep] = self._ts[k:self._n], self._ms[k:self._n]
+                self._n = keep
+        self._ts[self._n], self._ms[self._n] = t_s, m
+        self._n += 1
         while self._pending and self._pending[0][0] + OFFSETS_S[-1] <= t_s:
             self._compare(*self._pending.popleft())
 
@@ -78,10 +84,9 @@ class TimeBase:
         self._pending.append((float(t_taken_s), np.asarray(z, dtype=float)))
 
     def _model_at(self, t: np.ndarray) -> np.ndarray | None:
-        ts = np.fromiter(self._t, float)
+        ts, M = self._ts[: self._n], self._ms[: self._n]
         if ts.size < 2 or t[0] < ts[0] or t[-1] > ts[-1]:
             return None
-        M = np.asarray(self._m)
         return np.column_stack([np.interp(t, ts, M[:, i]) for i in range(3)])
 
     def _compare(self, t: float, z: np.ndarray) -> None:
