@@ -11,7 +11,7 @@ from typing import Literal
 import numpy as np
 from scipy.stats import chi2
 
-from ..conventions import planar_rotation
+from ..conventions import direction_deadband_mm, planar_rotation
 from ..description import Description
 from ..errors import InputError
 from ..model.catheter import VARIANTS
@@ -241,7 +241,7 @@ def filter_settings_for(
         camera_sigma=sigma,
         camera_frame=tuple(float(v) for v in camera_params(desc)),
         encoder_sigma_mm=res / math.sqrt(12.0),
-        direction_deadband_mm=1.5 * res,
+        direction_deadband_mm=direction_deadband_mm(res),
         bias_sigma=model_accuracy_sigma(desc, variant),
         bias_travel_mm=desc.q_bend_limit_mm(),
         bias_time_s=MODEL_ERROR_REST_TIME_S,
