@@ -312,7 +312,9 @@ def table(runs: list[Run], n_poses: int, command: str) -> str:
     n_right = sum(r.right for r in runs)
     per_seed = [sum(r.right for r in runs if r.seed == s) for s in seeds]
     in_lib = [r for r in runs if not r.truth["unmodelled"]]
-    out_lib = [r for r in runs if r.truth["unmodelled"]]
+    stand_in = {c.name for c in CASES if c.expected.stand_in}
+    out_lib = [r for r in runs if r.truth["unmodelled"] and r.case not in stand_in]
+    dahl = [r for r in runs if r.case in stand_in]
     lines += [
         "",
         f"Right in {n_right} of {len(runs)} runs; per seed {per_seed} of {len(cases)} cases.",
@@ -322,8 +324,14 @@ def table(runs: list[Run], n_poses: int, command: str) -> str:
     if out_lib:
         halved = [r for r in out_lib if r.mae_after_mm <= 0.5 * r.mae_physics_mm]
         flagged = [r for r in out_lib if r.unexplained is not None]
-        lines.append(f"Out-of-library cases: flagged `unexplained` in {len(flagged)} of {len(out_lib)} runs; the residual"
-                     f" map halved the physics' held-out MAE in {len(halved)} of {len(out_lib)}.")
+        lines.append(f"Out-of-library cases (transmission error, lens distortion): flagged `unexplained` in {len(flagged)}"
+                     f" of {len(out_lib)} runs; the residual map halved the physics' held-out MAE in {len(halved)} of"
+                     f" {len(out_lib)}.")
+    if dahl:
+        shapes = [sh for r in dahl for sh in r.shapes.values()]
+        lines.append(f"Sheath hysteresis cases: a backlash stands for it in {sum(bool(r.shapes) for r in dahl)} of"
+                     f" {len(dahl)} runs, its shape test says " + ", ".join(f"{k} {shapes.count(k)}" for k in
+                                                                          ("play", "smooth", "undecided")) + ".")
     lines += ["", "## Every run", "",
               "| case | seed | plant (drawn) | found | unexplained | right | x floor | MAE before -> physics -> after (mm) | map | s |",
               "|---|---|---|---|---|---|---|---|---|---|"]
