@@ -113,7 +113,7 @@ class MPCSettings:
     relin_error_mm: float = 5e-3  # linearise again when a standing one could mislead the prediction by more (mm; 0: every step)
     relin_max_mm: float = 0.02  # ... or the tendons moved more than this since it was taken
     relin_max_steps: int = 50  # ... or it is this many control steps old
-    reweight_deg: float = 1.0  # contouring weights recomputed when a reference heading turned by more
+    reweight_deg: float = 0.0  # contouring weights recomputed when a reference heading turned by more (0: every step)
 
     def __post_init__(self) -> None:
         ok = {
