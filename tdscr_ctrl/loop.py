@@ -225,6 +225,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if supervisor is not None:  # the speed of the reference from the next step on
             err = float(np.hypot(*(y_est[:2] - ref_y[0, :2]))) if est.ok else math.inf
             speed = supervisor.step(t, est, u_meas[:2], err, dt, trajectory.phase_at(tau))
+            supervisor.check_time_base(t, getattr(estimator, "time_base", None))
             for a in supervisor.take_alarms():
                 monitor.alarm(a)
         hold = mon_hold = monitor.hold_reason()  # a deadline streak or a device fault (the monitor raises its alarm)

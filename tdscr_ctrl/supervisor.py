@@ -91,6 +91,7 @@ class Supervisor:
     _fix_travel_mm: float = 0.0  # travel between the last two fixes
     _growth: deque = field(default_factory=lambda: deque(maxlen=2000))
     _t_timebase_alarm: float = -math.inf
+    _t_encoder_timebase_alarm: float = -math.inf
     restamped: int = 0
     _sig_prev: float = math.nan  # the sigma judged at the last step
     _sig_hold: float = math.nan  # the sigma before a re-acquisition's jump
@@ -112,6 +113,17 @@ class Supervisor:
                 smp = replace(smp, t_taken_s=smp.t_arrival_s - s.camera_latency_s)
             out.append(smp)
         return out
+
+    def check_time_base(self, t_s: float, state) -> None:
+        """Alarm when the camera's stamps disagree with the encoders' motion (``state``: the
+        estimator's :class:`tdscr_ctrl.estimation.timebase.TimeBaseState`, offset in s): a wrong
+        time base is flagged, not followed silently; repeated every ``ALARM_EVERY_S`` while it lasts."""
+        if state is None or not getattr(state, "wrong", False):
+            return
+        if t_s - self._t_encoder_timebase_alarm >= ALARM_EVERY_S:
+            self._alarm(f"camera time base: the encoders' motion puts the camera's stamps "
+                        f"{state.offset_s * 1e3:+.0f} ms off; check the camera's clock and latency")
+            self._t_encoder_timebase_alarm = t_s
 
     def step(self, t_s: float, est, q_meas_mm, err_mm: float, dt_s: float, phase: str = "") -> float:
         """The reference speed for this step, from the estimate ``est`` (an Estimate), the encoder

@@ -254,3 +254,20 @@ def test_a_reacquisition_jump_of_the_filter_bound_does_not_hold_while_the_camera
     out = [stale.step(k * dt, est(1.65 if k >= 150 else 0.05, 1 if k < 50 and k % 8 == 0 else 0), [0.0, 0.0], 0.1, dt)
            for k in range(200)]
     assert out[-1] == 0.0
+
+
+def test_a_time_base_the_encoders_disagree_with_is_an_alarm_repeated_while_it_lasts():
+    """The estimator's check of the camera's stamps against the encoders' motion (TimeBaseState) reaches
+    the supervisor: a wrong time base is an alarm naming the offset, again after ALARM_EVERY_S, none when right."""
+    from tdscr_ctrl.estimation.timebase import TimeBaseState
+    from tdscr_ctrl.supervisor import ALARM_EVERY_S, Supervisor, SupervisorSettings
+
+    sup = Supervisor(SupervisorSettings(camera_latency_s=0.05))
+    sup.check_time_base(0.0, TimeBaseState(offset_s=0.004, informed=True, wrong=False))
+    sup.check_time_base(0.1, None)
+    assert sup.take_alarms() == []
+    wrong = TimeBaseState(offset_s=-0.1, informed=True, wrong=True)
+    for t in np.arange(0.0, 2 * ALARM_EVERY_S + 0.05, 0.5):
+        sup.check_time_base(float(t), wrong)
+    alarms = sup.take_alarms()
+    assert len(alarms) == 3 and all("camera time base" in a and "-100 ms" in a for a in alarms), alarms
