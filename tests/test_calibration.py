@@ -35,7 +35,7 @@ from tdscr_ctrl.model.effects import effect, predict_measured
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "paper_prototype.toml"
 RATE_HZ = 100.0  # plant integration rate: quasi-static poses, 10x faster than the default 1 kHz
-N_POSES, N_FRESH = 180, 70  # fresh data: other poses (another count), other noise (another seed)
+N_POSES, N_FRESH = 120, 70  # fresh data: other poses (another count), other noise (another seed)
 LIBRARY_NAMES = set(EFFECT_PARAMS) | {"unexplained"}
 
 PLANT = """name = "{name}"
@@ -79,8 +79,10 @@ PLANT_CASES = {
 }
 
 
-#: the cases of the search tests; the tip-load case (its model is ~7x slower to evaluate) only in `make test-all`
-SEARCH_CASES = [pytest.param(n, marks=pytest.mark.slow) if n == "tip_load" else n for n in PLANT_CASES if n != "none"]
+#: the cases of the search tests: one library effect in `make test`; two at once and the tip load (its
+#: model is ~7x slower to evaluate) in `make test-all` (the scorecard, docs/calibration.md, runs them all)
+FAST_CASES = ("coupling",)
+SEARCH_CASES = [n if n in FAST_CASES else pytest.param(n, marks=pytest.mark.slow) for n in PLANT_CASES if n != "none"]
 
 
 def _effects_toml(effects) -> str:
@@ -219,29 +221,40 @@ def test_too_little_data_is_a_clear_error():
 
 # ---- what the command writes ------------------------------------------------------------
 def test_report_json_has_the_documented_schema(case):
-    rep = case("backlash2+camera").report
+    c = case("coupling")
+    rep = c.report
     assert rep["schema"] == "tdscr-calibration-report/1"
     for e in rep["effects"]:
         assert set(e) >= {"name", "segment", "params", "uncertainty"}
         assert e["name"] in LIBRARY_NAMES and e["segment"] in (1, 2, None)
         assert set(e["uncertainty"]) <= set(e["params"])
-        if e["name"] == "backlash":  # a plant's play is never called a smooth hysteresis
-            assert e["shape"]["shape"] in ("play", "undecided") and e["shape"]["note"], e["shape"]
     for k in ("before", "after"):
         assert set(rep[k]) == {"pos_mae_mm", "ang_mae_deg", "pos_max_mm", "ang_max_deg"}
         assert all(np.isfinite(v) and v >= 0 for v in rep[k].values())
     assert rep["data"]["rows_read"] == N_POSES
     assert rep["held_out"]["rows"] > 0.15 * N_POSES
-    md = (case("backlash2+camera").out / "report.md").read_text()
+    md = (c.out / "report.md").read_text()
+    assert "| coupling |" in md and "residuals_coupling.png" in md
+    for png in ("errors.png", "residuals_coupling.png", "residuals_time.png"):
+        assert (c.out / png).stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_report_of_two_effects_draws_each_and_calls_a_play_a_play(case):
+    c = case("backlash2+camera")
+    for e in c.report["effects"]:
+        if e["name"] == "backlash":  # a plant's play is never called a smooth hysteresis
+            assert e["shape"]["shape"] in ("play", "undecided") and e["shape"]["note"], e["shape"]
+    md = (c.out / "report.md").read_text()
     assert "| backlash | 2 |" in md and "residuals_camera_misalignment.png" in md
     for png in ("errors.png", "residuals_backlash_2.png", "residuals_camera_misalignment.png", "residuals_time.png"):
-        assert (case("backlash2+camera").out / png).stat().st_size > 5000
+        assert (c.out / png).stat().st_size > 5000
 
 
 def test_calibrated_model_is_a_description_ik_mpc_and_plant_accept(case, tmp_path):
     from tdscr_ctrl.plant import load_plant
 
-    c = case("compliance1+drift2")
+    c = case("coupling")
     text = c.model_path.read_text()
     assert str(c.csv) in text.split("\nname =")[0]  # provenance comment names the data
     desc = load_description(c.model_path)

@@ -140,7 +140,7 @@ def _unexplained(truth_effects, seed: int):
     return [e for e in res.effects if e.name == "unexplained"], res
 
 
-@pytest.mark.parametrize("case,seed", [("clean", 31), ("coupling", 32)])
+@pytest.mark.parametrize("case,seed", [("clean", 31), pytest.param("coupling", 32, marks=pytest.mark.slow)])
 def test_no_spurious_unexplained_on_clean_data_and_an_in_library_effect(case, seed):
     un, res = _unexplained(CLEAN_CASES[case], seed)
     assert un == [], [u.extra for u in un]

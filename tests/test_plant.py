@@ -228,6 +228,7 @@ def test_coupling_distal_tension_bends_the_proximal_segment(plants):
         assert phi == pytest.approx(phi_exact_deg(pc, (c * T2, 0.0)), abs=1e-7)
 
 
+@pytest.mark.slow  # builds the tip-load model (~10 s); the model's own tip-load test is in make test
 def test_tip_load_deflects_in_the_load_direction(plants):
     pl = plants("tip_load")
     fx = pl.truth.effects[0].params["fx_N"]

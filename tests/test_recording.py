@@ -245,6 +245,10 @@ def test_not_a_recording_is_a_clear_error(tmp_path):
 # --- crash safety ----------------------------------------------------------------------
 _CHILD = textwrap.dedent("""
     import os, signal, sys, time
+    # Ctrl-C as in a terminal, whatever the test process left to its children (a worker that ran
+    # other tests was seen to pass SIGINT on ignored or blocked: the child then never got it)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {{signal.SIGINT}})
     sys.path.insert(0, {tests!r})
     from test_recording import make_records
     from tdscr_ctrl.recording.sink import RunRecorder
