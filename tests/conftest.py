@@ -9,6 +9,10 @@ import pytest
 
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# CasADi Functions run in its VM in the tests (same numbers; tests/test_compiled.py checks the compiled
+# path against it): on a fresh machine the compiler cache is cold and gcc -O2 of the fast IK, the MPC
+# linearisation and the estimator's model took ~150 s of the suite's CPU time. Runs outside the tests compile.
+os.environ.setdefault("TDSCR_NO_COMPILE", "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"  # vendored test data (provenance in tests/data/README.md)
