@@ -137,22 +137,22 @@ _SUPER: dict[tuple[str, str], SuperModel] = {}
 _TANGENT: dict[tuple[str, str], ZeroLoadTangent] = {}
 
 
+def _built_once(cache: dict, build, desc: Description, variant: str):
+    """``build(desc, variant)``, once per process and description content."""
+    key = (description_to_toml(desc), variant)
+    if key not in cache:
+        cache[key] = build(desc, variant)
+    return cache[key]
+
+
 def zero_load_tangent(desc: Description, variant: str) -> ZeroLoadTangent:
     """The zero-load Jacobians of a tip-load super description (built once per process and content)."""
-    key = (description_to_toml(desc), variant)
-    tg = _TANGENT.get(key)
-    if tg is None:
-        tg = _TANGENT[key] = ZeroLoadTangent(desc, variant)
-    return tg
+    return _built_once(_TANGENT, ZeroLoadTangent, desc, variant)
 
 
 def super_model(desc: Description, variant: str) -> SuperModel:
     """The super model of a description's geometry (built once per process and content)."""
-    key = (description_to_toml(desc), variant)
-    sm = _SUPER.get(key)
-    if sm is None:
-        sm = _SUPER[key] = SuperModel(desc, variant)
-    return sm
+    return _built_once(_SUPER, SuperModel, desc, variant)
 
 
 def _key(values: dict[str, float], rows: np.ndarray) -> tuple:

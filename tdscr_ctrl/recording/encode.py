@@ -44,12 +44,18 @@ def _pose3d(pose: np.ndarray, rot_deg: np.ndarray, ins_mm: np.ndarray) -> np.nda
     return pos
 
 
+#: the optional fields of a StepRecord, each logged on the rows that have it (order: step_batches unpacks it)
+_OPTIONAL_FIELDS = ("requested", "estimate", "reference", "truth", "tension_N", "tip_error_mm",
+                    "heading_error_deg", "inside_corridor", "solver", "shape_mm")
+
+
 def step_batches(recs: list[StepRecord], camera_index0: int, rejected_index0: int = 0) -> list[Batch]:
     """Turn a list of step records into per-entity batches (pure numpy, no rerun): one pass over the records."""
     n = len(recs)
     allrows = np.arange(n)
     enc, enc_t, sent = [], [], []
-    req, saf, est, ref, tru, ten, tip, head, ins_c, sol, shp = ([] for _ in range(11))
+    present = {name: [] for name in _OPTIONAL_FIELDS}  # field -> the rows where the record has it
+    saf = []
     cam_rows, cam = [], []
     for i, r in enumerate(recs):
         e = r.encoder
@@ -57,31 +63,15 @@ def step_batches(recs: list[StepRecord], camera_index0: int, rejected_index0: in
         enc_t.append(e.t_s)
         s = r.sent
         sent.append((s.q_mm[0], s.q_mm[1], s.rot_deg, s.ins_mm))
-        if r.requested is not None:
-            req.append(i)
+        for name, rows_with in present.items():
+            if getattr(r, name) is not None:
+                rows_with.append(i)
         if r.safety_clipped or r.safety_refused:
             saf.append(i)
-        if r.estimate is not None:
-            est.append(i)
-        if r.reference is not None:
-            ref.append(i)
-        if r.truth is not None:
-            tru.append(i)
-        if r.tension_N is not None:
-            ten.append(i)
-        if r.tip_error_mm is not None:
-            tip.append(i)
-        if r.heading_error_deg is not None:
-            head.append(i)
-        if r.inside_corridor is not None:
-            ins_c.append(i)
-        if r.solver is not None:
-            sol.append(i)
-        if r.shape_mm is not None:
-            shp.append(i)
         for c in r.camera:
             cam_rows.append(i)
             cam.append((c.t_taken_s, c.t_arrival_s, c.x_mm, c.y_mm, c.phi_deg, c.valid))
+    req, est, ref, tru, ten, tip, head, ins_c, sol, shp = present.values()
     enc = np.array(enc, float)
     rot, ins = enc[:, 2], enc[:, 3]
     out = [
