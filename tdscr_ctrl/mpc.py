@@ -206,6 +206,12 @@ class Linearizer:
         """``c`` (compiled) or ``casadi`` (the CasADi VM)."""
         return self._eval.backend
 
+    @property
+    def evaluate(self):
+        """The ``lin_at_tau`` Function as it is evaluated (compiled C or the CasADi VM):
+        ``evaluate(tau, s, p)`` -> its outputs' nonzeros, column-major, in buffers reused by the next call."""
+        return self._eval
+
     def _at(self, tau, s, p) -> list[np.ndarray]:
         pose, q, Jp, Jq, T, dT, total, dtot = self._eval(tau, s, p)
         f = lambda a, r, c: a.reshape((r, c), order="F").copy()  # noqa: E731  (buffers are reused)

@@ -263,3 +263,21 @@ def test_bad_trajectory_files(tmp_path):
         read_trajectory(p)
     with pytest.raises(DataError):
         read_trajectory(tmp_path / "missing.csv")
+
+
+def test_exact_linearisation_is_the_mpc_linearizers_at_every_knot(paper_model):
+    """The planner's exact linearisation (through Linearizer.evaluate) equals the MPC's
+    Linearizer solved from scratch at each knot (pose, dpose/dq, tensions)."""
+    from tdscr_ctrl.mpc import Linearizer
+    from tdscr_ctrl.trajopt.qp import ExactLinearisation
+
+    u = np.array([[0.5, 0.3, 0.0, 10.0], [1.2, -0.4, 0.0, 12.0], [-0.8, 0.9, 0.0, 14.0]])
+    dirs = np.array([[1, 1], [1, -1], [-1, 1]])
+    p = paper_model.p_nominal
+    ex = ExactLinearisation(paper_model)(u, dirs, p)
+    for k in range(len(u)):
+        lin = Linearizer(paper_model, compile=False)  # a fresh one: a full solve at this reading
+        ref = lin(u[k, :2], dirs[k], p)
+        np.testing.assert_allclose(ex["pose"][k], ref.pose, atol=1e-7)
+        np.testing.assert_allclose(ex["J"][k], ref.J, rtol=1e-4)  # (both at the solved tau, to its tolerance)
+        np.testing.assert_allclose(ex["T"][k], ref.tension_N, rtol=1e-6)

@@ -185,7 +185,7 @@ class ExactLinearisation:
         return ex
 
     def _solve_tau(self, q_m: np.ndarray, s: np.ndarray, p, tau0) -> tuple[np.ndarray, tuple]:
-        ev = self.lin._eval  # noqa: SLF001  (the Linearizer's compiled Function: one C call)
+        ev = self.lin.evaluate  # the Linearizer's compiled Function: one C call
         tau = None if tau0 is None or not np.all(np.isfinite(tau0)) else np.array(tau0, dtype=float)
         for attempt in range(2):
             if tau is None:
