@@ -31,6 +31,7 @@ The public face (:mod:`tdscr_ctrl.api`), ``import tdscr_ctrl as td``::
     td.load_model(path, variant)  td.load_plant(path, seed)  td.fk(model, q1_mm, q2_mm)
     td.solve_ik(model, x_mm=, phi_deg=)  td.plan(model, task_or_targets)
     td.closed_loop(model, plan, plant=, record=, duration_s=)  -> LoopResult
+    td.open_loop(model, plan, plant=)  -> LoopRun (the plan's inputs, no feedback)
     td.simulate(plant, n_poses)  td.calibrate(data, model, out=)  td.predict(model, data)
     td.read_run(path)  td.plot_run(run, png)  td.export_csv(run, csv)
     td.TdscrError and its kinds (DescriptionError, DataError, InputError, SolverError,
@@ -54,8 +55,8 @@ globals().update({n: getattr(_errors_module, n) for n in _errors})
 
 __version__ = "0.1.0"
 
-_API = ("FKResult", "LoopResult", "calibrate", "closed_loop", "export_csv", "fk", "load_model", "load_plant", "plan",
-        "plot_run", "predict", "read_data", "read_run", "simulate", "solve_ik", "write_measured")
+_API = ("FKResult", "LoopResult", "calibrate", "closed_loop", "export_csv", "fk", "load_model", "load_plant",
+        "open_loop", "plan", "plot_run", "predict", "read_data", "read_run", "simulate", "solve_ik", "write_measured")
 __all__ = [*_API, *_errors, "__version__"]
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from .calibration import CalibrationResult, CalibrationSettings, read_data, write_model, write_report
 from .calibration import calibrate as _calibrate
+from .actuator import SafeActuator
 from .calibration.predict import predict_rows
 from .conventions import initial_direction, pose3d_from_planar
 from .data import MeasuredData, write_measured
@@ -35,6 +36,7 @@ from .ik import IK3DResult, IKResult, solve_ik_3d, solve_ik_any_directions
 from .ik import solve_ik as _solve_ik
 from .loop import FollowConfig, FollowResult, LoopRun, follow, mpc_settings_for
 from .model import CatheterModel, build_model
+from .open_loop_run import open_loop as _open_loop
 from .paths import DEFAULT_MODEL, DEFAULT_PLANT, MODELS_DIR, PLANNERS_DIR, PLANTS_DIR, project_file
 from .plant import ExcitationSettings, SimulatedPlant, simulate_excitation
 from .plant import load_plant as _load_plant
@@ -42,6 +44,7 @@ from .recording.inspect import export_csv
 from .recording.plot import plot_run
 from .recording.read import RunData
 from .recording.read import read_run as _read_run
+from .sensor_spec import load_sensor_spec
 from .scoring import SCORED_KINDS, dwell_errors, run_dwell_spans, task_scorer
 from .tasks import load_task
 from .tasks.path import PathTask
@@ -271,7 +274,8 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
                 record: bool = True, duration_s: float | None = None, logs: str | Path = "logs",
                 seed: int | None = None, control_rate_hz: float | None = None, mpc=None, average_s: float = 0.5,
                 progress: Callable[[str], None] | None = None, rig: str | Path | None = None,
-                compile: bool = True, finish: Callable[[FollowResult], dict | None] | None = None) -> LoopResult:
+                compile: bool = True, finish: Callable[[FollowResult], dict | None] | None = None,
+                feedforward_reversals: bool | None = None, sensors=None) -> LoopResult:
     """Follow ``trajectory`` (a Trajectory, or a :func:`plan` result) in closed loop: MPC on
     ``model``, Kalman filter on encoders + camera, safety layer, on ``plant`` (None: the default
     simulated plant; a plant file; or a :func:`load_plant` plant, whose rate is then the loop's).
@@ -284,7 +288,13 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
     ``seed`` replaces the plant file's seed (plant files only). ``rig``: a rig file (rigs/*.toml,
     docs/hardware.md) whose driver runs instead of ``plant`` (e.g. rigs/hil_socket.toml).
     ``finish(follow_result) -> dict``: called when the loop has ended; its task report is
-    written into the recording (``/run/report``, as ``tdscr follow`` does) before it closes."""
+    written into the recording (``/run/report``, as ``tdscr follow`` does) before it closes.
+    ``feedforward_reversals``: while the plan reverses a tendon, send the plan's inputs instead
+    of the QP's (``loop.through_planned_reversal``; a pose's approach past it and back, as
+    planned); None: on for a pose set (as ``tdscr poses``), off otherwise. ``sensors``: what the
+    filter and the supervisor believe about the sensors, a :class:`~tdscr_ctrl.sensor_spec.SensorSpec`
+    or a sensor / plant file (its ``[encoders]``/``[camera]`` tables); None: the plant's or the
+    rig's own (the plant draws its data from its own tables either way)."""
     if isinstance(trajectory, PlanResult):
         task = trajectory.task if task is None else task
         trajectory = trajectory.trajectory
@@ -292,28 +302,58 @@ def closed_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant
         raise InputError(f"closed_loop: give a Trajectory or a plan result, got {type(trajectory).__name__}")
     if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
         raise InputError(f"closed_loop: duration_s must be > 0 s, got {duration_s!r}")
-    if isinstance(plant, SimulatedPlant):
-        if seed is not None:
-            raise InputError("closed_loop: seed is for a plant file; a loaded plant has its seed (load_plant(seed=))")
-        rate = plant.control_rate_hz if control_rate_hz is None else float(control_rate_hz)
-        if abs(rate - plant.control_rate_hz) > 1e-9:
-            raise InputError(f"closed_loop: the plant was loaded for {plant.control_rate_hz:g} Hz, not {rate:g} Hz")
-        plant_path = getattr(plant, "name", "plant")
-    else:
-        rate = DEFAULT_RATE_HZ if control_rate_hz is None else float(control_rate_hz)
-        if not (math.isfinite(rate) and rate > 0):
-            raise InputError(f"closed_loop: control_rate_hz must be > 0, got {rate!r}")
-        plant_path = str(project_file(DEFAULT_PLANT if plant is None else plant, PLANTS_DIR))
-        plant = _load_plant(plant_path, seed=seed, control_rate_hz=rate) if rig is None else None
+    plant, plant_path, rate = _plant_at_rate("closed_loop", plant, seed, control_rate_hz, load=rig is None)
     scorer = task_scorer(task) if isinstance(task, SCORED_KINDS) else None
     static = scorer.static() if scorer else ({"task": {"kind": "pose_set", "name": task.name, "source": task.source}}
                                              if isinstance(task, PoseSet) else None)
+    if feedforward_reversals is None:
+        feedforward_reversals = isinstance(task, PoseSet)
+    if isinstance(sensors, (str, Path)):
+        sensors = load_sensor_spec(project_file(sensors, PLANTS_DIR))
     config = FollowConfig(plant_path=plant_path, control_rate_hz=rate, seed=seed, logs_dir=str(logs),
                           mpc=mpc or mpc_settings_for(task, compile=compile), duration_s=duration_s, record=record,
-                          shape_every=10 if record else 0)
+                          shape_every=10 if record else 0, feedforward_reversals=bool(feedforward_reversals),
+                          sensors=sensors)
     res = follow(task, trajectory, model, config, score=scorer.step if scorer else None, static=static,
                  progress=progress, plant=plant, rig=rig, finish=finish)
     return _result(res, trajectory, task, scorer, average_s)
+
+
+def _plant_at_rate(who: str, plant, seed: int | None, control_rate_hz: float | None, *, load: bool = True):
+    """(the plant, its file or name, the control rate) of a plant argument: a loaded plant (its
+    rate is the loop's), a plant file or None (the default plant), loaded at the rate."""
+    if isinstance(plant, SimulatedPlant):
+        if seed is not None:
+            raise InputError(f"{who}: seed is for a plant file; a loaded plant has its seed (load_plant(seed=))")
+        rate = plant.control_rate_hz if control_rate_hz is None else float(control_rate_hz)
+        if abs(rate - plant.control_rate_hz) > 1e-9:
+            raise InputError(f"{who}: the plant was loaded for {plant.control_rate_hz:g} Hz, not {rate:g} Hz")
+        return plant, getattr(plant, "name", "plant"), rate
+    rate = DEFAULT_RATE_HZ if control_rate_hz is None else float(control_rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise InputError(f"{who}: control_rate_hz must be > 0, got {rate!r}")
+    plant_path = str(project_file(DEFAULT_PLANT if plant is None else plant, PLANTS_DIR))
+    return (_load_plant(plant_path, seed=seed, control_rate_hz=rate) if load else None), plant_path, rate
+
+
+def open_loop(model: CatheterModel, trajectory: Trajectory | PlanResult, plant=None, *, name: str | None = None,
+              record: bool = True, logs: str | Path = "logs", seed: int | None = None,
+              control_rate_hz: float | None = None, finish: Callable[[LoopRun], dict | None] | None = None) -> LoopRun:
+    """Send ``trajectory``'s inputs (a Trajectory or a :func:`plan` result) to ``plant`` (as in
+    :func:`closed_loop`) through the safety layer, without feedback: the paper's open-loop rows
+    of Table I (``tdscr poses``). ``model``: the safety layer's (its description's limits; the
+    trajectory may come from another variant's IK). The run (:class:`~tdscr_ctrl.loop.LoopRun`)
+    holds ``t_s``, ``phase``, ``truth_world`` (the true tip, world plane) and ``truth_rot_ins``;
+    ``record`` writes ``logs/<UTC>_<name>.rrd`` (``name``: the trajectory's by default), and
+    ``finish(run) -> dict`` (a task report) into it."""
+    if isinstance(trajectory, PlanResult):
+        trajectory = trajectory.trajectory
+    if not isinstance(trajectory, Trajectory):
+        raise InputError(f"open_loop: give a Trajectory or a plan result, got {type(trajectory).__name__}")
+    plant, _, rate = _plant_at_rate("open_loop", plant, seed, control_rate_hz)
+    safe = SafeActuator(plant.actuator, model.desc, model=model)
+    return _open_loop(safe, plant, trajectory, rate, name or trajectory.name, str(logs), model.desc, finish=finish,
+                      record=record)
 
 
 def _result(res: FollowResult, traj: Trajectory, task, scorer, average_s: float) -> LoopResult:
@@ -415,6 +455,6 @@ def read_run(path: str | Path) -> RunData:
 
 
 __all__ = [
-    "FKResult", "LoopResult", "calibrate", "closed_loop", "export_csv", "fk", "load_model", "load_plant", "plan",
-    "plot_run", "predict", "read_data", "read_run", "simulate", "solve_ik", "write_measured",
+    "FKResult", "LoopResult", "calibrate", "closed_loop", "export_csv", "fk", "load_model", "load_plant", "open_loop",
+    "plan", "plot_run", "predict", "read_data", "read_run", "simulate", "solve_ik", "write_measured",
 ]

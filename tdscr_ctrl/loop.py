@@ -400,8 +400,8 @@ class FollowConfig:
             raise InputError(f"the plant's seed must be a whole number >= 0, got {s!r}")
 
 
-class _NotRecorded:
-    """Stands in for the RunRecorder of a run that is not recorded (FollowConfig.record = False)."""
+class NotRecorded:
+    """Stands in for the RunRecorder of a run that is not recorded (FollowConfig.record = False, open_loop)."""
 
     path = ""
 
@@ -415,6 +415,9 @@ class _NotRecorded:
         return None
 
     def log_report(self, *args, **kwargs) -> None:
+        return None
+
+    def log_step(self, *args, **kwargs) -> None:
         return None
 
 
@@ -505,7 +508,7 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
                                  session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
     with stop_on_signals() as stop, \
-            (RunRecorder(getattr(task, "name", "run"), config.logs_dir) if config.record else _NotRecorded()) as rec:
+            (RunRecorder(getattr(task, "name", "run"), config.logs_dir) if config.record else NotRecorded()) as rec:
         st = dict(static or {})
         rec.log_static(
             model.desc, task=st.pop("task", None), filter_settings=fs.to_dict(),

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import tdscr_ctrl as td
+from tdscr_ctrl.trajopt import dwell_spans
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -185,6 +186,37 @@ def test_closed_loop_without_recording_writes_nothing_and_scores_the_dwell(elsew
     assert res.pose_position_error_mm.shape == (1,) and res.pose_heading_error_deg.shape == (1,)
     assert res.pose_position_error_mm[0] < 0.5 and res.pose_heading_error_deg[0] < 2.0
     assert any(line.startswith("poses: 1 of 1") for line in res.lines())
+
+
+def test_closed_loop_follows_a_pose_plan_through_its_reversals_by_default(model):
+    """(40 mm, -45 deg) is reached with q2 pulled, past its IK input and back (the plan's approach):
+    a pose plan is followed on the plan's inputs through that reversal unless told otherwise."""
+    p = td.plan(model, [(40.0, -45.0)], settle_s=0.5)
+    assert any(ph.endswith("move back") for ph in p.trajectory.phase)
+    runs = {ff: td.closed_loop(model, p, record=False, seed=1, control_rate_hz=50.0, feedforward_reversals=ff,
+                               duration_s=3.4)  # past the reversal at 3.26 s, before the dwell
+            for ff in (None, False)}
+    assert runs[None].follow.mpc_counts.get("feedforward", 0) > 0
+    assert runs[False].follow.mpc_counts.get("feedforward", 0) == 0
+    assert runs[None].steps == runs[False].steps
+
+
+def test_open_loop_sends_the_plan_without_feedback(elsewhere, model):
+    p = td.plan(model, [(15.0, 20.0)], settle_s=1.0)
+    run = td.open_loop(model, p, record=False, seed=1, control_rate_hz=100.0, logs="runs")
+    assert run.recording == "" and not (elsewhere / "runs").exists()
+    tr = p.trajectory
+    assert len(run.t_s) == int(np.floor(tr.duration_s * 100.0 + 1e-9)) + 1
+    assert list(run.phase) == [tr.phase_at(t) for t in run.t_s]
+    (a, b), = dwell_spans(tr)
+    end = (run.t_s >= b - 0.3) & (run.t_s < b)
+    x_end = run.truth_world[end, 0].mean()  # the true tip at the dwell's end: near the pose, not at it (no feedback)
+    assert 0.0 < abs(x_end - 15.0) < 3.0
+    rec = td.open_loop(model, p, plant=td.load_plant(seed=1, control_rate_hz=100.0), logs="runs", name="ol")
+    assert Path(rec.recording).name.endswith("_ol.rrd") and len(td.read_run(rec.recording)) == len(rec.t_s)
+    np.testing.assert_allclose(rec.truth_world, run.truth_world)  # same seed, same plant: the same run
+    with pytest.raises(td.InputError, match="Trajectory"):
+        td.open_loop(model, "trajectory.csv")
 
 
 @pytest.mark.parametrize("kwargs, match", [

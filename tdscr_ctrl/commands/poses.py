@@ -7,10 +7,7 @@ import time
 
 import numpy as np
 
-from ..open_loop import open_loop
 from ..scoring import dwell_errors
-from ..tasks.pose_set import fixed_axially
-from ..trajopt import pose_trajectory
 
 DESCRIPTION = (
     "The paper's pose control experiment (sec. V-B, Table I) on a simulated plant: for every pose of "
@@ -45,19 +42,13 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..actuator import SafeActuator
+    from .. import api as td
     from ..description import load_description
-    from ..ik import solve_ik_any_directions
-    from ..loop import FollowConfig, follow
-    from ..model import build_model
-    from ..mpc import MPCSettings
-    from ..plant import load_plant
+    from ..errors import InputError
     from ..plant.config import load_plant_config
     from ..tasks import load_task
-    from ..tasks.pose_set import PoseSet
-    from ..errors import InputError
-    from ..trajopt import TrajoptSettings
-
+    from ..tasks.pose_set import PoseSet, fixed_axially
+    from ..trajopt import dwell_spans
     from ..verdict import alarms_of, phases_of, pose_report, task_targets
     from ._options import model_path, plant_path
     from ._progress import Progress
@@ -72,14 +63,15 @@ def run(args) -> int:
         raise InputError(f"{args.task}: tdscr poses takes a pose_set task, this one is {type(task).__name__}")
     desc = fixed_axially(load_description(args.model))
     load_plant_config(args.plant)  # a bad plant file is refused before the IK and the runs
-    st = TrajoptSettings()
     poses = task.as_array()
     t_all = time.perf_counter()
     out = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     out(f"tdscr poses {args.task}: {len(poses)} poses; plant {args.plant}; catheter fixed axially (ins = 0)")
-    improved = build_model(desc, "improved")
+    improved = td.load_model(desc, "improved")
     with say.working(f"IK of the {len(poses)} poses (improved model, any tendon directions)"):
-        ik_improved = [solve_ik_any_directions(improved, float(x), float(phi)) for x, phi in poses]  # reach
+        reach = np.array([td.solve_ik(improved, x_mm=float(x), phi_deg=float(phi), allow_unreachable=True).reachable
+                          for x, phi in poses])
+        plan_improved = td.plan(improved, task, settle_s=args.settle)  # its IK again, the moves and dwells
     rows = {}
     reports = {}
     legs = (["pcc", "simplified", "improved"] if args.only != "closed" else []) + \
@@ -103,47 +95,35 @@ def run(args) -> int:
         reports[name] = r
         return r.to_dict()
 
-    def score(run, dwells, targets):
-        return dwell_errors(run.t_s, run.truth_world, dwells, targets, args.average)
+    def score(run, plan):  # the mean true tip over the end of each planned dwell vs the pose asked for
+        return dwell_errors(run.t_s, run.truth_world, dwell_spans(plan.trajectory), poses, args.average)
 
     if args.only != "closed":
-        for variant in ("pcc", "simplified", "improved"):
+        for variant in ("pcc", "simplified", "improved"):  # each variant's IK, sent without feedback
             name = f"open loop, {variant}"
             t_leg = time.perf_counter()
             with leg(len(leg_wall), f"{name} (model, IK of the poses, the run)"):
-                model = build_model(desc, variant)
-                targets = []
-                for x, phi in poses:
-                    r = solve_ik_any_directions(model, float(x), float(phi))
-                    targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]),
-                                    np.array([r.x_mm, r.y_mm, r.phi_deg]), r.dirs))
-                traj, dwells = pose_trajectory(model, targets, args.settle, st)
-                plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
-                safe = SafeActuator(plant.actuator, desc, model=improved)
-                run = open_loop(safe, plant, traj, args.rate_hz, f"pose_grid_open_{variant}", args.logs, desc,
-                                finish=lambda r, n=name, d=dwells: report_of(n, r, *score(r, d, poses), targets=False))
+                plan = plan_improved if variant == "improved" else td.plan(td.load_model(desc, variant), task,
+                                                                           settle_s=args.settle)
+                run = td.open_loop(improved, plan, plant=args.plant, seed=args.seed, control_rate_hz=args.rate_hz,
+                                   name=f"pose_grid_open_{variant}", logs=args.logs,
+                                   finish=lambda r, n=name, p=plan: report_of(n, r, *score(r, p), targets=False))
             leg_wall.append(time.perf_counter() - t_leg)
-            ex, ep = score(run, dwells, poses)
+            ex, ep = score(run, plan)
             rows[name] = (ex, ep, run.recording)
             out(f"  open loop {variant:<10}: position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
                 f"({run.recording})")
     if args.only != "open":
-        targets = []
-        for (x, phi), r in zip(poses, ik_improved):
-            targets.append((np.array([r.q_mm[0], r.q_mm[1], 0.0, 0.0]), np.array([float(x), r.y_mm, float(phi)]),
-                            r.dirs))
-        traj, dwells = pose_trajectory(improved, targets, args.settle, st)
-        mpc = MPCSettings(weight_axial=0.0, weight_heading=0.1, compile=not args.no_compile)
-        # axially fixed: x and phi are the pose
-        cfg = FollowConfig(plant_path=args.plant, control_rate_hz=args.rate_hz, seed=args.seed, logs_dir=args.logs,
-                           mpc=mpc, feedforward_reversals=True)  # an approach past a pose and back, as planned
+        plan = plan_improved
         name = "closed loop (MPC + filter), improved"
-        with leg(len(leg_wall), f"{name} ({traj.duration_s:.0f} s simulated)"):
-            res = follow(task, traj, improved, cfg, static={"task": {"kind": "pose_set", "name": task.name,
-                                                                     "source": task.source}},
-                         progress=say, finish=lambda r: report_of(name, r.run, *score(r.run, dwells, poses),
-                                                                  targets=True, alarms=alarms_of(r.run)))
-        ex, ep = score(res.run, dwells, poses)
+        with leg(len(leg_wall), f"{name} ({plan.trajectory.duration_s:.0f} s simulated)"):
+            # axially fixed, a pose is x and phi; the plan's approach past a pose and back is followed as planned
+            res = td.closed_loop(improved, plan, plant=args.plant, task=task, logs=args.logs, seed=args.seed,
+                                 control_rate_hz=args.rate_hz, compile=not args.no_compile, progress=say,
+                                 feedforward_reversals=True,
+                                 finish=lambda r: report_of(name, r.run, *score(r.run, plan), targets=True,
+                                                            alarms=alarms_of(r.run))).follow
+        ex, ep = score(res.run, plan)
         rows[name] = (ex, ep, res.recording)
         out(f"  closed loop          : position MAE {ex.mean():.3f} mm, orientation MAE {ep.mean():.3f} deg "
             f"({res.recording})")
@@ -160,7 +140,6 @@ def run(args) -> int:
         ptxt = f"{paper[0]:.2f} mm / {paper[1]:.2f} deg" if paper else "target: " + ", ".join(
             f"{k} {v}" for k, v in task_targets("pose_set", task.source).items())
         out(f"  {name:<40} {ex.mean():>10.3f} {ex.max():>7.3f} {ep.mean():>12.3f} {ep.max():>7.3f}   {ptxt}")
-    reach = np.array([r.reachable for r in ik_improved])
     if not reach.all():
         bad = ", ".join(f"(x = {x:g} mm, phi = {ph:g} deg)" for x, ph in poses[~reach])
         out(f"  beyond the model's reach (bending/tendon limits): {bad}; on the {int(reach.sum())} reachable poses:")

@@ -9,21 +9,23 @@ from __future__ import annotations
 import math
 import time
 
-from .loop import LoopRun, world_from_base
+from .loop import LoopRun, NotRecorded, world_from_base
 from .recording.sink import RunRecorder
 from .signals import Setpoint, StepRecord
 
 
-def open_loop(safe, plant, traj, rate_hz: float, name: str, logs_dir: str, desc, finish=None) -> LoopRun:
+def open_loop(safe, plant, traj, rate_hz: float, name: str, logs_dir: str, desc, finish=None,
+              record: bool = True) -> LoopRun:
     """Send ``traj``'s inputs through ``safe`` (a SafeActuator in front of ``plant``) at ``rate_hz``
     for its duration; record to ``logs_dir`` (``desc`` as the run's description). The returned run
     holds ``t_s``, ``phase``, ``truth_world`` and ``truth_rot_ins`` (the other arrays stay empty).
-    ``finish(run) -> dict`` (a tdscr_ctrl.verdict task report) is written into the recording at the end."""
+    ``finish(run) -> dict`` (a tdscr_ctrl.verdict task report) is written into the recording at the end;
+    ``record=False`` writes nothing (``run.recording`` is "")."""
     dt = 1.0 / rate_hz
     n = int(math.floor(traj.duration_s / dt)) + 1
     run = LoopRun()
     wall = time.perf_counter()
-    with RunRecorder(name, logs_dir) as rec:
+    with (RunRecorder(name, logs_dir) if record else NotRecorded()) as rec:
         rec.log_static(desc, task={"kind": "pose_set", "open_loop": True, "name": name},
                        plant={"name": plant.name, "seed": plant.seed})
         t0 = plant.t_s
@@ -47,7 +49,7 @@ def open_loop(safe, plant, traj, rate_hz: float, name: str, logs_dir: str, desc,
         run.recording = str(rec.path)
         if finish is not None:
             report = finish(run)
-            if report is not None:
+            if report is not None and record:
                 rec.log_report(report)
     run.wall_s = time.perf_counter() - wall
     return run.freeze()
