@@ -147,6 +147,14 @@ class SafeActuator:
     angle of a setpoint. After every ``send`` (and every watchdog hold) ``last_report``
     says what happened; ``reports`` keeps the last notable ones, ``summary()`` counts all.
     ``encoder_fault`` names what is wrong with the last reading ("" when plausible).
+
+    A forward jump of the backend's clock is refused (the catheter holds for that setpoint):
+    in simulated time, a clock more than ``clock_jump_periods`` periods (at least
+    ``max_step_s``) ahead of the time the loop last waited for; for a backend in wall-clock
+    time (one with a ``host_clock``, e.g. ``time.monotonic``: rig.monitor.TimedBackend of a
+    real-time rig), a clock that advanced more than ``max_step_s`` beyond the host clock since
+    its last reading. (A late real-time loop re-bases its schedule: the backend's clock then
+    runs ahead of the times the loop waited for, legitimately.)
     """
 
     def __init__(
@@ -221,6 +229,8 @@ class SafeActuator:
         self._t_clock = t  # the latest valid time the clock gave
         self._t_wait: float | None = None  # the time the loop last waited for (its schedule)
         self._period_s: float | None = None  # the schedule's step
+        self._host_clock = getattr(backend, "host_clock", None)  # wall-clock backends: checked against it
+        self._h_clock = None if self._host_clock is None else float(self._host_clock())  # host time at _t_clock
         self._enc_ok = enc.as_array()  # the last plausible encoder reading and its time
         self._t_enc_ok = t
         self.encoder_fault = ""
@@ -328,6 +338,14 @@ class SafeActuator:
             return None, f"clock: the actuator's clock reads {t}"
         if t < self._t_clock:
             return None, f"clock: the actuator's clock went back by {self._t_clock - t:.6g} s"
+        if self._host_clock is not None:  # wall-clock time: the host's monotonic clock is the judge
+            h = float(self._host_clock())
+            ahead = (t - self._t_clock) - (h - self._h_clock)
+            self._t_clock, self._h_clock = t, h  # (a jump is refused once, then followed)
+            if ahead > self.settings.max_step_s:
+                return None, (f"clock: the actuator's clock ran {ahead:.6g} s ahead of the host's monotonic "
+                              f"clock since its last reading")
+            return t, ""
         if self._t_wait is not None and self._period_s is not None:
             tol = max(self.settings.clock_jump_periods * self._period_s, self.settings.max_step_s)
             if t > self._t_wait + tol:

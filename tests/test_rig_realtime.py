@@ -371,3 +371,83 @@ def test_a_flapping_device_fault_is_one_alarm_episode():
     onsets = [k for k, a in t.alarms if a.startswith("device fault: heartbeat")]
     assert onsets == [10, 200, 320]  # 15: same episode as 10; 220: within 1 s of 203, alarmed once it lasts 1 s
     assert [k for k, a in t.alarms if "cleared" in a] == [13, 203, 350]
+
+
+# ---- the safety layer's forward-clock check on a real-time rig ----------------------------------
+class _WallBackend:
+    """A backend on a settable clock (``t``) with a settable host monotonic clock (``host``):
+    the drives hold still; ``host_clock`` is present only when ``wall`` (a real-time rig)."""
+
+    def __init__(self, description, wall: bool):
+        from tdscr_ctrl.signals import EncoderState
+
+        self.description, self.t, self.host, self.sent = description, 0.0, 100.0, []
+        self._enc = lambda: EncoderState(self.t, (0.0, 0.0), 0.0, 0.0)
+        if wall:
+            self.host_clock = lambda: self.host
+
+    def send(self, sp):
+        self.sent.append(sp)
+
+    def read(self):
+        return self._enc()
+
+    def now(self):
+        return self.t
+
+    def wait_until(self, t_s):
+        pass  # the test moves the clocks itself
+
+
+def _late_loop_refusals(desc, wall: bool) -> tuple[list[str], list[str]]:
+    """A loop at 250 Hz whose step takes 0.3 s (the clock runs on past its schedule, with the host's),
+    then a backend clock that jumps 0.5 s while the host's advances 4 ms: the refusals of each part."""
+    from tdscr_ctrl.actuator import SafeActuator, SafetySettings
+    from tdscr_ctrl.signals import Setpoint
+
+    b = _WallBackend(desc, wall)
+    safe = SafeActuator(b, desc, settings=SafetySettings(model_checks=False, watchdog_timeout_s=10.0))
+    sp = Setpoint((0.0, 0.0), 0.0, 0.0)
+    late, jump = [], []
+    for k in range(1, 4):  # on schedule
+        b.t += 0.004
+        b.host += 0.004
+        safe.wait_until(0.004 * k)
+        safe.send(sp)
+    for _ in range(3):  # each step 0.3 s late: the schedule the loop waits for lags the clock
+        b.t += 0.3
+        b.host += 0.3
+        safe.wait_until(safe._t_wait + 0.004)  # noqa: SLF001  (what the loop's re-based schedule asks)
+        safe.read()
+        safe.send(sp)
+        late.append(safe.last_report.refused)
+    b.t += 0.5  # the backend's clock jumps
+    b.host += 0.004
+    safe.send(sp)
+    jump.append(safe.last_report.refused)
+    b.t += 0.004
+    b.host += 0.004
+    safe.send(sp)  # and is followed from there
+    jump.append(safe.last_report.refused)
+    return late, jump
+
+
+def test_a_late_real_time_loop_is_not_a_clock_jump_but_a_jump_against_the_host_clock_is(paper_desc):
+    late, jump = _late_loop_refusals(paper_desc, wall=True)
+    assert late == ["", "", ""]  # the clock ran ahead of the schedule with the host's: no refusal
+    assert jump[0].startswith("clock:") and "host's monotonic clock" in jump[0]
+    assert jump[1] == ""  # refused once, then followed
+    # without a host clock (simulated time) the schedule is the judge: the same late loop is refused
+    late_sim, _ = _late_loop_refusals(paper_desc, wall=False)
+    assert all(r.startswith("clock:") for r in late_sim)
+
+
+def test_a_real_time_rig_gives_the_safety_layer_the_host_clock(paper_desc):
+    import time as _time
+
+    from tdscr_ctrl.rig.session import RigSession
+
+    rt = RigSession.open(virtual_rig(), control_rate_hz=100.0, description=paper_desc, seed=SEED)
+    assert rt.backend.host_clock is _time.monotonic
+    sim = RigSession.open(ROOT / "rigs" / "simulated.toml", control_rate_hz=100.0, description=paper_desc, seed=SEED)
+    assert sim.backend.host_clock is None

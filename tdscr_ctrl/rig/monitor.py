@@ -300,12 +300,15 @@ class StepMonitor:
 
 class TimedBackend:
     """An Actuator in front of a backend that splits the loop's ``send`` stage: the time up
-    to the backend's ``send`` is the safety layer's (``safety``), the rest the driver's."""
+    to the backend's ``send`` is the safety layer's (``safety``), the rest the driver's.
+    ``host_clock`` (a real-time rig: ``time.monotonic``) is the clock the safety layer checks
+    the backend's against (actuator.SafeActuator: a forward jump is refused)."""
 
-    def __init__(self, backend, monitor: StepMonitor, gate=None):
+    def __init__(self, backend, monitor: StepMonitor, gate=None, host_clock=None):
         self.backend = backend
         self.monitor = monitor
         self.gate = gate  # a rig.idle.IdleGate: helper threads work while the loop waits for its next period
+        self.host_clock = host_clock
         self.description = getattr(backend, "description", None)
 
     def send(self, setpoint) -> None:

@@ -7,6 +7,7 @@ simulated and wall-clock time (rig/monitor.py says how it is paced and accounted
 from __future__ import annotations
 
 import sys
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -37,7 +38,7 @@ class RigSession:
         mon = StepMonitor(1.0 / float(control_rate_hz), drv.actuator.now, realtime=cfg.realtime,
                           miss_streak_hold=d.miss_streak_hold, health=drv.health, alarms_source=drv.alarms,
                           fault_abort_s=d.fault_abort_s)
-        return cls(cfg, drv, mon, TimedBackend(drv.actuator, mon))
+        return cls(cfg, drv, mon, TimedBackend(drv.actuator, mon, host_clock=time.monotonic if cfg.realtime else None))
 
     # ---- what follow needs ------------------------------------------------------------------
     @property
