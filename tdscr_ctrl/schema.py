@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
-from .errors import DescriptionError
+from .errors import DescriptionError, TdscrError
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,13 @@ def whole(path, key: str, v: Any, rng: Range | None = None) -> int:
     return v
 
 
+def flag(path, key: str, v: Any) -> bool:
+    """A TOML boolean (``true`` / ``false``)."""
+    if not isinstance(v, bool):
+        raise DescriptionError(path, key, f"must be true or false, got {v!r}")
+    return v
+
+
 def text(path, key: str, v: Any, choices: Iterable[str] | None = None) -> str:
     """A string, one of ``choices`` when given."""
     if not isinstance(v, str):
@@ -128,11 +135,33 @@ def tables(path, v: Any, key: str) -> list[Mapping[str, Any]]:
     return list(v)
 
 
-def keys(path, data: Any, required: Iterable[str] = (), optional: Iterable[str] = (), where: str = "") -> None:
-    """Refuse an unknown key, then a missing one (``where``: the dotted prefix, e.g. ``"segment[1]."``)."""
+def keys(path, data: Any, required: Iterable[str] = (), optional: Iterable[str] = (), where: str = "",
+         what: str = "") -> None:
+    """Refuse an unknown key, then a missing one (``where``: the dotted prefix, e.g. ``"segment[1]."``;
+    ``what``: the kind of table, said in the refusal of an unknown key, e.g. ``"a solver fault"``)."""
     data = table(path, data, where.rstrip("."))
     required, allowed = set(required), set(required) | set(optional)
     for k in sorted(set(data) - allowed):
-        raise DescriptionError(path, f"{where}{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        raise DescriptionError(path, f"{where}{k}", f"unknown key{f' for {what}' if what else ''} "
+                                                   f"(allowed: {', '.join(sorted(allowed))})")
     for k in sorted(required - set(data)):
         raise DescriptionError(path, f"{where}{k}", "missing")
+
+
+def settings(path, data: Any, cls, ranges: Mapping[str, Range | None], where: str):
+    """A settings dataclass (``cls()``: every field has a default) from a table of some of its fields:
+    an unknown key is refused, each value must be of the kind of its field's default (true/false, a
+    whole number, a number) and inside ``ranges[field]``; the dataclass's own checks are refused as
+    one line naming the table. ``where``: the table's dotted prefix, e.g. ``"safety."``."""
+    defaults = {f.name: getattr(cls(), f.name) for f in fields(cls)}
+    keys(path, data, (), defaults, where)
+    values: dict[str, Any] = {}
+    for k, v in data.items():
+        kind = flag if isinstance(defaults[k], bool) else whole if isinstance(defaults[k], int) else number
+        values[k] = kind(path, f"{where}{k}", v) if kind is flag else kind(path, f"{where}{k}", v, ranges.get(k))
+    try:
+        return cls(**values)
+    except DescriptionError as exc:
+        raise DescriptionError(path, exc.key, exc.problem) from None
+    except TdscrError as exc:  # the dataclass's own checks: one line, this file
+        raise DescriptionError(path, where.rstrip("."), str(exc)) from None

@@ -50,6 +50,19 @@ def _sub(pattern: str, repl: str, count: int = 1):
     return mutate
 
 
+def _append(block: str, top: bool = False):
+    """A mutation adding TOML ``block`` at the end of the file (``top``: before its first table)."""
+
+    def mutate(text: str) -> bytes:
+        if not top:
+            return (text.rstrip("\n") + "\n\n" + block).encode()
+        m = re.search(r"^\[", text, flags=re.M)
+        i = m.start() if m else len(text)
+        return (text[:i] + block + text[i:]).encode()
+
+    return mutate
+
+
 COMMON = {  # mutations any text file can take: (mutation, what the message must say)
     "empty": (lambda t: b"", None),
     "truncated": (lambda t: t.encode()[: len(t.encode()) * 2 // 5], None),
@@ -88,6 +101,44 @@ PLANT_BAD = {
     "huge_noise": (_sub(r"^noise_xy_mm = .*$", "noise_xy_mm = 1e308"), "camera.noise_xy_mm", ""),
     "negative_rate": (_sub(r"^rate_hz = .*$", "rate_hz = -30.0"), "camera.rate_hz", ""),
     "prob_above_one": (_sub(r"^dropout_prob = .*$", "dropout_prob = 2.0"), "camera.dropout_prob", ""),
+    # [[fault]] tables (plant/faults.py)
+    "fault_unknown_kind": (_append('[[fault]]\nkind = "meteor"\n'), r"fault\[1\].kind", "one of"),
+    "fault_missing_mode": (_append('[[fault]]\nkind = "solver"\n'), r"fault\[1\].mode", "missing"),
+    "fault_unknown_key": (_append('[[fault]]\nkind = "camera_loss"\nsize_mm = 1.0\n'), r"fault\[1\].size_mm",
+                          "unknown key for a camera_loss fault"),
+    "fault_nan_start": (_append('[[fault]]\nkind = "camera_loss"\nstart_s = nan\n'), r"fault\[1\].start_s", "finite"),
+    "fault_huge_offset": (_append('[[fault]]\nkind = "camera_time_offset"\noffset_s = 1e308\n'),
+                          r"fault\[1\].offset_s", "time-stamp"),
+    "fault_probability": (_append('[[fault]]\nkind = "encoder_glitch"\nprobability = 1.5\n'),
+                          r"fault\[1\].probability", "probability"),
+    "fault_not_tables": (_append('fault = 3\n', top=True), "fault", r"\[\[fault\]\]"),
+    # [[unmodelled]] tables (plant/unmodelled.py)
+    "unmodelled_unknown": (_append('[[unmodelled]]\nname = "wobble"\n'), r"unmodelled\[1\].name", "unknown"),
+    "unmodelled_segment": (_append('[[unmodelled]]\nname = "sheath_hysteresis"\nsegment = 3\nlag_mm = 0.01\n'
+                                   'length_mm = 0.1\n'), r"unmodelled\[1\].segment", "segment"),
+    "unmodelled_missing": (_append('[[unmodelled]]\nname = "transmission_error"\nsegment = 1\namplitude_mm = 0.01\n'),
+                           r"unmodelled\[1\].period_mm", "missing"),
+    "unmodelled_negative_lag": (_append('[[unmodelled]]\nname = "sheath_hysteresis"\nsegment = 1\nlag_mm = -0.01\n'
+                                        'length_mm = 0.1\n'), r"unmodelled\[1\].lag_mm", "negative"),
+    "unmodelled_huge_radius": (_append('[[unmodelled]]\nname = "lens_distortion"\nk1 = 0.01\nradius_mm = 1e308\n'),
+                               r"unmodelled\[1\].radius_mm", "radius"),
+    "unmodelled_fish_eye": (_append('[[unmodelled]]\nname = "lens_distortion"\nk1 = 5.0\nradius_mm = 40.0\n'),
+                            r"unmodelled\[1\].k1", "fish-eye"),
+}
+RIG_BAD = {  # rig files (rig/config.py)
+    "unknown_driver": (_sub(r"^driver = .*$", 'driver = "no.such.module:open"'), "driver", ""),
+    "bad_driver": (_sub(r"^driver = .*$", 'driver = "not a factory"'), "driver", "package.module:factory"),
+    "missing_driver": (_sub(r"^driver = .*\n", ""), "driver", "missing"),
+    "unknown_key": (_sub(r"^realtime = .*$", "realtime = false\nrealtme = true"), "realtme", "unknown"),
+    "realtime_not_bool": (_sub(r"^realtime = .*$", "realtime = 1"), "realtime", "true or false"),
+    "safety_unknown": (_append("[safety]\nwatchdog_s = 0.1\n"), "safety.watchdog_s", "unknown"),
+    "safety_zero": (_append("[safety]\nwatchdog_timeout_s = 0.0\n"), "safety.watchdog_timeout_s", "within"),
+    "safety_not_bool": (_append("[safety]\nmodel_checks = 1\n"), "safety.model_checks", "true or false"),
+    "deadline_zero": (_append("[deadline]\nmiss_streak_hold = 0\n"), "deadline.miss_streak_hold", "within"),
+    "deadline_fraction": (_append("[deadline]\nrecord_queue_steps = 2.5\n"), "deadline.record_queue_steps", "whole"),
+    "deadline_inf": (_append("[deadline]\nfault_abort_s = inf\n"), "deadline.fault_abort_s", "finite"),
+    "sensors_unknown": (_append("[sensors.gps]\nrate_hz = 1.0\n"), "sensors.gps", "unknown"),
+    "sensors_negative_rate": (_append("[sensors.camera]\nrate_hz = -30.0\n"), "sensors.camera.rate_hz", ""),
 }
 TASK_BAD = {  # the paper path
     "nan": (_sub(r"^speed_mm_s = .*$", "speed_mm_s = nan"), "speed_mm_s", "finite"),
@@ -291,7 +342,7 @@ def _file_cases() -> list[Case]:
     add("rrd", RRD_VERBS, None, RRD_BAD, ".rrd")
     add("rrd", {"view": ["view", "{bad}"]}, None, VIEW_BAD, ".rrd")
     add("rig", {"follow": ["follow", str(PATH_TASK), "--rig", "{bad}", "--logs", "{out}/logs", *SHORT_FOLLOW]}, RIG,
-        {"unknown_driver": (_sub(r"^driver = .*$", 'driver = "no.such.module:open"'), "driver", "")}, ".toml")
+        RIG_BAD, ".toml")
     return cases
 
 

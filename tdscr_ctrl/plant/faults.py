@@ -41,7 +41,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .. import schema
 from ..errors import DescriptionError
+from ..schema import PROBABILITY, Range
 from ..signals import CameraSample, EncoderState
 
 #: per kind: the keys it takes beyond kind/start_s/duration_s, with their defaults
@@ -53,6 +55,16 @@ FAULT_KEYS: dict[str, dict[str, Any]] = {
     "actuator_clock": {"mode": None, "back_s": 0.5, "forward_s": 0.5},
 }
 MODES = {"solver": ("fail", "nan", "wild"), "actuator_clock": ("nan", "backwards", "forward")}
+#: physical ranges of the numbers of a [[fault]] (file units; tdscr_ctrl.schema)
+FAULT_RANGES = {
+    "start_s": Range(0.0, 1e6, "a time on the plant's clock from the run's start, within 1e6 s"),
+    "duration_s": Range(0.0, 1e6, "the fault's window (omitted: to the end of the run)", low_open=True),
+    "offset_s": Range(-10.0, 10.0, "a camera time-stamp error, within 10 s either way"),
+    "probability": PROBABILITY,
+    "size_mm": Range(0.0, 100.0, "an encoder glitch, within a drive's stroke", low_open=True),
+    "back_s": Range(0.0, 1e3, "a clock jump back, within 1000 s", low_open=True),
+    "forward_s": Range(0.0, 1e3, "a clock jump forward, within 1000 s", low_open=True),
+}
 WILD_MM = 30.0  #: scale of a wild solver answer (mm / deg per input)
 
 
@@ -74,53 +86,29 @@ class Fault:
 
 
 def parse_faults(raw, path: str) -> tuple[Fault, ...]:
-    """``[[fault]]`` tables of a plant file -> :class:`Fault` s (DescriptionError names the bad key)."""
+    """``[[fault]]`` tables of a plant file -> :class:`Fault` s (DescriptionError names the bad key;
+    tdscr_ctrl/schema.py: kinds and physical ranges)."""
     if raw is None:
         return ()
-    if not isinstance(raw, list):
-        raise DescriptionError(path, "fault", "must be [[fault]] tables")
     out = []
-    for i, t in enumerate(raw, 1):
+    for i, t in enumerate(schema.tables(path, raw, "fault"), 1):
         where = f"fault[{i}]"
-        if not isinstance(t, Mapping):
-            raise DescriptionError(path, where, "must be a table")
-        kind = t.get("kind")
-        if kind not in FAULT_KEYS:
-            raise DescriptionError(path, f"{where}.kind", f"must be one of {', '.join(FAULT_KEYS)}, got {kind!r}")
-        allowed = {"kind", "start_s", "duration_s", *FAULT_KEYS[kind]}
-        for k in sorted(set(t) - allowed):
-            raise DescriptionError(path, f"{where}.{k}", f"unknown key for a {kind} fault (allowed: {', '.join(sorted(allowed))})")
-
-        def num(key, default, *, lo=-math.inf, positive=False):
-            v = t.get(key, default)
-            if v is None:
-                raise DescriptionError(path, f"{where}.{key}", "missing")
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < lo or (positive and v <= 0):
-                raise DescriptionError(path, f"{where}.{key}", f"must be a number{' > 0' if positive else ''}"
-                                       f"{f' >= {lo:g}' if lo > -math.inf else ''}, got {v!r}")
-            return float(v)
-
-        start = num("start_s", 0.0, lo=0.0)
-        duration = num("duration_s", math.inf, positive=True)
-        settings: dict[str, Any] = {}
-        for key, default in FAULT_KEYS[kind].items():
-            if key == "mode":
-                mode = t.get("mode")
-                if mode not in MODES[kind]:
-                    raise DescriptionError(path, f"{where}.mode", f"must be one of {', '.join(MODES[kind])}, got {mode!r}")
-                settings["mode"] = mode
-            elif key == "probability":
-                p = num(key, default, lo=0.0)
-                if p > 1.0:
-                    raise DescriptionError(path, f"{where}.probability", f"must be in [0, 1], got {p!r}")
-                settings[key] = p
-            elif key == "offset_s":
-                settings[key] = num(key, default)
-                if not math.isfinite(settings[key]):
-                    raise DescriptionError(path, f"{where}.offset_s", f"must be finite, got {settings[key]!r}")
+        if "kind" not in t:
+            raise DescriptionError(path, f"{where}.kind", f"missing (one of {', '.join(FAULT_KEYS)})")
+        kind = schema.text(path, f"{where}.kind", t["kind"], FAULT_KEYS)
+        schema.keys(path, t, ("kind",), ("start_s", "duration_s", *FAULT_KEYS[kind]), f"{where}.", f"a {kind} fault")
+        values: dict[str, Any] = {}
+        for key, default in {"start_s": 0.0, "duration_s": math.inf, **FAULT_KEYS[kind]}.items():
+            if key not in t:
+                if default is None:
+                    raise DescriptionError(path, f"{where}.{key}", f"missing (a {kind} fault needs it)")
+                values[key] = default
+            elif key == "mode":
+                values[key] = schema.text(path, f"{where}.mode", t[key], MODES[kind])
             else:
-                settings[key] = num(key, default, positive=True)
-        out.append(Fault(kind, start, duration, settings))
+                values[key] = schema.number(path, f"{where}.{key}", t[key], FAULT_RANGES[key])
+        start, duration = values.pop("start_s"), values.pop("duration_s")
+        out.append(Fault(kind, start, duration, values))
     return tuple(out)
 
 

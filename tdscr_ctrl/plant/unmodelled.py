@@ -30,7 +30,9 @@ from typing import Any, Mapping, Union
 
 import numpy as np
 
+from .. import schema
 from ..errors import DescriptionError
+from ..schema import Range
 
 
 @dataclass(frozen=True)
@@ -184,54 +186,39 @@ class UnmodelledSet:
 
 
 # ---- parsing ------------------------------------------------------------------------------
-def _number(path, key, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise DescriptionError(path, key, f"must be a finite number, got {v!r}")
-    return float(v)
+#: physical ranges of the numbers of an [[unmodelled]] table (file units; tdscr_ctrl.schema)
+UNMODELLED_RANGES = {
+    "amplitude_mm": Range(-10.0, 10.0, "a drive's transmission error, within 10 mm"),
+    "period_mm": Range(0.0, 1000.0, "the drive travel of one period of the error", low_open=True),
+    "phase_deg": Range(-360.0, 360.0, "a phase, within one turn either way"),
+    "lag_mm": Range(0.0, 10.0, "a lag of the tendon behind its drive: not negative, within 10 mm"),
+    "length_mm": Range(0.0, 1000.0, "the drive travel over which the lag builds up", low_open=True),
+    "k1": Range(-0.3, 0.3, "a lens, not a fish-eye"),
+    "radius_mm": Range(0.0, 1e4, "the image radius at which k1 is the relative stretch", low_open=True),
+    "center_x_mm": Range(-1000.0, 1000.0, "the distortion centre, within 1 m of the camera frame's origin"),
+    "center_y_mm": Range(-1000.0, 1000.0, "the distortion centre, within 1 m of the camera frame's origin"),
+}
 
 
 def parse_unmodelled(table: Mapping[str, Any], path: str, i: int, n_segments: int) -> Unmodelled:
-    """Validate one ``[[unmodelled]]`` table of a plant file (``i`` counts from 1)."""
+    """Validate one ``[[unmodelled]]`` table of a plant file (``i`` counts from 1; tdscr_ctrl/schema.py)."""
     w = f"unmodelled[{i}]."
-    if not isinstance(table, Mapping):
-        raise DescriptionError(path, f"unmodelled[{i}]", "must be a table")
+    schema.table(path, table, f"unmodelled[{i}]")
     name = table.get("name")
     if name not in UNMODELLED:
         raise DescriptionError(path, w + "name", f"unknown or missing effect {name!r} (known: {', '.join(UNMODELLED)})")
     cls, need, opt = UNMODELLED[name]
-    for k in sorted(set(table) - {"name", *need, *opt}):
-        raise DescriptionError(path, w + k, f"unknown key (allowed: {', '.join(sorted({'name', *need, *opt}))})")
-    for k in need:
-        if k not in table:
-            raise DescriptionError(path, w + k, "missing")
-    vals: dict[str, Any] = {}
-    for k in (*need, *opt):
-        if k not in table:
-            continue
-        if k == "segment":
-            seg = table[k]
-            if isinstance(seg, bool) or seg not in range(1, n_segments + 1):
-                raise DescriptionError(path, w + k, f"must be 1..{n_segments}, got {seg!r}")
-            vals[k] = int(seg)
-        else:
-            vals[k] = _number(path, w + k, table[k])
-    if name == "transmission_error":
-        if vals["period_mm"] <= 0:
-            raise DescriptionError(path, w + "period_mm", f"must be > 0, got {vals['period_mm']}")
-        if abs(vals["amplitude_mm"]) * 2 * math.pi >= vals["period_mm"]:
-            raise DescriptionError(path, w + "amplitude_mm",
-                                   "2 pi |amplitude| must be below the period (else the tendon runs against its drive)")
-    elif name == "sheath_hysteresis":
-        if vals["lag_mm"] < 0 or vals["length_mm"] <= 0:
-            raise DescriptionError(path, w + "lag_mm", "lag_mm must be >= 0 and length_mm > 0")
-        if 2 * vals["lag_mm"] >= vals["length_mm"]:
-            raise DescriptionError(path, w + "lag_mm",
-                                   "2 lag_mm must be below length_mm (else the tendon runs against its drive after a reversal)")
-    elif name == "lens_distortion":
-        if vals["radius_mm"] <= 0:
-            raise DescriptionError(path, w + "radius_mm", f"must be > 0, got {vals['radius_mm']}")
-        if not -0.3 <= vals["k1"] <= 0.3:
-            raise DescriptionError(path, w + "k1", f"must be within +-0.3 (a lens, not a fish-eye), got {vals['k1']}")
+    schema.keys(path, table, ("name", *need), opt, w, f"a {name} effect")
+    segment = Range(1, n_segments, f"a segment of the plant's catheter, 1..{n_segments}")
+    vals: dict[str, Any] = {k: schema.whole(path, w + k, table[k], segment) if k == "segment"
+                            else schema.number(path, w + k, table[k], UNMODELLED_RANGES[k])
+                            for k in (*need, *opt) if k in table}
+    if name == "transmission_error" and abs(vals["amplitude_mm"]) * 2 * math.pi >= vals["period_mm"]:
+        raise DescriptionError(path, w + "amplitude_mm",
+                               "2 pi |amplitude| must be below the period (else the tendon runs against its drive)")
+    if name == "sheath_hysteresis" and 2 * vals["lag_mm"] >= vals["length_mm"]:
+        raise DescriptionError(path, w + "lag_mm",
+                               "2 lag_mm must be below length_mm (else the tendon runs against its drive after a reversal)")
     return cls(**vals)
 
 
@@ -239,9 +226,7 @@ def parse_unmodelled_list(raw: Any, path: str, n_segments: int) -> tuple[Unmodel
     """All ``[[unmodelled]]`` tables of a plant file; each effect at most once per place."""
     if raw is None:
         return ()
-    if not isinstance(raw, list):
-        raise DescriptionError(path, "unmodelled", "must be [[unmodelled]] tables")
-    out = tuple(parse_unmodelled(t, path, i, n_segments) for i, t in enumerate(raw, 1))
+    out = tuple(parse_unmodelled(t, path, i, n_segments) for i, t in enumerate(schema.tables(path, raw, "unmodelled"), 1))
     keys = [key_of(u) for u in out]
     if len(set(keys)) != len(keys):
         raise DescriptionError(path, "unmodelled", f"an effect is listed twice: {keys}")

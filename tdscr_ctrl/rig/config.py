@@ -33,15 +33,16 @@ Paths inside ``[settings]`` are the factory's business; it gets the rig file's f
 
 from __future__ import annotations
 
-import math
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from .. import schema
 from ..actuator import SafetySettings
 from ..description import read_toml
 from ..errors import DescriptionError
+from ..schema import Range
 from ..sensor_spec import SensorSpec, parse_sensor_spec
 
 _TOP = {"name", "description", "driver", "realtime", "settings", "sensors", "safety", "deadline"}
@@ -58,12 +59,29 @@ class DeadlineSettings:
 
     def __post_init__(self):
         for name in ("miss_streak_hold", "record_queue_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise DescriptionError("<deadline>", f"deadline.{name}", f"must be a whole number >= 1, got {v!r}")
-        v = self.fault_abort_s
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-            raise DescriptionError("<deadline>", "deadline.fault_abort_s", f"must be a positive number of seconds, got {v!r}")
+            schema.whole("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
+        schema.number("<deadline>", "deadline.fault_abort_s", self.fault_abort_s, DEADLINE_RANGES["fault_abort_s"])
+
+
+#: physical ranges of a rig file's [deadline] numbers (tdscr_ctrl.schema)
+DEADLINE_RANGES = {
+    "miss_streak_hold": Range(1, 1_000_000, "missed deadlines in a row before the loop holds"),
+    "record_queue_steps": Range(1, 100_000_000, "steps the recording writer's queue holds"),
+    "fault_abort_s": Range(0.0, 3600.0, "how long a device fault may last before the run ends", low_open=True),
+}
+#: physical ranges of a rig file's [safety] numbers (actuator.SafetySettings; tdscr_ctrl.schema)
+SAFETY_RANGES = {
+    "watchdog_timeout_s": Range(0.0, 10.0, "hold when no valid setpoint came for this long", low_open=True),
+    "max_step_s": Range(0.0, 10.0, "the time a setpoint's rate-limited step may cover", low_open=True),
+    "bisection_steps": Range(1, 100, "model evaluations per clipped setpoint"),
+    "model_tol": Range(0.0, 0.5, "a fraction below a limit", low_open=True),
+    "keep_reports": Range(0, 10_000_000, "safety reports kept"),
+    "residual_tol_mm": Range(0.0, 1.0, "a tendon residual accepted by the warm-started model", low_open=True),
+    "encoder_rate_factor": Range(0.0, 1000.0, "an encoder this much faster than its rate limit is a glitch",
+                                 low_open=True),
+    "encoder_tol_mm": Range(0.0, 100.0, "quantisation and noise of an encoder", low_open=True),
+    "clock_jump_periods": Range(0.0, 1e6, "control periods the clock may run ahead", low_open=True),
+}
 
 
 @dataclass(frozen=True)
@@ -90,69 +108,33 @@ class RigConfig:
                 "settings": dict(self.settings), "safety": self.safety.__dict__, "deadline": self.deadline.__dict__}
 
 
-def _dataclass_table(cls, table, path: str, key: str):
-    if not isinstance(table, Mapping):
-        raise DescriptionError(path, key, f"must be a table, got {table!r}")
-    allowed = {f.name: f for f in fields(cls)}
-    for k in sorted(set(table) - set(allowed)):
-        raise DescriptionError(path, f"{key}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    values = {}
-    for k, v in table.items():
-        default = getattr(cls(), k)
-        if isinstance(default, bool):
-            if not isinstance(v, bool):
-                raise DescriptionError(path, f"{key}.{k}", f"must be true or false, got {v!r}")
-        elif isinstance(default, int):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise DescriptionError(path, f"{key}.{k}", f"must be a whole number, got {v!r}")
-        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-            raise DescriptionError(path, f"{key}.{k}", f"must be a finite number, got {v!r}")
-        values[k] = v
-    try:
-        return cls(**values)
-    except DescriptionError as exc:
-        raise DescriptionError(path, exc.key, exc.problem) from None
-    except Exception as exc:  # the dataclass's own checks (TdscrError subclasses): one line, this file
-        raise DescriptionError(path, key, str(exc)) from None
-
-
 def parse_rig(data: Mapping[str, Any], path: str = "<rig>") -> RigConfig:
-    """Check a rig file's tables and build the :class:`RigConfig`."""
+    """Check a rig file's tables (tdscr_ctrl/schema.py) and build the :class:`RigConfig`."""
     if not isinstance(data, Mapping):
         raise DescriptionError(path, "-", "a rig file is a TOML table")
-    for k in sorted(set(data) - _TOP):
-        raise DescriptionError(path, k, f"unknown key (allowed: {', '.join(sorted(_TOP))})")
-    name = data.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name:
-        raise DescriptionError(path, "name", f"must be a non-empty string, got {name!r}")
     if "driver" not in data:
         raise DescriptionError(path, "driver", "missing: say which factory opens the rig, "
                                                "e.g. driver = \"tdscr_ctrl.rig.simulated:open_simulated\"")
-    driver = data["driver"]
-    if not isinstance(driver, str) or not _DRIVER.match(driver):
+    schema.keys(path, data, ("driver",), _TOP - {"driver"}, "", "a rig file")
+    name = schema.text(path, "name", data.get("name", Path(path).stem))
+    if not name:
+        raise DescriptionError(path, "name", "must be a non-empty string, got ''")
+    driver = schema.text(path, "driver", data["driver"])
+    if not _DRIVER.match(driver):
         raise DescriptionError(path, "driver", f"must be \"package.module:factory\", got {driver!r}")
-    realtime = data.get("realtime", False)
-    if not isinstance(realtime, bool):
-        raise DescriptionError(path, "realtime", f"must be true or false, got {realtime!r}")
-    desc = data.get("description", "")
-    if not isinstance(desc, str):
-        raise DescriptionError(path, "description", f"must be a string, got {desc!r}")
-    settings = data.get("settings", {})
-    if not isinstance(settings, Mapping):
-        raise DescriptionError(path, "settings", f"must be a table, got {settings!r}")
+    realtime = schema.flag(path, "realtime", data.get("realtime", False))
+    desc = schema.text(path, "description", data.get("description", ""))
+    settings = schema.table(path, data.get("settings", {}), "settings")  # the factory checks its own settings
     sensors = None
     if "sensors" in data:
         s = data["sensors"]
-        if not isinstance(s, Mapping):
-            raise DescriptionError(path, "sensors", f"must be a table with [sensors.encoders] / [sensors.camera], got {s!r}")
-        for k in sorted(set(s) - {"encoders", "camera"}):
-            raise DescriptionError(path, f"sensors.{k}", "unknown key (allowed: camera, encoders)")
+        schema.keys(path, s, (), ("encoders", "camera"), "sensors.", "[sensors] ([sensors.encoders], [sensors.camera])")
         try:
             sensors = parse_sensor_spec(s.get("encoders"), s.get("camera"), path)
         except DescriptionError as exc:
             raise DescriptionError(path, f"sensors.{exc.key}", exc.problem) from None
-    safety = _dataclass_table(SafetySettings, data.get("safety", {}), path, "safety")
-    deadline = _dataclass_table(DeadlineSettings, data.get("deadline", {}), path, "deadline")
+    safety = schema.settings(path, data.get("safety", {}), SafetySettings, SAFETY_RANGES, "safety.")
+    deadline = schema.settings(path, data.get("deadline", {}), DeadlineSettings, DEADLINE_RANGES, "deadline.")
     return RigConfig(name=name, path=str(path), driver=driver, realtime=realtime, description=desc,
                      settings=dict(settings), sensors=sensors, safety=safety, deadline=deadline)
 
