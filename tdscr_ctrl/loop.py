@@ -252,7 +252,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
                 rejected, settings, sample, monitor, t_ref=tau)  # record
-        lag += (1.0 - speed) * dt
+        lag += (1.0 - (0.0 if mon_hold else speed)) * dt  # a held step (deadline streak, device fault): the reference waits
         monitor.mark("record")
         monitor.end()
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)

@@ -451,3 +451,26 @@ def test_a_real_time_rig_gives_the_safety_layer_the_host_clock(paper_desc):
     assert rt.backend.host_clock is _time.monotonic
     sim = RigSession.open(ROOT / "rigs" / "simulated.toml", control_rate_hz=100.0, description=paper_desc, seed=SEED)
     assert sim.backend.host_clock is None
+
+
+def test_a_late_or_held_loop_slows_the_reference_never_jumps_it(paper_model, short_plan, tmp_path):
+    """On a virtual clock: slow steps (misses, streak holds) and a stall that re-bases the schedule.
+    The reference's time advances at most one period per step, and not at all on a held step."""
+    task, traj = short_plan
+    rate = 100.0
+    dt = 1.0 / rate
+    slow = set(range(20, 32))  # 1.5 periods each: streaks of 3 misses, then a held step, and again
+
+    def delay(k):
+        if k in slow:
+            _VIRTUAL["drv"].spend(1.5 * dt)
+        elif k == 40:
+            _VIRTUAL["drv"].spend(6.5 * dt)  # a stall: the next step re-bases the schedule
+
+    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(), rate, 0.6, lambda m: SlowMPC(m, delay))
+    t_ref, status = np.asarray(res.run.t_ref_s), list(res.run.status)
+    held = [k for k, s in enumerate(status[:-1]) if s.startswith("hold:deadline")]
+    assert len(held) >= 2 and res.run.timing.slips >= 1
+    d = np.diff(t_ref)
+    assert np.all(d >= -1e-12) and np.all(d <= dt + 1e-12)  # never backwards, never more than a period
+    np.testing.assert_allclose(d[held], 0.0, atol=1e-12)  # a held step: the reference waits for the catheter
