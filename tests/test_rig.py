@@ -142,6 +142,36 @@ def test_the_recording_writer_never_blocks_and_counts_what_it_drops():
     assert got == [0, 1, 2] and w.written == 3
 
 
+def test_the_writer_keeps_up_with_a_loop_that_never_sleeps():
+    """A loop that never sleeps (the gate stays closed, no starvation timeout within the test):
+    once a quarter of the queue is waiting the writer writes without the gate, so nothing is
+    dropped; below that backlog it leaves the steps for the loop's sleep; close() writes the rest, in order."""
+    import time
+
+    from tdscr_ctrl.rig.idle import IdleGate
+    from tdscr_ctrl.rig.writer import ThreadedRecorder
+
+    got = []
+
+    class Recorder:
+        def log_step(self, rec):
+            got.append(rec)
+
+    gate = IdleGate()
+    gate.enabled = True
+    gate.working()  # the loop computes, and never sleeps
+    w = ThreadedRecorder(Recorder(), max_queue_steps=400, gate=gate, starve_s=300.0)
+    n = 1000
+    for k in range(n):
+        w.log_step(k)
+        time.sleep(2e-4)
+    time.sleep(0.2)
+    assert w.dropped == 0 and w.ungated > 0
+    assert 0 < n - w.written <= w.backlog_steps  # the backlog's steps wait for the loop's sleep
+    w.close()
+    assert got == list(range(n)) and w.written == n
+
+
 def test_the_writer_builds_and_writes_only_while_the_loop_sleeps():
     """With an idle gate the writer leaves queued steps alone while the loop computes and builds
     (log_deferred) and writes them once it sleeps; close() drains without the gate."""

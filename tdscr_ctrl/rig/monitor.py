@@ -67,6 +67,7 @@ class TimingSummary:
     stop_kind: str = ""
     record_dropped: int = 0
     record_written: int = 0
+    record_ungated: int = 0  # steps the writer wrote without waiting for the loop's sleep (a backlog)
     slips: int = 0  # steps that started a period or more late and re-based the schedule
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
     streaks: int = 0  # miss streaks that held the catheter
@@ -87,7 +88,8 @@ class TimingSummary:
         out.append("stage times median/p99/max (ms): " + "; ".join(parts))
         out.append("whole step (read .. record) median/p99/max (ms): {}/{}/{}".format(*map(ms, self.step_s)))
         if self.realtime:
-            out.append(f"recording: {self.record_written} steps written, {self.record_dropped} dropped (writer queue full)")
+            out.append(f"recording: {self.record_written} steps written ({self.record_ungated} while the loop computed: "
+                       f"a backlog), {self.record_dropped} dropped (writer queue full)")
         if self.fault_holds or self.hold_latency_s:
             lat = ", ".join(f"{v * 1e3:.2f}" for v in self.hold_latency_s)
             out.append(f"device faults: {self.faults} onsets in {self.fault_episodes} alarmed episodes, "

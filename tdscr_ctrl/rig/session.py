@@ -97,5 +97,6 @@ class RigSession:
             finally:
                 self.driver.close()
         if sink is not None:
-            run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written)
+            run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written,
+                                 record_ungated=sink.ungated)
         return run

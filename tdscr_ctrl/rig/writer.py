@@ -13,8 +13,10 @@ is raised there, on the control thread, once the run is over.
 *Idle gating* (rig/idle.py): with a ``gate``, the writer takes a step out of the queue only
 while the control thread sleeps until its next period and the time left before it wakes
 is longer than the writer's typical (median of the last 64) time per step; paused for
-longer than ``starve_s`` it works anyway (a loop that never sleeps, every step late, would
-only fill the queue and drop). ``close()`` drains the queue without the gate.
+longer than ``starve_s`` it works anyway, and it does not wait for the gate at all while
+``backlog_steps`` or more steps are queued (default a quarter of the queue): a loop that
+seldom sleeps long enough (every step late) must not fill the queue and drop steps the
+writer had the time to write. ``close()`` drains the queue without the gate.
 """
 
 from __future__ import annotations
@@ -32,9 +34,12 @@ _STOP = object()
 class ThreadedRecorder:
     """A non-blocking front of ``recorder`` (anything with ``log_step(StepRecord)``)."""
 
-    def __init__(self, recorder, max_queue_steps: int = 4096, *, gate=None, starve_s: float = 0.25):
+    def __init__(self, recorder, max_queue_steps: int = 4096, *, gate=None, starve_s: float = 0.25,
+                 backlog_steps: int | None = None):
         self.recorder = recorder
         self._q: queue.Queue = queue.Queue(maxsize=int(max_queue_steps))
+        self.backlog_steps = max(1, int(max_queue_steps) // 4) if backlog_steps is None else int(backlog_steps)
+        self.ungated = 0  # steps written without waiting for the gate (a backlog)
         self.dropped = 0
         self.written = 0
         self.error: BaseException | None = None
@@ -66,10 +71,13 @@ class ThreadedRecorder:
             return
         t_start = time.perf_counter()
         while not self._closed:
+            if self._q.qsize() + 1 >= self.backlog_steps:  # (+1: the step in hand) a backlog: write now
+                self.ungated += 1
+                return
             left = self.starve_s - (time.perf_counter() - t_start)
             if left <= 0:
                 return
-            if g.wait(left):
+            if g.wait(min(left, 0.01)):  # (and look at the backlog again every 10 ms)
                 cost = sorted(self._cost)[len(self._cost) // 2]
                 if g.time_left_s() > cost:
                     return
