@@ -281,3 +281,17 @@ def test_exact_linearisation_is_the_mpc_linearizers_at_every_knot(paper_model):
         np.testing.assert_allclose(ex["pose"][k], ref.pose, atol=1e-7)
         np.testing.assert_allclose(ex["J"][k], ref.J, rtol=1e-4)  # (both at the solved tau, to its tolerance)
         np.testing.assert_allclose(ex["T"][k], ref.tension_N, rtol=1e-6)
+
+
+def test_the_planner_does_not_import_the_estimator():
+    """tdscr plan's start-up: importing trajopt (and the plot) must not pull in the estimator and
+    through it filterpy and scipy.stats (about a second of every cold plan)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, tdscr_ctrl.trajopt, tdscr_ctrl.tasks; "
+            "print(','.join(m for m in ('tdscr_ctrl.estimation', 'filterpy', 'scipy.stats', 'matplotlib.pyplot') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""

@@ -9,19 +9,17 @@ import math
 
 import numpy as np
 
-from ..conventions import PULL, RELEASE, directions_from_sequence, initial_direction
+from ..conventions import PLAN_DEADBAND_MM, PULL, RELEASE, directions_from_sequence, initial_direction
 from ..errors import InputError
-from ..estimation import REVERSAL_PLAY_MAX_MM
 from ..model.catheter import CatheterModel
 from ..model.effects import DriveEffects
 from ..mpc import InputLimits
 from .settings import TrajoptSettings
-from .trajectory import DIRECTION_DEADBAND_MM
 
 APPROACH_OVERSHOOT_MM = 0.3  #: the approach ends moving the way the path starts: past the start by this, then back
 
 
-def first_motion_directions(q_mm: np.ndarray, deadband_mm: float = 1e-6) -> np.ndarray:
+def first_motion_directions(q_mm: np.ndarray, deadband_mm: float = PLAN_DEADBAND_MM) -> np.ndarray:
     """Direction of each tendon's first motion along a sequence (N, 2) (+1 when it never moves)."""
     dq = np.diff(np.asarray(q_mm, dtype=float), axis=0)
     out = np.ones(dq.shape[1], dtype=int)
@@ -32,7 +30,7 @@ def first_motion_directions(q_mm: np.ndarray, deadband_mm: float = 1e-6) -> np.n
     return out
 
 
-def sequence_directions(q_mm: np.ndarray, initial: np.ndarray, deadband_mm: float = 1e-6) -> np.ndarray:
+def sequence_directions(q_mm: np.ndarray, initial: np.ndarray, deadband_mm: float = PLAN_DEADBAND_MM) -> np.ndarray:
     """Directions along a sequence that starts moving with ``initial`` (rule 8 thereafter)."""
     return directions_from_sequence(q_mm, deadband_mm=deadband_mm, initial=np.asarray(initial, dtype=int))
 
@@ -73,6 +71,9 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
         return None
     desc = model.desc
     if play_mm is None:
+        from ..estimation import REVERSAL_PLAY_MAX_MM  # (here: the estimator's imports, scipy.stats among
+        #   them, cost ~1 s of a planner's start-up that seldom needs this constant)
+
         b = DriveEffects.of(desc).backlash_mm
         play_mm = np.where(b > 0, b, REVERSAL_PLAY_MAX_MM)
     full = np.where(wrong, np.asarray(play_mm, dtype=float) + 2e-3, 0.0)  # (+ 2 encoder counts of deadband)
@@ -123,7 +124,7 @@ def approach(model: CatheterModel, u_start: np.ndarray, dirs_start: np.ndarray, 
     via = u_start.copy()
     for j in range(2):
         arrive = 1 if u_start[j] - u0[j] > 0 else -1
-        if abs(u_start[j] - u0[j]) <= DIRECTION_DEADBAND_MM or arrive != dirs_start[j]:
+        if abs(u_start[j] - u0[j]) <= PLAN_DEADBAND_MM or arrive != dirs_start[j]:
             via[j] = u_start[j] - dirs_start[j] * APPROACH_OVERSHOOT_MM
     legs = [(u0, via), (via, u_start)] if np.any(via != u_start) else [(u0, u_start)]
     rows, times, t = [], [], 0.0
@@ -134,5 +135,5 @@ def approach(model: CatheterModel, u_start: np.ndarray, dirs_start: np.ndarray, 
         times.append(t + np.arange(n) * (T / n))
         t += T
     u = np.vstack(rows)
-    dirs = directions_from_sequence(np.vstack([u0[None, :2], u[:, :2]]), deadband_mm=DIRECTION_DEADBAND_MM)[1:]
+    dirs = directions_from_sequence(np.vstack([u0[None, :2], u[:, :2]]), deadband_mm=PLAN_DEADBAND_MM)[1:]
     return u, model_reference(model, u, dirs, p), np.concatenate(times), t

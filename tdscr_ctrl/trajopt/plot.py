@@ -13,14 +13,18 @@ from .settings import PlanResult
 
 
 def plot_plan(result: PlanResult, task, out_path: str | Path, model: CatheterModel | None = None) -> Path:
-    """PNG: the path with its corridor and the planned tip; the inputs over time; errors along the path."""
-    import matplotlib
+    """PNG: the path with its corridor and the planned tip; the inputs over time; errors along the path.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on a bare Agg figure with fixed margins (no pyplot, no tight layout: each cost about
+    a second of a plan's start-up; the figure does not depend on the screen)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     tr = result.trajectory
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5.5))
+    fig = Figure(figsize=(16, 5.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
+    fig.subplots_adjust(left=0.045, right=0.955, bottom=0.1, top=0.93, wspace=0.28)
     ax = axes[0]
     if hasattr(task, "corridor_polygon"):
         poly = task.corridor_polygon()
@@ -53,7 +57,7 @@ def plot_plan(result: PlanResult, task, out_path: str | Path, model: CatheterMod
             d, _ = task.nearest(tip[fol, :2])
             ax2 = ax.twinx()
             ax2.plot(tr.t_s[fol], d, "r-", lw=0.7)
-            ax2.set_ylabel("planned tip: distance to the centre line (mm)", color="r")
+            ax2.set_ylabel("planned tip to the centre line (mm)", color="r")
     ax.set_xlabel("t (s)")
     if math.isfinite(result.max_centre_distance_mm):
         what = f"max distance to the centre line {result.max_centre_distance_mm:.4f} mm"
@@ -62,9 +66,7 @@ def plot_plan(result: PlanResult, task, out_path: str | Path, model: CatheterMod
     ax.set_title(f"{what}, max heading error {result.max_heading_error_deg:.2f} deg", fontsize=9)
     ax.legend(fontsize=8, loc="lower left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=110)
-    plt.close(fig)
     return out_path
