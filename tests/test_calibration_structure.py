@@ -42,7 +42,7 @@ def _rows(seed: int):
 
 
 def _locate(resid_mm, q, t, dirs, seed):
-    """locate() on camera residuals (mm, mm, deg) plus noise, with the calibration's blocks of time."""
+    """locate() on camera residuals (mm, mm, deg) plus noise, every block of time predicted from the others."""
     rng = np.random.default_rng(seed + 100)
     r = resid_mm + rng.normal(size=(N, 3)) * SIGMA
     z = r / SIGMA
@@ -50,7 +50,7 @@ def _locate(resid_mm, q, t, dirs, seed):
     inputs = {"q1_mm": q[:, 0], "q2_mm": q[:, 1], "t_s": t,
               "x_mm": 30 * np.sin(0.2 * q[:, 0]) + rng.normal(size=N), "y_mm": 60 - q[:, 1] ** 2 * 0.3}
     directions = {"q1_mm": dirs[:, 0], "q2_mm": dirs[:, 1]}
-    return locate(inputs, directions, z[sp.train], z[sp.held_out], sp.train, sp.held_out, SIGMA, SIGMA[0], 2.0, "soft_l1")
+    return locate(inputs, directions, z, sp.block_rows(), SIGMA, SIGMA[0], 2.0, "soft_l1")
 
 
 @pytest.mark.parametrize("seed", [1, 2])
@@ -104,6 +104,77 @@ def test_a_structure_below_the_noise_floor_is_not_reported():
     resid = np.zeros((N, 3))
     resid[:, 0] = 0.02 * np.sin(2 * np.pi * q[:, 0] / 1.7)  # 0.02 mm: a fifth of the camera noise
     assert _locate(resid, q, t, d, 4).best is None
+
+
+def test_the_periodogram_is_scipys_floating_mean_lomb_scargle_and_each_fold_sees_only_its_rows():
+    from scipy.signal import lombscargle
+
+    from tdscr_ctrl.calibration.locate import fold_periodogram, periodogram
+
+    rng = np.random.default_rng(7)
+    u = rng.uniform(-4.0, 4.0, 130)
+    z = rng.normal(size=(130, 2))
+    z[:, 0] += np.sin(2 * np.pi * u / 1.3)
+    w = 2 * np.pi / np.geomspace(3.0, 0.3, 60)
+    ref = lombscargle(u, z[:, 0], w, floating_mean=True, normalize="normalize")  # the independent reference
+    np.testing.assert_allclose(periodogram(u, z[:, :1], w), ref, atol=1e-12)
+    assert 2 * np.pi / w[np.argmax(ref)] == pytest.approx(1.3, rel=0.05)
+    label = np.arange(130) // 11
+    folds = fold_periodogram(u, z, label, 12, w)
+    for k in range(12):
+        np.testing.assert_allclose(folds[k], periodogram(u[label != k], z[label != k], w), atol=1e-12)
+    np.testing.assert_allclose(folds[-1], periodogram(u, z, w), atol=1e-12)
+
+
+def test_every_block_is_scored_and_a_weak_periodic_error_in_120_rows_is_placed():
+    """Every usable row is scored (each block predicted from the others): on 120 settled rows of a coarse
+    excitation (readings on a 0.15 mm grid) a periodic error of 1.6 sigma is placed in 5 of 5 seeds
+    (scored on the three held-out blocks alone it was placed in 2 of 10)."""
+    n = 120
+    sig = np.array([0.05, 0.05, 0.25])
+    placed = []
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        q = np.round(rng.uniform(-4.5, 4.5, (n, 2)) / 0.15) * 0.15
+        d = directions_from_sequence(q, deadband_mm=1e-9).astype(float)
+        r = np.zeros((n, 3))
+        r[:, 0] = 0.08 * np.sin(2 * np.pi * q[:, 0] / 1.1) * (1 + 0.1 * q[:, 0])
+        r[:, 2] = 0.32 * np.cos(2 * np.pi * q[:, 0] / 1.1)
+        z = (r + rng.normal(size=(n, 3)) * sig) / sig
+        sp = time_blocks(np.ones(n, dtype=bool))
+        loc = locate({"q1_mm": q[:, 0], "q2_mm": q[:, 1], "t_s": 0.6 * np.arange(1, n + 1)},
+                     {"q1_mm": d[:, 0], "q2_mm": d[:, 1]}, z, sp.block_rows(), sig, sig[0], 2.0, "soft_l1")
+        assert all(t.gain.n_rows == n for t in loc.tests)  # every row scored, not only the held-out quarter
+        placed.append(loc.best is not None and loc.best.inputs == ("q1_mm",) and loc.best.kind == "periodic")
+    assert all(placed), placed
+
+
+@pytest.mark.parametrize("acts_on", ["camera", "tendon1"])
+def test_the_map_keep_decision_never_predicts_a_block_with_a_map_that_saw_it(acts_on):
+    """cv_map_correction: changing one block's residual changes no prediction of that block (its map
+    was fitted on the other blocks, a tendon map's period chosen there too) but changes the others'."""
+    from tdscr_ctrl.calibration.residual_fit import cv_map_correction, fit_tendon_map
+
+    m, q, d, truth = _periodic_map()
+    rng = np.random.default_rng(5)
+    J = np.stack([np.column_stack([np.full(N, 20.0), np.full(N, -5.0), np.full(N, 8.0)]),
+                  np.column_stack([np.full(N, 6.0), np.full(N, 2.0), np.full(N, 9.0)])], axis=2)  # (N, 3, 2)
+    test = InputTest(("q1_mm",), "periodic", Gain(0, 0, 0, 0, True, {"x": 1.0, "y": 1.0, "phi": 1.0}), 0, 0, True, 1.7)
+    if acts_on == "tendon1":
+        resid = J[:, :, 0] * (0.02 * np.sin(2 * np.pi * q[:, 0] / 1.7))[:, None] + rng.normal(size=(N, 3)) * SIGMA
+        m = fit_tendon_map(test, 0, q, d, resid, J, np.arange(N), SIGMA)
+    else:
+        resid = truth + rng.normal(size=(N, 3)) * SIGMA
+    blocks = time_blocks(np.ones(N, dtype=bool)).block_rows()
+    pose = np.zeros((N, 3))
+    base = cv_map_correction(m, test, q, d, resid, J, pose, blocks, SIGMA)
+    changed = resid.copy()
+    changed[blocks[4]] += 0.3
+    again = cv_map_correction(m, test, q, d, changed, J, pose, blocks, SIGMA)
+    np.testing.assert_allclose(again[blocks[4]], base[blocks[4]], atol=1e-12)
+    others = np.concatenate([b for i, b in enumerate(blocks) if i != 4])
+    assert np.max(np.abs(again[others] - base[others])) > 1e-3
+    assert np.sqrt(np.nanmean((base - (truth if acts_on == "camera" else resid)) ** 2)) < 0.3  # it does predict
 
 
 # ---- the residual map ---------------------------------------------------------------------------

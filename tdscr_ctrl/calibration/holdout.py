@@ -26,6 +26,11 @@ class Split:
     held_out: np.ndarray
     blocks: tuple[tuple[int, int, bool], ...]
 
+    def block_rows(self, held_out: bool | None = None) -> list[np.ndarray]:
+        """The usable rows of each block in time order (``held_out`` True/False: only those blocks)."""
+        rows = np.sort(np.concatenate([self.train, self.held_out]))
+        return [rows[(rows >= a) & (rows <= b)] for a, b, h in self.blocks if held_out is None or h == held_out]
+
     def describe(self, t_s: np.ndarray) -> list[dict]:
         return [
             {"t_start_s": float(t_s[a]), "t_end_s": float(t_s[b]), "held_out": h} for a, b, h in self.blocks

@@ -40,7 +40,8 @@ from .sampling import Sampling, detect_sampling
 from .metrics import Metrics, metrics
 from .noise_floor import NoiseFloor, noise_floor, verdict
 from .locate import InputTest, Location, locate
-from .residual_fit import choose_map, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
+from .residual_fit import (choose_map, cv_map_correction, fit_map, fit_tendon_map, map_correction, mappable,
+                           tendon_of)
 from .structure import StructureTest, held_out_gain
 from .hysteresis_shape import ShapeTest, shape_test
 from ..description import Effect
@@ -294,7 +295,7 @@ def calibrate(
         sigma = search.noise.vector(False, nseg)
         d_enc = search_dirs(ev)
         r1, J1 = -_residual_all(ev, search.fit.values, usable), ev.pose_q_jacobian(search.fit.values)
-        blocks = [split.train[(split.train >= a) & (split.train <= b)] for a, b, h in split.blocks if not h]
+        blocks = split.block_rows(held_out=False)
         target, kind_test, cv = choose_map(loc.tests, loc.best, nseg, ev.q_enc_mm, d_enc, _dirs(ev, search.fit.values),
                                            r1, J1, ev.predict(search.fit.values).pose, blocks, sigma)
         say(f"   the map that predicts best (leave-one-training-block-out): {target} {kind_test.kind}"
@@ -313,6 +314,7 @@ def calibrate(
             ev2 = _with_tendon_map(desc, data, m2, settings.variant, sampling, excluded)
             search2 = replace(search2, fit=fit(ev2, search2.fit.values, search2.fit.free, split.train, search2.noise, fs))
             loc2 = loc  # the structure as placed and as the tendon map fitted it
+            test_m = loc.best
         else:  # in the pose or in both readings: a camera-side correction
             pose1 = ev.predict(search.fit.values).pose
             m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values),
@@ -327,10 +329,8 @@ def calibrate(
             m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train,
                          pose=pose2)
             ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded, pose2)
-        z_without, _ = residuals(ev, search.fit.values, split.held_out, search.noise, fs)
-        z_with, _ = residuals(ev2, search2.fit.values, split.held_out, search.noise, fs)
-        g = held_out_gain(z_without[:, :3], z_with[:, :3], fs.f_scale, fs.loss, ("x", "y", "phi"),
-                          search_settings.t_min, 0.0)
+            test_m = test2
+        g = _map_gain(ev, search.fit.values, search2.fit.values, m2, test_m, split, search.noise, fs, search_settings)
         map_info = {"kept": bool(g.significant), "held_out_gain": g.gain, "held_out_share": g.relative,
                     "t_stat": g.t_stat, "acts_on": m2.acts_on, "choice_cv_error": cv,
                     "search_with_structure_removed": [c.key for c in search2.structure],
@@ -480,10 +480,12 @@ def _test_of(m) -> InputTest:
 def _locate(ev: Evaluator, data: MeasuredData, values, split: Split, noise: Noise, fs: FitSettings,
             floor_pos_mm: float, settings: CalibrationSettings) -> Location:
     """The residual of ``values`` tested against every input of the data (``locate.py``)."""
-    z_tr, _ = residuals(ev, values, split.train, noise, fs)
-    z_h, _ = residuals(ev, values, split.held_out, noise, fs)
-    ok = np.all(np.abs(z_h[:, :3]) <= settings.search.wild_z, axis=1)
-    held = split.held_out[ok]
+    blocks = split.block_rows()
+    rows = np.concatenate(blocks)
+    z = np.full((ev.n_rows, 3), np.nan)
+    z[rows] = residuals(ev, values, rows, noise, fs)[0][:, :3]
+    scored = np.zeros(ev.n_rows, bool)
+    scored[rows] = np.all(np.abs(z[rows]) <= settings.search.wild_z, axis=1)  # wild camera points: not scored
     pr = ev.predict(values)
     dirs = pr.dirs
     inputs: dict[str, np.ndarray] = {}
@@ -495,15 +497,37 @@ def _locate(ev: Evaluator, data: MeasuredData, values, split: Split, noise: Nois
         if col is not None and np.ptp(np.asarray(col, float)[np.isfinite(col)]) > 0:
             inputs[name] = np.asarray(col, float)
     inputs["t_s"] = ev.t_s
-    T = ev.T_measured if ev.T_measured is not None and np.all(np.isfinite(ev.T_measured[split.train])) else pr.T_N
+    T = ev.T_measured if ev.T_measured is not None and np.all(np.isfinite(ev.T_measured[rows])) else pr.T_N
     for j in range(ev.nseg):
         inputs[f"T{j + 1}_N"] = np.asarray(T, float)[:, j]
     for i, name in enumerate(("x_mm", "y_mm", "phi_deg")):
         inputs[name] = ev.measured[:, i]
     sigma = noise.vector(False, ev.nseg)
-    loc = locate(inputs, directions, z_tr, z_h[ok], split.train, held, sigma, floor_pos_mm, fs.f_scale, fs.loss,
-                 settings.search.t_min, settings.search.min_relative)
+    loc = locate(inputs, directions, z, blocks, sigma, floor_pos_mm, fs.f_scale, fs.loss, settings.search.t_min,
+                 settings.search.min_relative, scored)
     return replace(loc, extras={"inputs": inputs})  # the report plots the residual against its input
+
+
+def _map_gain(ev: Evaluator, physics_values, values_with_map, m, test: InputTest, split: Split, noise: Noise,
+              fs: FitSettings, search_settings: SearchSettings):
+    """Physics + map against the physics alone, every time block scored (``structure.held_out_gain``):
+    the physics alone at ``physics_values`` and, with the map, the physics at ``values_with_map`` plus a
+    map of ``m``'s kind and target fitted on the other blocks (``residual_fit.cv_map_correction``). Both
+    physics are fitted on the search's training blocks (their few parameters barely shrink those rows'
+    residuals); the map, which has many, never predicts a block it saw."""
+    blocks = split.block_rows()
+    rows = np.concatenate(blocks)
+    usable = np.zeros(ev.n_rows, bool)
+    usable[rows] = True
+    sigma = noise.vector(False, ev.nseg)
+    r2 = -_residual_all(ev, values_with_map, usable)  # measured - predicted, the physics alone
+    d_enc = search_dirs(ev)
+    dirs = d_enc if m.tendon is not None else _dirs(ev, values_with_map)
+    corr = cv_map_correction(m, test, ev.q_enc_mm, dirs, r2, ev.pose_q_jacobian(values_with_map),
+                             ev.predict(values_with_map).pose, blocks, sigma)
+    z_without = _residual_all(ev, physics_values, usable)[rows] / sigma
+    z_with = (corr[rows] - r2[rows]) / sigma
+    return held_out_gain(z_without, z_with, fs.f_scale, fs.loss, ("x", "y", "phi"), search_settings.t_min, 0.0)
 
 
 def _free_stiffness_ratio(ev: Evaluator, search: SearchResult, split: Split, nominal_free: list[str], fixed: dict,

@@ -144,28 +144,39 @@ def fit_tendon_map(test: InputTest, j: int, q_enc_mm: np.ndarray, dirs: np.ndarr
                           m.acts_on)
 
 
+def cv_prediction(fit_one, predict_one, blocks: list[np.ndarray], n_rows: int) -> np.ndarray:
+    """Each block's rows predicted by a map fitted on the other blocks: ``fit_one(rows) -> map``,
+    ``predict_one(map, rows) -> (n, C)``; (n_rows, C), NaN outside the blocks."""
+    out = None
+    for k, held in enumerate(blocks):
+        pred = predict_one(fit_one(np.concatenate([b for i, b in enumerate(blocks) if i != k])), held)
+        if out is None:
+            out = np.full((n_rows, pred.shape[1]), np.nan)
+        out[held] = pred
+    return out
+
+
 def _cv(fit_one, predict_one, meas_minus_pred: np.ndarray, blocks: list[np.ndarray], sigma: np.ndarray) -> float:
     """Leave-one-training-block-out error (winsorised squared, sigma units) of a map fitted by ``fit_one(rows)``."""
-    sig = np.asarray(sigma, float)[:3]
-    err = 0.0
-    for k, held in enumerate(blocks):
-        m = fit_one(np.concatenate([b for i, b in enumerate(blocks) if i != k]))
-        e = (np.asarray(meas_minus_pred, float)[held] - predict_one(m, held)) / sig
-        e = e[np.all(np.isfinite(e), axis=1)]
-        err += float(np.sum(np.minimum(e**2, WINSOR**2)))
-    return err
+    r = np.asarray(meas_minus_pred, float)
+    rows = np.concatenate(blocks)
+    e = (r[rows] - cv_prediction(fit_one, predict_one, blocks, len(r))[rows]) / np.asarray(sigma, float)[:3]
+    e = e[np.all(np.isfinite(e), axis=1)]
+    return float(np.sum(np.minimum(e**2, WINSOR**2)))
 
 
 PERIOD_SCAN = np.linspace(-0.08, 0.08, 81)  #: relative period offsets a tendon map's period is scanned over
+FOLD_SCAN = np.linspace(-0.03, 0.03, 13)  #: the same in each fold of the map-keep decision, about the scanned period
 
 
-def tendon_period(test: InputTest, j: int, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma) -> float:
+def tendon_period(test: InputTest, j: int, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma,
+                  scan: np.ndarray = PERIOD_SCAN) -> float:
     """The period (near the test's) whose periodic tendon map fits ``rows`` best: through the model's
     Jacobian the map has the physics' shape, so its fit pins the period better than a periodogram of the
     pose channels (whose amplitude varies over the workspace)."""
     sig = np.asarray(sigma, float)[:3]
     best, best_sse = test.period, np.inf
-    for p in test.period * (1.0 + PERIOD_SCAN):
+    for p in test.period * (1.0 + scan):
         m = fit_tendon_map(replace(test, period=float(p)), j, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma)
         values = {k: v[rows] for k, v in map_values(q_enc_mm).items()}
         pred = J_q[rows][:, :3, j] * rm.evaluate(m, values, dirs[rows], warn=False)[:, :1]
@@ -207,3 +218,37 @@ def choose_map(loc_tests, best: InputTest, n_segments: int, q_enc_mm: np.ndarray
             if err < choice[2]:
                 choice = ("tendon", t, err)
     return choice[0], choice[1], errs
+
+
+def cv_map_correction(m: rm.ResidualMap, test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray,
+                      meas_minus_pred: np.ndarray, J_q: np.ndarray, pose: np.ndarray, blocks: list[np.ndarray],
+                      sigma: np.ndarray) -> np.ndarray:
+    """What a map of ``m``'s kind and target adds to the camera pose at each block's rows (n, 3), fitted
+    on the other blocks to ``meas_minus_pred`` of the physics without a map (the map-keep decision:
+    every block scored, none predicted by a map that saw it). A tendon map goes through ``J_q`` (the
+    physics' d pose / d q) and a periodic one has its period chosen again in each fold; a camera map
+    corrects the channels ``m`` corrects, on ``pose`` (the physics' camera pose) and ``dirs``. ``test``
+    carries the period the training blocks chose (``tendon_period``); each fold rescans +-3 % about it."""
+    values = map_values(q_enc_mm, pose)
+    n = len(meas_minus_pred)
+    if m.tendon is not None:
+        j = m.tendon
+
+        def fit_one(rows):
+            t = test
+            if t.kind == "periodic":
+                t = replace(t, period=tendon_period(t, j, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma, FOLD_SCAN))
+            return fit_tendon_map(t, j, q_enc_mm, dirs, meas_minus_pred, J_q, rows, sigma)
+
+        def predict_one(mk, rows):
+            return J_q[rows][:, :3, j] * rm.evaluate(mk, {k: v[rows] for k, v in values.items()}, dirs[rows],
+                                                     warn=False)[:, :1]
+    else:
+        channels = np.any(np.asarray(m.coef) != 0, axis=0)
+
+        def fit_one(rows):
+            return fit_map(test, q_enc_mm, dirs, meas_minus_pred, rows, channels, pose)
+
+        def predict_one(mk, rows):
+            return rm.evaluate(mk, {k: v[rows] for k, v in values.items()}, dirs[rows], warn=False)
+    return cv_prediction(fit_one, predict_one, blocks, n)
