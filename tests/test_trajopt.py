@@ -295,3 +295,20 @@ def test_the_planner_does_not_import_the_estimator():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_point_at_a_vector_is_each_points_own(paper_path):
+    """The centre-line points of a vector of arc lengths (within one element, across elements,
+    unsorted, beyond the ends) are those of each arc length alone."""
+    L = paper_path.length_mm
+    starts = [e.s0_mm for e in paper_path.elements]
+    for s in (np.linspace(10.0, 12.0, 8), np.linspace(0.0, L, 37), np.array([L + 5.0, -3.0, starts[2] + 0.1, 1.0]),
+              np.array([starts[1]]), np.array([])):
+        x, z, h = paper_path.point_at(s)
+        assert x.shape == s.shape
+        for i, si in enumerate(s):
+            xi, zi, hi = paper_path.point_at(np.array([si]))
+            assert (x[i], z[i], h[i]) == (xi[0], zi[0], hi[0])
+        if s.size:
+            e = paper_path.elements[-1]
+            assert paper_path.point_at(np.array([L + 5.0]))[0][0] == e.point(np.array([e.length_mm]))[0][0]

@@ -159,7 +159,12 @@ class PathTask:
         x, z, h = np.empty_like(s), np.empty_like(s), np.empty_like(s)
         starts = np.array([e.s0_mm for e in self.elements])
         idx = np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(self.elements) - 1)
-        for i, e in enumerate(self.elements):
+        first, last = (int(idx.min()), int(idx.max())) if idx.size else (0, -1)
+        if first == last:  # (the usual case of a horizon or a single point: one element, no masks)
+            x[...], z[...], h[...] = self.elements[first].point(s - self.elements[first].s0_mm)
+            return x, z, h
+        for i in range(first, last + 1):  # (idx is monotone in s only when s is: check each element in range)
+            e = self.elements[i]
             m = idx == i
             if np.any(m):
                 x[m], z[m], h[m] = e.point(s[m] - e.s0_mm)
