@@ -46,10 +46,11 @@ def _num(v):
     return None if v is None or not math.isfinite(v) else float(v)
 
 
-def _f(d: dict, key: str, where: str, nullable: bool = False) -> float:
-    v = d.get(key, ...)
-    if v is ... :
-        raise ProtocolError(f"{where}: missing {key!r}")
+def _number(v, key: str, where: str, nullable: bool) -> float:
+    """``v`` as a float (None -> NaN when ``nullable``); ProtocolError naming ``key`` otherwise."""
+    t = type(v)
+    if t is float or t is int:  # (the usual case first: the receiver decodes ~650 lines/s)
+        return float(v)
     if v is None and nullable:
         return math.nan
     if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -57,11 +58,18 @@ def _f(d: dict, key: str, where: str, nullable: bool = False) -> float:
     return float(v)
 
 
+def _f(d: dict, key: str, where: str, nullable: bool = False) -> float:
+    v = d.get(key, ...)
+    if v is ... :
+        raise ProtocolError(f"{where}: missing {key!r}")
+    return _number(v, key, where, nullable)
+
+
 def _vec(d: dict, key: str, n: int, where: str, nullable: bool = False) -> tuple[float, ...]:
     v = d.get(key, ...)
     if not isinstance(v, list) or len(v) != n:
         raise ProtocolError(f"{where}: {key!r} must be a list of {n} numbers, got {v!r}")
-    return tuple(_f({"x": x}, "x", f"{where} {key}", nullable) for x in v)
+    return tuple(_number(x, "x", f"{where} {key}", nullable) for x in v)
 
 
 def _i(d: dict, key: str, where: str) -> int:
@@ -230,7 +238,7 @@ def decode(line: bytes | str):
         return ErrorMsg(_f(d, "t_dev_s", w), _s(d, "code", w), _s(d, "message", w))
     if t == "truth":
         return TruthMsg(_f(d, "t_dev_s", w), _vec(d, "pose", 3, w, True), _vec(d, "drive", 4, w, True),
-                        tuple(_f({"x": x}, "x", w, True) for x in (d.get("tension_N") or [])))
+                        tuple(_number(x, "x", w, True) for x in (d.get("tension_N") or [])))
     if t == "bye":
         return Bye()
     raise ProtocolError(f"unknown message type {t!r}")
