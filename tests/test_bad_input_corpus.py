@@ -268,6 +268,8 @@ OPTION_BAD = [
                         "30"], "--q-held|q_held"),
     ("ik-position-inf", ["ik", "--model", str(MODEL), "--position", "inf", "0", "50", "--direction", "0", "0", "1"],
      "--position"),
+    ("ik-direction-zero", ["ik", "--model", str(MODEL), "--position", "10", "0", "50", "--direction", "0", "0", "0"],
+     "--direction.*non-zero"),
     ("ik-dirs-bad", ["ik", "--model", str(MODEL), "--x", "10", "--phi", "30", "--dirs", "2", "1"], "dirs"),
     ("workspace-step-zero", ["workspace", "--model", str(MODEL), "--out-dir", "{out}/ws", "--heading-step", "0",
                              "--quiet"], "--heading-step"),

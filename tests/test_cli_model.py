@@ -113,6 +113,19 @@ def test_ik_bad_input(capsys, argv, message):
     assert message in capsys.readouterr().err
 
 
+def test_ik_zero_direction_is_refused_before_any_model_is_built(capsys, monkeypatch):
+    from tdscr_ctrl.model import catheter
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("a model was built for a target that is refused")
+
+    monkeypatch.setattr(catheter.CatheterModel, "__init__", no_build)
+    monkeypatch.setattr(catheter, "_MODELS", {})  # no model built by an earlier test either
+    assert main(["ik", "--model", MODEL, "--position", "10", "0", "50", "--direction", "0", "0", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--direction 0 0 0" in err and "non-zero" in err and len(err.strip().splitlines()) == 1
+
+
 def test_workspace_command_writes_png_and_csv(tmp_path, capsys):
     d = tmp_path / "ws"
     assert main(["workspace", "--model", MODEL, "--out-dir", str(d), "--heading-step", "3", "--samples", "21", "--no-compile",

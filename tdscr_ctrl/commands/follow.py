@@ -28,6 +28,10 @@ def add_arguments(p) -> None:
     p.add_argument("--rig", metavar="RIG.toml",
                    help="run on a rig (rigs/*.toml: a driver plug-in, e.g. rigs/hil_socket.toml) instead of --plant")
     add_model(p, help_="the controller's catheter description")
+    p.add_argument("--sensors", metavar="FILE.toml",
+                   help="what the filter and the supervisor believe about the sensors: the [encoders] / [camera] "
+                        "tables of a sensor or plant file (default: the plant's own, or the rig's); the plant draws "
+                        "its data from its own tables either way")
     p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
                    help="insertion stroke of the controller's description, [0, MM] instead of the file's "
                         "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
@@ -97,10 +101,15 @@ def run(args) -> int:
     task = load_task(args.task)
     desc = with_ins_stroke(load_description(args.model), args.ins_stroke)
     check_plant_or_rig(args)  # every input file is checked before the planning's seconds are spent
+    believed = None
+    if args.sensors:
+        from ..sensor_spec import load_sensor_spec
+
+        believed = load_sensor_spec(args.sensors)
     t0 = time.perf_counter()
     model = build_model(desc, args.variant)
     say(f"tdscr follow {args.task}: task {task.name!r} ({type(task).__name__}); controller model {desc.name} "
-        f"({args.variant}); plant {args.plant}")
+        f"({args.variant}); plant {args.plant}" + (f"; believed sensors {args.sensors}" if args.sensors else ""))
     if args.trajectory:
         traj = read_trajectory(args.trajectory)
         say(f"trajectory {args.trajectory}: {len(traj.t_s)} rows, {traj.duration_s:.1f} s")
@@ -130,7 +139,7 @@ def run(args) -> int:
         res = closed_loop(model, traj, plant=args.plant, task=task, duration_s=args.duration, logs=args.logs,
                           seed=args.seed, control_rate_hz=args.rate_hz, progress=say, rig=getattr(args, "rig", None),
                           mpc=mpc_settings_for(task, backend=args.qp, compile=not args.no_compile),
-                          finish=finish).follow
+                          sensors=believed, finish=finish).follow
     report = reports[0]
     if args.json:
         import json

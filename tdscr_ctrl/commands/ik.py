@@ -66,6 +66,13 @@ def _targets(args):
         v = getattr(args, name)
         if v is not None and not all(math.isfinite(c) for c in v):
             raise InputError(f"--{name} must be finite, got {v}")
+    if given[2]:  # refused before the model and the 3-D IK are built
+        from ..ik.spatial import target_3d
+
+        try:
+            target_3d(args.position, args.direction)
+        except InputError as exc:
+            raise InputError(f"--direction {' '.join(f'{c:g}' for c in args.direction)}: {exc}") from None
     if given[0]:
         from ..tasks import load_task
         from ..tasks.pose_set import PoseSet

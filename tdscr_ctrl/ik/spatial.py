@@ -34,14 +34,9 @@ def _rot_in_limits(rot_deg: float, limits: tuple[float, float]) -> float | None:
     return None
 
 
-def solve_ik_3d(model, position_mm, direction, *, solver: IKSolverName = "fast", rot_hint_deg=None, p=None,
-                settings=None) -> IK3DResult:
-    """Tendons, rotation and insertion for a tip ``position_mm`` (3,) and approach ``direction`` (3,).
-
-    Returns the best candidate (see module docstring); ``reachable`` is False when the
-    in-plane IK could not meet the target or the insertion needed is outside its stroke.
-    """
-    t0 = time.perf_counter()
+def target_3d(position_mm, direction) -> tuple[np.ndarray, np.ndarray]:
+    """A 3-D IK target as (position (3,) mm, unit approach direction (3,)); InputError when it is
+    not one (checked before anything is built)."""
     pos = np.asarray(position_mm, dtype=float).ravel()
     d = np.asarray(direction, dtype=float).ravel()
     if pos.shape != (3,) or d.shape != (3,):
@@ -50,8 +45,19 @@ def solve_ik_3d(model, position_mm, direction, *, solver: IKSolverName = "fast",
         raise InputError("3-D IK target must be finite")
     nd = np.linalg.norm(d)
     if nd < 1e-12:
-        raise InputError("3-D IK approach direction must be a non-zero vector")
-    d = d / nd
+        raise InputError(f"3-D IK approach direction must be a non-zero vector, got {d.tolist()}")
+    return pos, d / nd
+
+
+def solve_ik_3d(model, position_mm, direction, *, solver: IKSolverName = "fast", rot_hint_deg=None, p=None,
+                settings=None) -> IK3DResult:
+    """Tendons, rotation and insertion for a tip ``position_mm`` (3,) and approach ``direction`` (3,).
+
+    Returns the best candidate (see module docstring); ``reachable`` is False when the
+    in-plane IK could not meet the target or the insertion needed is outside its stroke.
+    """
+    t0 = time.perf_counter()
+    pos, d = target_3d(position_mm, direction)
     if rot_hint_deg is not None and not np.isfinite(float(rot_hint_deg)):
         raise InputError("rot_hint_deg must be finite")
     lim = model.desc.limits
