@@ -56,8 +56,12 @@ def initial_direction(q_mm) -> np.ndarray:
 #: CONVENTIONS rule 8 on measured encoder readings: a tendon's direction changes after a motion of more
 #: than this many encoder counts (one count of quantisation jitter never flips it)
 DEADBAND_ENCODER_COUNTS = 1.5
-#: rule 8 on exact signals (a plan, the simulated plant's truth, a model's prediction): any real motion counts
+#: rule 8 on exact signals (a planned minimum-jerk move, the simulated plant's truth, a model's prediction):
+#: any real motion counts
 EXACT_DEADBAND_MM = 1e-9
+#: rule 8 on an optimised plan (trajopt): the optimiser's knots carry solver noise where a tendon holds (the
+#: paper path's plan: 202 knot steps between 1e-9 and 1e-6 mm), which must not read as planned reversals
+PLAN_DEADBAND_MM = 1e-6
 
 
 def direction_deadband_mm(resolution_mm: float | None = None) -> float:

@@ -74,12 +74,12 @@ class ModelLimits:
         q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
         out = None
         if self._tau is not None:
-            out = [np.asarray(v, dtype=float).ravel() for v in m.fk_warm(q_m, dirs, p, self._tau)]
-            if not np.all(np.abs(out[4]) * MM_PER_M < self.settings.residual_tol_mm):
+            out = m.fk_warm(q=q_m, s=dirs, p=p, tau_guess=self._tau)
+            if not np.all(np.abs(np.asarray(out["q_residual"])) * MM_PER_M < self.settings.residual_tol_mm):
                 out = None
         if out is None:
-            out = [np.asarray(v, dtype=float).ravel() for v in m.fk(q_m, dirs, p)]
-        _, T, tau, total, _ = out
+            out = m.fk(q=q_m, s=dirs, p=p)
+        T, tau, total = (np.asarray(out[k], dtype=float).ravel() for k in ("tension", "tau", "total_angle"))
         if np.all(np.isfinite(tau)):
             self._tau = tau
         v = np.concatenate([np.abs(T) / self.tension_limit_N, np.abs(total) / self.bend_limit_rad]) - 1.0

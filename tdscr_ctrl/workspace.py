@@ -117,7 +117,8 @@ class _Evaluator:
 
     def __init__(self, model, p, compiled: bool):
         tau, s, pp = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", len(model.p_nominal))
-        pose, _, _, _, _, total = model.chain(tau, s, pp)
+        c = model.chain(tau=tau, s=s, p=pp)
+        pose, total = c["pose"], c["total_angle"]
         f = ca.Function("ws_point", [tau, s, pp], [ca.vertcat(pose[0], pose[2], total)], {"cse": True})
         fm = ca.Function("ws_batch", [(t := ca.MX.sym("tau", 2, CHUNK)), (ss := ca.MX.sym("s", 2, CHUNK)),
                                       (pm := ca.MX.sym("p", len(model.p_nominal)))],

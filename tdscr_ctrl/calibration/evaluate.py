@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..conventions import DEG_PER_RAD, MM_PER_M, directions_from_sequence
+from ..conventions import DEG_PER_RAD, EXACT_DEADBAND_MM, MM_PER_M, directions_from_sequence
 from ..data import MeasuredData
 from ..description import Description, description_to_toml
 from ..model.catheter import CatheterModel, build_model, param_layout
@@ -37,7 +37,7 @@ from .candidates import library, param_table
 from .sampling import Sampling, with_holds
 
 #: directions follow the tendon sequence with the deadband predict_measured uses
-DIRECTION_DEADBAND_MM = 1e-9
+DIRECTION_DEADBAND_MM = EXACT_DEADBAND_MM
 DRIVE_CACHE = 32  #: drive sequences (tendon displacement and directions) kept per evaluator
 WARM_MAX_STEP_M = 0.5e-3  #: fk_warm from a guess this close converges (measured: 0.3 mm yes, 1 mm no)
 WARM_TOLERANCE_M = 1e-11  #: a warm-started row whose q residual is above this is solved cold
@@ -70,8 +70,8 @@ class SuperModel:
         m = self.model
         nseg, npar = m.nseg, len(m.layout.names)
         ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
-        out = m.chain(ts, ss, pp)
-        outs = _ift(out[0], out[1], out[2], ts, pp)
+        out = m.chain(tau=ts, s=ss, p=pp)
+        outs = _ift(out["pose"], out["q"], out["tension"], ts, pp)
         # common subexpressions once (bitwise the same outputs, ~1.5x faster); not for the
         # tip-load model, whose graph of load passes takes minutes to factor
         cse = not m.has_tip_load

@@ -115,6 +115,10 @@ class CompiledFunction:
             return self._out_bufs[0]
         return np.asarray(self.function(u), dtype=float).ravel(order="F")
 
+    def named(self, *inputs) -> dict[str, np.ndarray]:
+        """As a call, the outputs by the Function's output names (buffers reused: copy what you keep)."""
+        return dict(zip(self.function.name_out(), self(*inputs)))
+
     def __call__(self, *inputs) -> tuple[np.ndarray, ...]:
         if self.backend == "c":
             for buf, x in zip(self._in_bufs, inputs):

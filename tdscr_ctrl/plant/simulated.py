@@ -246,13 +246,13 @@ class SimulatedPlant:
         m, q_m = self.model, q / MM_PER_M
         out = None
         if self._tau is not None:
-            out = [np.asarray(v, dtype=float).ravel() for v in m.fk_warm(q_m, d, self.p, self._tau)]
-            if not np.all(np.abs(out[4]) < WARM_RESIDUAL_TOL_M):
+            out = m.fk_warm(q=q_m, s=d, p=self.p, tau_guess=self._tau)
+            if not np.all(np.abs(np.asarray(out["q_residual"])) < WARM_RESIDUAL_TOL_M):
                 out = None
         if out is None:
-            out = [np.asarray(v, dtype=float).ravel() for v in m.fk(q_m, d, self.p)]
+            out = m.fk(q=q_m, s=d, p=self.p)
             self.full_fk += 1
-        pose, T, tau, _, res = out
+        pose, T, tau, res = (np.asarray(out[k], dtype=float).ravel() for k in ("pose", "tension", "tau", "q_residual"))
         if not np.all(np.abs(res) < 1e3 * WARM_RESIDUAL_TOL_M):
             raise SolverError(
                 f"plant {self.name}: the truth model did not converge at q = {q} mm, directions {d} "

@@ -18,7 +18,7 @@ Every name is importable from ``tdscr_ctrl.trajopt``. The tasks (``tdscr_ctrl.ta
 call these planners; nothing here imports a task module.
 """
 
-from .trajectory import PHASES, DIRECTION_DEADBAND_MM, Trajectory, write_trajectory, read_trajectory, make_trajectory
+from .trajectory import PHASES, Trajectory, write_trajectory, read_trajectory, make_trajectory
 from .settings import TrajoptSettings, PlanResult
 from .moves import (
     APPROACH_OVERSHOOT_MM,
@@ -48,7 +48,7 @@ from .dispatch import plan_task
 from .plot import plot_plan
 
 __all__ = [
-    "APPROACH_OVERSHOOT_MM", "DIRECTION_DEADBAND_MM", "PHASES", "PlanResult", "PoseTarget", "REVERSAL_MIN_MOVE_MM",
+    "APPROACH_OVERSHOOT_MM", "PHASES", "PlanResult", "PoseTarget", "REVERSAL_MIN_MOVE_MM",
     "Trajectory", "TrajoptSettings", "WaypointLeg", "approach", "approach_via", "corner_time_law", "direction_plan",
     "dwell_spans", "first_motion_directions", "ik_along", "line_targets", "make_trajectory", "min_jerk",
     "model_reference", "monotone_projection", "move_duration_s", "optimise_knots", "path_time_law", "place_reversals",

@@ -36,6 +36,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..conventions import PLAN_DEADBAND_MM
 from ..errors import UnreachableError
 from ..ik import solve_ik
 from ..model.catheter import CatheterModel
@@ -44,7 +45,7 @@ from .qp import optimise_knots
 from .reversals import direction_plan, monotone_projection, place_reversals
 from .settings import PlanResult, TrajoptSettings
 from .time_law import corner_time_law
-from .trajectory import DIRECTION_DEADBAND_MM, Trajectory, make_trajectory
+from .trajectory import Trajectory, make_trajectory
 
 
 def ik_along(model: CatheterModel, x_mm: np.ndarray, phi_deg: np.ndarray, *, p=None):
@@ -69,7 +70,7 @@ def ik_along(model: CatheterModel, x_mm: np.ndarray, phi_deg: np.ndarray, *, p=N
         if k > 0:
             r = solve_ik(model, float(x_mm[k]), float(phi_deg[k]), dirs=d, warm=r, p=p)
             dq = r.q_mm - q_prev
-            bad = (np.abs(dq) > DIRECTION_DEADBAND_MM) & (np.sign(dq) != d)
+            bad = (np.abs(dq) > PLAN_DEADBAND_MM) & (np.sign(dq) != d)
             if bad.any():
                 d2 = d.copy()
                 d2[bad] *= -1

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..conventions import directions_from_sequence, planar_from_pose3d
+from ..conventions import EXACT_DEADBAND_MM, directions_from_sequence, planar_from_pose3d
 from ..errors import InputError
 from ..model.catheter import CatheterModel
 from .moves import approach_via, min_jerk, model_reference, move_duration_s, rates_of
@@ -75,7 +75,7 @@ def pose_trajectory(model: CatheterModel, targets, settle_s: float, st: TrajoptS
                 T = move_duration_s(b - a, rates, st.approach_rate_fraction)
                 n = max(2, int(math.ceil(T / dt)))
                 u = min_jerk(a, b, n)[:-1]
-                d = directions_from_sequence(np.vstack([a[None, :2], u[:, :2]]), deadband_mm=1e-9)[1:]
+                d = directions_from_sequence(np.vstack([a[None, :2], u[:, :2]]), deadband_mm=EXACT_DEADBAND_MM)[1:]
                 if label == "move back":  # a tendon that does not move here keeps the direction it came with
                     d = np.where(np.abs(b[:2] - a[:2]) > 0, d, np.asarray(dirs_t, dtype=int))
                 ref = model_reference(model, u, d)

@@ -190,21 +190,23 @@ class ExactLinearisation:
         for attempt in range(2):
             if tau is None:
                 self.full_solves += 1
-                _, _, tau_f, _, res = self.model.fk(q_m, s, p)
+                fk = self.model.fk(q=q_m, s=s, p=p)
+                tau_f, res = fk["tau"], fk["q_residual"]
                 tau = np.asarray(tau_f, dtype=float).ravel()
                 if not (np.all(np.isfinite(tau)) and float(np.max(np.abs(np.asarray(res)))) < 1e-9):
                     raise SolverError(f"trajectory optimisation: the model cannot place q = {q_m * MM_PER_M} mm",
                                       problem=(q_m, s), answer=np.asarray(res))
             for _ in range(EXACT_NEWTON_ITERS):
-                out = ev(tau, s, p)
-                q, Jq = out[1], out[3]  # column-major 2x2
+                out = ev.named(tau, s, p)
+                q, Jq = out["q"], out["dq_dtau"]  # column-major 2x2
                 dq0, dq1 = q_m[0] - q[0], q_m[1] - q[1]
                 det = Jq[0] * Jq[3] - Jq[2] * Jq[1]
                 if not (math.isfinite(det) and det != 0.0):
                     break
                 d0, d1 = (Jq[3] * dq0 - Jq[2] * dq1) / det, (Jq[0] * dq1 - Jq[1] * dq0) / det
                 if max(abs(d0), abs(d1)) <= EXACT_TAU_TOL_RAD:  # converged: the values at tau + d to first
-                    pose, q, Jp, Jq_, T, dT, tot, dtot = (np.array(v, dtype=float) for v in out)  # order (O(d^2))
+                    pose, q, Jp, Jq_, T, dT, tot, dtot = (np.array(out[k], dtype=float) for k in (  # order (O(d^2))
+                        "pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau"))
                     d = np.array([d0, d1])
                     pose += Jp.reshape((3, 2), order="F") @ d
                     T += dT.reshape((2, 2), order="F") @ d

@@ -12,14 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conventions import directions_from_sequence, pose3d_from_planar
+from ..conventions import PLAN_DEADBAND_MM, directions_from_sequence, pose3d_from_planar
 from ..errors import DataError
 
 
 PHASES = ("approach", "settle", "follow", "hold")
 
 
-DIRECTION_DEADBAND_MM = 1e-6  #: planned motion below this does not change a tendon's planned direction
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,7 +87,7 @@ class Trajectory:
         pos, d = pose3d_from_planar(ref[:, 0], np.zeros(len(t)), ref[:, 2], u[:, 2], ref[:, 1])
         seg = np.full(len(t), -1, dtype=int) if segment is None else np.asarray(segment, dtype=int)
         s = np.full(len(t), np.nan) if s_mm is None else np.asarray(s_mm, dtype=float)
-        dirs = directions_from_sequence(np.vstack([np.zeros((1, 2)), u[:, :2]]), deadband_mm=DIRECTION_DEADBAND_MM)[1:]
+        dirs = directions_from_sequence(np.vstack([np.zeros((1, 2)), u[:, :2]]), deadband_mm=PLAN_DEADBAND_MM)[1:]
         return cls(name, t, u, ref, pos, d, s, tuple(phase), seg, dirs, dict(meta or {}))
 
 

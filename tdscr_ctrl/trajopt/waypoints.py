@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..conventions import directions_from_sequence, planar_from_pose3d
+from ..conventions import EXACT_DEADBAND_MM, directions_from_sequence, planar_from_pose3d
 from ..ik import solve_ik_3d
 from ..model.catheter import CatheterModel
 from .moves import min_jerk, model_reference, move_duration_s, rates_of
@@ -84,7 +84,7 @@ def plan_waypoints(name: str, legs: list[WaypointLeg], model: CatheterModel, set
         n = max(2, int(math.ceil(T / st.knot_dt_s)))
         mv = min_jerk(u_last, us[0], n)[1:-1] if rows_u else min_jerk(u_last, us[0], n)[:-1]
         if len(mv):
-            dirs_mv = directions_from_sequence(np.vstack([u_last[None, :2], mv[:, :2]]), deadband_mm=1e-9)[1:]
+            dirs_mv = directions_from_sequence(np.vstack([u_last[None, :2], mv[:, :2]]), deadband_mm=EXACT_DEADBAND_MM)[1:]
             rows_u.append(mv)
             rows_ref.append(model_reference(model, mv, dirs_mv, p))
             k0 = 1 if rows_t else 0
