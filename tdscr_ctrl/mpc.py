@@ -188,10 +188,12 @@ class Linearizer:
         self.newton_max_mm = float(newton_max_mm)
         npar = len(model.layout.names)
         ts, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", npar)
-        pose, q, Jp, Jq, total, T = model.jac_tau(ts, s, p)
+        j = model.jac_tau(tau=ts, s=s, p=p)
+        T, total = j["tension"], j["total_angle"]
         self.at_tau = ca.Function(
             "lin_at_tau", [ts, s, p],
-            [ca.densify(v) for v in (pose, q, Jp, Jq, T, ca.jacobian(T, ts), total, ca.jacobian(total, ts))],
+            [ca.densify(v) for v in (j["pose"], j["q"], j["dpose_dtau"], j["dq_dtau"], T, ca.jacobian(T, ts), total,
+                                     ca.jacobian(total, ts))],
             ["tau", "s", "p"], ["pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau"],
         )
         from .ik.compiled import compile_function  # generated C, cached; the CasADi VM without a compiler
@@ -213,7 +215,9 @@ class Linearizer:
         return self._eval
 
     def _at(self, tau, s, p) -> list[np.ndarray]:
-        pose, q, Jp, Jq, T, dT, total, dtot = self._eval(tau, s, p)
+        o = self._eval.named(tau, s, p)
+        pose, q, Jp, Jq, T, dT, total, dtot = (o[k] for k in ("pose", "q", "dpose_dtau", "dq_dtau", "tension",
+                                                               "dT_dtau", "total", "dtotal_dtau"))
         f = lambda a, r, c: a.reshape((r, c), order="F").copy()  # noqa: E731  (buffers are reused)
         return [pose.copy(), q.copy(), f(Jp, 3, 2), f(Jq, 2, 2), T.copy(), f(dT, 2, 2), total.copy(), f(dtot, 2, 2)]
 
@@ -229,7 +233,8 @@ class Linearizer:
                 out = None
         if out is None:
             self.full_calls += 1
-            _, _, tau_f, _, res = self.model.fk(q_m, s, p)
+            fk = self.model.fk(q=q_m, s=s, p=p)
+            tau_f, res = fk["tau"], fk["q_residual"]
             tau = np.asarray(tau_f, dtype=float).ravel()
             if not (np.all(np.isfinite(tau)) and float(np.max(np.abs(np.asarray(res)))) < 1e-9):
                 self.reset()
