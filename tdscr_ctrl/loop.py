@@ -233,7 +233,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
             hold = "safety: encoders not trusted"  # the safety layer refuses to move on them anyway
         if est.ok and hold is None:  # control
             ctrl: ControlStep = mpc.step(y_est=y_est, u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
-                                         ref_u=ref_u, ref_dirs=ref_d)
+                                         ref_u=ref_u, ref_dirs=ref_d,
+                                         model_dirs=getattr(estimator, "model_directions", None))
         else:
             ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":

@@ -62,6 +62,7 @@ from .conventions import DEG_PER_RAD, MM_PER_M
 from .description import Description
 from .errors import InputError, SolverError
 from .model.catheter import CatheterModel
+from .reversal_jump import ReversalJump
 
 QPBackend = Literal["osqp", "qpsolvers"]
 NU = 4  #: inputs q1_mm, q2_mm, rot_deg, ins_mm
@@ -114,6 +115,7 @@ class MPCSettings:
     relin_max_mm: float = 0.02  # ... or the tendons moved more than this since it was taken
     relin_max_steps: int = 50  # ... or it is this many control steps old
     reweight_deg: float = 0.0  # contouring weights recomputed when a reference heading turned by more (0: every step)
+    jump_share: float = 0.5  # share of a planned reversal's tip jump fed forward while the model has not flipped (reversal_jump.py; 0: off)
 
     def __post_init__(self) -> None:
         ok = {
@@ -140,6 +142,7 @@ class MPCSettings:
             "relin_max_mm": self.relin_max_mm >= 0,
             "relin_max_steps": isinstance(self.relin_max_steps, int) and self.relin_max_steps >= 1,
             "reweight_deg": self.reweight_deg >= 0,
+            "jump_share": 0.0 <= self.jump_share <= 1.0,
         }
         for name, good in ok.items():
             if not good:
@@ -659,6 +662,8 @@ class MPC:
         self.p = model.p_nominal if p is None else np.asarray(p, dtype=float)
         self.limits = InputLimits.of(model.desc, self.settings.limit_margin, self.settings.stroke_margin)
         self.lin = Linearizer(model, compile=self.settings.compile)
+        self.jump = ReversalJump(lambda: Linearizer(model, compile=self.settings.compile), self.p,
+                                 self.settings.jump_share)
         self.structure = QPStructure(self.settings.horizon)
         self.osqp = PersistentOSQP(self.structure, self.settings)
         N = self.settings.horizon
@@ -700,7 +705,7 @@ class MPC:
         self.hold_reasons: dict[str, int] = {}
 
     # ---- public ------------------------------------------------------------------------
-    def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None) -> ControlStep:
+    def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None, model_dirs=None) -> ControlStep:
         """One control step: the setpoint to send now.
 
         ``y_est`` (3,) estimated tip in the world plane (x_mm, z_mm, phi_deg); ``u_meas``
@@ -709,8 +714,11 @@ class MPC:
         inputs at the times :attr:`horizon_s` (+ ``lead_s``) ahead; ``ref_dirs`` (N, 2) the
         planned tendon directions there (with ``keep_directions``, a tendon moves only
         that way: the model's friction makes every reversal move the tip, so the
-        controller reverses a tendon only where the plan does). Never raises on bad
-        data or solver trouble: it holds ``u_prev`` and says why in ``status``.
+        controller reverses a tendon only where the plan does). ``model_dirs`` (2,): the
+        friction directions of the estimator's model (``TipEstimator.model_directions``);
+        where the plan's differ, the planned reversal's tip jump is fed forward
+        (reversal_jump.py, ``jump_share``). Never raises on bad data or solver trouble: it
+        holds ``u_prev`` and says why in ``status``.
         """
         t0 = time.perf_counter()
         self.counts["steps"] += 1
@@ -732,6 +740,9 @@ class MPC:
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
             self.last_lin = lin
+            d = self.jump.offsets(u_meas[:2], model_dirs, ref_dirs)
+            if d is not None:  # the planned reversal's jump: track r_i - d_i (y_i + d_i on r_i)
+                ref_y = ref_y - d
             qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
             self.last_qp = qp
             ans = self.solve(qp, P, A)
@@ -758,7 +769,7 @@ class MPC:
             u_cmd = np.minimum(np.maximum(ans.x[:NU], lo1), hi1)
             Z = ans.x.reshape(N, NU)
             G = self._cache_P[4] if self._cache_P is not None and self._cache_P[0] is lin.J else self._G(lin)
-            pred = y_est + (Z - u_meas) @ G.T
+            pred = y_est + (Z - u_meas) @ G.T + (0.0 if d is None else d)
             self.relin.planned(Z[:, :2] - u_meas[:2])
             self.counts["solved"] += 1
             return ControlStep(u_cmd, "solved", ans.iterations, time.perf_counter() - t0, qp_time, ans.backend, pred)
@@ -786,6 +797,7 @@ class MPC:
     def reset(self) -> None:
         """Forget warm starts (after a pause or a jump of the state)."""
         self.lin.reset()
+        self.jump.reset()
         self.relin.reset()
         self.osqp.reset_warm_start()
 

@@ -222,9 +222,9 @@ def test_a_reversal_waits_for_the_camera_when_the_play_is_unknown(paper_model):
 
 def test_a_first_motion_from_rest_does_not_count_as_the_play(paper_model):
     """Released from the straight catheter, the drive starts centred in its play of 60 um: the
-    first engagement comes after ~30 um, a lower bound of the play (``play_lower_mm``). It
-    stands in for the play: the first real reversal flips after that travel unless the camera
-    shows it sooner (it cannot: the play is at least that), and is not counted as a measurement."""
+    first engagement comes after ~30 um, a lower bound of the play (``play_lower_mm``), not
+    counted as a measurement. The first real reversal does not flip there (that would be before
+    the tendon does): the camera finds the flip after the whole play, which is then measured."""
     from tdscr_ctrl.model.effects import backlash_sequence
 
     n = 500
@@ -245,9 +245,9 @@ def test_a_first_motion_from_rest_does_not_count_as_the_play(paper_model):
         assert len(real) == 1 and real[0].t_detected_s == pytest.approx(1.0, abs=0.02)
         return est, ev[0], real[0]
 
-    est, rest, real = go(0.06)  # the camera cannot show the flip before the stand-in: made after it
-    assert real.how == "travel" and real.travel_mm == pytest.approx(rest.travel_mm, abs=0.6 / RATE + RES)  # (a step)
-    assert est.play_mm[0] == rest.travel_mm
+    est, rest, real = go(0.06)
+    assert real.how == "camera" and real.travel_mm == pytest.approx(0.06, abs=0.6 * 8 / RATE / 2 + RES)
+    assert est.play_mm[0] == real.travel_mm and est.play_lower_mm[0] == rest.travel_mm
 
 
 def _turn_run(paper_model, play_mm, play_max, turn_window_s=None, outliers=()):

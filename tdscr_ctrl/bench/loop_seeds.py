@@ -114,6 +114,40 @@ def run_one(task, traj, model, plant_path: Path, seed: int, desc_name: str, rate
                    tuple(str(a) for _, a in res.run.alarms))
 
 
+def _run_job(job) -> SeedRun:
+    """One run in a worker process (``--jobs``): the description built and its plan read there."""
+    from ..trajopt import read_trajectory
+    from ..description import load_description
+    from ..model import build_model
+    from ..tasks import load_task
+
+    task_path, mpath, ppath, seed, name, rate_hz, mpc, plans = job
+    task = load_task(task_path)
+    model = build_model(load_description(mpath), "improved")
+    traj = planned(model, mpath, task, plans, lambda _m: None)
+    return run_one(task, traj, model, ppath, seed, name, rate_hz, mpc)
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["jump_share=0", "horizon=10"]`` -> MPCSettings overrides (numbers, booleans or text)."""
+    from ..errors import InputError
+
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"--mpc takes KEY=VALUE, got {item!r}")
+        low = text.strip().lower()
+        if low in ("true", "false"):
+            out[key] = low == "true"
+            continue
+        try:
+            out[key] = int(text) if text.strip().lstrip("-").isdigit() else float(text)
+        except ValueError:
+            out[key] = text
+    return out
+
+
 def table(runs: list[SeedRun], command: str) -> str:
     """The markdown table: per plant and description, the distribution over the seeds run."""
     lines = ["# The paper path over camera seeds", "",
@@ -170,6 +204,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="where planned trajectories are kept and reused (default logs/loop_seeds)")
     ap.add_argument("--out", metavar="FILE.md", help="also write the table to FILE.md (e.g. docs/results/loop_seeds.md)")
     ap.add_argument("--json", metavar="FILE.json", help="write every run's figures to FILE.json")
+    ap.add_argument("--mpc", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="MPC settings over the task's (tdscr_ctrl.mpc.MPCSettings fields), e.g. jump_share=0")
+    ap.add_argument("--label", help="name of the controller in the table (default: nominal / calibrated / "
+                                    "the description's file name, with the --mpc settings)")
+    ap.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (default 1)")
     args = ap.parse_args(argv)
     from ..description import load_description
     from ..errors import InputError
@@ -185,6 +224,15 @@ def main(argv: list[str] | None = None) -> int:
                 raise InputError(f"no such file: {f}")
         if not args.rate_hz > 0:
             raise InputError(f"--rate-hz must be > 0, got {args.rate_hz}")
+        if args.jobs < 1:
+            raise InputError(f"--jobs must be >= 1, got {args.jobs}")
+        overrides = parse_overrides(args.mpc)
+        from ..loop import mpc_settings_for
+
+        try:
+            mpc = mpc_settings_for(load_task(TASK), **overrides) if overrides else None
+        except TypeError as exc:
+            raise InputError(f"--mpc: {exc}") from None
     except InputError as exc:
         print(f"loop_seeds: {exc}", file=sys.stderr)
         return 2
@@ -201,18 +249,29 @@ def main(argv: list[str] | None = None) -> int:
         model = build_model(desc, "improved")
         name = "nominal" if mpath.resolve() == (ROOT / "models" / "paper_prototype.toml").resolve() else mpath.stem
         name = "calibrated" if mpath.resolve() == (ROOT / "logs" / "calibration" / "model.toml").resolve() else name
+        if args.label:
+            name = args.label
+        elif overrides:
+            name += " (" + ", ".join(f"{k_}={v}" for k_, v in overrides.items()) + ")"
         traj = planned(model, mpath, task, Path(args.plans), say)
-        for ppath in plants:
-            for seed in seeds:
-                k += 1
-                r = run_one(task, traj, model, ppath, seed, name, args.rate_hz)
-                runs.append(r)
-                say(f"{k}/{n_total} {name} on {ppath.stem} seed {seed}: peak {r.peak_mm:.3f} mm, "
-                    f"inside {r.inside_pct:.2f} %, holds {r.holds} ({r.cpu_s:.0f} s CPU)")
-                if args.json:  # written as it goes: a long run cut short keeps what it measured
-                    Path(args.json).write_text(json.dumps([asdict(x) for x in runs], indent=1) + "\n")
-                if args.out:
-                    Path(args.out).write_text(table(runs, command))
+        jobs = [(ppath, seed) for ppath in plants for seed in seeds]
+        if args.jobs > 1:
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(args.jobs)
+            done = pool.map(_run_job, [(TASK, mpath, ppath, seed, name, args.rate_hz, mpc, Path(args.plans))
+                                       for ppath, seed in jobs])
+        else:
+            done = (run_one(task, traj, model, ppath, seed, name, args.rate_hz, mpc) for ppath, seed in jobs)
+        for (ppath, seed), r in zip(jobs, done):
+            k += 1
+            runs.append(r)
+            say(f"{k}/{n_total} {name} on {ppath.stem} seed {seed}: peak {r.peak_mm:.3f} mm, "
+                f"inside {r.inside_pct:.2f} %, holds {r.holds} ({r.cpu_s:.0f} s CPU)")
+            if args.json:  # written as it goes: a long run cut short keeps what it measured
+                Path(args.json).write_text(json.dumps([asdict(x) for x in runs], indent=1) + "\n")
+            if args.out:
+                Path(args.out).write_text(table(runs, command))
     text = table(runs, command)
     print(text)
     if args.out:

@@ -132,8 +132,8 @@ class ReversalTracker:
         flips, the tendon moves on from where it sat, the play travelled is measured."""
         back = float(self.rev_d0[j]) - q_drv_j  # signed travel of the drive since the turn
         travel = abs(back)
-        if how == "travel" and self.play_limit(j) < self.play_max[j]:  # the expected play, not the detection lag
-            back = math.copysign(min(travel, self.play_limit(j)), back)
+        if how == "travel" and self.play_guess(j) < self.play_max[j]:  # the expected play, not the detection lag
+            back = math.copysign(min(travel, self.play_guess(j)), back)
         self.committed[j] = self.tracker.dirs[j] if direction is None else direction
         self.offset[j] = self.rev_q0[j] - self.rev_d0[j] + back  # the tendon moves on from where it sat
         rest = bool(self.rev_rest[j])
@@ -153,11 +153,23 @@ class ReversalTracker:
     def _end_wait(self, j: int) -> None:
         self.rev_q0[j] = self.rev_d0[j] = self.rev_t0[j] = np.nan
 
+    def play_guess(self, j: int) -> float:
+        """The play of drive ``j`` taken up at a reversal made by travel, where the tendon moves on
+        from (mm): the measured play, else the first engagement from rest (a lower bound: the
+        tendon is taken to have moved on since), else the bound ``reversal_play_max_mm``."""
+        if self.plays[j]:
+            return min(float(self.play_mm[j]), float(self.play_max[j]))
+        if math.isfinite(self.play_lower_mm[j]):
+            return min(float(self.play_lower_mm[j]), float(self.play_max[j]))
+        return float(self.play_max[j])
+
     def play_limit(self, j: int) -> float:
         """Drive travel after which an unconfirmed reversal of tendon ``j`` is made (mm): the
-        measured play (the mean over real reversals; before any, the first engagement from
-        rest stands in), else the bound ``reversal_play_max_mm``."""
-        if math.isfinite(self.play_mm[j]):
+        measured play (the mean over the camera-confirmed real reversals), else the bound
+        ``reversal_play_max_mm``. The first engagement from rest is only a lower bound of the
+        play (the drive started somewhere inside it): flipping there would flip before the
+        tendon does, so until a real reversal is measured the camera decides (or the bound)."""
+        if self.plays[j]:
             return min(float(self.play_mm[j]), float(self.play_max[j]))
         return float(self.play_max[j])
 

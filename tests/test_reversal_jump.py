@@ -1,0 +1,74 @@
+"""The planned reversal's tip jump fed forward into the MPC (tdscr_ctrl/reversal_jump.py)."""
+
+import numpy as np
+import pytest
+
+import tdscr_ctrl as td
+from tdscr_ctrl.mpc import MPC, Linearizer, MPCSettings
+from tdscr_ctrl.reversal_jump import ReversalJump
+
+Q = np.array([1.5, -1.0])  # mm: segment I bent by a pulled tendon 1, segment II the other way
+S0 = np.array([1.0, -1.0])  # the model's directions: tendon 1 pulled in, tendon 2 pushed out
+N = 8
+
+
+def _planned(n_before: int) -> np.ndarray:
+    """Planned directions over the horizon: tendon 1 reverses after ``n_before`` steps."""
+    R = np.tile(S0, (N, 1))
+    R[n_before:, 0] = -1.0
+    return R
+
+
+def _fk_pose(model, dirs) -> np.ndarray:
+    r = td.fk(model, Q[0], Q[1], dirs=dirs)
+    return np.array([r.x_mm, r.y_mm, r.phi_deg])
+
+
+def test_offsets_are_the_share_of_the_models_jump_after_the_planned_reversal(paper_model):
+    jump = ReversalJump(lambda: Linearizer(paper_model, compile=False), paper_model.p_nominal, share=0.5)
+    d = jump.offsets(Q, S0, _planned(3))
+    # the jump by the model's own forward kinematics (model.tip_pose, not the linearizer)
+    expect = _fk_pose(paper_model, [-1, -1]) - _fk_pose(paper_model, [1, -1])
+    assert np.linalg.norm(expect[:2]) > 0.2  # the friction jump is real at this bending
+    assert np.all(d[:3] == 0.0)
+    np.testing.assert_allclose(d[3:], np.tile(0.5 * expect, (N - 3, 1)), atol=1e-6)
+    np.testing.assert_allclose(jump.last_mm, expect, atol=1e-6)
+    assert jump.steps == 1
+
+
+def test_no_offsets_when_the_model_has_flipped_or_the_share_is_zero(paper_model):
+    jump = ReversalJump(lambda: Linearizer(paper_model, compile=False), paper_model.p_nominal, share=0.5)
+    assert jump.offsets(Q, S0, np.tile(S0, (N, 1))) is None  # the model's directions are the plan's
+    assert jump.offsets(Q, None, _planned(3)) is None  # no estimator directions: nothing fed forward
+    off = ReversalJump(lambda: Linearizer(paper_model, compile=False), paper_model.p_nominal, share=0.0)
+    assert off.offsets(Q, S0, _planned(3)) is None
+    with pytest.raises(ValueError):
+        ReversalJump(lambda: None, paper_model.p_nominal, share=1.5)
+
+
+def test_the_mpc_moves_towards_the_jumps_counterweight(paper_model):
+    """Holding a pose with a reversal planned mid-horizon: fed forward, the MPC's predicted end
+    pose moves against the jump (so that the tip lands near the reference after it); without the
+    estimator's directions it holds the reference."""
+    settings = MPCSettings(compile=False, keep_directions=False, horizon=N)
+    pose = _fk_pose(paper_model, S0)
+    ins = 100.0
+    y = np.array([pose[0], pose[1] + ins, pose[2]])
+    u = np.array([Q[0], Q[1], 0.0, ins])
+    R = _planned(2)
+
+    def step(model_dirs):
+        mpc = MPC(paper_model, settings, control_rate_hz=250.0)
+        out = mpc.step(y_est=y, u_meas=u, dirs=S0, u_prev=u, ref_y=np.tile(y, (N, 1)), ref_u=np.tile(u, (N, 1)),
+                       ref_dirs=R, model_dirs=model_dirs)
+        assert out.status == "solved"
+        return out.predicted
+
+    plain, fed = step(None), step(S0)
+    d = 0.5 * (_fk_pose(paper_model, [-1, -1]) - _fk_pose(paper_model, [1, -1]))
+    assert np.abs(plain[-1, :2] - y[:2]).max() < 0.05 * np.linalg.norm(d[:2])
+    # the prediction includes the jump: the tip it predicts ends near the reference ...
+    assert np.linalg.norm(fed[-1, :2] - y[:2]) < 0.5 * np.linalg.norm(d[:2])
+    # ... because the inputs moved against the jump
+    moved = fed[-1, :2] - d[:2] - y[:2]
+    assert float(moved @ (-d[:2])) > 0.5 * float(d[:2] @ d[:2])
