@@ -47,6 +47,7 @@ here, not by the safety layer. OSQP's ``interrupted`` status (it caught a SIGINT
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import warnings
@@ -210,6 +211,14 @@ class Linearizer:
     def backend(self) -> str:
         """``c`` (compiled) or ``casadi`` (the CasADi VM)."""
         return self._eval.backend
+
+    def sibling(self) -> "Linearizer":
+        """A linearizer of the same model and the same (compiled) Function with its own Newton
+        start: another branch of directions (reversal_jump.py), nothing built or compiled again."""
+        twin = copy.copy(self)
+        twin._tau = twin._s = None
+        twin.full_calls = 0
+        return twin
 
     @property
     def evaluate(self):
@@ -662,8 +671,7 @@ class MPC:
         self.p = model.p_nominal if p is None else np.asarray(p, dtype=float)
         self.limits = InputLimits.of(model.desc, self.settings.limit_margin, self.settings.stroke_margin)
         self.lin = Linearizer(model, compile=self.settings.compile)
-        self.jump = ReversalJump(lambda: Linearizer(model, compile=self.settings.compile), self.p,
-                                 self.settings.jump_share)
+        self.jump = ReversalJump(self.lin.sibling, self.p, self.settings.jump_share)
         self.structure = QPStructure(self.settings.horizon)
         self.osqp = PersistentOSQP(self.structure, self.settings)
         N = self.settings.horizon

@@ -20,8 +20,9 @@ so the default ``share = 0.5`` splits the jump's error across the path into half
 half after it: the peak is halved against meeting it unprepared, whichever side the flip
 falls. When the model has flipped, the filter's estimate carries the jump and the offsets end.
 
-Each direction set keeps its own :class:`~tdscr_ctrl.mpc.Linearizer` (its Newton start is
-carried per branch, one model evaluation per step and branch).
+Each direction set keeps its own sibling of the MPC's :class:`~tdscr_ctrl.mpc.Linearizer` (the
+same compiled Function, its own Newton start carried per branch: one model evaluation per step
+and branch while a planned reversal is pending, none otherwise).
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ import numpy as np
 class ReversalJump:
     """Offsets of the MPC's reference for planned reversals the model has not made yet (module docstring).
 
-    ``linearizer()``: a new model linearizer (called once per direction set met);
+    ``linearizer()``: a model linearizer of its own (called once per direction set met, e.g.
+    ``Linearizer.sibling`` of the MPC's);
     ``p``: the model's parameters; ``share``: the fraction of the jump fed forward (0..1).
     :attr:`steps` counts the control steps that carried an offset.
     """

@@ -25,7 +25,7 @@ def _fk_pose(model, dirs) -> np.ndarray:
 
 
 def test_offsets_are_the_share_of_the_models_jump_after_the_planned_reversal(paper_model):
-    jump = ReversalJump(lambda: Linearizer(paper_model, compile=False), paper_model.p_nominal, share=0.5)
+    jump = ReversalJump(Linearizer(paper_model, compile=False).sibling, paper_model.p_nominal, share=0.5)
     d = jump.offsets(Q, S0, _planned(3))
     # the jump by the model's own forward kinematics (model.tip_pose, not the linearizer)
     expect = _fk_pose(paper_model, [-1, -1]) - _fk_pose(paper_model, [1, -1])
@@ -37,7 +37,7 @@ def test_offsets_are_the_share_of_the_models_jump_after_the_planned_reversal(pap
 
 
 def test_no_offsets_when_the_model_has_flipped_or_the_share_is_zero(paper_model):
-    jump = ReversalJump(lambda: Linearizer(paper_model, compile=False), paper_model.p_nominal, share=0.5)
+    jump = ReversalJump(Linearizer(paper_model, compile=False).sibling, paper_model.p_nominal, share=0.5)
     assert jump.offsets(Q, S0, np.tile(S0, (N, 1))) is None  # the model's directions are the plan's
     assert jump.offsets(Q, None, _planned(3)) is None  # no estimator directions: nothing fed forward
     off = ReversalJump(lambda: Linearizer(paper_model, compile=False), paper_model.p_nominal, share=0.0)
