@@ -20,6 +20,7 @@ OSQP's ``interrupted`` end the run within one control period, the catheter held.
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 import time
@@ -168,7 +169,9 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     ``LoopRun.stopped`` names the signal. ``supervisor``: a supervisor.Supervisor (graceful
     degradation): it checks the camera's time base and sets how fast the reference advances
     (slower, then held, when the estimate's uncertainty would leave the margin); the run then
-    lasts until the reference reaches its end (at most ``MAX_EXTENSION_S`` longer).
+    lasts until the reference reaches its end (at most ``MAX_EXTENSION_S`` longer). A step the
+    ``monitor`` holds (a deadline streak, a device fault) does not advance the reference, and
+    the run lasts one step longer for it (at most ``MAX_HOLD_EXTENSION_S`` in all).
 
     ``reference(t) -> (ref (n, 3), u (n, 4))`` samples the reference (default
     ``trajectory.sample``; :func:`path_reference` for a path).
@@ -184,6 +187,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     T = trajectory.duration_s if duration_s is None else float(duration_s)
     n_steps = int(math.floor(T / dt + 1e-9)) + 1
     n_max = n_steps + (int(MAX_EXTENSION_S / dt) if supervisor is not None else 0)
+    n_waited, max_waited = 0, int(MAX_HOLD_EXTENSION_S / dt)  # steps the monitor held: the run lasts that much longer
     lag, speed = 0.0, 1.0  # how far the reference's time is behind the run's, and how fast it runs (supervisor)
     run, wall0 = LoopRun(), time.perf_counter()
     # the estimator's deadband (derived from its sensors' encoder description): one rule-8 deadband per run
@@ -202,7 +206,9 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         from .rig.monitor import StepMonitor
 
         monitor = StepMonitor(dt, actuator.now)
-    for k in range(n_max):
+    for k in itertools.count():
+        if k >= n_max + min(n_waited, max_waited):
+            break
         t = k * dt  # time since the start of the run
         tau = t - lag  # the reference's time (exactly t while nothing slowed it)
         if tau > T + 1e-9:
@@ -254,6 +260,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
                 rejected, settings, sample, monitor, t_ref=tau)  # record
         lag += (1.0 - (0.0 if mon_hold else speed)) * dt  # a held step (deadline streak, device fault): the reference waits
+        n_waited += 1 if mon_hold else 0
         monitor.mark("record")
         monitor.end()
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)
@@ -273,6 +280,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
 
 #: with a supervisor, a run may last this much longer than its trajectory (the reference slowed or held)
 MAX_EXTENSION_S = 30.0
+#: a run whose rig held it (deadline streaks, device faults: the reference waited) may last this much longer still
+MAX_HOLD_EXTENSION_S = 300.0
 #: an alarm of the same kind and reason is raised again only after this much simulated time
 ALARM_REPEAT_S = 1.0
 

@@ -26,14 +26,14 @@ def scorer(task):
     return task_scorer(task)
 
 
-def follow_on(model, task, traj, logs, rig, rate_hz, duration_s, mpc_wrap=None):
+def follow_on(model, task, traj, logs, rig, rate_hz, duration_s, mpc_wrap=None, supervise=True):
     """loop.follow on ``rig``; ``mpc_wrap(mpc)`` may replace the MPC (a slow stage)."""
     from tdscr_ctrl import loop
     from tdscr_ctrl.loop import FollowConfig, mpc_settings_for
 
     sc = scorer(task)
     cfg = FollowConfig(plant_path=str(PLANT), control_rate_hz=rate_hz, seed=SEED, logs_dir=str(logs),
-                       mpc=mpc_settings_for(task, compile=False), duration_s=duration_s)
+                       mpc=mpc_settings_for(task, compile=False), duration_s=duration_s, supervise=supervise)
     if mpc_wrap is None:
         return loop.follow(task, traj, model, cfg, score=sc.step, static=sc.static(), rig=rig)
     real = loop.MPC
@@ -455,7 +455,9 @@ def test_a_real_time_rig_gives_the_safety_layer_the_host_clock(paper_desc):
 
 def test_a_late_or_held_loop_slows_the_reference_never_jumps_it(paper_model, short_plan, tmp_path):
     """On a virtual clock: slow steps (misses, streak holds) and a stall that re-bases the schedule.
-    The reference's time advances at most one period per step, and not at all on a held step."""
+    The reference's time advances at most one period per step, and not at all on a held step;
+    the run lasts a step longer for each held step and so reaches the reference's end
+    (without the supervisor, whose slowing has its own extension)."""
     task, traj = short_plan
     rate = 100.0
     dt = 1.0 / rate
@@ -467,10 +469,13 @@ def test_a_late_or_held_loop_slows_the_reference_never_jumps_it(paper_model, sho
         elif k == 40:
             _VIRTUAL["drv"].spend(6.5 * dt)  # a stall: the next step re-bases the schedule
 
-    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(), rate, 0.6, lambda m: SlowMPC(m, delay))
+    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(), rate, 0.6, lambda m: SlowMPC(m, delay),
+                    supervise=False)
     t_ref, status = np.asarray(res.run.t_ref_s), list(res.run.status)
     held = [k for k, s in enumerate(status[:-1]) if s.startswith("hold:deadline")]
     assert len(held) >= 2 and res.run.timing.slips >= 1
     d = np.diff(t_ref)
     assert np.all(d >= -1e-12) and np.all(d <= dt + 1e-12)  # never backwards, never more than a period
     np.testing.assert_allclose(d[held], 0.0, atol=1e-12)  # a held step: the reference waits for the catheter
+    n_held = sum(s.startswith("hold:deadline") for s in status)
+    assert len(status) == 61 + n_held and t_ref[-1] == pytest.approx(0.6, abs=1e-9)  # the whole reference ran
