@@ -51,6 +51,7 @@ class HilRun:
     uptime_before: str
     uptime_after: str
     recording: str
+    reached_end: bool = True  # the reference reached the end of the trajectory (or of ``--duration``)
 
     @property
     def stage_p99_max_ms(self) -> float:
@@ -59,7 +60,7 @@ class HilRun:
 
     @property
     def met(self) -> dict[str, bool]:
-        return {"ran to the end": not self.timing.stop,
+        return {"ran to the end": not self.timing.stop and self.reached_end,
                 "deadline misses": self.timing.misses <= TARGET_MISSES,
                 "inside": self.inside_pct >= TARGET_INSIDE_PCT,
                 "peak": self.peak_mm < TARGET_PEAK_MM,
@@ -106,9 +107,13 @@ def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) ->
             dev.wait(10.0)
     sc = res.path_score
     r = res.follow.run
+    end_s = plan.trajectory.duration_s if duration_s is None else min(duration_s, plan.trajectory.duration_s)
+    t_ref = np.asarray(r.t_ref_s, dtype=float)
+    reached = bool(t_ref.size and t_ref[-1] >= end_s - 1.5 / rate_hz)
     return HilRun(rate_hz, r.timing, float(sc.inside_pct) if sc else float("nan"),
                   float(sc.centre_max_mm) if sc else float("nan"),
-                  res.simulated_s / r.wall_s if r.wall_s > 0 else float("nan"), before, after, res.follow.recording)
+                  res.simulated_s / r.wall_s if r.wall_s > 0 else float("nan"), before, after, res.follow.recording,
+                  reached)
 
 
 def _ms(v: float) -> str:
@@ -135,7 +140,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     def row(name, cells, target):
         out.append(f"| {name} | " + " | ".join(cells) + f" | {target} |")
 
-    row("run", [f"ended by a device fault: {r.timing.stop}" if r.timing.stop else "to the end of the path"
+    row("run", [f"ended by a device fault: {r.timing.stop}" if r.timing.stop else
+                ("to the end of the path" if r.reached_end else "cut short: the reference did not reach the end")
                 for r in runs], "to the end")
     row("deadline misses", [f"{r.timing.misses} of {r.timing.steps}" for r in runs], f"{TARGET_MISSES}")
     row("longest miss streak / steps held on a streak", [f"{r.timing.longest_streak} / {r.timing.streak_holds}"
