@@ -169,6 +169,24 @@ def test_a_tip_load_frees_the_stiffness_ratio():
     assert res.nominal["params"]["EI_2_Nm2"] == pytest.approx(seg[1].EI_Nm2, rel=0.1)
 
 
+@pytest.mark.slow
+def test_a_library_effect_the_search_missed_takes_its_structure_before_a_map():
+    """A backlash of tendon 1 that the effect search does not take (here: no search rounds at all) shows
+    as a hysteretic structure in q1; the backlash, not a residual map, must then explain it
+    (calibration/library_first.py): found with its width, no map, nothing unexplained."""
+    from tdscr_ctrl.calibration import CalibrationSettings
+    from tdscr_ctrl.calibration.diagnose import SearchSettings
+
+    desc = load_description(MODEL)
+    truth = desc.with_effects((effect("backlash", 1, width_mm=0.15),))
+    data = synthesize(truth, 100, seed=41, noise_xy_mm=0.05, noise_phi_deg=0.25)
+    res = calibrate(data, desc, CalibrationSettings(search=SearchSettings(max_rounds=0)))
+    assert [(e.name, e.segment) for e in res.effects] == [("backlash", 1)], [e.as_dict() for e in res.effects]
+    assert res.effects[0].params["width_mm"] == pytest.approx(0.15, rel=0.1)
+    assert res.data_info["library_before_map"]["effect"] == "backlash_1"
+    assert not any(e.name == rm.NAME for e in res.description.effects)
+
+
 #: the scorecard's clean and in-library cases (calibration/scorecard.py), through the simulated plant
 PLANT_CASES = ("clean", "backlash_2", "compliance_1", "coupling", "camera", "drift_1", "tip_load, EI off",
                "backlash_1 + compliance_2")

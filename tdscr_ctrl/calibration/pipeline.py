@@ -44,6 +44,7 @@ from .residual_fit import (choose_map, cv_map_correction, fit_map, fit_tendon_ma
                            tendon_of)
 from .structure import StructureTest, held_out_gain
 from .hysteresis_shape import ShapeTest, shape_test
+from .library_first import library_takes
 from ..description import Effect
 from ..model import param_names
 from ..model import residual_map as rm
@@ -286,10 +287,27 @@ def calibrate(
     if unident["frozen_camera"]:
         loc = Location((), None, 0.0)
     rmap, map_info = None, {"kept": False, "reason": mappable(loc.best) or ""}
+    start2, nominal_start = structure0, nominal_fit  # where the search with the structure removed starts
     if loc.best is not None:
         b = loc.best
         say(f"5. residual structure: {b.kind} in {', '.join(b.inputs)}, {b.size_mm:.3g} mm"
             + (f", period {b.period:.4g}" if b.period else ""))
+    if loc.best is not None and mappable(loc.best) is None:  # a library effect before a map (library_first.py)
+        took = library_takes(ev, search, loc, split, tuple(nominal_free), fs, search_settings.t_min,
+                             lambda v: _locate(ev, data, v, split, search.noise, fs, floor_pos, settings),
+                             Search(ev, split, tuple(nominal_free), search_settings, say, filed)._mu_variants, say)
+        if took is not None:
+            c = took.candidate
+            say(f"   {c.key} explains it (every block: gain {took.gain.gain:.1f}, t {took.gain.t_stat:.1f}):"
+                f" taken before any map")
+            info["library_before_map"] = took.as_dict()
+            search = replace(search, structure=search.structure + (c,), fit=took.fit)
+            loc = took.location
+            map_info = {"kept": False, "reason": mappable(loc.best) or ""}
+            v = dict(nominal_fit.values)
+            v.update({n: took.fit.values[n] for n in c.param_names})
+            start2 = structure0 + (c,)
+            nominal_start = fit(ev, v, free_names(tuple(nominal_free), start2), split.train, nominal_fit.noise, fs)
     if loc.best is not None and mappable(loc.best) is None:
         say("   effect search again with that structure removed ...")
         sigma = search.noise.vector(False, nseg)
@@ -307,8 +325,8 @@ def calibrate(
         if j_t is not None:  # in one tendon's reading: a drive-side shift of that tendon, through the model
             m1 = fit_tendon_map(loc.best, j_t, ev.q_enc_mm, d_enc, r1, J1, split.train, sigma)
             ev1 = _with_tendon_map(desc, data, m1, settings.variant, sampling, excluded)
-            nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
-            search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
+            nominal1 = fit(ev1, nominal_start.values, nominal_start.free, split.train, nominal_fit.noise, fs)
+            search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(start2, nominal1)
             m2 = fit_tendon_map(loc.best, j_t, ev.q_enc_mm, d_enc, -_residual_all(ev1, search2.fit.values, usable),
                                 ev1.pose_q_jacobian(search2.fit.values), split.train, sigma, previous=m1)
             ev2 = _with_tendon_map(desc, data, m2, settings.variant, sampling, excluded)
@@ -320,8 +338,8 @@ def calibrate(
             m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values),
                          -_residual_all(ev, search.fit.values, usable), split.train, pose=pose1)
             ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded, pose1)
-            nominal1 = fit(ev1, nominal_fit.values, nominal_fit.free, split.train, nominal_fit.noise, fs)
-            search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(structure0, nominal1)
+            nominal1 = fit(ev1, nominal_start.values, nominal_start.free, split.train, nominal_fit.noise, fs)
+            search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(start2, nominal1)
             loc2 = _locate(ev, data, search2.fit.values, split, search.noise, fs, floor_pos, settings)
             test2 = loc2.best if (loc2.best is not None and mappable(loc2.best) is None) else loc.best
             dirs2 = _dirs(ev, search2.fit.values)
