@@ -36,7 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def version() -> str:
     """The installed package's version (``unknown`` when run from a tree that is not installed)."""
-    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import PackageNotFoundError  # ~70 ms: only for --version, not every start
     from importlib.metadata import version as _version
 
     try:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .description import read_toml
 from .errors import InputError
 
 REPORT_SCHEMA = "tdscr-task-report/1"
@@ -192,7 +193,6 @@ def task_targets(kind: str, source: str | Path | None) -> dict[str, str]:
     """The targets of a task: its kind's defaults, updated by its file's ``[targets]`` table."""
     out = dict(DEFAULT_TARGETS.get(kind, {}))
     if source and Path(source).is_file():
-        from .description import read_toml
 
         data = read_toml(Path(source), "task file")
         if "targets" in data:

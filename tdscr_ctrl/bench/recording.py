@@ -72,6 +72,19 @@ def _run_cost(records, tmp: Path, **kw) -> tuple[float, np.ndarray, float, Path]
     return total / len(records), calls, time.perf_counter() - c0, rec.path
 
 
+def _cpu_per_step(records, tmp: Path, api: str) -> float:
+    """CPU seconds per step of logging ``records`` and closing the recording: process CPU, every
+    thread (rerun's encoder and writer too), so that machine load does not enter."""
+    from ..recording.sink import RunRecorder
+
+    rec = RunRecorder("bench", tmp, api=api)
+    c0 = time.process_time()
+    for r in records:
+        rec.log_step(r)
+    rec.close()
+    return (time.process_time() - c0) / len(records)
+
+
 def run(quick: bool) -> list[Row]:
     from ..recording.read import read_run
     from ..recording.sink import DEFAULT_FLUSH_STEPS
@@ -121,6 +134,16 @@ def run(quick: bool) -> list[Row]:
                                note=f"amortised per step; {float(np.median(alt_cols)) / med:.2f} x the chosen cost"))
         rows.append(timing_row(SECTION, "alternative: rr.log per entity and step (row API)", alt_log, "us",
                                note=f"amortised, {n_log} steps; {float(np.median(alt_log)) / med:.0f} x the chosen cost"))
+        cpu: dict[str, list[float]] = {"batch": [], "columns": []}
+        for _ in range(max(2, reps // 2)):  # interleaved: both writers under the same load
+            for api in cpu:
+                cpu[api].append(_cpu_per_step(records, tmp, api))
+        rows.append(timing_row(
+            SECTION, "CPU per step (+ close), chosen: the record batch built with rerun's Arrow metadata keys",
+            np.array(cpu["batch"]), "us", ratio=float(np.median(cpu["columns"]) / np.median(cpu["batch"])),
+            baseline="rerun's public send_columns, same batches", note="process CPU, every thread"))
+        rows.append(timing_row(SECTION, "CPU per step (+ close), rerun's public send_columns per entity",
+                               np.array(cpu["columns"]), "us", note="process CPU, every thread"))
         for k in ((10, 100) if quick else (10, 25, 100, 200)):
             per, _, _, _ = amortised(f"batch{k}", max(2, reps // 2), api="batch", flush_steps=k)
             rows.append(timing_row(SECTION, f"  chosen writer with flush_steps={k}", per, "us",

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import platform
 import sys
 import time
 
-from ..bench import SECTIONS, Row
+from ..bench import Row, SECTIONS
+from ._options import add_out, add_quiet
+from ._progress import Progress
 
 DESCRIPTION = (
     "Measure, in one run on this machine, the timings and accuracies of the project's "
@@ -17,8 +20,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_out, add_quiet
-
     p.add_argument("--only", nargs="+", choices=list(SECTIONS), metavar="SECTION",
                    help=f"run only these sections ({', '.join(SECTIONS)})")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, noisier figures)")
@@ -30,8 +31,6 @@ def add_arguments(p) -> None:
 
 
 def machine() -> dict:
-    import os
-
     return {
         "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "python": platform.python_version(),
@@ -53,7 +52,6 @@ def run(args) -> int:
     to_stdout_json = args.json == "-"
     log = sys.stderr if to_stdout_json else sys.stdout
     print(f"tdscr bench  {info['date_utc']}  {info['cpu']}  {info['cores']} cores  Python {info['python']}", file=log)
-    from ._progress import Progress
 
     say = Progress("bench", args.quiet)  # heartbeats on stderr while a section runs (the table: stdout)
     names = args.only or list(SECTIONS)

@@ -10,6 +10,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..description import load_description
+from ..outputs import staged_dir
+from ..sensor_spec import load_sensor_spec
+from . import _options
+from ._options import add_model, add_out_dir, add_quiet, add_variant
+from ._progress import Progress
+
 DESCRIPTION = (
     "Calibrate a description on measured data: fit its identifiable parameters (friction; stiffness "
     "with tension readings), hold out blocks of time, test every effect of the library (backlash, "
@@ -20,8 +27,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_out_dir, add_quiet, add_variant
-
     p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
     add_model(p, default=None, help_="the description to calibrate")
     add_out_dir(p, "output folder for model.toml, report.json, report.md and figures", required=True, old_out=True)
@@ -37,22 +42,17 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
     from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
-    from ..description import load_description
-    from ..outputs import staged_dir
 
-    from . import _options
 
     args.model = _options.model_path(args)
     desc = load_description(args.model)
     data = read_data(args.data, desc)
     out = Path(_options.out_dir(args))
-    from ._progress import Progress
 
     say = Progress("calibrate", args.quiet)  # progress on stderr, a heartbeat while a fit runs
 
     sensors = None
     if args.sensors:
-        from ..sensor_spec import load_sensor_spec
 
         sensors = load_sensor_spec(args.sensors)
     settings = CalibrationSettings(variant=args.variant, use_tension=not args.no_tension,

@@ -12,6 +12,14 @@ import io
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from ..data import read_csv_text
+from ..description import load_description
+from ..errors import DataError, InputError
+from ..outputs import staged_file
+from ._options import add_model, add_out, add_variant, model_path
+
 DESCRIPTION = (
     "Forward kinematics of a catheter description on a CSV of tendon displacements and motion directions "
     "(columns q1_mm, q2_mm, dir1, dir2). Writes the rows with x_mm, y_mm, phi_deg, T1_N, T2_N added."
@@ -21,8 +29,6 @@ OUT_COLUMNS = ("x_mm", "y_mm", "phi_deg", "T1_N", "T2_N")
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_out, add_variant
-
     add_model(p, default=None, positional_alias=True)
     p.add_argument("--in", dest="inp", metavar="FILE.csv", required=True,
                    help="input CSV with columns q1_mm, q2_mm, dir1, dir2 (other columns are kept)")
@@ -33,10 +39,7 @@ def add_arguments(p) -> None:
 def read_inputs(path: Path, q_range_mm: tuple[float, float]):
     """Rows (as dicts, column order) and the (N, 2) q_mm and dirs arrays; a DataError naming the file,
     the line and the column on anything unusable (a q outside ``q_range_mm``, the catheter's stroke)."""
-    import numpy as np
 
-    from ..data import read_csv_text
-    from ..errors import DataError
 
     reader = csv.reader(io.StringIO(read_csv_text(path), newline=""))
     try:
@@ -86,17 +89,11 @@ def read_inputs(path: Path, q_range_mm: tuple[float, float]):
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from ..description import load_description
-    from ..errors import InputError
     from ..model import build_model
-    from ..outputs import staged_file
 
     out = Path(args.out)
     if not out.parent.exists():
         raise InputError(f"--out: the directory {out.parent} does not exist")
-    from ._options import model_path
 
     desc = load_description(model_path(args))
     header, rows, q, d = read_inputs(Path(args.inp), desc.limits.q_mm)

@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
+from dataclasses import replace
 
+from ..description import load_description
 from ..errors import InputError
+from ..recording.plot import plot_run
+from ..recording.read import read_run
+from ..rig.config import load_rig
+from ..rig.faults import exit_code
+from ..rig.plugin import load_factory
 from ..scoring import task_scorer
+from ..sensor_spec import load_sensor_spec
+from ..stopping import exit_code_for
+from ..tasks import load_task
+from ..verdict import alarms_of, task_report
+from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz,
+                       add_seed, add_strict, add_variant, model_path, number, plant_path)
+from ._progress import Progress
 
 DESCRIPTION = (
     "Follow a task (planners/*.toml: a path, rings, aortic-arch targets) in closed loop on a simulated "
@@ -20,9 +35,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz,
-                           add_seed, add_strict, add_variant, number)
-
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_plant(p)
     p.add_argument("--rig", metavar="RIG.toml",
@@ -54,9 +66,7 @@ def with_ins_stroke(desc, stroke_mm):
     """The description with its insertion stroke replaced by [0, stroke_mm] (None: unchanged), said aloud."""
     if stroke_mm is None:
         return desc
-    from dataclasses import replace
 
-    from ..errors import InputError
 
     if not stroke_mm > 0:
         raise InputError(f"--ins-stroke must be > 0 mm, got {stroke_mm}")
@@ -68,8 +78,6 @@ def with_ins_stroke(desc, stroke_mm):
 def check_plant_or_rig(args) -> None:
     """Read the plant file (or the rig file with ``--rig``): a bad one is refused before anything runs."""
     if getattr(args, "rig", None):
-        from ..rig.config import load_rig
-        from ..rig.plugin import load_factory
 
         rig = load_rig(args.rig)
         load_factory(rig.driver, rig.path)  # its driver can be imported
@@ -80,15 +88,11 @@ def check_plant_or_rig(args) -> None:
 
 
 def run(args) -> int:
-    from ..description import load_description
     from ..api import closed_loop
     from ..loop import mpc_settings_for
     from ..model import build_model
-    from ..tasks import load_task
     from ..trajopt import plan_task, read_trajectory
 
-    from ._options import model_path, plant_path
-    from ._progress import Progress
 
     say = Progress("follow", args.quiet)  # set-up and progress lines: stderr (results: stdout)
     if not args.rate_hz > 0:
@@ -103,7 +107,6 @@ def run(args) -> int:
     check_plant_or_rig(args)  # every input file is checked before the planning's seconds are spent
     believed = None
     if args.sensors:
-        from ..sensor_spec import load_sensor_spec
 
         believed = load_sensor_spec(args.sensors)
     t0 = time.perf_counter()
@@ -128,7 +131,6 @@ def run(args) -> int:
 
     def finish(res):
         """The task report of the finished run (printed below and written into the recording)."""
-        from ..verdict import alarms_of, task_report
 
         rep = task_report(task, scorer, res.run, lines=_result_lines(task, scorer, res, args.seed, t0, args),
                           alarms=alarms_of(res.run))
@@ -142,7 +144,6 @@ def run(args) -> int:
                           sensors=believed, finish=finish).follow
     report = reports[0]
     if args.json:
-        import json
 
         print(json.dumps({**report.to_dict(), "recording": res.recording}, indent=1))
     else:
@@ -156,14 +157,12 @@ def run(args) -> int:
     if not args.json:
         print(report.verdict.line(), flush=True)
     if timing is not None and timing.stop:
-        from ..rig.faults import exit_code
 
         code = exit_code(timing.stop_kind)
         print(f"tdscr follow: device fault ended the run: {timing.stop} (exit code {code}: {timing.stop_kind})",
               file=sys.stderr)
         return code
     if res.run.stopped:  # SIGINT / SIGTERM: the loop held the catheter and closed the recording
-        from ..stopping import exit_code_for
 
         print(f"tdscr follow: stopped by {res.run.stopped} at t = {float(res.run.t_s[-1]):.2f} s; "
               f"the recording is closed", file=sys.stderr)
@@ -201,7 +200,5 @@ def _plot(scorer, res, out_png: str) -> str:
         return str(scorer.plot(res.run, out_png))
     if not res.recording:
         return "not drawn: the run was not recorded, and rings / aortic-arch runs are drawn from their recording"
-    from ..recording.plot import plot_run
-    from ..recording.read import read_run
 
     return f"{plot_run(read_run(res.recording), out_png)} (tip pose, errors and solver time over the run)"

@@ -8,8 +8,14 @@ whether the target was reached; an unreachable one shows the closest pose and it
 from __future__ import annotations
 
 import csv
+import math
 import sys
 from pathlib import Path
+
+from ..description import load_description
+from ..errors import InputError
+from ..tasks import load_task
+from ._options import add_model, add_out, add_variant, model_path, number
 
 DESCRIPTION = (
     "Inverse kinematics: tendon displacements for an in-plane tip target (x, phi), for every pose of a "
@@ -20,8 +26,6 @@ SOLVER_CHOICES = ("fast", "paper", "ipopt", "all")
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_out, add_variant, number
-
     add_model(p, default=None, positional_alias=True)
     g = p.add_argument_group("target (one of)")
     g.add_argument("--x", type=number("x_mm"), metavar="MM", help="lateral tip offset x, with --phi [mm]")
@@ -46,8 +50,6 @@ def add_arguments(p) -> None:
 
 
 def _targets(args):
-    from ..errors import InputError
-
     given = [args.task is not None, args.x is not None or args.phi is not None,
              args.position is not None or args.direction is not None]
     if sum(given) != 1:
@@ -56,7 +58,6 @@ def _targets(args):
         raise InputError("an in-plane target needs both --x MM and --phi DEG")
     if given[2] and (args.position is None or args.direction is None):
         raise InputError("a 3-D target needs both --position X Y Z and --direction DX DY DZ")
-    import math
 
     for name in ("x", "phi", "q_held", "rot_hint"):
         v = getattr(args, name)
@@ -74,7 +75,6 @@ def _targets(args):
         except InputError as exc:
             raise InputError(f"--direction {' '.join(f'{c:g}' for c in args.direction)}: {exc}") from None
     if given[0]:
-        from ..tasks import load_task
         from ..tasks.pose_set import PoseSet
 
         task = load_task(args.task)
@@ -87,8 +87,6 @@ def _targets(args):
 
 
 def run(args) -> int:
-    from ..description import load_description
-    from ..errors import InputError
     from ..ik import SOLVERS, solve_ik, solve_ik_3d, solve_ik_any_directions, solver_for
 
     kind, targets, name = _targets(args)
@@ -98,7 +96,6 @@ def run(args) -> int:
         raise InputError("3-D targets are solved in mode I with directions from sign(q)")
     if args.dirs and args.any_dirs:
         raise InputError("--dirs fixes the directions, --any-dirs searches them: give one of the two")
-    from ._options import model_path
 
     desc = load_description(model_path(args))
     from ..model import build_model

@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import json
+import sys
+
+from ..recording.inspect import export_csv, summarize
+from ..recording.plot import plot_run
+from ..recording.read import measured_data, read_run
+from ._options import add_json, add_out, add_plot, add_strict
+
 DESCRIPTION = (
     "Read a recorded run back through rerun's own API and print the task report its command wrote "
     "into it (the task's scores per phase, each target met or not, the verdict), then its summary "
@@ -14,8 +22,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_json, add_out, add_plot, add_strict
-
     p.add_argument("run", metavar="RUN.rrd", help="the recording (logs/<UTC time>_<task>.rrd)")
     add_out(p, "OUT.csv", "write the run's measured data (CONVENTIONS format) to OUT.csv", aliases=("--csv",))
     add_plot(p, "tip pose, errors and solver time over the run")
@@ -24,12 +30,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import json
-    import sys
-
-    from ..recording.inspect import export_csv, summarize
-    from ..recording.read import measured_data, read_run
-
     rec = read_run(args.run)
     summary = summarize(rec)
     say = (lambda m: print(m, file=sys.stderr)) if args.json else print  # noqa: E731  (stdout: the JSON alone)
@@ -42,7 +42,6 @@ def run(args) -> int:
         out = export_csv(rec, args.out)
         say(f"wrote {len(data)} camera samples as measured data to {out}" + "".join(f"\n  ({n})" for n in data.notes))
     if args.plot:
-        from ..recording.plot import plot_run
 
         say(f"wrote {plot_run(rec, args.plot)}")
     if args.out or args.plot:

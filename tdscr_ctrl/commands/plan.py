@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+
+from ..description import load_description
+from ..tasks import load_task
+from ._options import add_model, add_out, add_quiet, add_variant, model_path, number
+from ._progress import Progress
 
 DESCRIPTION = (
     "Plan a task offline (planners/*.toml): for a path, IK along it as the warm start, then CasADi "
@@ -15,8 +21,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_out, add_quiet, add_variant, number
-
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_model(p)
     p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
@@ -30,17 +34,11 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..description import load_description
     from ..model import build_model
-    from ..tasks import load_task
     from ..trajopt import TrajoptSettings, plan_task, plot_plan, write_trajectory
     from .follow import with_ins_stroke
 
-    from ._options import model_path
 
-    import math
-
-    from ._progress import Progress
 
     say = Progress("plan", args.quiet)  # progress: stderr (results: stdout)
     task = load_task(args.task)

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 
 import numpy as np
 
+from ..description import load_description
+from ..errors import InputError
 from ..scoring import dwell_errors
+from ..tasks import load_task
+from ..verdict import alarms_of, phases_of, pose_report, task_targets
+from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed,
+                       add_strict, model_path, number, plant_path)
+from ._progress import Progress
 
 DESCRIPTION = (
     "The paper's pose control experiment (sec. V-B, Table I) on a simulated plant: for every pose of "
@@ -21,9 +29,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed,
-                           add_strict, number)
-
     p.add_argument("task", nargs="?", metavar="TASK", default="planners/pose_grid.toml",
                    help="pose set (default: %(default)s)")
     add_plant(p)
@@ -43,15 +48,9 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from .. import api as td
-    from ..description import load_description
-    from ..errors import InputError
     from ..plant.config import load_plant_config
-    from ..tasks import load_task
     from ..tasks.pose_set import PoseSet, fixed_axially
     from ..trajopt import dwell_spans
-    from ..verdict import alarms_of, phases_of, pose_report, task_targets
-    from ._options import model_path, plant_path
-    from ._progress import Progress
 
     say = Progress("poses", args.quiet)  # progress: stderr (results: stdout)
     if args.average > args.settle:
@@ -153,7 +152,6 @@ def run(args) -> int:
     out(f"total {time.perf_counter() - t_all:.1f} s")
     closed = reports.get("closed loop (MPC + filter), improved")
     if args.json:
-        import json
 
         print(json.dumps({n: {**r.to_dict(), "recording": rows[n][2]} for n, r in reports.items()}, indent=1))
     elif closed is not None:

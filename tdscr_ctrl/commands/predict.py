@@ -13,6 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data import write_measured
+from ..description import load_description
+from ..outputs import staged_file
+from ._options import add_model, add_out, add_variant, model_path
+
 DESCRIPTION = (
     "Predict the tip poses (x_mm, y_mm, phi_deg, what the description's camera reports) of any "
     "description on any measured-data file, one row per input row, motion directions from the row "
@@ -21,8 +26,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_out, add_variant
-
     add_model(p, default=None, help_="a description, e.g. DIR/model.toml from tdscr calibrate",
               positional_alias=True)  # the old 'tdscr predict MODEL DATA' (before DATA: argparse fills it first)
     p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
@@ -38,11 +41,7 @@ def run(args) -> int:
     from ..calibration.predict import predict_rows, recorded_sampling
     from ..calibration.sampling import detect_sampling
     from ..calibration.source import read_data
-    from ..data import write_measured
-    from ..description import load_description
-    from ..outputs import staged_file
 
-    from ._options import model_path
 
     args.model = model_path(args)
     desc = load_description(args.model)

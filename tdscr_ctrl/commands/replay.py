@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..recording.replay import parse_override, replay_run
+
 DESCRIPTION = (
     "Feed a recording's raw sensor streams (encoder readings and camera samples, per step, in the "
     "order the loop used them) back through the estimator, rebuilt from the recorded description "
@@ -22,8 +24,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..recording.replay import parse_override, replay_run
-
     overrides = dict(parse_override(s) for s in args.set)
     result = replay_run(args.run, out=args.out, overrides=overrides, write=not args.no_write,
                          progress=not args.quiet)

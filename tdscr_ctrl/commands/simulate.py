@@ -9,9 +9,15 @@ what happened: rows, camera dropouts/outliers, safety-layer activity, times.
 from __future__ import annotations
 
 import sys
+from dataclasses import asdict, replace
 from pathlib import Path
 
-from ._options import SUPPRESS, number
+from ..data import write_measured
+from ..description import description_to_toml, load_description
+from ..errors import InputError
+from ..sensor_spec import sensor_spec_to_tables
+from ._options import (SUPPRESS, add_logs, add_model, add_out, add_plant, add_quiet, add_rate_hz, add_seed, number,
+                       plant_path)
 
 DESCRIPTION = (
     "Drive a simulated plant (models/plants/*.toml) through a quasi-static excitation of N poses "
@@ -21,8 +27,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_logs, add_model, add_out, add_plant, add_quiet, add_rate_hz, add_seed
-
     add_plant(p, positional_alias=True)
     p.add_argument("--excite", metavar="N", type=number("poses", whole=True), required=True, help="number of excitation poses [poses]")
     add_out(p, "DATA.csv", "measured-data CSV to write", required=True)
@@ -41,11 +45,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from dataclasses import replace
-
-    from ..data import write_measured
-    from ..description import load_description
-    from ..errors import InputError
     from ..plant import ExcitationSettings, load_plant, run_excitation
     from ..plant.unmodelled import key_of
 
@@ -54,7 +53,6 @@ def run(args) -> int:
     out = Path(args.out)
     if not out.parent.exists():
         raise InputError(f"--out: the directory {out.parent} does not exist")
-    from ._options import plant_path
 
     args.plant = plant_path(args)
     plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.rate_hz)
@@ -100,11 +98,6 @@ def run(args) -> int:
 
 
 def _plant_facts(plant, args) -> dict:
-    from dataclasses import asdict
-
-    from ..description import description_to_toml
-    from ..sensor_spec import sensor_spec_to_tables
-
     return {
         "name": plant.name, "file": str(args.plant), "seed": plant.seed, "variant": plant.config.variant,
         "control_rate_hz": plant.control_rate_hz, "truth_toml": description_to_toml(plant.truth),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..recording.viewer import check_recording, has_display, how_to_view, open_viewer
+
 DESCRIPTION = (
     "Open a recorded run in the rerun viewer (the rerun-sdk's own executable, started detached with "
     "rerun's analytics off). A viewer that exits with a failure within its first seconds is an error "
@@ -15,8 +17,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..recording.viewer import check_recording, has_display, how_to_view, open_viewer
-
     path = check_recording(args.run)
     if not has_display():
         print(how_to_view(path))

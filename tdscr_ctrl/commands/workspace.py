@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
+
+from ..description import load_description
+from ..errors import InputError
+from ..outputs import staged_dir
+from ._options import add_model, add_no_compile, add_out_dir, add_quiet, add_variant, model_path, number, out_dir
 
 DESCRIPTION = (
     "Workspace and dexterity of a two-segment catheter (paper Fig. 6): for each radial offset, the range of tip "
@@ -13,8 +19,6 @@ DESCRIPTION = (
 
 
 def add_arguments(p) -> None:
-    from ._options import add_model, add_no_compile, add_out_dir, add_quiet, add_variant, number
-
     add_model(p, default=None, positional_alias=True)
     add_out_dir(p, "folder for the PNG and the CSV", required=True, old_out=True)
     add_variant(p)
@@ -29,14 +33,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import time
-
     from tqdm import tqdm
 
-    from ..description import load_description
-    from ..errors import InputError
     from ..model import build_model
-    from ..outputs import staged_dir
     from ..workspace import (
         PAPER_BEST_BAND_MM,
         PAPER_BEST_RANGE_DEG,
@@ -47,7 +46,6 @@ def run(args) -> int:
         write_csv,
     )
 
-    from ._options import model_path, out_dir
 
     out = Path(out_dir(args))
     desc = load_description(model_path(args))

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..conventions import wrap_deg
 from ..data import write_measured
+from ..verdict import TaskReport
 from .read import RunData, measured_data
 
 
@@ -182,7 +183,6 @@ def _median_p95(a: np.ndarray) -> tuple[float, float] | None:
 def _task_report(run: RunData):
     if run.report is None:
         return None
-    from ..verdict import TaskReport
 
     return TaskReport.from_dict(run.report)
 

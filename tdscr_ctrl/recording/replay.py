@@ -13,7 +13,7 @@ of the original and replaces the estimates.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
@@ -207,6 +207,4 @@ def replay_run(
 
 
 def _with_rejected(rec, rejected: tuple):
-    from dataclasses import replace
-
     return replace(rec, camera_rejected_t_taken_s=tuple(rejected))

@@ -34,6 +34,7 @@ import sys
 import time
 import uuid
 from dataclasses import asdict, is_dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Literal
 
@@ -66,8 +67,6 @@ def _close_open_recorders() -> None:
 
 
 def _tdscr_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("tdscr-ctrl")
     except PackageNotFoundError:

@@ -18,6 +18,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from ..errors import DataError, TdscrError
@@ -129,7 +130,6 @@ def open_viewer(path: str | Path, watch_s: float = STARTUP_WATCH_S) -> subproces
     blocks on a full pipe; when the viewer exits with a failure status within ``watch_s`` seconds
     (no GPU, a bad file, a missing library), TdscrError carries the end of that log.
     """
-    import time
 
     path = check_recording(path)
     cmd = [str(rerun_executable()), str(path)]
