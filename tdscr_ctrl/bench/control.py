@@ -20,6 +20,10 @@ the horizon, the last command is the MPC's own. Rows:
 
 from __future__ import annotations
 
+import resource
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -87,6 +91,24 @@ def _run_sequence(mpc, seq):
     return np.array(step_t[k:]), np.array(qp_cpu[k:]), np.array(iters[k:])
 
 
+def _cold_plan_row(reps: int) -> Row:
+    """``tdscr plan planners/paper_path.toml`` as a user runs it: a new process each time
+    (imports, model and solver set-up, the plan, its CSV and PNG), wall and CPU time."""
+    times, cpu = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(reps):
+            c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", "import sys; from tdscr_ctrl.cli import main; sys.exit(main(sys.argv[1:]))",
+                            "plan", str(ROOT / "planners" / "paper_path.toml"), "--out", f"{tmp}/plan.csv", "--quiet"],
+                           check=True, capture_output=True)
+            times.append(time.perf_counter() - t0)
+            c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu.append(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime)
+    return timing_row(SECTION, "tdscr plan paper_path, cold (a new process: imports, set-up, plan, CSV, PNG)",
+                      np.array(times), "s", note=f"CPU median {np.median(cpu):.2f} s (with its children), target < 3 s")
+
+
 def run(quick: bool) -> list[Row]:
     from ..description import load_description
     from ..model import build_model
@@ -113,6 +135,7 @@ def run(quick: bool) -> list[Row]:
     rows.append(timing_row(SECTION, "trajectory optimisation, paper path (IK + Opti/Ipopt)", np.array(times), "s",
                            note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, CPU median "
                                 f"{np.median(cpu):.2f} s, target < 3 s (issue 13)"))
+    rows.append(_cold_plan_row(reps))
 
     # the MPC step on consecutive periods, persistent OSQP, CPU time
     n_states = 60 if quick else 300
