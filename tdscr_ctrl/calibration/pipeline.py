@@ -27,28 +27,26 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..conventions import directions_from_sequence
 from ..data import MeasuredData
-from ..description import Description
+from ..description import Description, Effect
 from ..errors import DataError
+from ..model import param_names, residual_map as rm
+from ..sensor_spec import SensorSpec
 from .candidates import Candidate, candidate_of, description_with, initial_values, library
 from .diagnose import Progress, Search, SearchResult, SearchSettings, free_names, noise_of
 from .evaluate import Evaluator
-from .fit import FitResult, FitSettings, Noise, fit, residuals
+from .fit import FitResult, FitSettings, Noise, fit, residuals, robust_loss
 from .holdout import Split, time_blocks
-from .reduce import reduce_for_calibration
-from .sampling import Sampling, detect_sampling
-from .metrics import Metrics, metrics
-from .noise_floor import NoiseFloor, noise_floor, verdict
-from .locate import InputTest, Location, locate
-from .residual_fit import (choose_map, cv_map_correction, fit_map, fit_tendon_map, map_correction, mappable,
-                           tendon_of)
-from .structure import StructureTest, held_out_gain
 from .hysteresis_shape import ShapeTest, shape_test
 from .library_first import library_takes
-from ..description import Effect
-from ..model import param_names
-from ..model import residual_map as rm
-from ..sensor_spec import SensorSpec
+from .locate import InputTest, Location, locate
+from .metrics import Metrics, metrics
+from .noise_floor import NoiseFloor, noise_floor, verdict
+from .reduce import reduce_for_calibration
+from .residual_fit import choose_map, cv_map_correction, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
+from .sampling import Sampling, detect_sampling
+from .structure import Gain, StructureTest, held_out_gain
 
 MIN_ROWS = 60  #: usable rows (with a camera pose) a calibration needs at the least
 
@@ -153,8 +151,6 @@ def check_enough(data: MeasuredData, usable: np.ndarray, settings: CalibrationSe
 
 
 def _held_out_loss(ev: Evaluator, values, split: Split, noise: Noise, fs: FitSettings) -> float:
-    from .fit import robust_loss
-
     z, _ = residuals(ev, values, split.held_out, noise, fs)
     return float(robust_loss(z[:, :3], fs.f_scale, fs.loss).sum())
 
@@ -319,7 +315,8 @@ def calibrate(
         say(f"   the map that predicts best (leave-one-training-block-out): {target} {kind_test.kind}"
             f" ({', '.join(f'{k} {v:.0f}' for k, v in cv.items())})")
         j_t = tendon_of(kind_test, nseg) if target == "tendon" else None
-        if kind_test.kind != loc.best.kind:
+        if (kind_test.kind, kind_test.period) != (loc.best.kind, loc.best.period):  # a tendon map's period is
+            # the one its own fit scanned (choose_map), not the periodogram's of the pose channels
             loc = replace(loc, best=replace(loc.best, kind=kind_test.kind, period=kind_test.period))
         loc = replace(loc, extras={**loc.extras, "map_choice": {"target": target, "cv_error": cv}})
         if j_t is not None:  # in one tendon's reading: a drive-side shift of that tendon, through the model
@@ -490,8 +487,6 @@ def _with_tendon_map(desc: Description, data: MeasuredData, m, variant: str, sam
 
 
 def _test_of(m) -> InputTest:
-    from .structure import Gain
-
     return InputTest(m.inputs, m.kind, Gain(0.0, 0.0, 0.0, 0), 0.0, 0.0, True, m.period or None)
 
 
@@ -622,8 +617,6 @@ def _mu_note(j: int, sd: float, limit: float) -> str:
 
 
 def search_dirs(ev: Evaluator) -> np.ndarray:
-    from ..conventions import directions_from_sequence
-
     return directions_from_sequence(ev.q_enc_mm, deadband_mm=1e-9)
 
 
