@@ -142,12 +142,8 @@ def test_the_recording_writer_never_blocks_and_counts_what_it_drops():
     assert got == [0, 1, 2] and w.written == 3
 
 
-def test_the_writer_keeps_up_with_a_loop_that_never_sleeps():
-    """A loop that never sleeps (the gate stays closed, no starvation timeout within the test):
-    once a quarter of the queue is waiting the writer writes without the gate, so nothing is
-    dropped; below that backlog it leaves the steps for the loop's sleep; close() writes the rest, in order."""
-    import time
-
+def _gated_writer(**kw):
+    """A ThreadedRecorder behind an enabled, closed idle gate (the loop computes), writing into a list."""
     from tdscr_ctrl.rig.idle import IdleGate
     from tdscr_ctrl.rig.writer import ThreadedRecorder
 
@@ -159,8 +155,17 @@ def test_the_writer_keeps_up_with_a_loop_that_never_sleeps():
 
     gate = IdleGate()
     gate.enabled = True
-    gate.working()  # the loop computes, and never sleeps
-    w = ThreadedRecorder(Recorder(), max_queue_steps=400, gate=gate, starve_s=300.0)
+    gate.working()
+    return got, gate, ThreadedRecorder(Recorder(), gate=gate, **kw)
+
+
+def test_the_writer_keeps_up_with_a_loop_that_never_sleeps():
+    """A loop that never sleeps (the gate stays closed, no starvation timeout within the test):
+    once a quarter of the queue is waiting the writer writes without the gate, so nothing is
+    dropped; below that backlog it leaves the steps for the loop's sleep; close() writes the rest, in order."""
+    import time
+
+    got, gate, w = _gated_writer(max_queue_steps=400, starve_s=300.0)  # the loop computes, and never sleeps
     n = 1000
     for k in range(n):
         w.log_step(k)
@@ -177,19 +182,7 @@ def test_the_writer_builds_and_writes_only_while_the_loop_sleeps():
     (log_deferred) and writes them once it sleeps; close() drains without the gate."""
     import time
 
-    from tdscr_ctrl.rig.idle import IdleGate
-    from tdscr_ctrl.rig.writer import ThreadedRecorder
-
-    got = []
-
-    class Recorder:
-        def log_step(self, rec):
-            got.append(rec)
-
-    gate = IdleGate()
-    gate.enabled = True
-    gate.working()  # the loop computes
-    w = ThreadedRecorder(Recorder(), gate=gate, starve_s=30.0)
+    got, gate, w = _gated_writer(starve_s=30.0)  # the loop computes
     w.log_deferred(lambda: "built 0")
     time.sleep(0.2)
     assert got == []  # not while the loop computes
