@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from . import schema
+from .description import read_toml
 from .errors import DescriptionError, InputError
 from .schema import PROBABILITY, Range
 
@@ -97,7 +98,6 @@ def parse_sensor_spec(
 
 def load_sensor_spec(path: str | Path) -> SensorSpec:
     """Read the ``[encoders]`` and ``[camera]`` tables of a sensor or plant file (other tables ignored)."""
-    from .description import read_toml
 
     data = read_toml(path)
     return parse_sensor_spec(data.get("encoders"), data.get("camera"), str(path))

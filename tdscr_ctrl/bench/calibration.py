@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import Row, timing_row
+from ..description import load_description, read_toml
+from . import Row, time_calls, timing_row
 
 PLANTS_DIR = Path(__file__).resolve().parents[2] / "models" / "plants"
 MODEL = Path(__file__).resolve().parents[2] / "models" / "paper_prototype.toml"
@@ -43,7 +44,6 @@ def _data(plant_name: str, seed: int):
 
 
 def _stream_data(seed: int):
-    from ..description import read_toml
     from ..plant import ExcitationSettings, SimulatedPlant, parse_plant, simulate_excitation
 
     path = PLANTS_DIR / "default.toml"
@@ -89,7 +89,6 @@ def _load_note() -> str:
 
 def run(quick: bool) -> list[Row]:
     os.environ.setdefault("RERUN_ANALYTICS", "false")
-    from ..description import load_description
 
     desc = load_description(MODEL)
     rows: list[Row] = []
@@ -140,7 +139,6 @@ def run(quick: bool) -> list[Row]:
         ev._last = None  # noqa: SLF001
         ev.predict(values, rows_all, names)
 
-    from . import time_calls
 
     rows.append(timing_row("calibration", f"predict {N_POSES} rows (warm-started FK)", time_calls(evaluate, 5 if quick else 20), "ms"))
     rows.append(timing_row("calibration", f"predict + Jacobian, {N_POSES} rows x {len(names)} parameters",

@@ -33,6 +33,7 @@ excitation poses of the same plant (:func:`calibrated_camera_effects`; the run p
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -41,8 +42,12 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..actuator import SafeActuator
+from ..calibration import CalibrationSettings, calibrate
 from ..conventions import directions_from_sequence
 from ..estimation import ENCODER_FIT_STEPS, TipEstimator, filter_settings_for
+from ..model.effects import base_from_camera
+from ..plant import load_plant
+from ..plant.excitation import simulate_excitation
 from ..sensor_spec import believed_sensors
 from ..signals import Setpoint
 from . import Row
@@ -157,8 +162,6 @@ def evaluate_plant(
     """Drive one plant along :func:`sinusoid_setpoint` and score model, camera and filter.
     ``sensors``: what the filter believes about the sensors (sensor_spec.believed_sensors; None:
     the plant file's own tables)."""
-    from ..model.effects import base_from_camera
-    from ..plant import load_plant
 
     path = Path(plant_name_or_path)
     if not path.suffix:
@@ -258,9 +261,6 @@ def calibrated_camera_effects(plant_path) -> tuple:
     CAMERA_CALIBRATION_POSES excitation poses of the plant (its nominal description to start
     from): what a lab would put into the description before running the filter. Empty if the
     calibration finds none."""
-    from ..calibration import CalibrationSettings, calibrate
-    from ..plant import load_plant
-    from ..plant.excitation import simulate_excitation
 
     plant = load_plant(plant_path, seed=CAMERA_CALIBRATION_SEED, control_rate_hz=200.0)
     data = simulate_excitation(plant, CAMERA_CALIBRATION_POSES, seed=CAMERA_CALIBRATION_SEED)
@@ -303,8 +303,6 @@ def format_table(cases: list[EvaluationCase]) -> str:
 
 
 def run(quick: bool) -> list[Row]:
-    import sys
-
     cases = evaluate(quick, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
     rows: list[Row] = []
     sec = "estimation"

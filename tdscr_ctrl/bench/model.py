@@ -14,11 +14,14 @@ grid, so machine load hits all of them alike):
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from ..description import load_description
+from ..tasks import load_task
 from . import Row, time_calls, timing_row
 
 SECTION = "model"
@@ -26,10 +29,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _setup():
-    from ..description import load_description
     from ..ik import FastSettings, solver_for
     from ..model import build_model
-    from ..tasks import load_task
 
     desc = load_description(ROOT / "models" / "paper_prototype.toml")
     model = build_model(desc, "improved")
@@ -42,8 +43,6 @@ def _setup():
 
 
 def run(quick: bool = False) -> list[Row]:
-    import os
-
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     model, grid, solvers, fast_loose = _setup()
     rows: list[Row] = []

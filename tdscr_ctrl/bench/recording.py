@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..recording.read import read_run
+from ..signals import CameraSample, EncoderState, Estimate, Setpoint, SolverStats, StepRecord
 from . import Row, time_calls, timing_row
 
 SECTION = "recording"
@@ -26,7 +28,6 @@ SECTION = "recording"
 def example_records(n: int, seed: int = 0, rate_hz: float = 100.0, camera_hz: float = 30.0,
                     latency_s: float = 0.05, shape_points: int = 81) -> list:
     """A deterministic, realistic stream of StepRecords (the shapes a real loop produces)."""
-    from ..signals import CameraSample, EncoderState, Estimate, Setpoint, SolverStats, StepRecord
 
     rng = np.random.default_rng(seed)
     out, next_frame, frames = [], 0.0, []
@@ -86,7 +87,6 @@ def _cpu_per_step(records, tmp: Path, api: str) -> float:
 
 
 def run(quick: bool) -> list[Row]:
-    from ..recording.read import read_run
     from ..recording.sink import DEFAULT_FLUSH_STEPS
 
     n = 300 if quick else 2000

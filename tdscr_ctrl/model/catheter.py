@@ -20,7 +20,7 @@ Inputs and outputs of the Functions are SI: m, rad, N.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Literal
 
@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M, m_to_mm, mm_to_m, rad_to_deg
-from ..description import MODEL_VARIANTS, Description, Effect
+from ..description import Description, Effect, MODEL_VARIANTS, description_to_toml
 from ..errors import InputError
 from . import param_names
 from .geometry import chain_step_cs
@@ -409,9 +409,7 @@ def build_model(desc: Description, variant: Variant = "improved") -> CatheterMod
     Models are cached by the description's content (its TOML form, name aside), so two
     loads of the same file, or a calibrated copy equal to the nominal, share one build.
     """
-    from dataclasses import replace
 
-    from ..description import description_to_toml
 
     key = (description_to_toml(replace(desc, name="", text="", source="")), variant)
     m = _MODELS.get(key)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..conventions import EXACT_DEADBAND_MM, directions_from_sequence, planar_rotation
-from ..description import Description, Effect
+from ..description import Description, Effect, EFFECT_PARAMS, parse_effect
 from . import residual_map
 
 DRIVE_EFFECTS = ("drift", "backlash")
@@ -137,7 +137,6 @@ def predict_measured(desc: Description, model, q_enc_mm, t_s, p=None) -> dict[st
 
 def effect(name: str, segment: int | None = None, **params: float) -> Effect:
     """Shorthand to make an :class:`Effect` in code (validated like a file entry)."""
-    from ..description import EFFECT_PARAMS, parse_effect
 
     table = {"name": name, **params}
     if EFFECT_PARAMS.get(name, ((), False))[1]:

@@ -12,12 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..signals import Setpoint
+from . import load_plant
+
 PLANTS_DIR = Path(__file__).resolve().parents[2] / "models" / "plants"
 
 
 def _sweep(plant, path_mm, speed_mm_s=2.0):
     """Drive the raw drive along ``path_mm`` (K, 2) at ``speed_mm_s``; drive q and truth pose per step."""
-    from ..signals import Setpoint
 
     plant.reset()
     qs, poses = [], []
@@ -40,8 +42,6 @@ def make_figure(out: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from . import load_plant
-    from ..signals import Setpoint
 
     rate = 100.0
     P = {n: load_plant(PLANTS_DIR / f"{n}.toml", control_rate_hz=rate) for n in
