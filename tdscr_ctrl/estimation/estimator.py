@@ -243,9 +243,13 @@ class TipEstimator:
             q_t = play_step(prev, q_t, self._drive.backlash_mm)
         q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
         n_events = len(self._rev.events)
+        was_waiting = self._rev.waiting
         s, moving = self._rev.directions(q_drv, t)
         sub, qvar = self._fit(q_enc, t)
         q_t = self._rev.tendon(q_drv, sub)
+        started = self._rev.waiting & ~was_waiting
+        if started.any() and self._sol is not None:
+            self._judge_stand_in(np.flatnonzero(started), q_t, s)
         key = self._fk_key
         if key is None or not (np.array_equal(key[0], q_t) and np.array_equal(key[1], s)):
             sol = self._solver.solve(q_t / MM_PER_M, s, self._sol)  # (nothing moved, a hold: the same pose)
@@ -315,6 +319,31 @@ class TipEstimator:
                 j = ev.tendon - 1
                 out = out + np.square(self._J[:, j]) * ev.travel_mm**2 / 3.0
         return out
+
+    def _judge_stand_in(self, js, q_t: np.ndarray, s: np.ndarray) -> None:
+        """A reversal of the tendons ``js`` begins (they wait in an unknown play): wait for the
+        camera, or let the first engagement from rest stand in for the play? Flipping at that
+        lower bound is wrong by the model's friction jump until the tendon really turns;
+        waiting leaves the model's tendon standing while the real one moves on, wrong by about
+        the lower bound's travel through the Jacobian (and the controller, seeing no response,
+        pushes on). The camera decides only where the jump is the larger error
+        (reversals.ReversalTracker.play_limit)."""
+        here = self._solve(q_t, s, self._sol)
+        if here is None:
+            return
+        J = here.jacobian_mm()
+        for j in js:
+            lower = float(self._rev.play_lower_mm[j])
+            if not math.isfinite(lower):
+                continue
+            flipped = s.copy()
+            flipped[j] = -s[j]  # (a waiting tendon keeps its old direction in s)
+            other = self._solve(q_t, flipped, self._sol)
+            if other is None:
+                continue
+            jump_mm = float(np.hypot(*(other.pose[:2] - here.pose[:2])))
+            standing_mm = lower * float(np.hypot(*J[:2, j]))
+            self._rev.stand_in[j] = not jump_mm > standing_mm
 
     def _unconfirmed_jump2(self, m: np.ndarray) -> np.ndarray:
         """In a camera gap, with a tendon waiting in its unknown play: the square of the jump (mm^2, deg^2)

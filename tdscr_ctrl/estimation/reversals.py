@@ -67,6 +67,9 @@ class ReversalTracker:
         self.t_moved = np.full(nseg, -math.inf)  # each drive's last motion the rule-8 tracker recorded
         self.early = np.zeros(nseg, dtype=bool)  # flipped by the camera, the encoders still at the turn
         self.turn_ok = (np.asarray(backlash_mm) <= 0) & (settings.turn_window_s > 0)
+        # per waiting tendon: its flip is too small for one camera sample to confirm, so the first
+        # engagement from rest stands in for the play (set by the estimator when the wait begins)
+        self.stand_in = np.zeros(nseg, dtype=bool)
         self.events: list[ReversalEvent] = []
 
     # ---- every step ----------------------------------------------------------------
@@ -152,6 +155,7 @@ class ReversalTracker:
 
     def _end_wait(self, j: int) -> None:
         self.rev_q0[j] = self.rev_d0[j] = self.rev_t0[j] = np.nan
+        self.stand_in[j] = False
 
     def play_guess(self, j: int) -> float:
         """The play of drive ``j`` taken up at a reversal made by travel, where the tendon moves on
@@ -168,9 +172,14 @@ class ReversalTracker:
         measured play (the mean over the camera-confirmed real reversals), else the bound
         ``reversal_play_max_mm``. The first engagement from rest is only a lower bound of the
         play (the drive started somewhere inside it): flipping there would flip before the
-        tendon does, so until a real reversal is measured the camera decides (or the bound)."""
+        tendon does, so until a real reversal is measured the camera decides (or the bound),
+        except where the flip's jump is too small for a camera sample to confirm
+        (:attr:`stand_in`): waiting would only leave the model's tendon standing while the real
+        one moves on, so the lower bound stands in there."""
         if self.plays[j]:
             return min(float(self.play_mm[j]), float(self.play_max[j]))
+        if self.stand_in[j] and math.isfinite(self.play_lower_mm[j]):
+            return min(float(self.play_lower_mm[j]), float(self.play_max[j]))
         return float(self.play_max[j])
 
     # ---- hypotheses the camera decides --------------------------------------------------
