@@ -240,7 +240,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if est.ok and hold is None:  # control
             ctrl: ControlStep = mpc.step(y_est=y_est, u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
                                          ref_u=ref_u, ref_dirs=ref_d,
-                                         model_dirs=getattr(estimator, "model_directions", None))
+                                         model_dirs=getattr(estimator, "model_directions", None),
+                                         in_play=getattr(estimator, "in_play", None))
         else:
             ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":

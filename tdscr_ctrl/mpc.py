@@ -117,6 +117,7 @@ class MPCSettings:
     relin_max_steps: int = 50  # ... or it is this many control steps old
     reweight_deg: float = 0.0  # contouring weights recomputed when a reference heading turned by more (0: every step)
     jump_share: float = 0.5  # share of a planned reversal's tip jump fed forward while the model has not flipped (reversal_jump.py; 0: off)
+    play_blind: bool = False  # a tendon the filter holds in its drive's play moves the predicted tip by nothing (docs/control.md: off, it can deadlock)
 
     def __post_init__(self) -> None:
         ok = {
@@ -707,13 +708,15 @@ class MPC:
         self._cache_P: tuple | None = None  # (J, weights, P, P full)
         self._cache_A: tuple | None = None  # (dT_dq, dbend_dq, A)
         self._cache_W: tuple | None = None  # (reference headings, weights)
+        self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
         self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0}
         self.hold_reasons: dict[str, int] = {}
 
     # ---- public ------------------------------------------------------------------------
-    def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None, model_dirs=None) -> ControlStep:
+    def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None, model_dirs=None,
+             in_play=None) -> ControlStep:
         """One control step: the setpoint to send now.
 
         ``y_est`` (3,) estimated tip in the world plane (x_mm, z_mm, phi_deg); ``u_meas``
@@ -725,7 +728,9 @@ class MPC:
         controller reverses a tendon only where the plan does). ``model_dirs`` (2,): the
         friction directions of the estimator's model (``TipEstimator.model_directions``);
         where the plan's differ, the planned reversal's tip jump is fed forward
-        (reversal_jump.py, ``jump_share``). Never raises on bad data or solver trouble: it
+        (reversal_jump.py, ``jump_share``). ``in_play`` (2,) bool: the tendons the estimator
+        holds in an unknown drive play (``TipEstimator.in_play``; with ``play_blind`` they move
+        the predicted tip by nothing there). Never raises on bad data or solver trouble: it
         holds ``u_prev`` and says why in ``status``.
         """
         t0 = time.perf_counter()
@@ -747,6 +752,8 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
+            if self.settings.play_blind and in_play is not None:
+                lin = self._in_play(lin, np.asarray(in_play, dtype=bool))
             self.last_lin = lin
             d = self.jump.offsets(u_meas[:2], model_dirs, ref_dirs)
             if d is not None:  # the planned reversal's jump: track r_i - d_i (y_i + d_i on r_i)
@@ -783,6 +790,23 @@ class MPC:
             return ControlStep(u_cmd, "solved", ans.iterations, time.perf_counter() - t0, qp_time, ans.backend, pred)
         except Exception as exc:  # never let the hot loop die: anything unforeseen is a hold
             return self._hold(u_prev, f"unexpected {type(exc).__name__}: {exc}", t0)
+
+    def _in_play(self, lin: Linearisation, in_play: np.ndarray) -> Linearisation:
+        """The linearisation with the tendons ``in_play`` (the filter holds them in an unknown
+        drive play: the encoders turned, its model's friction has not flipped) moving the tip by
+        nothing: the estimate does not respond to them there, and a prediction that
+        says they do makes the controller push them on (past what it can take back while keeping
+        directions); they follow the plan's inputs until the filter makes the flip. The same
+        object for the same linearisation and tendons (P stays cached)."""
+        if not in_play.any():
+            return lin
+        c = self._cache_play
+        if c is not None and c[0] is lin.J and np.array_equal(c[1], in_play):
+            return replace(lin, J=c[2])
+        J = lin.J.copy()
+        J[:, in_play] = 0.0
+        self._cache_play = (lin.J, in_play.copy(), J)
+        return replace(lin, J=J)
 
     def linearise(self, q_mm, dirs) -> Linearisation:
         """The linearisation at the tendon reading ``q_mm`` (2,): the model's anew when

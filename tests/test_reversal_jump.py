@@ -1,5 +1,7 @@
 """The planned reversal's tip jump fed forward into the MPC (tdscr_ctrl/reversal_jump.py)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -72,3 +74,31 @@ def test_the_mpc_moves_towards_the_jumps_counterweight(paper_model):
     # ... because the inputs moved against the jump
     moved = fed[-1, :2] - d[:2] - y[:2]
     assert float(moved @ (-d[:2])) > 0.5 * float(d[:2] @ d[:2])
+
+
+def test_a_tendon_in_its_play_is_not_used_for_feedback(paper_model):
+    """The encoders turned tendon 1 but the filter's model still holds it in its play: the MPC's
+    prediction gives it no effect on the tip (the estimate does not respond to it there), so it
+    follows the plan's input instead of being pushed on; the other tendon still corrects."""
+    settings = MPCSettings(compile=False, keep_directions=False, horizon=N, jump_share=0.0)
+    q, s0 = np.array([1.5, 0.8]), np.array([1.0, 1.0])  # both pulled (tensions well inside their limits)
+    r = td.fk(paper_model, q[0], q[1], dirs=s0)
+    ins = 100.0
+    y = np.array([r.x_mm, r.y_mm + ins, r.phi_deg])
+    u = np.array([q[0], q[1], 0.0, ins])
+    ref = np.tile(y + np.array([0.3, 0.0, 0.0]), (N, 1))  # the tip should move 0.3 mm in x
+    turned = np.array([-1.0, 1.0])  # the encoders' directions: tendon 1 released
+
+    def first_move(play_blind):
+        mpc = MPC(paper_model, replace(settings, play_blind=play_blind), control_rate_hz=250.0)
+        out = mpc.step(y_est=y, u_meas=u, dirs=turned, u_prev=u, ref_y=ref, ref_u=np.tile(u, (N, 1)),
+                       ref_dirs=np.tile(turned, (N, 1)), model_dirs=s0, in_play=np.array([True, False]))
+        assert out.status == "solved"
+        return out.u - u, mpc.last_lin.J
+
+    du_seen, J_seen = first_move(False)
+    du_blind, J_blind = first_move(True)
+    assert np.all(J_blind[:, 0] == 0.0) and np.any(J_seen[:, 0] != 0.0)
+    assert abs(du_seen[0]) > 1e-3  # without: tendon 1 is used to move the tip
+    assert abs(du_blind[0]) < 0.2 * abs(du_seen[0])  # in its play: it stays with the plan
+    assert abs(du_blind[1]) > 1e-3  # tendon 2 does the correcting

@@ -132,6 +132,13 @@ class TipEstimator:
         return None if self._rev.committed is None else self._rev.committed.copy()
 
     @property
+    def in_play(self) -> np.ndarray | None:
+        """Which tendons the model holds in an unknown drive play now (the encoders reversed, the
+        model's friction has not flipped yet: the tip does not respond to that drive; None before
+        the first reading)."""
+        return None if self._rev.committed is None else self._rev.waiting
+
+    @property
     def reversals(self) -> list[ReversalEvent]:
         """Every reversal of a tendon whose play is unknown (and every turn the camera showed)."""
         return self._rev.events
