@@ -91,6 +91,7 @@ def test_the_residual_map_at_least_halves_the_held_out_error_it_leaves(transmiss
 
 
 # ---- identifiability ------------------------------------------------------------------------------
+@pytest.mark.slow  # (36 s; the frozen camera below is the fast case of "not identifiable")
 def test_a_tendon_held_still_leaves_its_parameters_at_the_filed_values():
     desc = load_description(MODEL)
     truth = desc.with_effects((effect("compliance", 2, mm_per_N=0.5),))
