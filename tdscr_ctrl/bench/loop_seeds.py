@@ -114,38 +114,30 @@ def run_one(task, traj, model, plant_path: Path, seed: int, desc_name: str, rate
                    tuple(str(a) for _, a in res.run.alarms))
 
 
-def _run_job(job) -> SeedRun:
-    """One run in a worker process (``--jobs``): the description built and its plan read there."""
-    from ..trajopt import read_trajectory
+def _built(mpath: Path):
+    """The controller model of the description file ``mpath`` (improved variant)."""
     from ..description import load_description
     from ..model import build_model
+
+    return build_model(load_description(mpath), "improved")
+
+
+def _run_job(job) -> SeedRun:
+    """One run in a worker process (``--jobs``): the description built and its plan read there."""
     from ..tasks import load_task
 
     task_path, mpath, ppath, seed, name, rate_hz, mpc, plans = job
     task = load_task(task_path)
-    model = build_model(load_description(mpath), "improved")
+    model = _built(mpath)
     traj = planned(model, mpath, task, plans, lambda _m: None)
     return run_one(task, traj, model, ppath, seed, name, rate_hz, mpc)
 
 
 def parse_overrides(items: list[str]) -> dict:
-    """``["jump_share=0", "horizon=10"]`` -> MPCSettings overrides (numbers, booleans or text)."""
-    from ..errors import InputError
+    """``["jump_share=0", "horizon=10"]`` -> MPCSettings overrides (TOML values, as ``tdscr replay --set``)."""
+    from ..recording.replay import parse_override
 
-    out: dict = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"--mpc takes KEY=VALUE, got {item!r}")
-        low = text.strip().lower()
-        if low in ("true", "false"):
-            out[key] = low == "true"
-            continue
-        try:
-            out[key] = int(text) if text.strip().lstrip("-").isdigit() else float(text)
-        except ValueError:
-            out[key] = text
-    return out
+    return dict(parse_override(item) for item in items)
 
 
 def table(runs: list[SeedRun], command: str) -> str:
@@ -210,9 +202,7 @@ def main(argv: list[str] | None = None) -> int:
                                     "the description's file name, with the --mpc settings)")
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (default 1)")
     args = ap.parse_args(argv)
-    from ..description import load_description
     from ..errors import InputError
-    from ..model import build_model
     from ..tasks import load_task
 
     try:
@@ -245,8 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[SeedRun] = []
     n_total, k = len(models) * len(plants) * len(seeds), 0
     for mpath in models:
-        desc = load_description(mpath)
-        model = build_model(desc, "improved")
+        model = _built(mpath)
         name = "nominal" if mpath.resolve() == (ROOT / "models" / "paper_prototype.toml").resolve() else mpath.stem
         name = "calibrated" if mpath.resolve() == (ROOT / "logs" / "calibration" / "model.toml").resolve() else name
         if args.label:
@@ -255,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             name += " (" + ", ".join(f"{k_}={v}" for k_, v in overrides.items()) + ")"
         traj = planned(model, mpath, task, Path(args.plans), say)
         jobs = [(ppath, seed) for ppath in plants for seed in seeds]
+        pool = None
         if args.jobs > 1:
             from concurrent.futures import ProcessPoolExecutor
 
@@ -272,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
                 Path(args.json).write_text(json.dumps([asdict(x) for x in runs], indent=1) + "\n")
             if args.out:
                 Path(args.out).write_text(table(runs, command))
+        if pool is not None:
+            pool.shutdown()
     text = table(runs, command)
     print(text)
     if args.out:
