@@ -117,7 +117,8 @@ class MPCSettings:
     relin_max_steps: int = 50  # ... or it is this many control steps old
     reweight_deg: float = 0.0  # contouring weights recomputed when a reference heading turned by more (0: every step)
     jump_share: float = 0.5  # share of a planned reversal's tip jump fed forward while the model has not flipped (reversal_jump.py; 0: off)
-    play_blind: bool = False  # a tendon the filter holds in its drive's play moves the predicted tip by nothing (docs/control.md: off, it can deadlock)
+    play_blind: bool = False  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
+    play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
 
     def __post_init__(self) -> None:
         ok = {
@@ -145,6 +146,7 @@ class MPCSettings:
             "relin_max_steps": isinstance(self.relin_max_steps, int) and self.relin_max_steps >= 1,
             "reweight_deg": self.reweight_deg >= 0,
             "jump_share": 0.0 <= self.jump_share <= 1.0,
+            "play_blind_max_s": self.play_blind_max_s >= 0,
         }
         for name, good in ok.items():
             if not good:
@@ -709,6 +711,7 @@ class MPC:
         self._cache_A: tuple | None = None  # (dT_dq, dbend_dq, A)
         self._cache_W: tuple | None = None  # (reference headings, weights)
         self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
+        self._play_steps = np.zeros(2, dtype=int)  # control steps each tendon has sat in its play so far
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
         self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0}
@@ -752,16 +755,26 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
-            if self.settings.play_blind and in_play is not None:
-                lin = self._in_play(lin, np.asarray(in_play, dtype=bool))
+            blind = self.blind_tendons(in_play)
+            pinned = None
+            if blind.any():
+                lin = self._in_play(lin, blind)
+                pinned = (blind, self.play_inputs(u_prev, ref_u, ref_dirs))
             self.last_lin = lin
             d = self.jump.offsets(u_meas[:2], model_dirs, ref_dirs)
             if d is not None:  # the planned reversal's jump: track r_i - d_i (y_i + d_i on r_i)
                 ref_y = ref_y - d
-            qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
+            qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned)
             self.last_qp = qp
             ans = self.solve(qp, P, A)
             qp_time = ans.qp_time_s
+            if ans.x is None and pinned is not None and ans.status != INTERRUPTED:
+                # the plan's moves of a tendon in its play do not fit (a model limit, say): free it for this step
+                self.counts["unpinned"] = self.counts.get("unpinned", 0) + 1
+                qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
+                self.last_qp = qp
+                ans = self.solve(qp, P, A)
+                qp_time += ans.qp_time_s
             if ans.status == INTERRUPTED:
                 return self._hold(u_prev, INTERRUPTED, t0, qp_time=qp_time, iterations=ans.iterations,
                                   backend=ans.backend, kind="stop")
@@ -790,6 +803,38 @@ class MPC:
             return ControlStep(u_cmd, "solved", ans.iterations, time.perf_counter() - t0, qp_time, ans.backend, pred)
         except Exception as exc:  # never let the hot loop die: anything unforeseen is a hold
             return self._hold(u_prev, f"unexpected {type(exc).__name__}: {exc}", t0)
+
+    def blind_tendons(self, in_play) -> np.ndarray:
+        """(2,) bool: the tendons the prediction treats as sitting in their drive's play this step
+        (``play_blind``): those the estimator holds there (``in_play``), each for at most
+        ``play_blind_max_s`` per stay (a bound: a play the filter never sees crossed cannot
+        keep a tendon out of the feedback for longer)."""
+        if not self.settings.play_blind or in_play is None:
+            self._play_steps[:] = 0
+            return np.zeros(2, dtype=bool)
+        now = np.asarray(in_play, dtype=bool).reshape(-1)[:2]
+        self._play_steps = np.where(now, self._play_steps + 1, 0)
+        return now & (self._play_steps * self.dt_s <= self.settings.play_blind_max_s)
+
+    def play_inputs(self, u_prev, ref_u, ref_dirs) -> np.ndarray:
+        """(N, 2) tendon inputs that make the plan's moves from the last command ``u_prev``: what a
+        tendon in its play is given over the horizon (the tip does not respond to it there, so
+        feedback cannot steer it; following the plan's increments from where it is carries it
+        across the play at the plan's pace without a pull back to the plan's absolute input, which
+        ``keep_directions`` could not follow). The first move is the plan's over this control
+        period; moves against the planned direction are dropped (``keep_directions``), every move
+        within the rate limit, the result inside the input box."""
+        N = self.settings.horizon
+        ref = np.asarray(ref_u, dtype=float)[:, :2]
+        inc = np.diff(ref, axis=0)  # the plan's moves over steps 1 .. N-1 (step_s each)
+        first = inc[:1] * (self.dt_s / self.settings.step_s) if N > 1 else np.zeros((1, 2))
+        moves = np.vstack([first, inc])
+        if self.settings.keep_directions and ref_dirs is not None:
+            moves = np.where(moves * np.asarray(ref_dirs, dtype=float) < 0.0, 0.0, moves)
+        lim = self._step_move[:, :2]
+        moves = np.clip(moves, -lim, lim)
+        lo, hi = self.box(u_prev)
+        return np.clip(np.asarray(u_prev, dtype=float)[:2] + np.cumsum(moves, axis=0), lo[:2], hi[:2])
 
     def _in_play(self, lin: Linearisation, in_play: np.ndarray) -> Linearisation:
         """The linearisation with the tendons ``in_play`` (the filter holds them in an unknown
@@ -830,6 +875,7 @@ class MPC:
         """Forget warm starts (after a pause or a jump of the state)."""
         self.lin.reset()
         self.jump.reset()
+        self._play_steps[:] = 0
         self.relin.reset()
         self.osqp.reset_warm_start()
 
@@ -874,8 +920,10 @@ class MPC:
         G[1, 3] = 1.0  # z = y + ins
         return G
 
-    def build_qp(self, lin: Linearisation, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs=None):
+    def build_qp(self, lin: Linearisation, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs=None, *, pinned=None):
         """The QP of one step (module docstring) and its dense P (upper) and A for in-place updates.
+        ``pinned``: (mask (2,) bool, inputs (N, 2)): the masked tendons' inputs are fixed to those
+        (their box rows lo = hi; :meth:`play_inputs`).
 
         P depends only on the Jacobian and the tracking weights, A only on the model rows'
         Jacobians: while those are the same objects as at the last call, the same P and A
@@ -910,6 +958,10 @@ class MPC:
         lo, hi = np.empty(st.m), np.empty(st.m)
         lo[:n].reshape(N, NU)[:] = np.minimum(self.limits.lo, u_prev)  # the box (self.box)
         hi[:n].reshape(N, NU)[:] = np.maximum(self.limits.hi, u_prev)
+        if pinned is not None:
+            mask, u_pin = pinned
+            for box in (lo, hi):
+                box[:n].reshape(N, NU)[:, :2][:, mask] = np.asarray(u_pin)[:, mask]
         slo, shi = self.all_step_bounds(ref_dirs)
         lo[n:2 * n] = slo.ravel()
         hi[n:2 * n] = shi.ravel()

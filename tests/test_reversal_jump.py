@@ -102,3 +102,36 @@ def test_a_tendon_in_its_play_is_not_used_for_feedback(paper_model):
     assert abs(du_seen[0]) > 1e-3  # without: tendon 1 is used to move the tip
     assert abs(du_blind[0]) < 0.2 * abs(du_seen[0])  # in its play: it stays with the plan
     assert abs(du_blind[1]) > 1e-3  # tendon 2 does the correcting
+
+
+def test_a_tendon_in_its_play_makes_the_plans_moves_from_where_it_is(paper_model):
+    """With ``keep_directions``, a tendon in its play that is ahead of the plan's input is not
+    pulled back (it could not follow) nor left standing (it would never cross its play): it makes
+    the plan's moves from the last command; and it is blind for at most ``play_blind_max_s``."""
+    settings = MPCSettings(compile=False, horizon=N, jump_share=0.0, play_blind=True, play_blind_max_s=0.02)
+    q, s0 = np.array([1.5, 0.8]), np.array([1.0, 1.0])
+    r = td.fk(paper_model, q[0], q[1], dirs=s0)
+    ins = 100.0
+    y = np.array([r.x_mm, r.y_mm + ins, r.phi_deg])
+    u = np.array([q[0], q[1], 0.0, ins])
+    turned = np.array([-1.0, 1.0])  # tendon 1 now released (its plan decreasing), tendon 2 pulled
+    plan_rate = -1.0  # mm/s of tendon 1 in the plan
+    mpc = MPC(paper_model, settings, control_rate_hz=250.0)
+    t = mpc.horizon_s + settings.lead_s
+    ref_u = np.tile(u, (N, 1))
+    ref_u[:, 0] = u[0] + 0.05 + plan_rate * t  # the plan's input 50 um behind the tendon (pull back: forbidden)
+    in_play = np.array([True, False])
+
+    def step():
+        out = mpc.step(y_est=y, u_meas=u, dirs=turned, u_prev=u, ref_y=np.tile(y, (N, 1)), ref_u=ref_u,
+                       ref_dirs=np.tile(turned, (N, 1)), model_dirs=s0, in_play=in_play)
+        assert out.status == "solved"
+        return out.u - u
+
+    du = step()
+    assert du[0] == pytest.approx(plan_rate * mpc.dt_s, rel=1e-3)  # the plan's move over one period
+    np.testing.assert_allclose(mpc.play_inputs(u, ref_u, np.tile(turned, (N, 1)))[:, 0] - u[0],
+                               plan_rate * (mpc.horizon_s), rtol=1e-9)
+    for _ in range(int(settings.play_blind_max_s / mpc.dt_s) + 1):
+        blind = mpc.blind_tendons(in_play)
+    assert not blind.any()  # past the bound: the tendon is used as seen again
