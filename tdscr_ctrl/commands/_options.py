@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
+from dataclasses import replace
 
 from ..errors import InputError
 from ..paths import project_file
@@ -177,3 +179,20 @@ def add_no_compile(p) -> None:
 def add_strict(p) -> None:
     p.add_argument("--strict", action="store_true",
                    help="exit with status 1 when a target of the task is not met (default: 0; the verdict is printed)")
+
+
+def add_ins_stroke(p) -> None:
+    p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
+                   help="insertion stroke of the controller's description, [0, MM] instead of the file's "
+                        "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
+
+
+def with_ins_stroke(desc, stroke_mm):
+    """The description with its insertion stroke replaced by [0, stroke_mm] (None: unchanged), said aloud."""
+    if stroke_mm is None:
+        return desc
+    if not stroke_mm > 0:
+        raise InputError(f"--ins-stroke must be > 0 mm, got {stroke_mm}")
+    print(f"note: insertion stroke set to [0, {stroke_mm:g}] mm (file: {list(desc.limits.ins_mm)} mm)",
+          file=sys.stderr, flush=True)
+    return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, float(stroke_mm))))

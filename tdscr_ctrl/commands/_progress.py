@@ -14,6 +14,8 @@ import threading
 import time
 from contextlib import contextmanager
 
+from tqdm import tqdm
+
 HEARTBEAT_S = 3.0  #: the longest silence of a long job [s]
 
 
@@ -64,7 +66,5 @@ class Progress:
 
     def bar(self, total: float, desc: str, unit: str = "it"):
         """A tqdm bar on stderr (disabled with --quiet); refreshed at least every second, with its ETA."""
-        from tqdm import tqdm
-
         return tqdm(total=total, desc=desc, unit=unit, file=self.stream, disable=self.quiet, mininterval=1.0,
                     maxinterval=self.every_s, leave=False, dynamic_ncols=True)

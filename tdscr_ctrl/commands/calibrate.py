@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
 from ..description import load_description
 from ..outputs import staged_dir
 from ..sensor_spec import load_sensor_spec
@@ -41,9 +42,6 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
-
-
     args.model = _options.model_path(args)
     desc = load_description(args.model)
     data = read_data(args.data, desc)

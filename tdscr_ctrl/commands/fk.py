@@ -17,6 +17,7 @@ import numpy as np
 from ..data import read_csv_text
 from ..description import load_description
 from ..errors import DataError, InputError
+from ..model import build_model
 from ..outputs import staged_file
 from ._options import add_model, add_out, add_variant, model_path
 
@@ -89,8 +90,6 @@ def read_inputs(path: Path, q_range_mm: tuple[float, float]):
 
 
 def run(args) -> int:
-    from ..model import build_model
-
     out = Path(args.out)
     if not out.parent.exists():
         raise InputError(f"--out: the directory {out.parent} does not exist")

@@ -8,8 +8,12 @@ import sys
 import time
 from dataclasses import replace
 
+from ..api import closed_loop
 from ..description import load_description
 from ..errors import InputError
+from ..loop import mpc_settings_for
+from ..model import build_model
+from ..plant.config import load_plant_config
 from ..recording.plot import plot_run
 from ..recording.read import read_run
 from ..rig.config import load_rig
@@ -19,9 +23,10 @@ from ..scoring import task_scorer
 from ..sensor_spec import load_sensor_spec
 from ..stopping import exit_code_for
 from ..tasks import load_task
+from ..trajopt import plan_task, read_trajectory
 from ..verdict import alarms_of, task_report
-from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet, add_rate_hz,
-                       add_seed, add_strict, add_variant, model_path, number, plant_path)
+from ._options import (add_ins_stroke, add_json, add_logs, add_model, add_no_compile, add_plant, add_plot, add_quiet,
+                       add_rate_hz, add_seed, add_strict, add_variant, model_path, number, plant_path, with_ins_stroke)
 from ._progress import Progress
 
 DESCRIPTION = (
@@ -44,9 +49,7 @@ def add_arguments(p) -> None:
                    help="what the filter and the supervisor believe about the sensors: the [encoders] / [camera] "
                         "tables of a sensor or plant file (default: the plant's own, or the rig's); the plant draws "
                         "its data from its own tables either way")
-    p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
-                   help="insertion stroke of the controller's description, [0, MM] instead of the file's "
-                        "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
+    add_ins_stroke(p)
     add_variant(p, what="the controller's model")
     p.add_argument("--trajectory", metavar="FILE.csv", help="a trajectory written by 'tdscr plan' (default: plan now)")
     add_rate_hz(p)
@@ -62,38 +65,16 @@ def add_arguments(p) -> None:
     add_quiet(p)
 
 
-def with_ins_stroke(desc, stroke_mm):
-    """The description with its insertion stroke replaced by [0, stroke_mm] (None: unchanged), said aloud."""
-    if stroke_mm is None:
-        return desc
-
-
-    if not stroke_mm > 0:
-        raise InputError(f"--ins-stroke must be > 0 mm, got {stroke_mm}")
-    print(f"note: insertion stroke set to [0, {stroke_mm:g}] mm (file: {list(desc.limits.ins_mm)} mm)",
-          file=sys.stderr, flush=True)
-    return replace(desc, limits=replace(desc.limits, ins_mm=(0.0, float(stroke_mm))))
-
-
 def check_plant_or_rig(args) -> None:
     """Read the plant file (or the rig file with ``--rig``): a bad one is refused before anything runs."""
     if getattr(args, "rig", None):
-
         rig = load_rig(args.rig)
         load_factory(rig.driver, rig.path)  # its driver can be imported
     else:
-        from ..plant.config import load_plant_config
-
         load_plant_config(args.plant)
 
 
 def run(args) -> int:
-    from ..api import closed_loop
-    from ..loop import mpc_settings_for
-    from ..model import build_model
-    from ..trajopt import plan_task, read_trajectory
-
-
     say = Progress("follow", args.quiet)  # set-up and progress lines: stderr (results: stdout)
     if not args.rate_hz > 0:
         raise InputError(f"--rate-hz must be > 0, got {args.rate_hz}")

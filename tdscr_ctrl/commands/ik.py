@@ -14,7 +14,11 @@ from pathlib import Path
 
 from ..description import load_description
 from ..errors import InputError
+from ..ik import SOLVERS, solve_ik, solve_ik_3d, solve_ik_any_directions, solver_for
+from ..ik.spatial import target_3d
+from ..model import build_model
 from ..tasks import load_task
+from ..tasks.pose_set import PoseSet
 from ._options import add_model, add_out, add_variant, model_path, number
 
 DESCRIPTION = (
@@ -68,15 +72,11 @@ def _targets(args):
         if v is not None and not all(math.isfinite(c) for c in v):
             raise InputError(f"--{name} must be finite, got {v}")
     if given[2]:  # refused before the model and the 3-D IK are built
-        from ..ik.spatial import target_3d
-
         try:
             target_3d(args.position, args.direction)
         except InputError as exc:
             raise InputError(f"--direction {' '.join(f'{c:g}' for c in args.direction)}: {exc}") from None
     if given[0]:
-        from ..tasks.pose_set import PoseSet
-
         task = load_task(args.task)
         if not isinstance(task, PoseSet):
             raise InputError(f"{args.task}: tdscr ik takes a pose_set task, this one is {type(task).__name__}")
@@ -87,8 +87,6 @@ def _targets(args):
 
 
 def run(args) -> int:
-    from ..ik import SOLVERS, solve_ik, solve_ik_3d, solve_ik_any_directions, solver_for
-
     kind, targets, name = _targets(args)
     if args.mode == "II" and args.q_held is None:
         raise InputError("--mode II needs --q-held MM (the held proximal tendon)")
@@ -98,7 +96,6 @@ def run(args) -> int:
         raise InputError("--dirs fixes the directions, --any-dirs searches them: give one of the two")
 
     desc = load_description(model_path(args))
-    from ..model import build_model
 
     model = build_model(desc, args.variant)
     solvers = list(SOLVERS) if args.solver == "all" else [args.solver]

@@ -6,8 +6,10 @@ import math
 from pathlib import Path
 
 from ..description import load_description
+from ..model import build_model
 from ..tasks import load_task
-from ._options import add_model, add_out, add_quiet, add_variant, model_path, number
+from ..trajopt import TrajoptSettings, plan_task, plot_plan, write_trajectory
+from ._options import add_ins_stroke, add_model, add_out, add_quiet, add_variant, model_path, number, with_ins_stroke
 from ._progress import Progress
 
 DESCRIPTION = (
@@ -23,9 +25,7 @@ DESCRIPTION = (
 def add_arguments(p) -> None:
     p.add_argument("task", metavar="TASK", help="task file, e.g. planners/paper_path.toml")
     add_model(p)
-    p.add_argument("--ins-stroke", type=number("ins_stroke_mm"), metavar="MM",
-                   help="insertion stroke of the controller's description, [0, MM] instead of the file's "
-                        "(the filed 150 mm is ASSUMED; the rings need more) [mm]")
+    add_ins_stroke(p)
     add_variant(p)
     add_out(p, "FILE.csv", "trajectory file (default: logs/<task>_trajectory.csv; the plot beside it, .png)")
     p.add_argument("--knot-dt", type=number("knot_dt_s"), default=0.1, metavar="S",
@@ -34,12 +34,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..model import build_model
-    from ..trajopt import TrajoptSettings, plan_task, plot_plan, write_trajectory
-    from .follow import with_ins_stroke
-
-
-
     say = Progress("plan", args.quiet)  # progress: stderr (results: stdout)
     task = load_task(args.task)
     model = build_model(with_ins_stroke(load_description(model_path(args)), args.ins_stroke), args.variant)

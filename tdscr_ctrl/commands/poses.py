@@ -8,10 +8,14 @@ import time
 
 import numpy as np
 
+from .. import api as td
 from ..description import load_description
 from ..errors import InputError
+from ..plant.config import load_plant_config
 from ..scoring import dwell_errors
 from ..tasks import load_task
+from ..tasks.pose_set import PoseSet, fixed_axially
+from ..trajopt import dwell_spans
 from ..verdict import alarms_of, phases_of, pose_report, task_targets
 from ._options import (add_json, add_logs, add_model, add_no_compile, add_plant, add_quiet, add_rate_hz, add_seed,
                        add_strict, model_path, number, plant_path)
@@ -47,11 +51,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from .. import api as td
-    from ..plant.config import load_plant_config
-    from ..tasks.pose_set import PoseSet, fixed_axially
-    from ..trajopt import dwell_spans
-
     say = Progress("poses", args.quiet)  # progress: stderr (results: stdout)
     if args.average > args.settle:
         raise InputError(f"--average {args.average:g} s must not exceed --settle {args.settle:g} s (it averages the "

@@ -13,6 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..calibration.metrics import metrics
+from ..calibration.predict import predict_rows, recorded_sampling
+from ..calibration.sampling import detect_sampling
+from ..calibration.source import read_data
 from ..data import write_measured
 from ..description import load_description
 from ..outputs import staged_file
@@ -37,12 +41,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..calibration.metrics import metrics
-    from ..calibration.predict import predict_rows, recorded_sampling
-    from ..calibration.sampling import detect_sampling
-    from ..calibration.source import read_data
-
-
     args.model = model_path(args)
     desc = load_description(args.model)
     data = read_data(args.data, desc)

@@ -15,6 +15,9 @@ from pathlib import Path
 from ..data import write_measured
 from ..description import description_to_toml, load_description
 from ..errors import InputError
+from ..plant import ExcitationSettings, load_plant, run_excitation
+from ..plant.unmodelled import key_of
+from ..recording.sink import RunRecorder
 from ..sensor_spec import sensor_spec_to_tables
 from ._options import (SUPPRESS, add_logs, add_model, add_out, add_plant, add_quiet, add_rate_hz, add_seed, number,
                        plant_path)
@@ -45,9 +48,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..plant import ExcitationSettings, load_plant, run_excitation
-    from ..plant.unmodelled import key_of
-
     if args.excite < 1:
         raise InputError(f"--excite must be at least 1 pose, got {args.excite}")
     out = Path(args.out)
@@ -61,25 +61,17 @@ def run(args) -> int:
     if args.speed_mm_s is not None:
         settings = replace(settings, speed_mm_s=args.speed_mm_s)
 
-    recorder_cls = _recorder_class()
     print(f"simulate: plant {plant.name} ({args.plant}), truth effects: "
           f"{', '.join(e.key() for e in plant.truth.effects) or 'none'}"
           + "".join(f", unmodelled {key_of(u)}" for u in plant.config.unmodelled) + f"; safety limits of {desc.name}")
-    if recorder_cls is None:
-        print("simulate: recording NOT written: tdscr_ctrl.recording.sink is not available in this installation",
-              file=sys.stderr)
-        result = run_excitation(plant, args.excite, settings=settings, description=desc, progress=not args.quiet)
-        rec_path = None
-    else:
-        with recorder_cls(f"simulate_{plant.name}", logs_dir=args.logs) as rec:
-            rec.log_static(desc, plant=_plant_facts(plant, args), task={
-                "kind": "excitation", "poses": args.excite, "sample": args.sample,
-                "speed_mm_s": settings.speed_mm_s, "rate_hz": args.rate_hz, "out": str(out),
-            })
-            result = run_excitation(
-                plant, args.excite, settings=settings, description=desc, progress=not args.quiet, recorder=rec
-            )
-            rec_path = rec.path
+    with RunRecorder(f"simulate_{plant.name}", logs_dir=args.logs) as rec:
+        rec.log_static(desc, plant=_plant_facts(plant, args), task={
+            "kind": "excitation", "poses": args.excite, "sample": args.sample,
+            "speed_mm_s": settings.speed_mm_s, "rate_hz": args.rate_hz, "out": str(out),
+        })
+        result = run_excitation(
+            plant, args.excite, settings=settings, description=desc, progress=not args.quiet, recorder=rec
+        )
     write_measured(out, result.data)
     d = result.data
     valid = int(sum(1 for v in d.x_mm if v == v))
@@ -92,8 +84,7 @@ def run(args) -> int:
         print(f"  {result.settle_timeouts} poses did not settle within {settings.max_settle_s} s")
     for line in result.safety.lines():
         print("  " + line)
-    if rec_path is not None:
-        print(f"  recording: {rec_path}")
+    print(f"  recording: {rec.path}")
     return 0
 
 
@@ -104,11 +95,3 @@ def _plant_facts(plant, args) -> dict:
         "servo": asdict(plant.config.servo),
         **sensor_spec_to_tables(plant.sensors),
     }
-
-
-def _recorder_class():
-    try:
-        from ..recording.sink import RunRecorder
-    except ImportError:
-        return None
-    return RunRecorder

@@ -6,9 +6,14 @@ import sys
 import time
 from pathlib import Path
 
+from tqdm import tqdm
+
 from ..description import load_description
 from ..errors import InputError
+from ..model import build_model
 from ..outputs import staged_dir
+from ..workspace import (PAPER_BEST_BAND_MM, PAPER_BEST_RANGE_DEG, PAPER_DEXTERITY_HALF_MM, PAPER_OFFSET_RANGE_MM,
+                         compute_workspace, plot, write_csv)
 from ._options import add_model, add_no_compile, add_out_dir, add_quiet, add_variant, model_path, number, out_dir
 
 DESCRIPTION = (
@@ -33,20 +38,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
-    from ..model import build_model
-    from ..workspace import (
-        PAPER_BEST_BAND_MM,
-        PAPER_BEST_RANGE_DEG,
-        PAPER_DEXTERITY_HALF_MM,
-        PAPER_OFFSET_RANGE_MM,
-        compute_workspace,
-        plot,
-        write_csv,
-    )
-
-
     out = Path(out_dir(args))
     desc = load_description(model_path(args))
     model = build_model(desc, args.variant)
