@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 import os
 import sys
 
@@ -36,9 +38,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def version() -> str:
     """The installed package's version (``unknown`` when run from a tree that is not installed)."""
-    from importlib.metadata import PackageNotFoundError  # ~70 ms: only for --version, not every start
-    from importlib.metadata import version as _version
-
     try:
         return _version("tdscr-ctrl")
     except PackageNotFoundError:

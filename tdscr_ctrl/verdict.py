@@ -13,14 +13,17 @@ file's ``[targets]`` table (``centre_max_mm = "< 0.3"``; operators ``<``, ``<=``
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from .description import read_toml
-from .errors import InputError
+from .tasks.aortic_arch import ArchTask
+from .tasks.path import PathTask
+from .tasks.pose_set import PoseSet
+from .tasks.rings import RingsTask
+from .tasks.targets import TARGET_RE, parse_targets
 
 REPORT_SCHEMA = "tdscr-task-report/1"
 _OPS = {"<": lambda v, x: v < x, "<=": lambda v, x: v <= x, ">": lambda v, x: v > x, ">=": lambda v, x: v >= x}
@@ -173,27 +176,10 @@ def _unit(u: str) -> str:
 
 
 # --- targets ---------------------------------------------------------------------------------
-_TARGET_RE = re.compile(r"^\s*(<=|>=|<|>)\s*([-+0-9.eE]+|all)\s*$")
-
-
-def parse_targets(table, where: str = "[targets]") -> dict[str, str]:
-    """Check a ``[targets]`` table (figure key -> "op limit"); returns it as strings (InputError if malformed)."""
-    if not isinstance(table, dict):
-        raise InputError(f"{where} must be a table of figure = \"< limit\" entries, got {type(table).__name__}")
-    out = {}
-    for k, v in table.items():
-        if not isinstance(v, str) or not _TARGET_RE.match(v):
-            raise InputError(f"{where}.{k} = {v!r}: a target is a string like \"< 0.5\" or \">= 100\" "
-                             f"(operators <, <=, >, >=)")
-        out[str(k)] = v
-    return out
-
-
 def task_targets(kind: str, source: str | Path | None) -> dict[str, str]:
     """The targets of a task: its kind's defaults, updated by its file's ``[targets]`` table."""
     out = dict(DEFAULT_TARGETS.get(kind, {}))
     if source and Path(source).is_file():
-
         data = read_toml(Path(source), "task file")
         if "targets" in data:
             out.update(parse_targets(data["targets"], f"{source}: [targets]"))
@@ -205,7 +191,7 @@ def check(scores: tuple[Score, ...], targets: dict[str, str], counts: dict[str, 
     by_key = {s.key: s for s in scores}
     out = []
     for key, spec in targets.items():
-        op, lim = _TARGET_RE.match(spec).groups()
+        op, lim = TARGET_RE.match(spec).groups()
         limit = float((counts or {}).get(key, math.nan)) if lim == "all" else float(lim)
         s = by_key.get(key)
         t = Target(key, op, limit)
@@ -304,11 +290,6 @@ def pose_report(task, name: str, ex_mm, ep_deg, poses, *, phase: str, lines: lis
 
 
 def _kind(task) -> str:
-    from .tasks.aortic_arch import ArchTask
-    from .tasks.path import PathTask
-    from .tasks.pose_set import PoseSet
-    from .tasks.rings import RingsTask
-
     for cls, kind in ((PathTask, "path"), (RingsTask, "rings"), (ArchTask, "aortic_arch"), (PoseSet, "pose_set")):
         if isinstance(task, cls):
             return kind

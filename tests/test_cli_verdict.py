@@ -13,7 +13,8 @@ import pytest
 
 from tdscr_ctrl.cli import main
 from tdscr_ctrl.errors import InputError
-from tdscr_ctrl.verdict import Score, TaskReport, check, parse_targets
+from tdscr_ctrl.tasks.targets import parse_targets
+from tdscr_ctrl.verdict import Score, TaskReport, check
 
 #: a 6 mm straight insertion near the straight catheter's tip (the approach is short)
 LINE_TASK = """

@@ -38,9 +38,8 @@ from .compiled import compile_function
 from .guess import compiled_pcc_guess, pcc_guess_function
 from .problem import LimitBox, Problem, RawSolution, assemble, cold_segment_angles, make_problem, solve_with_directions, warm_start, start_directions
 from .result import IKResult
-from .settings import FastSettings, IKMode
+from .settings import MAX_UNROLLED, FastSettings, IKMode
 
-MAX_UNROLLED = 40  #: conditional LM steps in the compiled loop (settings.max_iterations <= this)
 LAM_MIN, LAM_MAX = 1e-10, 1e12  #: LM damping range (relative to diag J^T J)
 STATIONARY_REL = 1e-10  #: accepted step lowering the cost by less than this (relative): stationary
 FAR_MM, FAR_DEG = 2.0, 10.0  #: a warm start this far from the new target also tries the cold guess

@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from ..model.geometry import chain_step
+from .compiled import compile_function
 
 PCC_SAMPLES = 41  #: samples of theta_I on its feasible interval
 PCC_NEWTON = 4  #: safeguarded Newton steps on the chosen bracket
@@ -81,8 +82,6 @@ _COMPILED: dict[tuple, object] = {}
 
 def compiled_pcc_guess(desc, enabled: bool = True):
     """``f(x_mm, phi_deg) -> (theta (2,) rad,)`` for one description's lengths and bending limit, compiled (cached)."""
-    from .compiled import compile_function
-
     key = (float(desc.bending_limit_deg), desc.segments[0].length_mm, desc.segments[1].length_mm, enabled)
     f = _COMPILED.get(key)
     if f is None:

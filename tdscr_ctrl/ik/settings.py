@@ -13,6 +13,8 @@ from typing import Literal
 
 from ..errors import InputError
 
+MAX_UNROLLED = 40  #: conditional LM steps in the fast IK's compiled loop (FastSettings.max_iterations <= this)
+
 IKSolverName = Literal["ipopt", "paper", "fast"]
 SOLVERS: tuple[IKSolverName, ...] = ("ipopt", "paper", "fast")
 IKMode = Literal["I", "II"]
@@ -68,8 +70,6 @@ class FastSettings(IKSettings):
 
     def __post_init__(self):
         super().__post_init__()
-        from .fast import MAX_UNROLLED
-
         if self.max_iterations > MAX_UNROLLED:
             raise InputError(f"fast IK: max_iterations is at most {MAX_UNROLLED}, got {self.max_iterations}")
         if self.initial_damping < 0:

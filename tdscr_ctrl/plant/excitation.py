@@ -29,12 +29,14 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from tqdm import tqdm
 
 from ..actuator import SafeActuator, SafetySettings, SafetySummary
 from ..data import MeasuredData
 from ..description import Description
 from ..errors import InputError
 from ..signals import Setpoint, StepRecord
+from .simulated import SimulatedPlant, load_plant
 
 
 @dataclass(frozen=True)
@@ -151,8 +153,6 @@ def run_excitation(
     description, what a lab's controller believes). ``recorder`` (e.g. a RunRecorder)
     gets one :class:`StepRecord` per control step.
     """
-    from . import SimulatedPlant, load_plant
-
     if isinstance(plant, (str, Path)):
         plant = load_plant(plant, seed=seed)
     if not isinstance(plant, SimulatedPlant):
@@ -222,8 +222,6 @@ def run_excitation(
         ))
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(targets), desc=f"simulate {plant.name}", unit="pose", leave=False)
     try:
         q_prev = np.zeros(2)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -38,7 +39,7 @@ from ..model.effects import DriveEffects, base_from_camera, camera_from_base, ca
 from ..sensor_spec import SensorSpec
 from ..signals import EncoderState, Setpoint
 from ..conventions import EXACT_DEADBAND_MM, DirectionTracker
-from .config import PlantConfig
+from .config import PlantConfig, load_plant_config
 from .faults import apply_plant_faults
 from .sensors import SimCamera, encoder_resolutions, quantise
 from .servo import servo_step
@@ -281,3 +282,12 @@ class SimulatedPlant:
             self._shape = self.model.shape_mm(q, d, self.p)
             self._shape_key = (q, d)
         return self._shape.copy()
+
+
+def load_plant(path: str | Path, *, seed: int | None = None, control_rate_hz: float = 1000.0) -> SimulatedPlant:
+    """Load ``models/plants/<name>.toml`` into a ready :class:`SimulatedPlant` (straight, t = 0).
+
+    ``seed`` replaces the file's seed; ``control_rate_hz`` sets the integration step
+    (the encoders are read at the control rate by whoever drives the plant).
+    """
+    return SimulatedPlant(load_plant_config(path), seed=seed, control_rate_hz=control_rate_hz)

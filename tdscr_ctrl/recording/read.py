@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from . import schema as S  # noqa: F401  (package __init__ sets the analytics environment first)
 from ..data import MeasuredData
@@ -304,8 +305,6 @@ class _Entity:
                 cols[n].append(vals[n].take(idx))
         if not steps:
             return np.zeros(0, np.int64), {n: None for n in names}
-        import pyarrow as pa
-
         return np.concatenate(steps).astype(np.int64), {n: pa.concat_arrays(v) for n, v in cols.items()}
 
 

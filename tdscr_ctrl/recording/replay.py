@@ -18,10 +18,14 @@ from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
-from ..errors import DataError, InputError, TdscrError
+from ..errors import DataError, InputError
+from ..estimation import FilterSettings, TipEstimator
+from ..model import build_model
 from ..signals import CameraSample, EncoderState, Estimate
 from .read import RunData, read_run
+from .sink import RunRecorder
 
 DEFAULT_VARIANT = "improved"
 
@@ -102,15 +106,9 @@ def model_variant(run: RunData, settings: dict | None) -> str:
 
 def tip_estimator(run: RunData, settings: dict | None) -> Estimator:
     """The project's estimator (tdscr_ctrl.estimation.TipEstimator) as the recording describes it."""
-    try:
-        from ..estimation import FilterSettings, TipEstimator
-    except ImportError as exc:  # pragma: no cover - the estimator is part of the package
-        raise TdscrError(f"the estimator is not available: {exc}") from None
     if settings is None:
         raise DataError(f"{run.path}: the recording has no filter settings (log_static(filter_settings=...)), "
                         "so the estimator cannot be rebuilt")
-    from ..model import build_model
-
     model = build_model(run.description(), model_variant(run, settings))
     return TipEstimator(model, FilterSettings.from_dict(settings), run.model_p)
 
@@ -123,8 +121,6 @@ def replay_estimates(run: RunData, estimator: Estimator, progress: bool = False)
     """
     steps = range(len(run))
     if progress:
-        from tqdm import tqdm
-
         steps = tqdm(steps, desc="replay", unit="step", leave=False)
     out, rejected = [], []
     seen = 0
@@ -182,8 +178,6 @@ def replay_run(
     changes filter settings by name; ``make_estimator(run, settings)`` builds the
     estimator (default: the project's TipEstimator). ``write=False`` only compares.
     """
-    from .sink import RunRecorder  # the writer (rerun) only when writing
-
     run = path if isinstance(path, RunData) else read_run(path)
     overrides = dict(overrides or {})
     settings = settings_with(run.filter_settings, overrides)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from ..description import read_toml
 from ..errors import DescriptionError
+from .targets import parse_targets
 
 KINDS = ("pose_set", "path", "rings", "aortic_arch")
 
@@ -24,8 +25,6 @@ def load_task(path: str | Path):
     if kind not in KINDS:
         raise DescriptionError(path, "kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
     if "targets" in data:  # the run's targets (tdscr_ctrl.verdict reads them); not part of the task itself
-        from ..verdict import parse_targets
-
         parse_targets(data["targets"], f"{path}: [targets]")
         data = {k: v for k, v in data.items() if k != "targets"}
     return importlib.import_module(f"{__name__}.{kind}").parse(data, str(path))
