@@ -24,7 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..calibration import calibrate
+from ..calibration.candidates import initial_values
+from ..calibration.evaluate import Evaluator
 from ..description import load_description, read_toml
+from ..plant import ExcitationSettings, SimulatedPlant, load_plant, parse_plant, simulate_excitation
 from . import Row, time_calls, timing_row
 
 PLANTS_DIR = Path(__file__).resolve().parents[2] / "models" / "plants"
@@ -37,15 +41,11 @@ WARM_REPEATS = 2  #: full runs: warm calibrations of the first plant (their medi
 
 
 def _data(plant_name: str, seed: int):
-    from ..plant import load_plant, simulate_excitation
-
     plant = load_plant(PLANTS_DIR / f"{plant_name}.toml", control_rate_hz=200.0)
     return plant, simulate_excitation(plant, N_POSES, seed=seed)
 
 
 def _stream_data(seed: int):
-    from ..plant import ExcitationSettings, SimulatedPlant, parse_plant, simulate_excitation
-
     path = PLANTS_DIR / "default.toml"
     table = read_toml(path)
     table["camera"] = {**table["camera"], "rate_hz": STREAM_CAMERA_HZ}
@@ -73,8 +73,6 @@ def _stream_rows(desc) -> list[Row]:
 
 def _one(plant_name: str, desc, data):
     """(wall s, CPU s, result) of one calibration: the CPU time is what the machine's other load does not inflate."""
-    from ..calibration import calibrate
-
     t0, c0 = time.perf_counter(), time.process_time()
     res = calibrate(data, desc)
     return time.perf_counter() - t0, time.process_time() - c0, res
@@ -123,8 +121,6 @@ def run(quick: bool) -> list[Row]:
     if not quick:
         rows += _stream_rows(desc)
     # the cost of one evaluation and one Jacobian of the 240 rows (all parameters of the library)
-    from ..calibration.candidates import initial_values
-    from ..calibration.evaluate import Evaluator
 
     ev = Evaluator(desc, data)
     values = initial_values(desc)

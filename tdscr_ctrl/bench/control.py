@@ -29,6 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..description import load_description
+from ..loop import mpc_settings_for
+from ..model import build_model
+from ..mpc import MPC, Linearizer, solve_with_qpsolvers
+from ..tasks import load_task
+from ..trajopt import TrajoptSettings, plan_path
 from . import Row, timing_row
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -110,13 +116,6 @@ def _cold_plan_row(reps: int) -> Row:
 
 
 def run(quick: bool) -> list[Row]:
-    from ..description import load_description
-    from ..model import build_model
-    from ..loop import mpc_settings_for
-    from ..mpc import MPC, Linearizer, solve_with_qpsolvers
-    from ..tasks import load_task
-    from ..trajopt import TrajoptSettings, plan_path
-
     rows: list[Row] = []
     desc = load_description(ROOT / "models" / "paper_prototype.toml")
     model = build_model(desc, "improved")

@@ -24,10 +24,21 @@ import hashlib
 import json
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ..description import load_description
+from ..errors import InputError
+from ..loop import FollowConfig, follow, mpc_settings_for
+from ..model import build_model
+from ..recording.replay import parse_override
+from ..scoring import task_scorer
+from ..tasks import load_task
+from ..trajopt import plan_task, read_trajectory
+from ..trajopt.trajectory import write_trajectory
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK = ROOT / "planners" / "paper_path.toml"
@@ -52,8 +63,6 @@ class SeedRun:
 
 def parse_seeds(text: str) -> list[int]:
     """``"1-20"``, ``"1,4,9"``, ``"3"`` -> seeds (whole numbers >= 0)."""
-    from ..errors import InputError
-
     out: list[int] = []
     try:
         for part in text.split(","):
@@ -83,9 +92,6 @@ def default_models() -> list[Path]:
 def planned(model, desc_path: Path, task, plans_dir: Path, say):
     """The paper path planned for ``model``: read from ``plans_dir`` when planned before for the
     same description and task files (their contents' hash is in the name), else planned and written."""
-    from ..trajopt import plan_task, read_trajectory
-    from ..trajopt.trajectory import write_trajectory
-
     key = hashlib.sha256(desc_path.read_bytes() + TASK.read_bytes()).hexdigest()[:12]
     path = plans_dir / f"{desc_path.stem}_{key}.csv"
     if path.exists():
@@ -100,9 +106,6 @@ def planned(model, desc_path: Path, task, plans_dir: Path, say):
 
 
 def run_one(task, traj, model, plant_path: Path, seed: int, desc_name: str, rate_hz: float, mpc=None) -> SeedRun:
-    from ..loop import FollowConfig, follow
-    from ..scoring import task_scorer
-
     scorer = task_scorer(task)
     cfg = FollowConfig(plant_path=str(plant_path), control_rate_hz=rate_hz, seed=seed, record=False, mpc=mpc)
     c0 = time.process_time()
@@ -116,16 +119,11 @@ def run_one(task, traj, model, plant_path: Path, seed: int, desc_name: str, rate
 
 def _built(mpath: Path):
     """The controller model of the description file ``mpath`` (improved variant)."""
-    from ..description import load_description
-    from ..model import build_model
-
     return build_model(load_description(mpath), "improved")
 
 
 def _run_job(job) -> SeedRun:
     """One run in a worker process (``--jobs``): the description built and its plan read there."""
-    from ..tasks import load_task
-
     task_path, mpath, ppath, seed, name, rate_hz, mpc, plans = job
     task = load_task(task_path)
     model = _built(mpath)
@@ -135,8 +133,6 @@ def _run_job(job) -> SeedRun:
 
 def parse_overrides(items: list[str]) -> dict:
     """``["jump_share=0", "horizon=10"]`` -> MPCSettings overrides (TOML values, as ``tdscr replay --set``)."""
-    from ..recording.replay import parse_override
-
     return dict(parse_override(item) for item in items)
 
 
@@ -202,8 +198,6 @@ def main(argv: list[str] | None = None) -> int:
                                     "the description's file name, with the --mpc settings)")
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (default 1)")
     args = ap.parse_args(argv)
-    from ..errors import InputError
-    from ..tasks import load_task
 
     try:
         seeds = parse_seeds(args.seeds)
@@ -217,7 +211,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.jobs < 1:
             raise InputError(f"--jobs must be >= 1, got {args.jobs}")
         overrides = parse_overrides(args.mpc)
-        from ..loop import mpc_settings_for
 
         try:
             mpc = mpc_settings_for(load_task(TASK), **overrides) if overrides else None
@@ -246,8 +239,6 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [(ppath, seed) for ppath in plants for seed in seeds]
         pool = None
         if args.jobs > 1:
-            from concurrent.futures import ProcessPoolExecutor
-
             pool = ProcessPoolExecutor(args.jobs)
             done = pool.map(_run_job, [(TASK, mpath, ppath, seed, name, args.rate_hz, mpc, Path(args.plans))
                                        for ppath, seed in jobs])

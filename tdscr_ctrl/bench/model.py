@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from ..description import load_description
+from ..ik import FastSettings, PaperIK, solver_for
+from ..model import build_model
 from ..tasks import load_task
 from . import Row, time_calls, timing_row
 
@@ -29,13 +31,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _setup():
-    from ..ik import FastSettings, solver_for
-    from ..model import build_model
-
     desc = load_description(ROOT / "models" / "paper_prototype.toml")
     model = build_model(desc, "improved")
     grid = load_task(ROOT / "planners" / "pose_grid.toml").as_array()
-    from ..ik import PaperIK
 
     solvers = {s: solver_for(model, s) for s in ("paper", "fast", "ipopt")}
     solvers["paper_c"] = PaperIK(model, compiled_fkm=True)

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..actuator import SafeActuator, SafetySettings
 from ..conventions import MM_PER_M
+from ..plant import load_plant, run_excitation
 from ..signals import Setpoint
 from . import Row, time_calls, timing_row
 
@@ -36,8 +37,6 @@ def _ramp(k: int) -> Setpoint:
 
 
 def run(quick: bool = False) -> list[Row]:
-    from ..plant import load_plant, run_excitation
-
     rows: list[Row] = []
     n = 500 if quick else 5000
     for name in ("default", "ideal"):

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..recording.read import read_run
+from ..recording.sink import DEFAULT_FLUSH_STEPS, RunRecorder
 from ..signals import CameraSample, EncoderState, Estimate, Setpoint, SolverStats, StepRecord
 from . import Row, time_calls, timing_row
 
@@ -58,8 +59,6 @@ def example_records(n: int, seed: int = 0, rate_hz: float = 100.0, camera_hz: fl
 
 def _run_cost(records, tmp: Path, **kw) -> tuple[float, np.ndarray, float, Path]:
     """(amortised s/step, per-call seconds, close seconds, file) of logging ``records``."""
-    from ..recording.sink import RunRecorder
-
     rec = RunRecorder("bench", tmp, **kw)
     calls = np.empty(len(records))
     t0 = time.perf_counter()
@@ -76,8 +75,6 @@ def _run_cost(records, tmp: Path, **kw) -> tuple[float, np.ndarray, float, Path]
 def _cpu_per_step(records, tmp: Path, api: str) -> float:
     """CPU seconds per step of logging ``records`` and closing the recording: process CPU, every
     thread (rerun's encoder and writer too), so that machine load does not enter."""
-    from ..recording.sink import RunRecorder
-
     rec = RunRecorder("bench", tmp, api=api)
     c0 = time.process_time()
     for r in records:
@@ -87,8 +84,6 @@ def _cpu_per_step(records, tmp: Path, api: str) -> float:
 
 
 def run(quick: bool) -> list[Row]:
-    from ..recording.sink import DEFAULT_FLUSH_STEPS
-
     n = 300 if quick else 2000
     reps = 3 if quick else 7
     records = example_records(n + 100)
