@@ -304,8 +304,9 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
     """Append to the run, hand the step to the recorder (``t_ref``: the reference's time at this
     step, when a supervisor slowed it; default ``t``). Only what the next steps need happens
     here: the reference and phase of the run are sampled after it (run_loop), and the scoring
-    of the truth (simulation only) and the step record are built by ``build``, on the
-    recorder's writer thread when it has one (``log_deferred``: rig/writer.py)."""
+    of the truth (simulation only) and the step record are built by :meth:`PendingStep.build`,
+    on the recorder's writer thread or process when it has one (``log_pending``: rig/writer.py,
+    rig/writer_process.py)."""
     t_ref = t if t_ref is None else t_ref
     u_meas = enc.as_array()
     tb = drive = tension = None
@@ -332,28 +333,42 @@ def _record(run: LoopRun, recorder, k, t, trajectory, enc, samples, est, y_est, 
     shape = truth.shape_mm() if (truth is not None and settings.shape_every and k % settings.shape_every == 0) else None
     timing = monitor.timing() if monitor is not None else None
     alarms = monitor.step_alarms() if monitor is not None else ()
-
-    def build() -> StepRecord:
-        err = head = inside = None
-        if truth is not None and score is not None:
-            err, head, inside = score(t, tw)
-        ref_now = sample(np.array([t_ref]))[0][0]
-        return StepRecord(
-            step=k, t_s=t, encoder=enc, sent=rep.sent, requested=rep.requested, safety_clipped=rep.clipped,
-            safety_refused=rep.refused, camera=tuple(samples), estimate=est,
-            reference=np.array([ref_now[0], ref_now[1] - u_meas[3], ref_now[2]]),  # base frame, as the recorder wants
-            truth=None if tb is None else np.asarray(tb, float), shape_mm=shape,
-            tension_N=None if tension is None else np.asarray(tension, float),
-            tip_error_mm=err, heading_error_deg=head, inside_corridor=inside,
-            solver=SolverStats(ctrl.status, int(ctrl.iterations), float(ctrl.step_time_s), float(ctrl.qp_time_s)),
-            camera_rejected_t_taken_s=rejected, timing=timing, alarms=alarms,
-        )
-
-    deferred = getattr(recorder, "log_deferred", None)
-    if deferred is not None:
-        deferred(build)
+    pending = PendingStep(
+        StepRecord(step=k, t_s=t, encoder=enc, sent=rep.sent, requested=rep.requested, safety_clipped=rep.clipped,
+                   safety_refused=rep.refused, camera=tuple(samples), estimate=est,
+                   truth=None if tb is None else np.asarray(tb, float), shape_mm=shape,
+                   tension_N=None if tension is None else np.asarray(tension, float),
+                   solver=SolverStats(ctrl.status, int(ctrl.iterations), float(ctrl.step_time_s),
+                                      float(ctrl.qp_time_s)),
+                   camera_rejected_t_taken_s=rejected, timing=timing, alarms=alarms),
+        t_ref, tw, float(u_meas[3]))
+    log_pending = getattr(recorder, "log_pending", None)
+    if log_pending is not None:
+        log_pending(pending, sample, score)
     else:
-        recorder.log_step(build())
+        recorder.log_step(pending.build(sample, score))
+
+
+@dataclass(frozen=True, eq=False)
+class PendingStep:
+    """A step's record before its reference sample and the scoring of the truth (plain data:
+    picklable, so that a writer process can build it). ``record``: every field but
+    ``reference`` and the error fields; ``t_ref_s``: the reference's time; ``truth_world``:
+    the true tip in the world plane (NaN on hardware); ``ins_mm``: the measured insertion."""
+
+    record: StepRecord
+    t_ref_s: float
+    truth_world: np.ndarray
+    ins_mm: float
+
+    def build(self, sample, score) -> StepRecord:
+        """The finished record: ``sample(t) -> (ref, u)`` the run's reference, ``score(t, truth_world)``."""
+        err = head = inside = None
+        if self.record.truth is not None and score is not None:
+            err, head, inside = score(self.record.t_s, self.truth_world)
+        ref_now = sample(np.array([self.t_ref_s]))[0][0]
+        return replace(self.record, reference=np.array([ref_now[0], ref_now[1] - self.ins_mm, ref_now[2]]),  # base
+                       tip_error_mm=err, heading_error_deg=head, inside_corridor=inside)  # frame, as recorded
 
 
 # ---- a whole run: plant, safety layer, estimator, MPC, recorder --------------------------------
@@ -518,8 +533,9 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
         attach_solver_faults(mpc, plant)
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
                                  session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
+    recorder = session.recorder if session else RunRecorder  # a real-time rig: a writer process (rig/)
     with stop_on_signals() as stop, \
-            (RunRecorder(getattr(task, "name", "run"), config.logs_dir) if config.record else NotRecorded()) as rec:
+            (recorder(getattr(task, "name", "run"), config.logs_dir) if config.record else NotRecorded()) as rec:
         st = dict(static or {})
         rec.log_static(
             model.desc, task=st.pop("task", None), filter_settings=fs.to_dict(),

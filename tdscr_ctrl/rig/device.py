@@ -215,10 +215,7 @@ class SimulatedDevice:
         finally:
             if not holding:
                 self._hold()  # the host is gone: hold the drives where they are
-            try:
-                conn.close()
-            except OSError:
-                pass
+            P.end_connection(conn)
 
     def _error_msg(self, code: str, message: str) -> bytes:
         self.errors_sent += 1

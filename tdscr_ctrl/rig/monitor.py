@@ -68,6 +68,7 @@ class TimingSummary:
     record_dropped: int = 0
     record_written: int = 0
     record_ungated: int = 0  # steps the writer wrote without waiting for the loop's sleep (a backlog)
+    record_writer: str = "thread"  # "process": record_written counts the steps handed to the writer process
     slips: int = 0  # steps that started a period or more late and re-based the schedule
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
     streaks: int = 0  # miss streaks that held the catheter
@@ -87,7 +88,10 @@ class TimingSummary:
         parts = [f"{s} {ms(v[0])}/{ms(v[1])}/{ms(v[2])}" for s, v in self.stage_s.items() if np.isfinite(v[0])]
         out.append("stage times median/p99/max (ms): " + "; ".join(parts))
         out.append("whole step (read .. record) median/p99/max (ms): {}/{}/{}".format(*map(ms, self.step_s)))
-        if self.realtime:
+        if self.realtime and self.record_writer == "process":
+            out.append(f"recording: {self.record_written} steps handed to the writer process, {self.record_dropped} "
+                       "dropped (its backlog full)")
+        elif self.realtime:
             out.append(f"recording: {self.record_written} steps written ({self.record_ungated} while the loop computed: "
                        f"a backlog), {self.record_dropped} dropped (writer queue full)")
         if self.fault_holds or self.hold_latency_s:

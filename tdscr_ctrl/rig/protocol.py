@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 from dataclasses import dataclass
 
 from ..errors import DataError
@@ -279,3 +280,17 @@ class LineReader:
             self._buf = b""
             raise ProtocolError(f"no end of line within {MAX_LINE_BYTES} bytes")
         return [ln for ln in lines if ln.strip()]
+
+
+def end_connection(s) -> None:
+    """Shut a socket's connection down and close it: a forked process (the recording writer,
+    rig/writer_process.py) holds a copy of every socket open at its fork, so ``close`` alone
+    would leave the connection open until that process ends."""
+    try:
+        s.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+    try:
+        s.close()
+    except OSError:
+        pass

@@ -1,7 +1,10 @@
 """One run on a rig: open the driver, time its backend, pace and record the loop, close it.
 
 ``loop.follow(..., rig=...)`` uses it; the loop body itself is loop.run_loop, the same for
-simulated and wall-clock time (rig/monitor.py says how it is paced and accounted).
+simulated and wall-clock time (rig/monitor.py says how it is paced and accounted). A
+real-time run is recorded by a writer process (:meth:`RigSession.recorder`,
+rig/writer_process.py; a writer thread where the platform cannot fork, or for a recorder
+made elsewhere: rig/writer.py).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from .idle import IdleGate
 from .monitor import StepMonitor, TimedBackend
 from .plugin import RigDriver, open_rig
 from .writer import ThreadedRecorder
+from .writer_process import ProcessRecorder, fork_available
 
 #: the interpreter's thread switch interval during a real-time run (default 5 ms): a writer
 #: or receiver thread holding the GIL delays the control thread by at most about this much
@@ -65,11 +69,20 @@ class RigSession:
     def has_shape(self) -> bool:
         return self.truth is not None and getattr(self.truth, "has_shape", True)
 
+    def recorder(self, task_name: str, logs_dir):
+        """The run's recorder: a writer process on a real-time rig (started by :meth:`run`), else a RunRecorder."""
+        if self.config.realtime and fork_available():
+            return ProcessRecorder(task_name, logs_dir, max_backlog_steps=self.config.deadline.record_queue_steps)
+        from ..recording.sink import RunRecorder
+
+        return RunRecorder(task_name, logs_dir)
+
     def info(self) -> dict:
         return {"rig": self.config.to_dict(), "name": self.name, **self.driver.info}
 
     def run(self, run_loop, **kw):
-        """``run_loop(**kw)`` with this rig's monitor; real time: recorder behind a writer thread."""
+        """``run_loop(**kw)`` with this rig's monitor; real time: the writer process started (a
+        :meth:`recorder`), or another recorder behind a writer thread."""
         rec = kw.get("recorder")
         sink = None
         old = sys.getswitchinterval()
@@ -81,7 +94,9 @@ class RigSession:
                 attach = getattr(self.driver.actuator, "attach_idle_gate", None)
                 if attach is not None:
                     attach(gate)
-                if rec is not None:
+                if isinstance(rec, ProcessRecorder):  # the records are built with the loop's sampler and scorer
+                    rec.start(kw.get("reference") or kw["trajectory"].sample, kw.get("score"))
+                elif rec is not None:
                     sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gate=gate)
                     kw["recorder"] = sink
                 sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -99,4 +114,8 @@ class RigSession:
         if sink is not None:
             run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written,
                                  record_ungated=sink.ungated)
+        elif isinstance(rec, ProcessRecorder) and self.config.realtime:  # (written: once the recording is closed)
+            rec.flush()
+            run.timing = replace(run.timing, record_dropped=rec.dropped, record_written=rec.sent,
+                                 record_writer="process")
         return run

@@ -106,10 +106,7 @@ class SocketDevice:
         with self._send_lock:
             s, self._sock = self._sock, None
         if s is not None:
-            try:
-                s.close()
-            except OSError:
-                pass
+            P.end_connection(s)
         with self._lock:
             if self._conn_fault is None:
                 self._conn_fault = Fault("connection", f"{self.host}:{self.port}: {why}", self.clock.now())
@@ -289,7 +286,7 @@ class SocketDevice:
         with self._send_lock:
             s, self._sock = self._sock, None
         if s is not None:
-            s.close()
+            P.end_connection(s)
 
 
 class SocketTruth:

@@ -1,6 +1,8 @@
-"""Recording off the control thread: a writer thread behind a bounded queue.
+"""Recording off the control thread: a writer thread behind a bounded queue (where the
+writer cannot be its own process: rig/writer_process.py, the default of a real-time run).
 
-:class:`ThreadedRecorder` has the recorder's ``log_step`` and ``log_deferred(build)``;
+:class:`ThreadedRecorder` has the recorder's ``log_step``, ``log_deferred(build)`` and
+``log_pending(pending, sample, score)`` (loop.PendingStep);
 the control thread only puts the step (or ``build``, a function that makes the step
 record: the scoring of the truth and the reference sample happen there, loop._record)
 into a queue (``put_nowait``: it never waits). A writer thread takes them out, builds
@@ -63,6 +65,10 @@ class ThreadedRecorder:
     def log_deferred(self, build) -> None:
         """Queue ``build() -> StepRecord``: it is called on the writer thread."""
         self.log_step(_Deferred(build))
+
+    def log_pending(self, pending, sample, score) -> None:
+        """Queue a loop.PendingStep: its record is built on the writer thread."""
+        self.log_step(_Deferred(lambda: pending.build(sample, score)))
 
     # ---- writer thread ------------------------------------------------------------------------
     def _wait_for_idle(self) -> None:
