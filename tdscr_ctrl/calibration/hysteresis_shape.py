@@ -28,6 +28,7 @@ import numpy as np
 
 from ..model.effects import backlash_sequence
 from ..plant.unmodelled import hysteresis_sequence
+from .fit import robust_loss
 from .structure import held_out_gain
 
 PLAY, SMOOTH, UNDECIDED = "play", "smooth", "undecided"
@@ -92,8 +93,6 @@ def shape_test(u_mm: np.ndarray, r_off: np.ndarray, J_j: np.ndarray, sigma: np.n
     sequence; ``r_off`` (N, 3): predicted - measured pose of the model with the backlash off;
     ``J_j`` (N, 3): d pose / d q_j; ``sigma`` (3,): noise per channel; ``width_mm``: the fitted play.
     """
-    from .fit import robust_loss
-
     z_off = r_off / sigma
     Jz = J_j / sigma
     w0 = max(float(width_mm), 1e-4)

@@ -19,6 +19,7 @@ a few wild camera frames do not inflate the floor.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from math import comb
 
 import numpy as np
 
@@ -116,7 +117,6 @@ def from_differences(data: MeasuredData, slow_mm: float = SLOW_MM, order: int = 
     ok &= np.all(np.isfinite(d), axis=1)
     if ok.sum() < MIN_SAMPLES:
         return None
-    from math import comb
 
     scale = np.sqrt(comb(2 * order, order))
     d = d[ok]

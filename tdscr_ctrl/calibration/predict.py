@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -10,15 +11,12 @@ from ..data import MeasuredData
 from ..description import Description
 from ..model import build_model
 from ..model.effects import predict_measured
+from .report import ROWS_TAG
 from .sampling import Sampling, detect_sampling, with_holds
 
 
 def recorded_sampling(model_path) -> Sampling | None:
     """How ``tdscr calibrate`` read its rows, from the calibrated description's header (or None)."""
-    from pathlib import Path
-
-    from .report import ROWS_TAG
-
     try:
         text = Path(model_path).read_text()
     except OSError:

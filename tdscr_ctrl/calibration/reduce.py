@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..conventions import directions_from_sequence
 from ..data import MeasuredData
 from .sampling import detect_sampling
 
@@ -132,8 +133,6 @@ def reduce_run(data: MeasuredData, max_rows: int = MAX_ROWS, *, reversal_tol_mm:
     """The rows of ``data`` to keep (see the module docstring), at most ``max_rows`` where the
     turning points allow (they are all kept: the sequence needs them). ``reversal_tol_mm``
     None: the smallest of ``REVERSAL_TOLS_MM`` whose turning points fill at most half the budget."""
-    from ..conventions import directions_from_sequence
-
     n = len(data)
     q = np.asarray(data.q_mm, dtype=float)
     t = np.asarray(data.t_s, dtype=float)

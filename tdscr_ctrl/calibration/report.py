@@ -10,6 +10,7 @@ Plots use matplotlib's Agg backend (no display needed).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -17,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import __version__ as version
+from ..description import load_description, write_description
+from ..errors import DescriptionError
 from .metrics import reduction
 from .pipeline import CalibrationResult
 
@@ -407,10 +411,6 @@ def write_report(res: CalibrationResult, out_dir: Path, data_path: str, model_pa
 
 def model_header(res: CalibrationResult, data_path: str, model_path: str) -> str:
     """Provenance comment of the calibrated description (what, from which data, how good)."""
-    import hashlib
-
-    from .. import __version__ as version
-
     try:
         digest = hashlib.sha256(Path(data_path).read_bytes()).hexdigest()[:16]
     except OSError:
@@ -460,9 +460,6 @@ def model_header(res: CalibrationResult, data_path: str, model_path: str) -> str
 
 def write_model(res: CalibrationResult, path: Path, data_path: str, model_path: str) -> Path:
     """Write the calibrated description and check that it loads back as the same description."""
-    from ..description import load_description, write_description
-    from ..errors import DescriptionError
-
     path = Path(path)
     write_description(res.description, path, model_header(res, data_path, model_path))
     back = load_description(path)

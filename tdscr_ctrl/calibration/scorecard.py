@@ -38,7 +38,11 @@ from typing import Callable
 
 import numpy as np
 
+from ..description import load_description
 from ..paths import project_file
+from ..plant import SimulatedPlant, simulate_excitation
+from ..plant.config import parse_plant
+from .pipeline import CalibrationSettings, calibrate
 
 #: camera of every case: a good bench camera (1-sigma), a few dropouts and wild points
 CAMERA = dict(rate_hz=30.0, latency_s=0.0, noise_xy_mm=0.05, noise_phi_deg=0.25, dropout_prob=0.02,
@@ -192,8 +196,6 @@ class Run:
 
 def plant_config(case: Case, seed: int):
     """The case's plant at ``seed`` (its sizes drawn from the seed), and what was drawn."""
-    from ..plant.config import parse_plant
-
     rng = np.random.default_rng(10_000 + seed)
     effects, unmodelled, overrides = case.build(rng)
     data = {"name": case.name.replace(" ", "_"), "truth": "paper_prototype.toml", "variant": "improved",
@@ -205,10 +207,6 @@ def plant_config(case: Case, seed: int):
 
 def run_case(case: Case, seed: int, n_poses: int = 150, progress: Callable[[str], None] | None = None) -> Run:
     """Simulate, calibrate and score one case at one seed."""
-    from ..description import load_description
-    from ..plant import SimulatedPlant, simulate_excitation
-    from .pipeline import CalibrationSettings, calibrate
-
     t0 = time.perf_counter()
     cfg, truth = plant_config(case, seed)
     plant = SimulatedPlant(cfg, seed=seed, control_rate_hz=100.0)

@@ -7,6 +7,7 @@ from pathlib import Path
 from ..data import DataBounds, MeasuredData, check_bounds, read_measured
 from ..description import Description
 from ..errors import DataError, TdscrError
+from ..recording.read import measured_data
 
 
 def read_data(path: str | Path, desc: Description | None = None) -> MeasuredData:
@@ -22,7 +23,6 @@ def read_data(path: str | Path, desc: Description | None = None) -> MeasuredData
     if path.suffix.lower() == ".rrd":
         if not path.exists():
             raise DataError(f"{path}: no such recording")
-        from ..recording.read import measured_data  # lazy: only recordings need rerun
 
         try:
             data = measured_data(path)
