@@ -15,7 +15,7 @@ from ..conventions import direction_deadband_mm, planar_rotation
 from ..description import Description
 from ..errors import InputError
 from ..model.catheter import VARIANTS
-from ..model.effects import DriveEffects, camera_params
+from ..model.effects import REVERSAL_PLAY_MAX_MM, DriveEffects, camera_params
 from ..sensor_spec import SensorSpec
 
 #: ASSUMED (no measurement): with the catheter at rest the model error (tendon creep,
@@ -31,9 +31,6 @@ GATE_PROBABILITY = 1.0 - 1e-4
 #: A run of rejected samples is a jump of the model error, not outliers, when its chance
 #: as outliers (outlier_prob ** n) is below this.
 REACQUIRE_FALSE_ALARM = 1e-6
-#: ASSUMED bound on the unknown play of a tendon drive (a lead screw and a sheath): a reversal the
-#: camera has not confirmed after this much travel back is taken as made
-REVERSAL_PLAY_MAX_MM = 0.3
 #: readings a moving encoder's sub-count position is fitted over (a line, clipped to its count),
 #: when the sub-count fit is on (``FilterSettings.encoder_fit_steps``; off by default, README:
 #: it beats the model's heading where the model is exact, and moved the paper path's peak)

@@ -52,6 +52,12 @@ def backlash_sequence(q_drive_mm, width_mm, q_tendon0_mm=None) -> np.ndarray:
     return out
 
 
+#: ASSUMED bound on the unknown play of a tendon drive (a lead screw and a sheath) whose
+#: description has no backlash: the estimator takes a reversal the camera has not confirmed
+#: after this much travel back as made; the planner backs off this much before a reversal
+REVERSAL_PLAY_MAX_MM = 0.3
+
+
 @dataclass(frozen=True)
 class DriveEffects:
     """Drive-side effect sizes per tendon (mm, mm/s); zeros switch them off."""

@@ -12,7 +12,7 @@ import numpy as np
 from ..conventions import PLAN_DEADBAND_MM, PULL, RELEASE, directions_from_sequence, initial_direction
 from ..errors import InputError
 from ..model.catheter import CatheterModel
-from ..model.effects import DriveEffects
+from ..model.effects import REVERSAL_PLAY_MAX_MM, DriveEffects
 from ..mpc import InputLimits
 from .settings import TrajoptSettings
 
@@ -57,7 +57,7 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
     if the straight move gives them (a tendon that does not move keeps ``dirs_from``, by default
     the straight catheter's at ``u_from``). A tendon whose move runs the other way goes past its
     target and comes back by ``play_mm`` (per tendon; default: the description's calibrated
-    backlash, else :data:`tdscr_ctrl.estimation.REVERSAL_PLAY_MAX_MM`, the assumed bound on an
+    backlash, else :data:`tdscr_ctrl.model.effects.REVERSAL_PLAY_MAX_MM`, the assumed bound on an
     unknown drive play, so that the friction really flips), or as much of it as lies inside
     ``margin`` of the stroke, bending and tension limits. Raises InputError if no room is left."""
 
@@ -71,9 +71,6 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
         return None
     desc = model.desc
     if play_mm is None:
-        from ..estimation import REVERSAL_PLAY_MAX_MM  # (here: the estimator's imports, scipy.stats among
-        #   them, cost ~1 s of a planner's start-up that seldom needs this constant)
-
         b = DriveEffects.of(desc).backlash_mm
         play_mm = np.where(b > 0, b, REVERSAL_PLAY_MAX_MM)
     full = np.where(wrong, np.asarray(play_mm, dtype=float) + 2e-3, 0.0)  # (+ 2 encoder counts of deadband)
