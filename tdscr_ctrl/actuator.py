@@ -58,6 +58,7 @@ from .conventions import DirectionTracker  # noqa: F401  (DirectionTracker re-ex
 from .description import Description
 from .errors import ActuatorError, InputError
 from .limits import ModelLimits
+from .model import build_model
 from .signals import CameraSample, EncoderState, SafetyReport, Setpoint
 
 AXES = ("q1_mm", "q2_mm", "rot_deg", "ins_mm")
@@ -190,8 +191,6 @@ class SafeActuator:
         self.model = None
         if self.settings.model_checks:
             if model is None:
-                from .model import build_model
-
                 model = build_model(description, "improved")
             if model.nseg != self.nseg:
                 raise InputError(f"the safety model has {model.nseg} segments, the description {self.nseg}")

@@ -62,6 +62,7 @@ import scipy.sparse as sp
 from .conventions import DEG_PER_RAD, MM_PER_M
 from .description import Description
 from .errors import InputError, SolverError
+from .ik.compiled import compile_function
 from .model.catheter import CatheterModel
 from .reversal_jump import ReversalJump
 
@@ -203,7 +204,6 @@ class Linearizer:
                                      ca.jacobian(total, ts))],
             ["tau", "s", "p"], ["pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau"],
         )
-        from .ik.compiled import compile_function  # generated C, cached; the CasADi VM without a compiler
 
         self._eval = compile_function(self.at_tau, purpose="the MPC linearisation", enabled=compile)
         self._tau: np.ndarray | None = None

@@ -43,6 +43,7 @@ import numpy as np
 
 from .. import schema
 from ..errors import DescriptionError
+from ..mpc import QPAnswer
 from ..schema import PROBABILITY, Range
 from ..signals import CameraSample, EncoderState
 
@@ -197,7 +198,6 @@ def attach_solver_faults(mpc, plant) -> None:
     faults = tuple(f for f in (getattr(getattr(plant, "config", None), "faults", ()) or ()) if f.kind == "solver")
     if not faults:
         return
-    from ..mpc import QPAnswer
 
     real = mpc.solve
     rng = getattr(plant, "fault_rng", None) or np.random.default_rng([int(plant.seed), 0x501])
