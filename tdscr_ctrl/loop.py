@@ -29,12 +29,24 @@ from typing import Callable
 
 import numpy as np
 
+from .actuator import SafeActuator
 from .conventions import DirectionTracker, direction_deadband_mm
 from .errors import InputError
-from .mpc import MPC, ControlStep
+from .estimation import TipEstimator, filter_settings_for
+from .mpc import MPC, ControlStep, MPCSettings
 from .paths import DEFAULT_PLANT
+from .plant import load_plant
+from .plant.faults import attach_solver_faults
+from .recording.sink import RunRecorder
+from .rig.monitor import StepMonitor
+from .rig.session import RigSession
 from .sensor_spec import EncoderSpec, believed_sensors
 from .signals import Estimate, Setpoint, SolverStats, StepRecord
+from .stopping import stop_on_signals
+from .supervisor import Supervisor, SupervisorSettings
+from .tasks.path import PathTask
+from .tasks.pose_set import PoseSet
+from .trajopt import TrajoptSettings
 
 #: direction deadband of the controller's own tracker when the estimator has no settings to give it
 #: (conventions.direction_deadband_mm of the default 1 um encoder: 1.5 counts)
@@ -203,8 +215,6 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     n_rejected = len(getattr(estimator, "rejected", ()))
     onsets: dict[str, tuple[str, float]] = {}
     if monitor is None:
-        from .rig.monitor import StepMonitor
-
         monitor = StepMonitor(dt, actuator.now)
     for k in itertools.count():
         if k >= n_max + min(n_waited, max_waited):
@@ -385,11 +395,6 @@ def mpc_settings_for(task, **overrides):
     phi (tdscr poses): the axial position is free and the heading weighs 0.1 mm per deg.
     Other tasks (rings, arch) track the reference pose itself (MPCSettings defaults).
     """
-    from .mpc import MPCSettings
-    from .tasks.path import PathTask
-    from .tasks.pose_set import PoseSet
-    from .trajopt import TrajoptSettings
-
     kw = {}
     if isinstance(task, PathTask):
         t = TrajoptSettings()
@@ -495,19 +500,9 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     ``config.plant_path``: its actuator and camera, its sensors, its safety settings; a
     real-time rig is paced by the wall clock and recorded from a writer thread (rig/).
     """
-    from .actuator import SafeActuator
-    from .estimation import TipEstimator, filter_settings_for
-    from .mpc import MPC
-    from .plant import load_plant
-    from .tasks.path import PathTask
-    from .recording.sink import RunRecorder
-    from .stopping import stop_on_signals
-
     rate = float(config.control_rate_hz)
     session = None
     if rig is not None:
-        from .rig.session import RigSession
-
         session = RigSession.open(rig, control_rate_hz=rate, description=model.desc, seed=config.seed)
         backend, camera, sensors, truth = session.backend, session.camera, session.sensors, session.truth
     else:
@@ -524,12 +519,8 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     mpc = MPC(model, mpc_settings, control_rate_hz=rate)
     supervisor = None
     if config.supervise:
-        from .supervisor import Supervisor, SupervisorSettings
-
         supervisor = Supervisor(SupervisorSettings.for_run(sensors, task))
     if plant is not None:  # a plant file's [[fault]] kind = "solver" answers in the MPC's place
-        from .plant.faults import attach_solver_faults
-
         attach_solver_faults(mpc, plant)
     loop_settings = LoopSettings(control_rate_hz=rate, shape_every=config.shape_every if session is None or
                                  session.has_shape else 0, feedforward_reversals=config.feedforward_reversals)
