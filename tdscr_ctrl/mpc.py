@@ -118,7 +118,7 @@ class MPCSettings:
     relin_max_steps: int = 50  # ... or it is this many control steps old
     reweight_deg: float = 0.0  # contouring weights recomputed when a reference heading turned by more (0: every step)
     jump_share: float = 0.5  # share of a planned reversal's tip jump fed forward while the model has not flipped (reversal_jump.py; 0: off)
-    play_blind: bool = False  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
+    play_blind: bool = True  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
     play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
 
     def __post_init__(self) -> None:
