@@ -36,7 +36,7 @@ demo-calibrated: $(STAMP)
 HIL_PORT ?= 7700
 HIL_RATE_HZ ?= 250
 demo-hil: $(STAMP)
-	$(BIN)/python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port $(HIL_PORT) --max-s 1200 & \
+	$(BIN)/python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port $(HIL_PORT) --max-s 1200 --realtime-priority 40 & \
 	dev=$$!; \
 	TDSCR_DEVICE_PORT=$(HIL_PORT) $(BIN)/tdscr follow planners/paper_path.toml --rig rigs/hil_socket.toml \
 		--rate-hz $(HIL_RATE_HZ) --strict; rc=$$?; \

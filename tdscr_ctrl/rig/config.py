@@ -25,6 +25,7 @@ A rig file says which driver runs the bench and how the loop treats it:
     miss_streak_hold = 3     # this many missed deadlines in a row: hold and raise an alarm
     record_queue_steps = 4096  # the recording writer's queue; a step that finds it full is dropped (counted)
     fault_abort_s = 2.0      # a device fault that lasts this long ends the run (exit code names it)
+    realtime_priority = 0    # 1..99: the control process under SCHED_FIFO at this priority (rig/priority.py)
 
 Paths inside ``[settings]`` are the factory's business; it gets the rig file's folder
 (``RigContext.base_dir``) to resolve them. Every problem is a one-line
@@ -56,9 +57,10 @@ class DeadlineSettings:
     miss_streak_hold: int = 3  # consecutive missed deadlines that hold the catheter (alarm)
     record_queue_steps: int = 4096  # bounded queue of the recording writer thread (steps)
     fault_abort_s: float = 2.0  # a device fault lasting this long (host clock) ends the run
+    realtime_priority: int = 0  # 1..99: every thread of the control process under SCHED_FIFO (0: normal)
 
     def __post_init__(self):
-        for name in ("miss_streak_hold", "record_queue_steps"):
+        for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority"):
             schema.whole("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
         schema.number("<deadline>", "deadline.fault_abort_s", self.fault_abort_s, DEADLINE_RANGES["fault_abort_s"])
 
@@ -68,6 +70,7 @@ DEADLINE_RANGES = {
     "miss_streak_hold": Range(1, 1_000_000, "missed deadlines in a row before the loop holds"),
     "record_queue_steps": Range(1, 100_000_000, "steps the recording writer's queue holds"),
     "fault_abort_s": Range(0.0, 3600.0, "how long a device fault may last before the run ends", low_open=True),
+    "realtime_priority": Range(0, 99, "a SCHED_FIFO priority (0: normal scheduling)"),
 }
 #: physical ranges of a rig file's [safety] numbers (actuator.SafetySettings; tdscr_ctrl.schema)
 SAFETY_RANGES = {

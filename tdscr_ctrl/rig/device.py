@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import TdscrError
 from ..signals import Setpoint
 from . import protocol as P
+from .priority import raise_priority
 
 DEFAULT_RATE_HZ = 500.0  #: encoder readings per second (the device's tick)
 DEFAULT_PLANT_RATE_HZ = 250.0  #: the plant's integration step (as the simulated-time loop at 250 Hz)
@@ -247,12 +248,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="the plant's integration rate [Hz] (default %(default)s)")
     p.add_argument("--serve-forever", action="store_true", help="keep serving after a host said bye")
     p.add_argument("--max-s", type=float, default=3600.0, help="end the process after this long [s]")
+    p.add_argument("--realtime-priority", type=int, default=0,
+                   help="serve under SCHED_FIFO at this priority, 1..99, as a device's own controller would "
+                        "(0: normal; default %(default)s)")
     args = p.parse_args(argv)
     try:
         for name in ("rate_hz", "plant_rate_hz", "truth_hz", "heartbeat_s", "watchdog_s", "max_s"):
             v = getattr(args, name)
             if not (math.isfinite(v) and v > 0):
                 raise TdscrError(f"--{name.replace('_', '-')} must be > 0, got {v}")
+        if not 0 <= args.realtime_priority <= 99:
+            raise TdscrError(f"--realtime-priority must be 0..99, got {args.realtime_priority}")
         from ..plant import load_plant
 
         plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.plant_rate_hz)
@@ -264,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tdscr device: error: {exc}", file=sys.stderr)
         return 2
     print(f"tdscr device: plant {plant.name} listening on 127.0.0.1:{dev.port} at {args.rate_hz:g} Hz", flush=True)
+    _, why = raise_priority(args.realtime_priority)
+    if why:
+        print(f"tdscr device: {why}", file=sys.stderr, flush=True)
     try:
         why = dev.serve(serve_forever=args.serve_forever, max_s=args.max_s)
     except KeyboardInterrupt:

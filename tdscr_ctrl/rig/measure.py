@@ -37,6 +37,9 @@ TARGET_INSIDE_PCT = 100.0
 TARGET_PEAK_MM = 0.5
 TARGET_STAGE_P99_MS = 2.0
 CONTROLLER_STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
+#: the simulated device's SCHED_FIFO priority (as make demo-hil): a device's own controller is not
+#: slowed by the host's load; below the control process's (rigs/hil_socket.toml: 50)
+DEVICE_PRIORITY = 40
 
 
 @dataclass(frozen=True)
@@ -87,7 +90,8 @@ def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) ->
 
     port = free_port()
     dev = subprocess.Popen([sys.executable, "-m", "tdscr_ctrl.rig.device", "--plant", str(DEFAULT_PLANT),
-                            "--port", str(port), "--max-s", "3600"], stdout=subprocess.DEVNULL,
+                            "--port", str(port), "--max-s", "3600", "--realtime-priority", str(DEVICE_PRIORITY)],
+                           stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
     old = os.environ.get(PORT_ENV)
     os.environ[PORT_ENV] = str(port)

@@ -135,6 +135,7 @@ class StepMonitor:
     _missed: list = field(default_factory=list)
     _alarms: list = field(default_factory=list)
     _hold_latency: list = field(default_factory=list)
+    _queued: list = field(default_factory=list)  # alarms raised before the first step (note())
 
     def __post_init__(self):
         self._streak = 0
@@ -178,6 +179,9 @@ class StepMonitor:
         self._step_alarms: list[str] = []
         self._holding = ""
         self._start = math.nan if not self.realtime else now - (t0_s + t_s)
+        for a in self._queued:
+            self.alarm(a)
+        self._queued.clear()
         if self.alarms_source is not None:
             for a in self.alarms_source():
                 self.alarm(a)
@@ -245,6 +249,10 @@ class StepMonitor:
             if self._holding == "fault" and self._pending_hold_latency is not None:
                 self._hold_latency.append(now - self._pending_hold_latency)
                 self._pending_hold_latency = None
+
+    def note(self, text: str) -> None:
+        """An alarm raised with the next step (e.g. before the run's first)."""
+        self._queued.append(text)
 
     def alarm(self, text: str) -> None:
         self._step_alarms.append(text)

@@ -18,6 +18,7 @@ from .config import RigConfig
 from .idle import IdleGate
 from .monitor import StepMonitor, TimedBackend
 from .plugin import RigDriver, open_rig
+from .priority import raise_priority, restore
 from .writer import ThreadedRecorder
 from .writer_process import ProcessRecorder, fork_available
 
@@ -85,6 +86,7 @@ class RigSession:
         :meth:`recorder`), or another recorder behind a writer thread."""
         rec = kw.get("recorder")
         sink = None
+        saved: dict = {}
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
@@ -100,8 +102,12 @@ class RigSession:
                     sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gate=gate)
                     kw["recorder"] = sink
                 sys.setswitchinterval(SWITCH_INTERVAL_S)
+                saved, why = raise_priority(self.config.deadline.realtime_priority)
+                if why:
+                    self.monitor.note(why)
             run = run_loop(monitor=self.monitor, **kw)
         finally:
+            restore(saved)
             sys.setswitchinterval(old)
             if self.backend.gate is not None:
                 self.backend.gate.release()

@@ -13,8 +13,8 @@ a batch; every ``batch_steps`` steps the batch is pickled and written to a pipe 
 blocks (``O_NONBLOCK``; what the pipe cannot take yet waits in a bounded backlog, written
 at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dropped and
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
-step numbers). The writer process runs at a lower priority (``nice``): on a loaded
-machine the control process and the device come first.
+step numbers). The writer runs at normal priority (``nice`` 0) even when the control
+process runs under real-time scheduling (rig/priority.py): the loop and the device come first.
 
 Crash safety: the writer sees the end of the pipe when the control process ends in any
 way (a SIGKILL included) and then writes what it has and closes the file
@@ -73,7 +73,7 @@ class ProcessRecorder:
     __exit__ = RunRecorder.__exit__  # the same statuses as the recorder it stands in for
 
     def __init__(self, task_name: str, logs_dir="logs", *, batch_steps: int = 8, max_backlog_steps: int = 4096,
-                 nice: int = 10):
+                 nice: int = 0):
         self.task_name, self.logs_dir = str(task_name), logs_dir
         self.batch_steps = max(1, int(batch_steps))
         self.max_backlog_steps = max(1, int(max_backlog_steps))

@@ -1,0 +1,68 @@
+"""Real-time scheduling of a real-time run: the control process ahead of everything else on the machine.
+
+A rig's ``[deadline] realtime_priority = N`` (1..99; 0, the default: as every process)
+puts every thread of the control process under Linux's ``SCHED_FIFO`` at priority N for
+the run (rig/session.py): a runnable control thread then preempts every normal process,
+so the load of the machine no longer makes the loop late, only its own computing does.
+Every thread, not only the loop's: a driver's receiver thread holds the interpreter lock
+in turns with the loop, and left at normal priority it could be preempted while holding
+it (the loop would wait for it: priority inversion). Processes forked during the run (the
+recording writer, rig/writer_process.py) start at normal priority (``SCHED_RESET_ON_FORK``).
+The loop sleeps every period, and Linux keeps 5 % of every second for normal processes
+(``sched_rt_runtime_us``), so a runaway loop cannot lock the machine up.
+
+Without the permission (not root, no ``CAP_SYS_NICE``, another system) the run goes on at
+normal priority and says why (:func:`raise_priority` returns the reason; the session
+raises it as an alarm). :func:`restore` puts back what each thread had.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]  # (no /proc: this thread only)
+
+
+def raise_priority(priority: int) -> tuple[dict, str]:
+    """Every thread of this process to SCHED_FIFO at ``priority``: (what to restore, "" or why not)."""
+    if not priority:
+        return {}, ""
+    if not hasattr(os, "SCHED_FIFO"):
+        return {}, "real-time scheduling: not available on this system; the loop runs at normal priority"
+    saved: dict = {}
+    policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        for tid in _threads():
+            saved[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+            os.sched_setscheduler(tid, policy, os.sched_param(int(priority)))
+    except (OSError, ProcessLookupError) as exc:
+        restore(saved)
+        return {}, (f"real-time scheduling: SCHED_FIFO {priority} refused ({exc.strerror or exc}); "
+                    "the loop runs at normal priority")
+    return saved, ""
+
+
+def restore(saved: dict) -> None:
+    """Give every thread back the policy it had (threads started since: normal scheduling)."""
+    if not saved:
+        return
+    for tid in _threads():
+        policy, prio = saved.get(tid, (os.SCHED_OTHER, 0))
+        try:
+            os.sched_setscheduler(tid, policy & ~getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(prio))
+        except (OSError, ProcessLookupError):
+            pass
+
+
+def policy_name(tid: int = 0) -> str:
+    """The scheduling policy of a thread, e.g. "SCHED_FIFO 50" (for reports and tests)."""
+    p = os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    name = {getattr(os, k): k for k in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+            if hasattr(os, k)}.get(p, str(p))
+    return f"{name} {os.sched_getparam(tid).sched_priority}"
+
