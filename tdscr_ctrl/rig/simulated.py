@@ -11,6 +11,8 @@ the same :class:`~tdscr_ctrl.plant.SimulatedPlant` with the same code.
 from __future__ import annotations
 
 from ..errors import DescriptionError
+from ..loop import PlantTruth
+from ..plant import load_plant
 from ..signals import CameraSample, EncoderState, Setpoint
 from .plugin import RigContext, RigDriver
 from .wallclock import WallClock
@@ -57,9 +59,6 @@ class WallClockPlant:
 
 def open_simulated(settings: dict, context: RigContext) -> RigDriver:
     """Open the simulated plant of ``settings.plant`` on the clock of ``settings.clock``."""
-    from ..loop import PlantTruth
-    from ..plant import load_plant
-
     path = context.rig.path
     for k in sorted(set(settings) - _KEYS):
         raise DescriptionError(path, f"settings.{k}", f"unknown key (allowed: {', '.join(sorted(_KEYS))})")

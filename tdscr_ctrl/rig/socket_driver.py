@@ -28,7 +28,10 @@ import socket
 import threading
 from collections import Counter, deque
 
+import numpy as np
+
 from ..errors import DescriptionError, InputError
+from ..sensor_spec import parse_sensor_spec
 from ..signals import CameraSample, EncoderState, Setpoint
 from . import protocol as P
 from .clock import ClockSettings, ClockSync
@@ -298,8 +301,6 @@ class SocketTruth:
         self.dev = dev
 
     def now(self):
-        import numpy as np
-
         m = self.dev._truth
         if m is None:
             return np.full(3, np.nan), np.full(4, np.nan), np.full(2, np.nan)
@@ -318,8 +319,6 @@ def _positive(settings, key, default, path):
 
 def open_socket(settings: dict, context: RigContext) -> RigDriver:
     """Connect to the device of ``settings.host``:``settings.port`` (rigs/hil_socket.toml)."""
-    from ..sensor_spec import parse_sensor_spec
-
     path = context.rig.path
     for k in sorted(set(settings) - _KEYS):
         raise DescriptionError(path, f"settings.{k}", f"unknown key (allowed: {', '.join(sorted(_KEYS))})")
