@@ -28,6 +28,8 @@ import time
 import numpy as np
 
 from ..errors import TdscrError
+from ..plant import load_plant
+from ..sensor_spec import sensor_spec_to_tables
 from ..signals import Setpoint
 from . import protocol as P
 from .priority import raise_priority
@@ -125,7 +127,6 @@ class SimulatedDevice:
         conn.settimeout(1.0)
         reader = P.LineReader()
         period = 1.0 / self.rate_hz
-        from ..sensor_spec import sensor_spec_to_tables
 
         hello = P.Hello(P.PROTOCOL_VERSION, self.name, self.device_time(self.plant_time()), self.rate_hz,
                         sensor_spec_to_tables(self.plant.sensors))
@@ -259,7 +260,6 @@ def main(argv: list[str] | None = None) -> int:
                 raise TdscrError(f"--{name.replace('_', '-')} must be > 0, got {v}")
         if not 0 <= args.realtime_priority <= 99:
             raise TdscrError(f"--realtime-priority must be 0..99, got {args.realtime_priority}")
-        from ..plant import load_plant
 
         plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.plant_rate_hz)
         dev = SimulatedDevice(plant, port=args.port, rate_hz=args.rate_hz, heartbeat_s=args.heartbeat_s,

@@ -25,7 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..api import closed_loop, load_model, plan
 from ..paths import DEFAULT_PLANT
+from ..tasks import load_task
+from .socket_driver import PORT_ENV
 
 ROOT = Path(__file__).resolve().parents[2]
 RIG = ROOT / "rigs" / "hil_socket.toml"
@@ -85,9 +88,6 @@ def free_port() -> int:
 
 def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) -> HilRun:
     """Start the device process, follow the plan through it at ``rate_hz``, stop the device."""
-    from ..api import closed_loop
-    from .socket_driver import PORT_ENV
-
     port = free_port()
     dev = subprocess.Popen([sys.executable, "-m", "tdscr_ctrl.rig.device", "--plant", str(DEFAULT_PLANT),
                             "--port", str(port), "--max-s", "3600", "--realtime-priority", str(DEVICE_PRIORITY)],
@@ -184,8 +184,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=None, help="stop each run after this long [s] (default: the path)")
     p.add_argument("--strict", action="store_true", help="exit 1 when a run misses a target")
     args = p.parse_args(argv)
-    from ..api import load_model, plan
-    from ..tasks import load_task
 
     model = load_model()
     t0 = time.perf_counter()

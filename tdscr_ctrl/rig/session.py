@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from ..recording.sink import RunRecorder
 from .config import RigConfig
 from .idle import IdleGate
 from .monitor import StepMonitor, TimedBackend
@@ -74,7 +75,6 @@ class RigSession:
         """The run's recorder: a writer process on a real-time rig (started by :meth:`run`), else a RunRecorder."""
         if self.config.realtime and fork_available():
             return ProcessRecorder(task_name, logs_dir, max_backlog_steps=self.config.deadline.record_queue_steps)
-        from ..recording.sink import RunRecorder
 
         return RunRecorder(task_name, logs_dir)
 
