@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 import tomli_w
 
-from . import schema
+from . import residual_map, schema
 from .errors import DescriptionError
 from .schema import Range
 
@@ -34,7 +34,7 @@ EFFECT_PARAMS: dict[str, tuple[tuple[str, ...], bool]] = {
 }
 
 #: Data-driven terms a description may hold beside the physical effects (never searched as physics):
-#: name -> {key: kind of value}; model/residual_map.py gives each its evaluation.
+#: name -> {key: kind of value}; residual_map.py gives each its evaluation.
 DATA_DRIVEN_EFFECTS: dict[str, dict[str, str]] = {
     "residual_map": {  # camera-pose correction or tendon shift fitted to residuals the library does not explain
         "inputs": "names", "kind": "name", "acts_on": "name", "range": "pairs", "q_range_mm": "pairs",
@@ -305,8 +305,6 @@ def _parse_data_driven(e: Mapping[str, Any], path: str, w: str, n_segments: int)
             if not isinstance(v, list):
                 raise DescriptionError(path, w + k, f"must be a list of [low, high] pairs, got {v!r}")
             params[k] = [list(schema.pair(path, w + k, x)) for x in v]
-    from .model import residual_map  # the term's own check (a leaf module: numpy only)
-
     why = residual_map.check(residual_map.from_params(params), n_segments)
     if why:
         raise DescriptionError(path, w + "name", f"{name}: {why}")

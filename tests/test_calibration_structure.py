@@ -1,4 +1,4 @@
-"""Where the residual lives (calibration/locate.py) and the data-driven residual_map (model/residual_map.py).
+"""Where the residual lives (calibration/locate.py) and the data-driven residual_map (residual_map.py).
 
 Fast tests on synthetic residuals (no model in the loop): each kind of structure is placed in
 the right input with the right kind, and pure noise is not placed anywhere (the false-alarm
@@ -21,7 +21,7 @@ from tdscr_ctrl.conventions import directions_from_sequence
 from tdscr_ctrl.description import Effect, description_to_toml, load_description, parse_description
 from tdscr_ctrl.errors import DescriptionError
 from tdscr_ctrl.model import build_model
-from tdscr_ctrl.model import residual_map as rm
+from tdscr_ctrl import residual_map as rm
 from tdscr_ctrl.model.effects import predict_measured
 
 import tomllib

@@ -25,7 +25,7 @@ from tdscr_ctrl.calibration.metrics import metrics
 from tdscr_ctrl.calibration.predict import predict_rows
 from tdscr_ctrl.data import MeasuredData, write_measured
 from tdscr_ctrl.description import load_description
-from tdscr_ctrl.model import residual_map as rm
+from tdscr_ctrl import residual_map as rm
 from tdscr_ctrl.model.effects import effect
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..model import residual_map as rm
+from .. import residual_map as rm
 from .fit import Loss
 from .structure import CHANNELS, WINSOR, Gain, held_out_gain
 

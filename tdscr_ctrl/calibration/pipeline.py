@@ -31,7 +31,8 @@ from ..conventions import directions_from_sequence
 from ..data import MeasuredData
 from ..description import Description, Effect
 from ..errors import DataError
-from ..model import param_names, residual_map as rm
+from .. import residual_map as rm
+from ..model import param_names
 from ..sensor_spec import SensorSpec
 from .candidates import Candidate, candidate_of, description_with, initial_values, library
 from .diagnose import Progress, Search, SearchResult, SearchSettings, free_names, noise_of

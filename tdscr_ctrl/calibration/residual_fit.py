@@ -1,4 +1,4 @@
-"""Fit the data-driven ``residual_map`` (model/residual_map.py) to the residual the structure test placed.
+"""Fit the data-driven ``residual_map`` (residual_map.py) to the residual the structure test placed.
 
 The map is fitted to ``measured - predicted`` (camera pose, mm/deg) of the physics on the
 given rows (the training blocks, or all usable rows for the written model), by ridge least
@@ -17,7 +17,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..model import residual_map as rm
+from .. import residual_map as rm
 from .locate import InputTest
 from .structure import WINSOR
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..conventions import MM_PER_M, wrap_deg
 from ..errors import InputError
-from ..model import residual_map
+from .. import residual_map
 from ..model.catheter import CatheterModel
 from ..model.effects import DriveEffects, base_from_camera, play_step
 from ..signals import CameraSample, EncoderState, Estimate
@@ -416,7 +416,7 @@ class TipEstimator:
             # older than the history, or before a re-acquisition: it cannot be applied exactly
             self.rejected.append(Rejection(t, t_arr, "stale"))
             return "rejected"
-        if self._has_map:  # the model's data-driven camera term (model/residual_map.py): what the camera adds
+        if self._has_map:  # the model's data-driven camera term (residual_map.py): what the camera adds
             q_t = hist.lerp_q(hist.q, t)[None, :]
             zc = zc - residual_map.correction(self.model.desc, q_t, self._s_prev[None, :], None, zc[None, :], warn=False)[0]
         z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)

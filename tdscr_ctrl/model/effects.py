@@ -14,7 +14,7 @@ places:
   ``scale * R(rotation) (x, y) + offset`` and ``phi + rotation``, R as eq. 16).
 
 Beside the physics, a description may hold the data-driven ``residual_map``
-(``model/residual_map.py``): an additive correction of the camera pose that calibration
+(``residual_map.py``): an additive correction of the camera pose that calibration
 fits where the residual has structure no effect here explains; ``predict_measured`` adds it.
 """
 
@@ -26,7 +26,7 @@ import numpy as np
 
 from ..conventions import EXACT_DEADBAND_MM, directions_from_sequence, planar_rotation
 from ..description import Description, Effect, EFFECT_PARAMS, parse_effect
-from . import residual_map
+from .. import residual_map
 
 DRIVE_EFFECTS = ("drift", "backlash")
 MEASUREMENT_EFFECTS = ("camera_misalignment",)

@@ -44,7 +44,7 @@ from .faults import apply_plant_faults
 from .sensors import SimCamera, encoder_resolutions, quantise
 from .servo import servo_step
 from .unmodelled import UnmodelledSet, distort, hysteresis_step
-from ..model import residual_map
+from .. import residual_map
 
 SHAPE_TOL_MM = 1e-9  #: tendon motion below which the catheter shape is not re-evaluated
 DIRECTION_DEADBAND_MM = EXACT_DEADBAND_MM  #: the truth is exact: any real tendon motion sets the direction
@@ -219,7 +219,7 @@ class SimulatedPlant:
         The camera maps through its misalignment (``camera_from_base``); a lens distortion
         acts on the image, after it: the pose is mapped to the image, distorted, and mapped
         back, so that the camera's own map lands on the distorted image. A calibrated truth's
-        data-driven ``residual_map`` (model/residual_map.py) is added to the image the same way.
+        data-driven ``residual_map`` (residual_map.py) is added to the image the same way.
         """
         lens = self.unmodelled.lens
         has_map = any(e.name == residual_map.NAME for e in self.truth.effects)
