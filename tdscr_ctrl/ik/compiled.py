@@ -133,6 +133,24 @@ class CompiledFunction:
         return tuple(np.asarray(o, dtype=float).ravel(order="F") for o in out)
 
 
+def _serialised(f: ca.Function) -> str:
+    """``f.serialize()`` (the same text in every process for the same graph); a Function that cannot be
+    serialised is keyed on its generated C."""
+    try:
+        return f.serialize()
+    except RuntimeError:
+        with tempfile.TemporaryDirectory(prefix="tdscr_cg_") as tmp:
+            return _generate_c(f, tmp).read_text()
+
+
+def _generate_c(f: ca.Function, folder: str) -> Path:
+    """``f``'s C source in ``folder`` (its path)."""
+    cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
+    cg.add(f)
+    cg.generate(folder + os.sep)
+    return Path(folder, f"{f.name()}.c")
+
+
 def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True) -> CompiledFunction:
     """Compile ``f`` to C (cached) and return a callable; fall back to CasADi if that is impossible.
 
@@ -147,21 +165,19 @@ def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True)
         _say("nocc", f"no working C compiler ({CC}): compiled functions (fast IK, workspace sweep) run in the "
                      "CasADi VM instead (same results, slower)")
         return CompiledFunction(f, None)
+    # the cache key: the Function's serialised form (its whole expression graph; about half the cost
+    # of generating its C, which is done only when the library is not cached yet)
+    key = hashlib.sha256("\0".join([_serialised(f), version, " ".join(CFLAGS), platform.machine(),
+                                    ca.__version__]).encode()).hexdigest()[:16]
+    target = cache_dir() / f"{f.name()}_{key}.so"
     with tempfile.TemporaryDirectory(prefix="tdscr_cg_") as tmp:
-        src_name = f"{f.name()}.c"
-        cg = ca.CodeGenerator(src_name, {"with_header": False})
-        cg.add(f)
-        cg.generate(tmp + os.sep)
-        src = Path(tmp, src_name).read_text()
-        key = hashlib.sha256("\0".join([src, version, " ".join(CFLAGS), platform.machine(),
-                                        ca.__version__]).encode()).hexdigest()[:16]
-        target = cache_dir() / f"{f.name()}_{key}.so"
         if not target.exists():
+            src = _generate_c(f, tmp)
             _say(f"cc:{f.name()}", f"compiling {purpose or f.name()} with {CC} (once; cached in {cache_dir()}) ...")
             try:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 obj = Path(tmp, f"{f.name()}.so")
-                res = subprocess.run([CC, *CFLAGS, "-o", str(obj), str(Path(tmp, src_name)), "-lm"],
+                res = subprocess.run([CC, *CFLAGS, "-o", str(obj), str(src), "-lm"],
                                      capture_output=True, text=True, timeout=900)
                 if res.returncode != 0:
                     raise OSError(res.stderr.strip().splitlines()[-1] if res.stderr.strip() else "compiler failed")
