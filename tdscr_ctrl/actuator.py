@@ -259,8 +259,9 @@ class SafeActuator:
 
     def wait_until(self, t_s: float) -> None:
         t_s = float(t_s)
-        if self._t_wait is not None and t_s > self._t_wait:
-            self._period_s = t_s - self._t_wait
+        if self._t_wait is not None and t_s > self._t_wait:  # the schedule's step: the smallest (a re-based
+            step = t_s - self._t_wait  # schedule's or a held run's longer wait is not the control period)
+            self._period_s = step if self._period_s is None else min(self._period_s, step)
         self._t_wait = t_s if self._t_wait is None else max(self._t_wait, t_s)
         deadline = self._t_command + self.settings.watchdog_timeout_s
         if not self.holding and t_s > deadline:

@@ -479,3 +479,29 @@ def test_a_late_or_held_loop_slows_the_reference_never_jumps_it(paper_model, sho
     np.testing.assert_allclose(d[held], 0.0, atol=1e-12)  # a held step: the reference waits for the catheter
     n_held = sum(s.startswith("hold:deadline") for s in status)
     assert len(status) == 61 + n_held and t_ref[-1] == pytest.approx(0.6, abs=1e-9)  # the whole reference ran
+
+
+def test_a_re_based_schedule_keeps_the_control_period_of_the_clock_check(paper_desc):
+    """A re-base (the loop's next wait comes a period plus the slip later) does not widen the
+    schedule's period: a clock 0.5 s ahead of the schedule is still refused (10 periods of 4 ms,
+    at least max_step_s 0.1 s), not licensed by the 0.3 s slip."""
+    from tdscr_ctrl.actuator import SafeActuator, SafetySettings
+    from tdscr_ctrl.signals import Setpoint
+
+    b = _WallBackend(paper_desc, wall=False)  # simulated time: the schedule is the judge
+    safe = SafeActuator(b, paper_desc, settings=SafetySettings(model_checks=False, watchdog_timeout_s=10.0))
+    sp = Setpoint((0.0, 0.0), 0.0, 0.0)
+    refused = []
+    for k in range(1, 4):  # on schedule
+        b.t += 0.004
+        safe.wait_until(b.t)
+        safe.send(sp)
+        refused.append(safe.last_report.refused)
+    b.t += 0.3 + 0.004  # a step 0.3 s late: the schedule re-based, the next wait is due now
+    safe.wait_until(b.t)
+    safe.send(sp)
+    refused.append(safe.last_report.refused)
+    assert refused == [""] * 4
+    b.t += 0.5  # the clock jumps ahead of the schedule (the step after the re-base)
+    safe.send(sp)
+    assert safe.last_report.refused.startswith("clock:") and "control period 0.004 s" in safe.last_report.refused
