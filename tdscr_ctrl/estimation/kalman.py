@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import update as kf_update
 
 from ..conventions import wrap_deg
 
@@ -147,6 +146,7 @@ def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndar
 
 def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The Kalman update with a camera pose ``z`` (filterpy, Joseph form), symmetrised."""
+    from filterpy.kalman import update as kf_update  # loads scipy.stats (~1.3 s): when a filter first updates
     x, P = kf_update(x, P, z, R, H)
     return x, 0.5 * (P + P.T)
 

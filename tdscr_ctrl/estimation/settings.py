@@ -9,7 +9,7 @@ from dataclasses import MISSING, asdict, dataclass, fields
 from typing import Literal
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from ..conventions import direction_deadband_mm, planar_rotation
 from ..description import Description
@@ -25,7 +25,8 @@ MODEL_ERROR_REST_TIME_S = 60.0
 #: frames, and the range the derived model-error random walk may be scaled within.
 ADAPT_MEMORY_S = 1.0
 ADAPT_RANGE = (1e-4, 1e2)
-ADAPT_CLIP = float(chi2.ppf(0.99, 1))  #: innovations above the 99 % point count as that much
+#: innovations above the 99 % point (chi-square, 1 dof: 2 * gammaincinv(1/2, p)) count as that much
+ADAPT_CLIP = float(2.0 * gammaincinv(0.5, 0.99))
 #: Probability that a consistent camera sample passes the gate (chi-square, 3 dof).
 GATE_PROBABILITY = 1.0 - 1e-4
 #: A run of rejected samples is a jump of the model error, not outliers, when its chance
@@ -126,7 +127,7 @@ class FilterSettings:
     @property
     def gate_d2(self) -> float:
         """Squared Mahalanobis distance above which a camera sample is rejected."""
-        return float(chi2.ppf(self.gate_probability, 3))
+        return float(2.0 * gammaincinv(1.5, self.gate_probability))  # the chi-square (3 dof) quantile
 
     @property
     def R_camera(self) -> np.ndarray:
