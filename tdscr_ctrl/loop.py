@@ -36,6 +36,7 @@ from .estimation import TipEstimator, filter_settings_for
 from .mpc import MPC, ControlStep, MPCSettings
 from .paths import DEFAULT_PLANT
 from .plant import load_plant
+from .plant.simulated import PlantTruth
 from .plant.faults import attach_solver_faults
 from .recording.sink import RunRecorder
 from .rig.monitor import StepMonitor
@@ -116,20 +117,6 @@ def world_from_base(pose_base, ins_mm: float) -> np.ndarray:
     """Base-frame tip pose (x_mm, y_mm, phi_deg) -> world plane (x_mm, z_mm = y + ins, phi_deg)."""
     p = np.asarray(pose_base, dtype=float)
     return np.array([p[0], p[1] + ins_mm, p[2]])
-
-
-class PlantTruth:
-    """The simulation's truth, for scoring and recording only (the controller never sees it)."""
-
-    def __init__(self, plant):
-        self.plant = plant
-
-    def now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(true base pose (3,), true drive positions (4,) q1, q2, rot, ins, true tensions (2,))."""
-        return self.plant.truth_pose(), self.plant.drive_positions(), self.plant.truth_tension_N()
-
-    def shape_mm(self) -> np.ndarray:
-        return self.plant.truth_shape_mm()
 
 
 def path_reference(task, trajectory) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:

@@ -284,6 +284,20 @@ class SimulatedPlant:
         return self._shape.copy()
 
 
+class PlantTruth:
+    """The simulation's truth, for scoring and recording only (the controller never sees it)."""
+
+    def __init__(self, plant):
+        self.plant = plant
+
+    def now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(true base pose (3,), true drive positions (4,) q1, q2, rot, ins, true tensions (2,))."""
+        return self.plant.truth_pose(), self.plant.drive_positions(), self.plant.truth_tension_N()
+
+    def shape_mm(self) -> np.ndarray:
+        return self.plant.truth_shape_mm()
+
+
 def load_plant(path: str | Path, *, seed: int | None = None, control_rate_hz: float = 1000.0) -> SimulatedPlant:
     """Load ``models/plants/<name>.toml`` into a ready :class:`SimulatedPlant` (straight, t = 0).
 

@@ -11,8 +11,8 @@ the same :class:`~tdscr_ctrl.plant.SimulatedPlant` with the same code.
 from __future__ import annotations
 
 from ..errors import DescriptionError
-from ..loop import PlantTruth
 from ..plant import load_plant
+from ..plant.simulated import PlantTruth
 from ..signals import CameraSample, EncoderState, Setpoint
 from .plugin import RigContext, RigDriver
 from .wallclock import WallClock
