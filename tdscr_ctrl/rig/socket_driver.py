@@ -10,7 +10,8 @@ mapped to host time, arriving when they were received. ``read()`` is the newest 
 
 During a real-time run the receiver reads the socket while the loop sleeps between its
 periods (rig/idle.py; what arrives while the loop computes waits at most GATE_WAIT_S in
-the socket's buffer): its work then does not stretch the loop's steps.
+the socket's buffer): its work then does not stretch the loop's steps. It reads once,
+READ_AHEAD_S before the loop wakes, what came during the sleep (not at every packet).
 
 Faults (``health()``, the loop holds while there is one): the connection is lost (EOF, a
 socket error; the receiver reconnects every ``reconnect_s`` and a new ``hello`` clears
@@ -40,6 +41,9 @@ from .wallclock import WallClock
 
 #: the receiver waits at most this long for the loop to sleep before it reads what came (s)
 GATE_WAIT_S = 0.005
+#: while the loop sleeps the receiver reads this long before the loop wakes (s): one read per period
+#: takes what came during the sleep (the superseded encoder lines are not decoded)
+READ_AHEAD_S = 0.0005
 PORT_ENV = "TDSCR_DEVICE_PORT"  #: set: the device's port instead of the rig file's settings.port
 _KEYS = {"host", "port", "connect_timeout_s", "heartbeat_timeout_s", "reconnect_s", "use_truth"}
 
@@ -126,6 +130,9 @@ class SocketDevice:
             g = self._gate
             if g is not None:
                 g.wait(GATE_WAIT_S)
+                left = g.time_left_s()  # the loop sleeps: read once, just before it wakes (fewer, fuller reads)
+                if READ_AHEAD_S < left < 1.0:
+                    self._closed.wait(left - READ_AHEAD_S)
             s = self._sock
             if s is None:
                 if self._closed.wait(self.reconnect_s):
@@ -177,7 +184,8 @@ class SocketDevice:
                 t = min(max(self.sync.to_host(m.t_dev_s), t_prev), t_host)
                 self._enc = EncoderState(t, m.q_mm, m.rot_deg, m.ins_mm)
             self.counts["encoder"] += 1
-            self._got_first.set()
+            if not self._got_first.is_set():
+                self._got_first.set()
         elif isinstance(m, P.CameraMsg):
             t_taken = self.sync.to_host(m.t_taken_dev_s)
             if not math.isfinite(t_taken):  # no encoder or heartbeat stamp yet: the frame's time is unknown
