@@ -367,6 +367,20 @@ class PendingStep:
         return replace(self.record, reference=np.array([ref_now[0], ref_now[1] - self.ins_mm, ref_now[2]]),  # base
                        tip_error_mm=err, heading_error_deg=head, inside_corridor=inside)  # frame, as recorded
 
+    @staticmethod
+    def build_many(steps: list, sample, score_many) -> list[StepRecord]:
+        """:meth:`build` of a batch: the references in one ``sample`` call, the scoring of the truth by
+        ``score_many(t (n,), truth_world (n, 3)) -> [(err, head, inside)]`` (scoring.PathScorer.step_many)."""
+        ref = sample(np.array([p.t_ref_s for p in steps]))[0]
+        has = [i for i, p in enumerate(steps) if p.record.truth is not None]
+        scored: list = [(None, None, None)] * len(steps)
+        if has:
+            got = score_many(np.array([steps[i].record.t_s for i in has]), np.array([steps[i].truth_world for i in has]))
+            for i, v in zip(has, got):
+                scored[i] = v
+        return [replace(p.record, reference=np.array([r[0], r[1] - p.ins_mm, r[2]]), tip_error_mm=e,
+                        heading_error_deg=h, inside_corridor=c) for p, r, (e, h, c) in zip(steps, ref, scored)]
+
 
 # ---- a whole run: plant, safety layer, estimator, MPC, recorder --------------------------------
 def mpc_settings_for(task, **overrides):

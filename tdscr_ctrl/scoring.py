@@ -56,6 +56,22 @@ class PathScorer:
         he = float(wrap_deg(truth_world[2] - h))
         return float(d[0]), he, bool(points_in_polygon(xz, self._poly)[0])
 
+    def step_many(self, t_s, truth_world) -> list[tuple]:
+        """:meth:`step` of n steps at once (``truth_world`` (n, 3)): a (tip error mm, heading error deg,
+        inside) per step, (None, None, None) where the truth is not finite. The recording writer
+        scores a batch of steps with it (rig/writer_process.py)."""
+        tw = np.asarray(truth_world, dtype=float).reshape(-1, 3)
+        ok = np.all(np.isfinite(tw[:, :2]), axis=1)
+        out: list[tuple] = [(None, None, None)] * len(tw)
+        if ok.any():
+            xz = tw[ok, :2]
+            d, s = self.task.nearest(xz)
+            he = wrap_deg(tw[ok, 2] - self.task.heading_reference(s, self.blend_mm))
+            inside = points_in_polygon(xz, self._poly)
+            for i, k in enumerate(np.flatnonzero(ok)):
+                out[k] = (float(d[i]), float(he[i]), bool(inside[i]))
+        return out
+
     def static(self) -> dict:
         c = self.task.centre_line(1.0)
         return {"task": {"kind": "path", "name": self.task.name, "source": self.task.source,

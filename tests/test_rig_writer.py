@@ -119,3 +119,62 @@ def test_a_killed_control_process_leaves_a_closed_verifiable_recording(tmp_path)
     assert list(run.step) == list(range(40))
     v = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert v.returncode == 0, v.stderr
+
+
+def test_a_batch_scorer_scores_the_writers_batches_as_step_does(tmp_path):
+    """A score that is the ``step`` of a scorer with ``step_many`` (scoring.PathScorer) is scored a
+    batch at a time in the writer: the same records as step by step."""
+    from tdscr_ctrl.loop import PendingStep
+    from tdscr_ctrl.recording.read import read_run
+    from tdscr_ctrl.rig.writer_process import ProcessRecorder, _batch_scorer
+
+    class Scorer:
+        def __init__(self):
+            self.many_calls = 0
+
+        def step(self, t, tw):
+            return float(tw[0] * 2), float(tw[2] - 1.0), bool(tw[0] < 3.0)
+
+        def step_many(self, t, tw):
+            self.many_calls += 1
+            return [self.step(a, b) for a, b in zip(t, tw)]
+
+    def sample(t):
+        t = np.atleast_1d(t)
+        return np.column_stack([t, 10.0 + t, 0 * t]), None
+
+    sc = Scorer()
+    assert _batch_scorer(sc.step) == sc.step_many and _batch_scorer(lambda t, tw: None) is None
+    steps = [_pending(k) for k in range(10)]
+    one = [p.build(sample, sc.step) for p in steps]
+    many = PendingStep.build_many(steps, sample, sc.step_many)
+    for a, b in zip(one, many):
+        assert (a.tip_error_mm, a.heading_error_deg, a.inside_corridor) == (b.tip_error_mm, b.heading_error_deg,
+                                                                             b.inside_corridor)
+        np.testing.assert_array_equal(a.reference, b.reference)
+    rec = ProcessRecorder("batch", tmp_path, batch_steps=5)
+    rec.start(sample, sc.step)
+    for p in steps:
+        rec.log_pending(p, sample, sc.step)
+    rec.close()
+    run = read_run(rec.path)
+    np.testing.assert_allclose(run.tip_error_mm, [a.tip_error_mm for a in one])
+
+
+def test_the_path_scorers_batch_is_its_step(paper_model):
+    from tdscr_ctrl.scoring import PathScorer
+    from tdscr_ctrl.tasks import load_task
+
+    sc = PathScorer(load_task(ROOT / "planners" / "paper_path.toml"))
+    rng = np.random.default_rng(4)
+    c = sc.task.centre_line(1.0)
+    tw = np.column_stack([c[::7, 0] + rng.normal(0, 1.0, len(c[::7])), c[::7, 1] + rng.normal(0, 1.0, len(c[::7])),
+                          rng.normal(0, 20, len(c[::7]))])
+    tw[3] = np.nan  # no truth: nothing scored
+    got = sc.step_many(np.zeros(len(tw)), tw)
+    want = [sc.step(0.0, w) for w in tw]
+    assert got[3] == want[3] == (None, None, None)
+    assert [g[2] for g in got] == [w[2] for w in want] and any(g[2] for g in got) and not all(g[2] for g in got
+                                                                                            if g[2] is not None)
+    ok = [i for i in range(len(tw)) if i != 3]
+    np.testing.assert_allclose([got[i][:2] for i in ok], [want[i][:2] for i in ok], rtol=0, atol=1e-12)

@@ -26,6 +26,9 @@ from .writer_process import ProcessRecorder, fork_available
 #: the interpreter's thread switch interval during a real-time run (default 5 ms): a writer
 #: or receiver thread holding the GIL delays the control thread by at most about this much
 SWITCH_INTERVAL_S = 2e-4
+#: the writer process's niceness when the loop runs under real-time scheduling: it gets most of what the loop
+#: and the device leave of the machine (without it, on a loaded machine, it fell behind and dropped steps)
+WRITER_NICE = -10
 
 
 @dataclass(eq=False)
@@ -74,7 +77,9 @@ class RigSession:
     def recorder(self, task_name: str, logs_dir):
         """The run's recorder: a writer process on a real-time rig (started by :meth:`run`), else a RunRecorder."""
         if self.config.realtime and fork_available():
-            return ProcessRecorder(task_name, logs_dir, max_backlog_steps=self.config.deadline.record_queue_steps)
+            # with real-time scheduling the writer is ahead of the machine's other processes too (below the loop's)
+            return ProcessRecorder(task_name, logs_dir, max_backlog_steps=self.config.deadline.record_queue_steps,
+                                   nice=WRITER_NICE if self.config.deadline.realtime_priority else 0)
 
         return RunRecorder(task_name, logs_dir)
 

@@ -13,8 +13,9 @@ a batch; every ``batch_steps`` steps the batch is pickled and written to a pipe 
 blocks (``O_NONBLOCK``; what the pipe cannot take yet waits in a bounded backlog, written
 at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dropped and
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
-step numbers). The writer runs at normal priority (``nice`` 0) even when the control
-process runs under real-time scheduling (rig/priority.py): the loop and the device come first.
+step numbers). The writer runs at normal scheduling (``nice``: its niceness; the session
+gives it -10 when the control process runs under real-time scheduling, rig/priority.py):
+the loop and the device come first, the writer before the machine's other processes.
 
 Crash safety: the writer sees the end of the pipe when the control process ends in any
 way (a SIGKILL included) and then writes what it has and closes the file
@@ -318,6 +319,22 @@ class _Built:
         return self.rec
 
 
+def _batch_scorer(score):
+    """``score_many`` of a score that is the ``step`` of a scorer with ``step_many`` (scoring.PathScorer), else None."""
+    owner = getattr(score, "__self__", None)
+    if getattr(score, "__func__", None) is getattr(type(owner), "step", object()):
+        return getattr(owner, "step_many", None)
+    return None
+
+
+def _build(steps: list, sample, score, many) -> list:
+    """The records of a batch: a batch of loop.PendingSteps at once when the scorer scores batches."""
+    kind = type(steps[0]) if steps else None
+    if many is not None and hasattr(kind, "build_many") and all(type(p) is kind for p in steps):
+        return kind.build_many(steps, sample, many)
+    return [p.build(sample, score) for p in steps]
+
+
 def _read_exact(f, n: int) -> bytes | None:
     data = f.read(n)
     return data if data is not None and len(data) == n else None
@@ -334,6 +351,7 @@ def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, sco
     except OSError:
         pass
     written = 0
+    many = _batch_scorer(score)
     try:
         rec = RunRecorder(task_name, logs_dir)
     except BaseException as exc:
@@ -355,8 +373,8 @@ def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, sco
                     break
                 msg = pickle.loads(body)
                 if msg[0] == "steps":
-                    for p in msg[1]:
-                        rec.log_step(p.build(sample, score))
+                    for r in _build(msg[1], sample, score, many):
+                        rec.log_step(r)
                         written += 1
                 elif msg[0] == "call":
                     getattr(rec, msg[1])(*msg[2], **msg[3])
