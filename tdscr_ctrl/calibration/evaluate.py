@@ -7,17 +7,20 @@ load as entries of ``p``) and ``effects.camera_from_base``. Its prediction is ex
 ``effects.predict_measured`` of the description the values stand for (a test checks it).
 
 Speed: the mechanical effects are all present in two "super models" built once per
-process (one without and one with a tip load, which is several times slower); a
-switched-off effect is its neutral value in ``p``, which the chain reduces to the nominal
-model exactly. Poses come from warm-started Newton steps (``fk_warm``, from the last
-solution of the same row, checked, cold ``fk`` where it did not converge). Jacobians with
-respect to ``q`` and ``p`` come from one CasADi Function per super model through the
-implicit function theorem at the converged tendon angle,
-``dpose/dp = d_p pose - d_tau pose (d_tau q)^-1 d_p q`` (exact without a tip load; with
-one, the chain's own load fixed point at that tendon angle, which agrees with ``fk`` to
-the fixed point's convergence). Drive-side parameters go through ``dpose/dq`` times
-one-sided finite differences of ``drive_to_tendon`` (a play operator is piecewise linear
-in its width); the camera's through central differences of ``camera_from_base``.
+process (one without and one with a tip load); a switched-off effect is its neutral value
+in ``p``, which the chain reduces to the nominal model exactly. Poses come from an adaptive
+iteration of one chain step (a Newton step of the tendon constraint and the chain at its
+result; with a tip load also a pass of the load fixed point, started from the row's last
+load angles), run only on the rows not yet solved: from the row's last solution when it
+solved a nearby displacement, else from the capstan start (with a tip load: the unloaded
+solution), and ``fk`` of the full model for a row neither solves. Jacobians with respect
+to ``q`` and ``p``: without a tip load by the implicit function theorem at the converged
+tendon angle, ``dpose/dp = d_p pose - d_tau pose (d_tau q)^-1 d_p q`` (exact); with one, the
+derivatives of a few steps of the iteration from its solution (exact to the iteration's
+contraction to that power; at zero load two passes of the chain are exact). Drive-side
+parameters go through ``dpose/dq`` times one-sided finite differences of ``drive_to_tendon``
+(a play operator is piecewise linear in its width); the camera's through central
+differences of ``camera_from_base``.
 """
 
 from __future__ import annotations
@@ -39,8 +42,15 @@ from .sampling import Sampling, with_holds
 #: directions follow the tendon sequence with the deadband predict_measured uses
 DIRECTION_DEADBAND_MM = EXACT_DEADBAND_MM
 DRIVE_CACHE = 32  #: drive sequences (tendon displacement and directions) kept per evaluator
-WARM_MAX_STEP_M = 0.5e-3  #: fk_warm from a guess this close converges (measured: 0.3 mm yes, 1 mm no)
-WARM_TOLERANCE_M = 1e-11  #: a warm-started row whose q residual is above this is solved cold
+WARM_MAX_STEP_M = 0.5e-3  #: Newton from a guess this close converges (measured: 0.3 mm yes, 1 mm no)
+WARM_TOLERANCE_M = 1e-11  #: a row is solved when its q residual is at most this (m)
+LOAD_TOLERANCE_RAD = 1e-10  #: ... and, with a tip load, its load angles change by at most this per pass (rad)
+WARM_ITERATIONS = 4  #: chain steps from a row's last solution before it is started again cold (no tip load)
+COLD_NEWTON = 3  #: Newton steps of the cold start from the capstan start (fk: 5), before the chain steps
+COLD_ITERATIONS = 5  #: chain steps after the cold start before the full model's fk
+LOAD_ITERATIONS = 40  #: chain steps of the load fixed point before the full tip-load model's fk
+LOAD_TANGENT_PASSES = 3  #: passes of the load fixed point the tip-load Jacobian goes through
+MAP_CACHE = 64  #: mapped Functions (one per row count) kept per super model
 _POSE_SCALE = np.array([MM_PER_M, MM_PER_M, DEG_PER_RAD])  # m, m, rad -> mm, mm, deg
 
 
@@ -63,63 +73,117 @@ class Prediction:
 
 
 class SuperModel:
-    """A built model with every mechanical effect of the library, and its mapped Functions."""
+    """The chain of a description with every mechanical effect of the library, as Functions for
+    an adaptive, warm-started inversion of the tendon constraint and its Jacobians.
+
+    ``step(q, s, p, tau[, m]) -> (pose, tension, tau_next, q_residual[, m_next])``: the chain at the
+    tendon angle ``tau`` (with a tip load: and the cells' load angles ``m``), its residual
+    ``q(tau) - q`` and one Newton step of it (with a tip load, ``m_next``: the load angles the shape
+    implies, one pass of the load fixed point). The evaluator calls it only on the rows that have
+    not converged yet, so a row whose guess is already right costs one pass of the chain
+    (``fk_warm``'s fixed Newton steps cost ~4). Without a tip load ``start`` is the capstan start of
+    ``model/catheter.py``; with one the start is the unloaded solution and ``m = 0``.
+    ``jac(tau, s, p[, m])``: the Jacobians by the implicit function theorem; with a tip load
+    through ``LOAD_TANGENT_PASSES`` passes of the load fixed point from the converged ``m`` (exact
+    at zero load, and to the fixed point's contraction to that power elsewhere).
+    """
 
     def __init__(self, desc: Description, variant: str):
-        self.model: CatheterModel = build_model(desc, variant)
-        m = self.model
-        nseg, npar = m.nseg, len(m.layout.names)
-        ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
-        out = m.chain(tau=ts, s=ss, p=pp)
-        outs = _ift(out["pose"], out["q"], out["tension"], ts, pp)
-        # common subexpressions once (bitwise the same outputs, ~1.5x faster); not for the
-        # tip-load model, whose graph of load passes takes minutes to factor
-        cse = not m.has_tip_load
-        self.jac = ca.Function("pose_jac", [ts, ss, pp], ca.cse(outs) if cse else outs, {"cse": cse})
-        self.warm = _with_cse(m.fk_warm) if cse else m.fk_warm
-        self.cold = _with_cse(m.fk) if cse else m.fk
+        self.desc, self.variant = desc, variant
+        self.loaded = any(e.name == "tip_load" for e in desc.effects)
+        self.layout = param_layout(desc)
+        self.nseg, self.ncells = desc.n_segments, sum(seg.cells for seg in desc.segments)
         self._maps: dict[tuple[str, int], ca.Function] = {}
+        self._funcs: dict[str, ca.Function] = {}
+
+    @property
+    def model(self) -> CatheterModel:
+        """The project's full model of this description (its ``fk``: the last resort of a row)."""
+        return build_model(self.desc, self.variant)
+
+    def _symbols(self):
+        npar = len(self.layout.names)
+        return (ca.SX.sym("q", self.nseg), ca.SX.sym("tau", self.nseg), ca.SX.sym("s", self.nseg),
+                ca.SX.sym("p", npar), ca.SX.sym("m", self.ncells))
+
+    def _build(self, which: str) -> ca.Function:
+        qc, ts, ss, pp, mm = self._symbols()
+        if which == "step":
+            m_in = mm if self.loaded else None
+            c = build_chain(self.desc, self.variant, ts, ss, pp, m_in=m_in)
+            nxt = ts - ca.solve(ca.jacobian(c.q, ts), c.q - qc)
+            c = build_chain(self.desc, self.variant, nxt, ss, pp, m_in=m_in)
+            ins, outs = [qc, ss, pp, ts], [c.pose, c.tension, nxt, c.q - qc]
+            if self.loaded:
+                ins, outs = ins + [mm], outs + [c.m_next]
+            # common subexpressions once: the same operations on the same values, fewer of them
+            return ca.Function("chain_step", ins, ca.cse(outs), {"cse": True})
+        if which == "start":  # the capstan start and COLD_NEWTON Newton steps (the steps above finish)
+            c = build_chain(self.desc, self.variant, ts, ss, pp)
+            q_of = ca.Function("q_of_tau", [ts, ss, pp], [c.q, ca.jacobian(c.q, ts)])
+            t = self.model.capstan_start(qc, ss, pp, ca.DM([seg.cells for seg in self.desc.segments]))
+            for _ in range(COLD_NEWTON):
+                qv, J = q_of(t, ss, pp)
+                t = t - ca.solve(J, qv - qc)
+            return ca.Function("cold_start", [qc, ss, pp], ca.cse([t]), {"cse": True})
+        if which == "jac" and not self.loaded:
+            c = build_chain(self.desc, self.variant, ts, ss, pp)
+            # and d tau / d q, d tau / d p: the next solve of a row starts from the first-order prediction
+            Binv = ca.inv(ca.jacobian(c.q, ts))
+            outs = _ift(c.pose, c.q, c.tension, ts, pp) + [Binv, -ca.mtimes(Binv, ca.jacobian(c.q, pp))]
+            return ca.Function("pose_jac", [ts, ss, pp], ca.cse(outs), {"cse": True})
+        if which == "jac":  # with a tip load: LOAD_TANGENT_PASSES steps of the iteration from its solution
+            return self._load_jacobian(LOAD_TANGENT_PASSES)
+        if which == "tangent":
+            # At a zero tip load the load angles of every pass are 0 and their derivative with respect
+            # to the load is the lever arms of the unloaded shape, so two passes of the chain (the load
+            # angles its own shape implies, then the chain with them) have the exact first derivatives
+            # of the converged fixed point; the screening of the search asks for the tip load's column
+            # there only, at about the cost of the unloaded Jacobian.
+            first = build_chain(self.desc, self.variant, ts, ss, pp, m_in=ca.SX.zeros(self.ncells))
+            c = build_chain(self.desc, self.variant, ts, ss, pp, m_in=first.m_next)
+            return ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp))
+        raise KeyError(which)
+
+    def _load_jacobian(self, steps: int) -> ca.Function:
+        """``(tau, s, p, m, q) -> (d pose / d q, d pose / d p, d T / d q, d T / d p)`` at a solution
+        ``(tau, m)`` of the tip-load iteration for ``q``: the derivatives of ``steps`` of its steps
+        (a Newton step of the tendon constraint, then a pass of the load fixed point) started there.
+        At the solution a Newton step's derivative is the implicit function theorem's (its matrix is
+        held at the start: it multiplies a zero residual), so the derivatives are the solution's to
+        the iteration's contraction to the power ``steps`` (exact at zero load from 2 steps on)."""
+        qc, ts, ss, pp, mm = self._symbols()
+        p_hold, m_hold = ca.SX.sym("p_hold", pp.numel()), ca.SX.sym("m_hold", self.ncells)
+        held = build_chain(self.desc, self.variant, ts, ss, p_hold, m_in=m_hold)
+        J_held = ca.Function("dq_dtau", [ts, ss, p_hold, m_hold], [ca.jacobian(held.q, ts)])(ts, ss, pp, mm)
+        # the derivatives must not flow through the held matrix: it enters as an input of its own
+        J = ca.SX.sym("J", self.nseg, self.nseg)
+        t, m = ts, mm
+        for k in range(steps):
+            c = build_chain(self.desc, self.variant, t, ss, pp, m_in=m)
+            t = t - ca.solve(J, c.q - qc)
+            c = build_chain(self.desc, self.variant, t, ss, pp, m_in=m)
+            m = c.m_next
+        x = ca.vertcat(qc, pp)
+        D = ca.jacobian(ca.vertcat(c.pose, c.tension), x)
+        nq = self.nseg
+        outs = [D[:3, :nq], D[:3, nq:], D[3:, :nq], D[3:, nq:]]
+        f = ca.Function("load_steps_jac", [ts, ss, pp, mm, qc, J], outs)
+        return ca.Function(f"pose_jac_load_{steps}", [ts, ss, pp, mm, qc], f(ts, ss, pp, mm, qc, J_held))
+
+    def function(self, which: str) -> ca.Function:
+        f = self._funcs.get(which)
+        if f is None:
+            f = self._funcs[which] = self._build(which)
+        return f
 
     def mapped(self, which: str, n: int) -> ca.Function:
         f = self._maps.get((which, n))
         if f is None:
-            f = self._maps[(which, n)] = {"cold": self.cold, "warm": self.warm, "jac": self.jac}[which].map(n, "serial")
-        return f
-
-
-def _with_cse(f: ca.Function) -> ca.Function:
-    """``f`` with its common subexpressions evaluated once: the same operations on the same
-    values (outputs bitwise equal), ~1.3-1.9x fewer instructions for the model's chain."""
-    ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
-    return ca.Function(f.name(), ins, ca.cse(f.call(ins)), f.name_in(), f.name_out(), {"cse": True})
-
-
-class ZeroLoadTangent:
-    """Jacobians of the tip-load super model's chain at a zero tip load, without building it.
-
-    At ``F = 0`` the load angles of every fixed-point pass are 0 and their derivative with
-    respect to ``F`` is the lever arms of the unloaded shape, so two passes of the chain
-    (``model/catheter.py``: the load angles its own shape implies, then the chain with
-    them) have the exact first derivatives of the converged fixed point with respect to
-    every parameter and the tendon angle. The screening of the effect search asks for the
-    tip load's column at the unloaded point only: this gives it at about the cost of the
-    unloaded Jacobian instead of the tip-load model's.
-    """
-
-    def __init__(self, desc: Description, variant: str):
-        self.layout = param_layout(desc)
-        nseg, npar, ncells = desc.n_segments, len(self.layout.names), sum(s.cells for s in desc.segments)
-        ts, ss, pp = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
-        first = build_chain(desc, variant, ts, ss, pp, m_in=ca.SX.zeros(ncells))
-        c = build_chain(desc, variant, ts, ss, pp, m_in=first.m_next)
-        # (no common-subexpression pass: it would cost more than the few calls of a search save)
-        self.jac = ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp))
-        self._maps: dict[int, ca.Function] = {}
-
-    def mapped(self, n: int) -> ca.Function:
-        f = self._maps.get(n)
-        if f is None:
-            f = self._maps[n] = self.jac.map(n, "serial")
+            if len(self._maps) > MAP_CACHE:
+                self._maps.pop(next(iter(self._maps)))
+            base = self.model.fk if which == "fk" else self.function(which)
+            f = self._maps[(which, n)] = base.map(n, "serial")
         return f
 
 
@@ -134,7 +198,6 @@ def _ift(pose, q, tension, ts, pp) -> list:
 
 
 _SUPER: dict[tuple[str, str], SuperModel] = {}
-_TANGENT: dict[tuple[str, str], ZeroLoadTangent] = {}
 
 
 def _built_once(cache: dict, build, desc: Description, variant: str):
@@ -143,11 +206,6 @@ def _built_once(cache: dict, build, desc: Description, variant: str):
     if key not in cache:
         cache[key] = build(desc, variant)
     return cache[key]
-
-
-def zero_load_tangent(desc: Description, variant: str) -> ZeroLoadTangent:
-    """The zero-load Jacobians of a tip-load super description (built once per process and content)."""
-    return _built_once(_TANGENT, ZeroLoadTangent, desc, variant)
 
 
 def super_model(desc: Description, variant: str) -> SuperModel:
@@ -200,6 +258,14 @@ class Evaluator:
         self._camera = next((c for c in self.library if c.where == "camera"), None)
         self._tau: dict[bool, np.ndarray] = {}
         self._tau_q: dict[bool, np.ndarray] = {}  #: the tendon displacement (m) each stored tau solves
+        self._m: np.ndarray | None = None  #: the load angles (rad) of the last tip-load solution of each row
+        # d tau / d q and d tau / d p at each row's last unloaded solution, and the p it holds for
+        npar = len(param_layout(self.super_description(False)).names)
+        self._tau_dq = np.zeros((self.nseg, self.nseg, self.n_rows))
+        self._tau_dp = np.zeros((self.nseg, npar, self.n_rows))
+        self._tau_p = np.zeros((npar, self.n_rows))
+        self._tangent_ok = np.zeros(self.n_rows, bool)  #: the tangent holds at the row's stored solution
+        self._super: dict[bool, SuperModel] = {}
         self._last: tuple | None = None
         self.evaluations = 0
         self.jacobian_evaluations = 0
@@ -210,7 +276,10 @@ class Evaluator:
         return self.base.with_effects(tuple(c.effect(neutral) for c in self._mech if loaded or c.name != "tip_load"))
 
     def mechanics(self, loaded: bool) -> SuperModel:
-        return super_model(self.super_description(loaded), self.variant)
+        sm = self._super.get(loaded)
+        if sm is None:
+            sm = self._super[loaded] = super_model(self.super_description(loaded), self.variant)
+        return sm
 
     def needs_load(self, values: dict[str, float], names=()) -> bool:
         load = [n for c in self._mech if c.name == "tip_load" for n in c.param_names]
@@ -241,33 +310,78 @@ class Evaluator:
     def camera(self, values: dict[str, float]) -> tuple[float, ...]:
         return () if self._camera is None else tuple(values[n] for n in self._camera.param_names)
 
-    def _solve(self, sm: SuperModel, loaded: bool, rows, q_m, s, p):
-        n = rows.size
+    def _iterate(self, sm: SuperModel, idx: np.ndarray, q_m, s, P, tau, m, pose, T, limit: int) -> np.ndarray:
+        """Chain steps on the rows ``idx`` until each is solved (``WARM_TOLERANCE_M``, with a tip load
+        also ``LOAD_TOLERANCE_RAD``), at most ``limit``; writes the solved rows' pose, tension, tau
+        (and m) in place and returns the rows left unsolved."""
+        for _ in range(limit):
+            if idx.size == 0:
+                break
+            args = [q_m[:, idx], s[:, idx], P, tau[:, idx]] + ([m[:, idx]] if sm.loaded else [])
+            out = [np.asarray(a) for a in sm.mapped("step", idx.size)(*args)]
+            ok = np.all(np.isfinite(out[3]) & (np.abs(out[3]) <= WARM_TOLERANCE_M), axis=0)
+            ok &= np.all(np.isfinite(out[0]), axis=0)
+            if sm.loaded:
+                ok &= np.all(np.abs(out[4] - m[:, idx]) <= LOAD_TOLERANCE_RAD, axis=0)
+            done, left = idx[ok], idx[~ok]
+            pose[:, done], T[:, done] = out[0][:, ok], out[1][:, ok]
+            tau[:, idx] = out[2]
+            if sm.loaded:
+                m[:, left] = out[4][:, ~ok]
+            idx = left
+        return idx
+
+    def _solve(self, sm: SuperModel, loaded: bool, rows, q_m, s, p, values):
+        """Pose (3, n), tension (nseg, n), tau (nseg, n) of ``rows`` at tendon displacement ``q_m`` (m):
+        from each row's last solution when it solved a displacement near this one, else cold (the
+        capstan start; with a tip load the unloaded solution), and the full model's ``fk`` for a row
+        neither solves."""
+        n, nseg = rows.size, self.nseg
         P = p.reshape(-1, 1)
-        tau_all = self._tau.setdefault(loaded, np.full((self.nseg, self.n_rows), np.nan))
-        q_all = self._tau_q.setdefault(loaded, np.full((self.nseg, self.n_rows), np.nan))
-        guess = tau_all[:, rows]
-        nseg = self.nseg
+        tau_all = self._tau.setdefault(loaded, np.full((nseg, self.n_rows), np.nan))
+        q_all = self._tau_q.setdefault(loaded, np.full((nseg, self.n_rows), np.nan))
+        m = None
+        if loaded:
+            if self._m is None:
+                self._m = np.zeros((sm.ncells, self.n_rows))
+            m = self._m[:, rows]
+        tau = tau_all[:, rows]
+        pose, T = np.full((3, n), np.nan), np.full((nseg, n), np.nan)
         # a guess solved for a tendon displacement far from this one (a probe of a wide play or a
-        # drift) would not converge in fk_warm's steps: those rows are solved cold at once
+        # drift) would not converge in a few steps: those rows are started cold at once
         near = np.all(np.abs(q_all[:, rows] - q_m) <= WARM_MAX_STEP_M, axis=0)  # False where no guess
-        if near.all():
-            pose, T, tau, _, res = (np.asarray(a) for a in sm.mapped("warm", n)(q_m, s, P, guess))
-            bad = np.any(~np.isfinite(res) | (np.abs(res) > WARM_TOLERANCE_M), axis=0)
-        else:
-            bad = ~near
-            pose, T, tau = np.empty((3, n)), np.empty((nseg, n)), np.empty((nseg, n))
-            if near.any():
-                w = np.flatnonzero(near)
-                pw, Tw, tw, _, rw = (np.asarray(a) for a in sm.mapped("warm", w.size)(q_m[:, w], s[:, w], P, guess[:, w]))
-                pose[:, w], T[:, w], tau[:, w] = pw, Tw, tw
-                bad[w] = np.any(~np.isfinite(rw) | (np.abs(rw) > WARM_TOLERANCE_M), axis=0)
-        if bad.any():
-            idx = np.flatnonzero(bad)
-            pc, Tc, tc, _, _ = sm.mapped("cold", idx.size)(q_m[:, idx], s[:, idx], P)
-            pose[:, idx], T[:, idx], tau[:, idx] = np.asarray(pc), np.asarray(Tc), np.asarray(tc)
+        if not loaded and self._tau_dq is not None:
+            pred = np.flatnonzero(near & self._tangent_ok[rows])  # the first-order prediction from the last solution
+            if pred.size:
+                r = rows[pred]
+                dq = q_m[:, pred] - q_all[:, r]
+                dp = P - self._tau_p[:, r]
+                tau[:, pred] += np.einsum("ijn,jn->in", self._tau_dq[:, :, r], dq) + np.einsum(
+                    "ijn,jn->in", self._tau_dp[:, :, r], dp)
+            self._tangent_ok[rows] = False  # the solutions of these rows are new
+        left = self._iterate(sm, np.flatnonzero(near), q_m, s, P, tau, m, pose, T,
+                             LOAD_ITERATIONS if loaded else WARM_ITERATIONS)
+        cold = np.union1d(np.flatnonzero(~near), left)
+        if cold.size:
+            if loaded:
+                unloaded = self.mechanics(False)
+                p0 = np.array([values[nm] for nm in unloaded.layout.names])
+                tau[:, cold] = self._solve(unloaded, False, rows[cold], q_m[:, cold], s[:, cold], p0, values)[2]
+                m[:, cold] = 0.0
+                limit = LOAD_ITERATIONS
+            else:
+                tau[:, cold] = np.asarray(sm.mapped("start", cold.size)(q_m[:, cold], s[:, cold], P))
+                limit = COLD_ITERATIONS
+            left = self._iterate(sm, cold, q_m, s, P, tau, m, pose, T, limit)
+            if left.size:  # the project's full model, as it is (its own fixed steps)
+                pc, Tc, tc, _, _ = sm.mapped("fk", left.size)(q_m[:, left], s[:, left], P)
+                pose[:, left], T[:, left], tau[:, left] = np.asarray(pc), np.asarray(Tc), np.asarray(tc)
+                if loaded:
+                    m[:, left] = 0.0  # not known: the next solve of these rows starts the load from 0
         tau_all[:, rows] = tau
         q_all[:, rows] = q_m
+        if loaded:
+            self._m[:, rows] = m
         return pose, T, tau
 
     def _state(self, values: dict[str, float], rows: np.ndarray, loaded: bool):
@@ -277,28 +391,38 @@ class Evaluator:
         self.evaluations += 1
         sm = self.mechanics(loaded)
         q_t, dirs = self.tendon_mm(values, with_dirs=True)
-        p = np.array([values[n] for n in sm.model.layout.names])
+        p = np.array([values[n] for n in sm.layout.names])
         q_m = q_t[rows].T / MM_PER_M
         s = dirs[rows].T.astype(float)
-        pose_si, T, tau = self._solve(sm, loaded, rows, q_m, s, p)
+        pose_si, T, tau = self._solve(sm, loaded, rows, q_m, s, p, values)
         base = pose_si.T * _POSE_SCALE
         cam = self.camera(values)
         pose = np.column_stack(camera_from_base(base[:, 0], base[:, 1], base[:, 2], *cam))
-        state = dict(values=dict(values), sm=sm, q_t=q_t, dirs=dirs, p=p, s=s, tau=tau, base=base, cam=cam, pose=pose, T=T.T)
+        m = self._m[:, rows].copy() if loaded else None
+        state = dict(values=dict(values), sm=sm, rows=rows, q_t=q_t, dirs=dirs, p=p, s=s, tau=tau, m=m, q_m=q_m, base=base, cam=cam,
+                     pose=pose, T=T.T)
         self._last = (key, state)
         return state
 
-    def _chain_jacobians(self, st: dict, n: int, tangent: ZeroLoadTangent | None = None):
+    def _chain_jacobians(self, st: dict, n: int, tangent: bool = False):
         """d pose / d q (n, 3, nseg; mm or deg per mm), d pose / d p (n, 3, npar), and the same of the tension
-        (``tangent``: at a zero tip load, in the tip-load model's parameters)."""
-        if tangent is None:
-            sm: SuperModel = st["sm"]
-            names, f = sm.model.layout.names, sm.mapped("jac", n)
-        else:
-            names, f = tangent.layout.names, tangent.mapped(n)
+        (``tangent``: at a zero tip load, in the tip-load model's parameters: its Jacobian at m = 0)."""
+        sm: SuperModel = self.mechanics(True) if tangent else st["sm"]
+        names = sm.layout.names
         nseg, npar = self.nseg, len(names)
-        p = np.array([st["values"][nm] for nm in names])
-        Jq, Jp, JTq, JTp = (np.asarray(a) for a in f(st["tau"], st["s"], p.reshape(-1, 1)))
+        p = np.array([st["values"][nm] for nm in names]).reshape(-1, 1)
+        args = [st["tau"], st["s"], p]
+        if sm.loaded and not tangent:
+            args += [st["m"], st["q_m"]]
+        out = [np.asarray(a) for a in sm.mapped("tangent" if tangent else "jac", n)(*args)]
+        Jq, Jp, JTq, JTp = out[:4]
+        if len(out) > 4:  # the tangent of tau at this solution: the next solve's first-order prediction
+            rows = st["rows"]
+            self._tau_dq[:, :, rows] = out[4].reshape(nseg, n, nseg).transpose(0, 2, 1)
+            self._tau_dp[:, :, rows] = out[5].reshape(nseg, n, npar).transpose(0, 2, 1)
+            self._tau_p[:, rows] = p
+            self._tau[False][:, rows], self._tau_q[False][:, rows] = st["tau"], st["q_m"]  # the solution it holds at
+            self._tangent_ok[rows] = True
         # a mapped Function puts the per-row matrices side by side: (r, c*n) -> (n, r, c)
         Jq = Jq.reshape(3, n, nseg).transpose(1, 0, 2) * _POSE_SCALE[None, :, None] / MM_PER_M
         Jp = Jp.reshape(3, n, npar).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
@@ -338,13 +462,8 @@ class Evaluator:
             return Prediction(rows, st["pose"], st["T"], q_t[rows], st["dirs"][rows])
         self.jacobian_evaluations += 1
         n, k, nseg = rows.size, len(jac_names), self.nseg
-        if tangent:
-            tg = zero_load_tangent(self.super_description(True), self.variant)
-            layout = tg.layout
-            Jq, Jp, JTq, JTp = self._chain_jacobians(st, n, tg)
-        else:
-            layout = st["sm"].model.layout
-            Jq, Jp, JTq, JTp = self._chain_jacobians(st, n)
+        layout = self.mechanics(True).layout if tangent else st["sm"].layout
+        Jq, Jp, JTq, JTp = self._chain_jacobians(st, n, tangent)
         Jbase, JT, Jcam = np.zeros((n, 3, k)), np.zeros((n, nseg, k)), np.zeros((n, 3, k))
         cam_of = lambda b, c: np.column_stack(camera_from_base(b[:, 0], b[:, 1], b[:, 2], *c))  # noqa: E731
         for i, name in enumerate(jac_names):
