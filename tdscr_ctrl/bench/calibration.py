@@ -7,7 +7,7 @@ not the report's plots). The first calibration in a process also builds the mode
 CasADi Functions (the super models, cached for later calibrations); it is reported as
 "cold", the following ones as "warm" (median of ``WARM_REPEATS``). Each time is given as wall time
 and as the process's CPU time (with the load average: other work on the machine inflates the
-wall time, not the CPU time). Accuracy rows: held-out errors before/after and
+wall time, not the CPU time: the budgets are for the CPU time). Accuracy rows: held-out errors before/after and
 whether the plant's effects (and only those) were found. Budget (issue 12): under 30 s.
 
 A long stream (full runs only): the frames of the same excitation with the camera at
@@ -63,7 +63,7 @@ def _stream_rows(desc) -> list[Row]:
         timing_row("calibration", f"calibrate a {len(data)}-row stream (frames at {STREAM_CAMERA_HZ:g} Hz), default plant",
                    np.array([dt]), "s", note=f"budget {STREAM_BUDGET_S:.0f} s; {note}"),
         timing_row("calibration", f"calibrate a {len(data)}-row stream: CPU time (user + sys of this process)",
-                   np.array([cpu]), "s", note=_load_note()),
+                   np.array([cpu]), "s", note=f"budget {STREAM_BUDGET_S:.0f} s; {_load_note()}"),
         Row("calibration", "stream: effects found == the plant's", float(found == truth), "bool",
             note=", ".join(sorted(f"{n}{'_' + str(s) if s else ''}" for n, s in found)) or "none"),
         Row("calibration", "stream: held-out position MAE before -> after", res.after.pos_mae_mm, "mm",
@@ -106,12 +106,12 @@ def run(quick: bool) -> list[Row]:
                                note=f"budget {BUDGET_S:.0f} s; {len(res.search.rounds)} search rounds,"
                                     f" {res.data_info['evaluations']} evaluations"))
         rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant ({label}): CPU time",
-                               np.array(cpus[:1]), "s", note=_load_note()))
+                               np.array(cpus[:1]), "s", note=f"budget {BUDGET_S:.0f} s; {_load_note()}"))
         if len(times) > 1:
             rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant (warm)", np.array(times[1:]), "s",
                                    note=f"budget {BUDGET_S:.0f} s; median of {len(times) - 1}"))
             rows.append(timing_row("calibration", f"calibrate {N_POSES} poses, {name} plant (warm): CPU time",
-                                   np.array(cpus[1:]), "s", note=_load_note()))
+                                   np.array(cpus[1:]), "s", note=f"budget {BUDGET_S:.0f} s; {_load_note()}"))
         rows.append(Row("calibration", f"{name}: effects found == the plant's", float(found == truth), "bool",
                         note=", ".join(sorted(f"{n}{'_' + str(s) if s else ''}" for n, s in found)) or "none"))
         rows.append(Row("calibration", f"{name}: held-out position MAE before -> after", res.after.pos_mae_mm, "mm",
