@@ -206,6 +206,8 @@ class Linearizer:
         )
 
         self._eval = compile_function(self.at_tau, purpose="the MPC linearisation", enabled=compile)
+        self._outputs = self._eval.outputs("pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total",
+                                           "dtotal_dtau")  # by name, resolved to positions once
         self._tau: np.ndarray | None = None
         self._s: np.ndarray | None = None
         self.full_calls = 0
@@ -230,9 +232,7 @@ class Linearizer:
         return self._eval
 
     def _at(self, tau, s, p) -> list[np.ndarray]:
-        o = self._eval.named(tau, s, p)
-        pose, q, Jp, Jq, T, dT, total, dtot = (o[k] for k in ("pose", "q", "dpose_dtau", "dq_dtau", "tension",
-                                                               "dT_dtau", "total", "dtotal_dtau"))
+        pose, q, Jp, Jq, T, dT, total, dtot = self._outputs(tau, s, p)
         f = lambda a, r, c: a.reshape((r, c), order="F").copy()  # noqa: E731  (buffers are reused)
         return [pose.copy(), q.copy(), f(Jp, 3, 2), f(Jq, 2, 2), T.copy(), f(dT, 2, 2), total.copy(), f(dtot, 2, 2)]
 

@@ -59,3 +59,20 @@ def test_the_compiled_mpc_linearisation_equals_the_vm(compiling, paper_model):
         args = [rng.uniform(-0.5, 0.5, size=2), np.array([1.0, -1.0]), paper_model.p_nominal]  # tau (rad), s, p
         for name, a, b in zip(f.name_out(), c(*args), f.call([ca.DM(v) for v in args])):
             np.testing.assert_allclose(a, np.asarray(b).ravel(order="F"), rtol=1e-10, atol=1e-12, err_msg=name)
+
+
+@pytest.mark.parametrize("compile_", [True, False])
+def test_outputs_by_name_are_the_positional_outputs(compiling, compile_):
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 2)
+    f = ca.Function("probe_named", [x, p], [ca.sin(x) * p[0], ca.sumsqr(x), x * p[1]], ["x", "p"], ["y", "n", "z"])
+    c = compiled.compile_function(f, purpose="a test function", enabled=compile_)
+    xv, pv = np.array([0.3, -1.2, 2.0]), np.array([0.7, -0.4])
+    y, n, z = (o.copy() for o in c(xv, pv))
+    z2, y2 = c.outputs("z", "y")(xv, pv)  # asked order, not the Function's
+    np.testing.assert_array_equal(z2, z)
+    np.testing.assert_array_equal(y2, y)
+    (n2,) = c.outputs("n")(xv, pv)
+    np.testing.assert_array_equal(n2, n)
+    assert set(c.named(xv, pv)) == {"y", "n", "z"}
+    with pytest.raises(KeyError, match="no output w; its outputs: y, n, z"):
+        c.outputs("y", "w")

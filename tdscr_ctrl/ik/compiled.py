@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from operator import itemgetter
 from pathlib import Path
 
 import casadi as ca
@@ -71,6 +72,7 @@ class CompiledFunction:
         self.name = f.name()
         self.n_in, self.n_out = f.n_in(), f.n_out()
         self.in_sizes = [f.nnz_in(i) for i in range(self.n_in)]
+        self.out_names = tuple(f.name_out())  #: read once: ``Function.name_out()`` costs microseconds a call
         self.out_sizes = [f.nnz_out(i) for i in range(self.n_out)]
         for i in range(self.n_in):
             if not f.sparsity_in(i).is_dense():
@@ -117,7 +119,19 @@ class CompiledFunction:
 
     def named(self, *inputs) -> dict[str, np.ndarray]:
         """As a call, the outputs by the Function's output names (buffers reused: copy what you keep)."""
-        return dict(zip(self.function.name_out(), self(*inputs)))
+        return dict(zip(self.out_names, self(*inputs)))
+
+    def outputs(self, *names: str):
+        """A call returning the outputs ``names``, in that order, as a tuple: the names are resolved
+        to positions here, once, so that each call costs what a positional call costs."""
+        missing = [n for n in names if n not in self.out_names]
+        if missing or not names:
+            raise KeyError(f"{self.name} has no output {', '.join(missing) or '(none asked)'}; "
+                           f"its outputs: {', '.join(self.out_names)}")
+        pick = itemgetter(*(self.out_names.index(n) for n in names))
+        if len(names) == 1:
+            return lambda *inputs: (pick(self(*inputs)),)
+        return lambda *inputs: pick(self(*inputs))
 
     def __call__(self, *inputs) -> tuple[np.ndarray, ...]:
         if self.backend == "c":

@@ -173,6 +173,8 @@ class ExactLinearisation:
     def __init__(self, model: CatheterModel):
         self.model = model
         self.lin = Linearizer(model)  # its at_tau Function, compiled once (cached C)
+        self._at = self.lin.evaluate.outputs(  # one C call, the outputs by name (resolved once)
+            "pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau")
         self._tau: np.ndarray | None = None  # (K, 2) the last call's angles, the next call's warm start
         self.full_solves = 0
 
@@ -185,7 +187,6 @@ class ExactLinearisation:
         return ex
 
     def _solve_tau(self, q_m: np.ndarray, s: np.ndarray, p, tau0) -> tuple[np.ndarray, tuple]:
-        ev = self.lin.evaluate  # the Linearizer's compiled Function: one C call
         tau = None if tau0 is None or not np.all(np.isfinite(tau0)) else np.array(tau0, dtype=float)
         for attempt in range(2):
             if tau is None:
@@ -197,16 +198,15 @@ class ExactLinearisation:
                     raise SolverError(f"trajectory optimisation: the model cannot place q = {q_m * MM_PER_M} mm",
                                       problem=(q_m, s), answer=np.asarray(res))
             for _ in range(EXACT_NEWTON_ITERS):
-                out = ev.named(tau, s, p)
-                q, Jq = out["q"], out["dq_dtau"]  # column-major 2x2
+                out = self._at(tau, s, p)  # (buffers reused by the next call)
+                _, q, _, Jq, *_ = out  # q, dq_dtau (column-major 2x2)
                 dq0, dq1 = q_m[0] - q[0], q_m[1] - q[1]
                 det = Jq[0] * Jq[3] - Jq[2] * Jq[1]
                 if not (math.isfinite(det) and det != 0.0):
                     break
                 d0, d1 = (Jq[3] * dq0 - Jq[2] * dq1) / det, (Jq[0] * dq1 - Jq[1] * dq0) / det
                 if max(abs(d0), abs(d1)) <= EXACT_TAU_TOL_RAD:  # converged: the values at tau + d to first
-                    pose, q, Jp, Jq_, T, dT, tot, dtot = (np.array(out[k], dtype=float) for k in (  # order (O(d^2))
-                        "pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau"))
+                    pose, q, Jp, Jq_, T, dT, tot, dtot = (np.array(o, dtype=float) for o in out)  # order (O(d^2))
                     d = np.array([d0, d1])
                     pose += Jp.reshape((3, 2), order="F") @ d
                     T += dT.reshape((2, 2), order="F") @ d
