@@ -13,7 +13,7 @@ from pathlib import Path
 from ..calibration import CalibrationSettings, calibrate, read_data, write_model, write_report
 from ..description import load_description
 from ..outputs import staged_dir
-from ..sensor_spec import load_sensor_spec
+from ..rig.config import load_sensors
 from . import _options
 from ._options import add_model, add_out_dir, add_quiet, add_variant
 from ._progress import Progress
@@ -36,7 +36,8 @@ def add_arguments(p) -> None:
                    help="how the rows were sampled (default: detect; matters only for drift, see docs/calibration.md)")
     p.add_argument("--no-tension", action="store_true", help="ignore T1_N, T2_N columns even if present")
     p.add_argument("--sensors", metavar="FILE", default=None,
-                   help="sensor, plant or rig file whose [camera] table gives the camera noise (the noise floor)")
+                   help="sensor, plant or rig file whose camera table gives the camera noise (the noise floor): [camera] "
+                        "of a sensor or plant file; a rig's [sensors.camera], else its simulated plant's")
     add_quiet(p)
 
 
@@ -51,8 +52,7 @@ def run(args) -> int:
 
     sensors = None
     if args.sensors:
-
-        sensors = load_sensor_spec(args.sensors)
+        sensors = load_sensors(args.sensors)
     settings = CalibrationSettings(variant=args.variant, use_tension=not args.no_tension,
                                    sampling=None if args.rows == "auto" else args.rows,
                                    sensors=sensors, sensors_source=str(args.sensors or ""))

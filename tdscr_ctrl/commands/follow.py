@@ -16,11 +16,10 @@ from ..model import build_model
 from ..plant.config import load_plant_config
 from ..recording.plot import plot_run
 from ..recording.read import read_run
-from ..rig.config import load_rig
+from ..rig.config import load_rig, load_sensors
 from ..rig.faults import exit_code
 from ..rig.plugin import load_factory
 from ..scoring import task_scorer
-from ..sensor_spec import load_sensor_spec
 from ..stopping import exit_code_for
 from ..tasks import load_task
 from ..trajopt import plan_task, read_trajectory
@@ -47,8 +46,8 @@ def add_arguments(p) -> None:
     add_model(p, help_="the controller's catheter description")
     p.add_argument("--sensors", metavar="FILE.toml",
                    help="what the filter and the supervisor believe about the sensors: the [encoders] / [camera] "
-                        "tables of a sensor or plant file (default: the plant's own, or the rig's); the plant draws "
-                        "its data from its own tables either way")
+                        "tables of a sensor or plant file, or a rig file's (default: the plant's own, or the rig's); "
+                        "the plant draws its data from its own tables either way")
     add_ins_stroke(p)
     add_variant(p, what="the controller's model")
     p.add_argument("--trajectory", metavar="FILE.csv", help="a trajectory written by 'tdscr plan' (default: plan now)")
@@ -88,8 +87,7 @@ def run(args) -> int:
     check_plant_or_rig(args)  # every input file is checked before the planning's seconds are spent
     believed = None
     if args.sensors:
-
-        believed = load_sensor_spec(args.sensors)
+        believed = load_sensors(args.sensors)
     t0 = time.perf_counter()
     model = build_model(desc, args.variant)
     say(f"tdscr follow {args.task}: task {task.name!r} ({type(task).__name__}); controller model {desc.name} "

@@ -44,7 +44,7 @@ from ..actuator import SafetySettings
 from ..description import read_toml
 from ..errors import DescriptionError
 from ..schema import Range
-from ..sensor_spec import SensorSpec, parse_sensor_spec
+from ..sensor_spec import SensorSpec, load_sensor_spec, parse_sensor_spec
 
 _TOP = {"name", "description", "driver", "realtime", "settings", "sensors", "safety", "deadline"}
 _DRIVER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
@@ -145,3 +145,28 @@ def parse_rig(data: Mapping[str, Any], path: str = "<rig>") -> RigConfig:
 def load_rig(path: str | Path) -> RigConfig:
     """Read and check ``rigs/<name>.toml``."""
     return parse_rig(read_toml(path, "rig file"), str(path))
+
+
+def rig_sensors(cfg: RigConfig) -> SensorSpec:
+    """The sensors a rig file describes without opening its driver: its ``[sensors.encoders]`` /
+    ``[sensors.camera]``, else the tables of its simulated plant's file (``settings.plant``, relative
+    to the rig file). A driver that describes its sensors only when it connects (a device) needs them
+    in the rig file for this."""
+    if cfg.sensors is not None:
+        return cfg.sensors
+    plant = cfg.settings.get("plant")
+    if isinstance(plant, str):
+        p = Path(plant)
+        return load_sensor_spec(p if p.is_absolute() else cfg.base_dir / p)
+    raise DescriptionError(cfg.path, "sensors", "missing: the rig's driver describes its sensors only when it "
+                                                "connects; give [sensors.encoders] and [sensors.camera], or a "
+                                                "sensor or plant file")
+
+
+def load_sensors(path: str | Path) -> SensorSpec:
+    """The sensors of a sensor or plant file (its ``[encoders]`` / ``[camera]`` tables) or of a rig
+    file (one with a ``driver``: :func:`rig_sensors`)."""
+    data = read_toml(path)
+    if isinstance(data, Mapping) and "driver" in data:
+        return rig_sensors(parse_rig(data, str(path)))
+    return load_sensor_spec(path)
