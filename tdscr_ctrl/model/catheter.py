@@ -363,15 +363,15 @@ class CatheterModel:
         self._check(q, d)
         pp = self.p_nominal if p is None else np.asarray(p, dtype=float)
         N = q.shape[0]
-        pose, T, _, total, res = self.fk_batch(N)(mm_to_m(q).T, d.T, pp.reshape(-1, 1) if pp.ndim == 1 else pp.T)
-        pose = np.asarray(pose)
+        o = self.fk_batch(N)(q=mm_to_m(q).T, s=d.T, p=pp.reshape(-1, 1) if pp.ndim == 1 else pp.T)
+        pose = np.asarray(o["pose"])
         out = {
             "x_mm": m_to_mm(pose[0]),
             "y_mm": m_to_mm(pose[1]),
             "phi_deg": rad_to_deg(pose[2]),
-            "T_N": np.asarray(T).T,
-            "total_angle_deg": rad_to_deg(np.asarray(total)).T,
-            "q_residual_mm": m_to_mm(np.asarray(res)).T,
+            "T_N": np.asarray(o["tension"]).T,
+            "total_angle_deg": rad_to_deg(np.asarray(o["total_angle"])).T,
+            "q_residual_mm": m_to_mm(np.asarray(o["q_residual"])).T,
         }
         if single:
             out = {key: v[0] for key, v in out.items()}
@@ -390,8 +390,8 @@ class CatheterModel:
         if not np.all(np.isfinite(T)):
             raise InputError(f"tensions must be finite, got {T}")
         pp = self.p_nominal if p is None else np.asarray(p, dtype=float)
-        pose, q, _ = self.fk_tension(T, np.asarray(dirs, float), pp)
-        pose = np.asarray(pose).ravel()
+        o = self.fk_tension(T=T, s=np.asarray(dirs, float), p=pp)
+        pose, q = np.asarray(o["pose"]).ravel(), o["q"]
         return {
             "x_mm": float(m_to_mm(pose[0])),
             "y_mm": float(m_to_mm(pose[1])),
