@@ -9,6 +9,7 @@ made elsewhere: rig/writer.py).
 
 from __future__ import annotations
 
+import importlib
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -26,9 +27,13 @@ from .writer_process import ProcessRecorder, fork_available
 #: the interpreter's thread switch interval during a real-time run (default 5 ms): a writer
 #: or receiver thread holding the GIL delays the control thread by at most about this much
 SWITCH_INTERVAL_S = 2e-4
-#: the writer process's niceness when the loop runs under real-time scheduling: it gets most of what the loop
-#: and the device leave of the machine (without it, on a loaded machine, it fell behind and dropped steps)
-WRITER_NICE = -10
+#: the writer process's SCHED_FIFO priority when the loop runs under real-time scheduling: after the loop and
+#: the device, before the machine's other processes (at normal priority, or niceness -10, on a loaded machine
+#: it fell behind and dropped steps)
+WRITER_PRIORITY = 1
+#: modules that the loop's steps import on first use (estimation/kalman.py: filterpy and scipy.stats, ~1 s at
+#: the first camera update), loaded before a real-time loop starts: an import inside a step misses deadlines
+PRELOAD = ("filterpy.kalman",)
 
 
 @dataclass(eq=False)
@@ -79,7 +84,7 @@ class RigSession:
         if self.config.realtime and fork_available():
             # with real-time scheduling the writer is ahead of the machine's other processes too (below the loop's)
             return ProcessRecorder(task_name, logs_dir, max_backlog_steps=self.config.deadline.record_queue_steps,
-                                   nice=WRITER_NICE if self.config.deadline.realtime_priority else 0)
+                                   realtime_priority=WRITER_PRIORITY if self.config.deadline.realtime_priority else 0)
 
         return RunRecorder(task_name, logs_dir)
 
@@ -95,6 +100,8 @@ class RigSession:
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
+                for name in PRELOAD:
+                    importlib.import_module(name)
                 gate = IdleGate()  # the writer and the driver's receiver work while the loop sleeps (idle.py)
                 gate.enabled = True
                 self.backend.gate = gate

@@ -13,9 +13,10 @@ a batch; every ``batch_steps`` steps the batch is pickled and written to a pipe 
 blocks (``O_NONBLOCK``; what the pipe cannot take yet waits in a bounded backlog, written
 at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dropped and
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
-step numbers). The writer runs at normal scheduling (``nice``: its niceness; the session
-gives it -10 when the control process runs under real-time scheduling, rig/priority.py):
-the loop and the device come first, the writer before the machine's other processes.
+step numbers). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
+gives it 1 when the control process runs under real-time scheduling, rig/priority.py:
+the loop and the device come first, the writer before the machine's other processes; at
+normal priority, on a loaded machine, it fell behind and dropped steps); 0: normal.
 
 Crash safety: the writer sees the end of the pipe when the control process ends in any
 way (a SIGKILL included) and then writes what it has and closes the file
@@ -46,6 +47,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..recording.sink import RunRecorder
+from .priority import raise_priority
 
 _LEN = struct.Struct("<Q")  # frame header: the pickled message's length (bytes)
 #: the pipe's buffer is raised to this (Linux F_SETPIPE_SZ; the default is 64 KiB), a few seconds of steps
@@ -74,11 +76,11 @@ class ProcessRecorder:
     __exit__ = RunRecorder.__exit__  # the same statuses as the recorder it stands in for
 
     def __init__(self, task_name: str, logs_dir="logs", *, batch_steps: int = 8, max_backlog_steps: int = 4096,
-                 nice: int = 0):
+                 realtime_priority: int = 0):
         self.task_name, self.logs_dir = str(task_name), logs_dir
         self.batch_steps = max(1, int(batch_steps))
         self.max_backlog_steps = max(1, int(max_backlog_steps))
-        self.nice = int(nice)
+        self.realtime_priority = int(realtime_priority)
         self.dropped = 0  # steps the backlog could not take
         self.sent = 0  # steps handed to the pipe
         self.written = 0  # steps the writer wrote (known once closed)
@@ -116,7 +118,7 @@ class ProcessRecorder:
             pass
         self._proc = ctx.Process(target=_writer_main, name="tdscr-recording-writer",
                                  args=(r, w, res_w, self.task_name, self.logs_dir, self._calls, sample, score,
-                                       self.nice))
+                                       self.realtime_priority))
         self._proc.start()
         os.close(r)
         res_w.close()
@@ -335,21 +337,53 @@ def _build(steps: list, sample, score, many) -> list:
     return [p.build(sample, score) for p in steps]
 
 
-def _read_exact(f, n: int) -> bytes | None:
-    data = f.read(n)
-    return data if data is not None and len(data) == n else None
+#: the writer builds at most this many steps at once (it takes what the pipe holds: the further behind, the
+#: larger its batches, the cheaper each step)
+MAX_BUILD_STEPS = 256
 
 
-def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, score, nice: int) -> None:
+def _messages(fd: int):
+    """The messages of the pipe, in order; consecutive "steps" messages that are already in the pipe come
+    joined into one (up to MAX_BUILD_STEPS); None once the pipe ended (a cut-off frame is lost)."""
+    buf, steps = bytearray(), []
+    while True:
+        frames, n = [], 0
+        while len(buf) - n >= _LEN.size and len(buf) - n - _LEN.size >= _LEN.unpack_from(buf, n)[0]:
+            size = _LEN.unpack_from(buf, n)[0]
+            frames.append(bytes(buf[n + _LEN.size:n + _LEN.size + size]))
+            n += _LEN.size + size
+        del buf[:n]
+        for body in frames:
+            msg = pickle.loads(body)
+            if msg[0] == "steps":
+                steps += msg[1]
+                if len(steps) >= MAX_BUILD_STEPS:
+                    yield ("steps", steps)
+                    steps = []
+                continue
+            if steps:
+                yield ("steps", steps)
+                steps = []
+            yield msg
+        if steps and not select.select([fd], [], [], 0)[0]:  # nothing more waiting: build what came
+            yield ("steps", steps)
+            steps = []
+        data = os.read(fd, PIPE_BYTES)
+        if not data:
+            if steps:
+                yield ("steps", steps)
+            yield None
+            return
+        buf += data
+
+
+def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, score, priority: int) -> None:
     """The writer process: open the recording, replay the static calls, write every step until told to close
     (or until the pipe ends: the control process is gone)."""
     os.close(w)  # (the parent's end: else the pipe never ends)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the process group's signals are the control process's
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        os.nice(nice)
-    except OSError:
-        pass
+    raise_priority(priority)  # (refused: normal priority; the threads rerun starts inherit it)
     written = 0
     many = _batch_scorer(score)
     try:
@@ -361,26 +395,19 @@ def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, sco
     try:
         for name, args, kwargs in calls:
             getattr(rec, name)(*args, **kwargs)
-        with os.fdopen(r, "rb", buffering=1 << 16) as f:
-            while True:
-                head = _read_exact(f, _LEN.size)
-                if head is None:
-                    rec.close("interrupted: the control process ended without closing the recording")
-                    break
-                body = _read_exact(f, _LEN.unpack(head)[0])
-                if body is None:
-                    rec.close("interrupted: the control process ended in the middle of a batch")
-                    break
-                msg = pickle.loads(body)
-                if msg[0] == "steps":
-                    for r in _build(msg[1], sample, score, many):
-                        rec.log_step(r)
-                        written += 1
-                elif msg[0] == "call":
-                    getattr(rec, msg[1])(*msg[2], **msg[3])
-                else:  # ("close", status)
-                    rec.close(msg[1])
-                    break
+        for msg in _messages(r):
+            if msg is None:  # the pipe ended: the control process is gone
+                rec.close("interrupted: the control process ended without closing the recording")
+                break
+            if msg[0] == "steps":
+                for x in _build(msg[1], sample, score, many):
+                    rec.log_step(x)
+                    written += 1
+            elif msg[0] == "call":
+                getattr(rec, msg[1])(*msg[2], **msg[3])
+            else:  # ("close", status)
+                rec.close(msg[1])
+                break
     except BaseException as exc:
         try:
             rec.close(f"error: recording writer: {type(exc).__name__}: {exc}")
