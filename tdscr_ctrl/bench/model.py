@@ -4,6 +4,8 @@ Everything is measured in this run, interleaved (each round runs every solver ov
 grid, so machine load hits all of them alike):
 
 - FK: ``model.fk`` single call per pose, and ``model.fk_batch(20)`` per pose.
+- A compiled Function (the MPC's ``lin_at_tau``) called with its outputs by position, by
+  ``CompiledFunction.outputs(*names)`` (names resolved once) and by ``named()``.
 - IK per pose over the reachable poses of planners/pose_grid.toml: cold (from the
   solver's own initial guess) and warm (from the previous grid pose's solution), for
   ``paper`` (the baseline), ``fast`` at its default tolerance and at the paper's
@@ -23,6 +25,7 @@ import numpy as np
 from ..description import load_description
 from ..ik import FastSettings, PaperIK, solver_for
 from ..model import build_model
+from ..mpc import Linearizer
 from ..tasks import load_task
 from . import Row, time_calls, timing_row
 
@@ -68,6 +71,24 @@ def run(quick: bool = False) -> list[Row]:
     fb = model.fk_batch(len(q))
     t = time_calls(lambda: fb(q.T, d.T, p), repeat=5 if quick else 50) / len(q)
     rows.append(timing_row(SECTION, f"fk batched (fk_batch({len(q)})), per pose", t, "ms"))
+
+    # --- a compiled Function's outputs: by position, by outputs(names), by named() ----------------
+    ev = Linearizer(model).evaluate  # the MPC's lin_at_tau (compiled C where a compiler is)
+    tau0 = np.array([0.3, 0.2])
+    by_name = ev.outputs(*ev.out_names)
+    calls = {"outputs by position": lambda: ev(tau0, d[0], p),
+             "outputs(*names)": lambda: by_name(tau0, d[0], p),
+             "named() and a lookup per output":
+                 lambda: [o[n] for o in (ev.named(tau0, d[0], p),) for n in ev.out_names]}
+    per_call = {c: [] for c in calls}
+    for _ in range(rounds):  # interleaved
+        for c, fn in calls.items():
+            per_call[c].append(time_calls(fn, repeat=50))
+    base = float(np.median(np.concatenate(per_call["outputs by position"])))
+    for c, ts in per_call.items():
+        t = np.concatenate(ts)
+        rows.append(timing_row(SECTION, f"a compiled Function (the MPC's lin_at_tau, {ev.backend}), {c}", t, "us",
+                               note=f"{(float(np.median(t)) - base) * 1e6:+.1f} us over positional"))
 
     # --- IK ----------------------------------------------------------------------------------
     cases = [
