@@ -120,6 +120,7 @@ class MPCSettings:
     jump_share: float = 0.5  # share of a planned reversal's tip jump fed forward while the model has not flipped (reversal_jump.py; 0: off)
     play_blind: bool = True  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
     play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
+    play_blind_error_mm: float = 0.15  # ... and only while the estimate is this close to the reference (across a path)
 
     def __post_init__(self) -> None:
         ok = {
@@ -148,6 +149,7 @@ class MPCSettings:
             "reweight_deg": self.reweight_deg >= 0,
             "jump_share": 0.0 <= self.jump_share <= 1.0,
             "play_blind_max_s": self.play_blind_max_s >= 0,
+            "play_blind_error_mm": self.play_blind_error_mm >= 0,
         }
         for name, good in ok.items():
             if not good:
@@ -712,6 +714,7 @@ class MPC:
         self._cache_W: tuple | None = None  # (reference headings, weights)
         self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
         self._play_steps = np.zeros(2, dtype=int)  # control steps each tendon has sat in its play so far
+        self._play_released = np.zeros(2, dtype=bool)  # used as seen again for the rest of this stay (the error grew)
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
         self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0}
@@ -755,7 +758,7 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
-            blind = self.blind_tendons(in_play)
+            blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
             pinned = None
             if blind.any():
                 lin = self._in_play(lin, blind)
@@ -804,17 +807,33 @@ class MPC:
         except Exception as exc:  # never let the hot loop die: anything unforeseen is a hold
             return self._hold(u_prev, f"unexpected {type(exc).__name__}: {exc}", t0)
 
-    def blind_tendons(self, in_play) -> np.ndarray:
+    def blind_tendons(self, in_play, error_mm: float = 0.0) -> np.ndarray:
         """(2,) bool: the tendons the prediction treats as sitting in their drive's play this step
         (``play_blind``): those the estimator holds there (``in_play``), each for at most
         ``play_blind_max_s`` per stay (a bound: a play the filter never sees crossed cannot
-        keep a tendon out of the feedback for longer)."""
+        keep a tendon out of the feedback for longer), and only until the tracking error
+        ``error_mm`` (:meth:`tracking_error_mm`) exceeds ``play_blind_error_mm``: the tip moving
+        off while a drive is taken to sit in its play says it has none (or has left it before
+        the filter could tell), and that tendon is fed back again for the rest of the stay."""
         if not self.settings.play_blind or in_play is None:
             self._play_steps[:] = 0
+            self._play_released[:] = False
             return np.zeros(2, dtype=bool)
         now = np.asarray(in_play, dtype=bool).reshape(-1)[:2]
         self._play_steps = np.where(now, self._play_steps + 1, 0)
-        return now & (self._play_steps * self.dt_s <= self.settings.play_blind_max_s)
+        blind = now & (self._play_steps * self.dt_s <= self.settings.play_blind_max_s)
+        self._play_released = now & (self._play_released | (blind & (error_mm > self.settings.play_blind_error_mm)))
+        return blind & ~self._play_released
+
+    def tracking_error_mm(self, y_est, ref_y0) -> float:
+        """The estimate's distance from the reference (mm): across the reference heading's
+        direction when following a path (``weight_tangential``: an error along it is progress),
+        else in the plane."""
+        e = np.asarray(y_est, dtype=float)[:2] - np.asarray(ref_y0, dtype=float)[:2]
+        if self.settings.weight_tangential is None:
+            return float(np.hypot(e[0], e[1]))
+        a = math.radians(float(ref_y0[2]))
+        return abs(float(e[0] * math.cos(a) - e[1] * math.sin(a)))  # the normal of t = (sin a, cos a)
 
     def play_inputs(self, u_prev, ref_u, ref_dirs) -> np.ndarray:
         """(N, 2) tendon inputs that make the plan's moves from the last command ``u_prev``: what a
@@ -876,6 +895,7 @@ class MPC:
         self.lin.reset()
         self.jump.reset()
         self._play_steps[:] = 0
+        self._play_released[:] = False
         self.relin.reset()
         self.osqp.reset_warm_start()
 

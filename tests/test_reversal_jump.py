@@ -80,7 +80,7 @@ def test_a_tendon_in_its_play_is_not_used_for_feedback(paper_model):
     """The encoders turned tendon 1 but the filter's model still holds it in its play: the MPC's
     prediction gives it no effect on the tip (the estimate does not respond to it there), so it
     follows the plan's input instead of being pushed on; the other tendon still corrects."""
-    settings = MPCSettings(compile=False, keep_directions=False, horizon=N, jump_share=0.0)
+    settings = MPCSettings(compile=False, keep_directions=False, horizon=N, jump_share=0.0, play_blind_error_mm=1.0)
     q, s0 = np.array([1.5, 0.8]), np.array([1.0, 1.0])  # both pulled (tensions well inside their limits)
     r = td.fk(paper_model, q[0], q[1], dirs=s0)
     ins = 100.0
@@ -135,3 +135,20 @@ def test_a_tendon_in_its_play_makes_the_plans_moves_from_where_it_is(paper_model
     for _ in range(int(settings.play_blind_max_s / mpc.dt_s) + 1):
         blind = mpc.blind_tendons(in_play)
     assert not blind.any()  # past the bound: the tendon is used as seen again
+
+
+def test_a_tendon_in_its_play_is_fed_back_again_once_the_tip_moves_off(paper_model):
+    """A drive taken to sit in its play while the tip moves off the reference has no play (or has
+    left it): the tendon is used as seen again, for the rest of that stay, even if the error shrinks."""
+    settings = MPCSettings(compile=False, horizon=N, play_blind=True, play_blind_error_mm=0.15,
+                           weight_tangential=0.05)
+    mpc = MPC(paper_model, settings, control_rate_hz=250.0)
+    in_play = np.array([True, False])
+    ref = np.array([0.0, 100.0, 0.0])  # heading 0: the path runs along z, across is x
+    assert mpc.tracking_error_mm([0.0, 100.4, 0.0], ref) == pytest.approx(0.0)  # along: progress
+    assert mpc.tracking_error_mm([0.1, 100.0, 0.0], ref) == pytest.approx(0.1)
+    assert mpc.blind_tendons(in_play, 0.1).tolist() == [True, False]
+    assert mpc.blind_tendons(in_play, 0.2).tolist() == [False, False]
+    assert mpc.blind_tendons(in_play, 0.0).tolist() == [False, False]  # released for the rest of the stay
+    mpc.blind_tendons(np.array([False, False]), 0.0)  # the stay ends
+    assert mpc.blind_tendons(in_play, 0.0).tolist() == [True, False]
