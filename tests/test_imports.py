@@ -23,7 +23,7 @@ LAZY = {
     "rerun": "recordings only; ~1.2 s",
     "osqp": "the QP solver, imported when an MPC sets up its problem (~0.7 s with qpsolvers)",
     "qpsolvers": "the alternative QP backend, imported when it solves",
-    "filterpy": "the Kalman update; filterpy.kalman loads scipy.stats (~1.3 s), imported when a filter first updates",
+    "filterpy": "the Kalman update; filterpy.kalman loads scipy.stats (~1.3 s), imported when an estimator is built",
 }
 #: (file, function) -> why it imports a module of the package inside a function
 LAZY_OWN = {

@@ -81,6 +81,7 @@ class TipEstimator:
 
     def __init__(self, model: CatheterModel, settings: FilterSettings, p: np.ndarray | None = None,
                  compile: bool = True):
+        kalman.load()  # filterpy (and scipy.stats) now, not inside the first step with a camera frame
         self.model = model
         self.settings = settings
         self.p = model.p_nominal if p is None else np.asarray(p, dtype=float).copy()

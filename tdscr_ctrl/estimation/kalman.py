@@ -144,10 +144,22 @@ def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndar
     return z, y, d2
 
 
+_kf_update = None  #: filterpy.kalman.update once :func:`load` imported it
+
+
+def load():
+    """filterpy's Kalman update, imported on the first call: filterpy.kalman loads scipy.stats (~1.3 s),
+    which only a filter needs. An estimator calls this when it is built, so that no control step pays it."""
+    global _kf_update
+    if _kf_update is None:
+        from filterpy.kalman import update as kf_update
+        _kf_update = kf_update
+    return _kf_update
+
+
 def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The Kalman update with a camera pose ``z`` (filterpy, Joseph form), symmetrised."""
-    from filterpy.kalman import update as kf_update  # loads scipy.stats (~1.3 s): when a filter first updates
-    x, P = kf_update(x, P, z, R, H)
+    x, P = (_kf_update or load())(x, P, z, R, H)
     return x, 0.5 * (P + P.T)
 
 
