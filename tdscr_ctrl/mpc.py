@@ -57,6 +57,7 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
+import osqp
 import scipy.sparse as sp
 
 from .conventions import DEG_PER_RAD, MM_PER_M
@@ -433,8 +434,6 @@ class PersistentOSQP:
     and warm-started with the previous answer shifted by one step."""
 
     def __init__(self, structure: QPStructure, settings: MPCSettings):
-        import osqp
-
         self._osqp = osqp
         self.structure = structure
         self.settings = settings
@@ -506,7 +505,7 @@ class PersistentOSQP:
 
 def solve_with_qpsolvers(qp: QPData, settings: MPCSettings, initvals=None) -> QPAnswer:
     """The same QP through qpsolvers (``G z <= h`` form): a new problem is set up on every call."""
-    import qpsolvers
+    import qpsolvers  # ~0.2 s after scipy: only this alternative backend (and the fallback) uses it
 
     t0 = time.perf_counter()
     P_full = (qp.P + sp.triu(qp.P, k=1).T).tocsc()

@@ -21,8 +21,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "tdscr_ctrl"
 LAZY = {
     "matplotlib": "figures only; pyplot costs ~1 s and the Agg backend is chosen before it",
     "rerun": "recordings only; ~1.2 s",
-    "osqp": "the QP solver, imported when an MPC sets up its problem (~0.7 s with qpsolvers)",
-    "qpsolvers": "the alternative QP backend, imported when it solves",
+    "qpsolvers": "the alternative QP backend (--qp qpsolvers, the MPC's fallback); ~0.2 s after scipy",
     "filterpy": "the Kalman update; filterpy.kalman loads scipy.stats (~1.3 s), imported when an estimator is built",
 }
 #: (file, function) -> why it imports a module of the package inside a function
