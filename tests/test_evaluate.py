@@ -69,3 +69,34 @@ def test_the_kept_drive_sequence_is_drive_to_tendon(setup):
         np.testing.assert_array_equal(q, ref)
         np.testing.assert_array_equal(dirs, directions_from_sequence(ref, deadband_mm=1e-9))
         assert not q.flags.writeable  # shared between evaluations: nobody may change it
+
+
+@pytest.mark.slow  # builds the tip-load iteration's Jacobian (~7 s) and the full tip-load model (~8 s)
+def test_tip_load_poses_and_jacobian_are_the_fixed_points(setup):
+    """With a tip load the warm-started iteration gives the full model's poses (its 8 load passes
+    converge at 1 mN), and its Jacobian is central differences of the converged poses, also at 5 mN
+    where the load fixed point contracts slowly."""
+    from tdscr_ctrl.conventions import MM_PER_M
+
+    desc, truth, data = setup
+    ev = Evaluator(desc, data, sampling="settled")
+    base = initial_values(truth)
+    for fx, tol in ((1e-3, 0.01), (5e-3, 0.05)):
+        values = dict(base)
+        values["tip_load.fx_N"], values["tip_load.fy_N"] = fx, -fx / 3
+        names = ("mu_1", "EI_2_Nm2", "compliance_2.mm_per_N", "tip_load.fx_N")
+        pr = ev.predict(values, jac_names=names)
+        if fx == 1e-3:  # the project's full model, row by row
+            sm = ev.mechanics(True)
+            p = np.array([values[n] for n in sm.layout.names]).reshape(-1, 1)
+            st = ev._state(values, np.arange(ev.n_rows), True)  # noqa: SLF001 - the same rows' inputs
+            fk = np.asarray(sm.model.fk.map(ev.n_rows)(st["q_m"], st["s"], p)[0])
+            # no camera effect in ``truth``: the camera pose is the base pose
+            np.testing.assert_allclose(fk[:2].T * MM_PER_M, pr.pose[:, :2], rtol=0, atol=1e-6)
+        for i, n in enumerate(names):
+            h = 1e-3 * ev.table[n].typical  # the poses are converged to ~1e-7 mm: a step well above that
+            up, dn = dict(values), dict(values)
+            up[n], dn[n] = values[n] + h, values[n] - h
+            fd = (ev.predict(up).pose - ev.predict(dn).pose) / (2 * h)
+            assert np.max(np.abs(fd)) > 0
+            np.testing.assert_allclose(pr.J_pose[:, :, i], fd, rtol=0, atol=tol * np.max(np.abs(fd)))
