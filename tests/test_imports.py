@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -37,6 +38,11 @@ def _module_name(path: Path) -> str:
 
 
 FILES = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+@cache
+def _tree(module: str) -> ast.Module:
+    return ast.parse(FILES[module].read_text(), str(FILES[module]))
 
 
 def _imports(tree: ast.AST, *, in_functions: bool):
@@ -74,7 +80,7 @@ def _local_imports():
     """(file, line, function, imported module) of every function-local import of the package."""
     out = []
     for module, path in FILES.items():
-        for node, function in _imports(ast.parse(path.read_text(), str(path)), in_functions=True):
+        for node, function in _imports(_tree(module), in_functions=True):
             targets = ([a.name for a in node.names] if isinstance(node, ast.Import)
                        else [_absolute(node, module)])
             rel = path.relative_to(PACKAGE.parent).as_posix()
@@ -92,7 +98,7 @@ def _edges() -> dict[str, set[str]]:
     edges: dict[str, set[str]] = {m: set() for m in FILES}
     for module, path in FILES.items():
         own = _ancestors(module)  # already importing when this module runs: never an edge
-        for node, _ in _imports(ast.parse(path.read_text(), str(path)), in_functions=False):
+        for node, _ in _imports(_tree(module), in_functions=False):
             if isinstance(node, ast.Import):
                 targets = [(a.name, []) for a in node.names]
             else:
