@@ -9,7 +9,6 @@ made elsewhere: rig/writer.py).
 
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -31,9 +30,6 @@ SWITCH_INTERVAL_S = 2e-4
 #: the device, before the machine's other processes (at normal priority, or niceness -10, on a loaded machine
 #: it fell behind and dropped steps)
 WRITER_PRIORITY = 1
-#: modules that the loop's steps import on first use (estimation/kalman.py: filterpy and scipy.stats, ~1 s at
-#: the first camera update), loaded before a real-time loop starts: an import inside a step misses deadlines
-PRELOAD = ("filterpy.kalman",)
 
 
 @dataclass(eq=False)
@@ -100,8 +96,6 @@ class RigSession:
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
-                for name in PRELOAD:
-                    importlib.import_module(name)
                 gate = IdleGate()  # the writer and the driver's receiver work while the loop sleeps (idle.py)
                 gate.enabled = True
                 self.backend.gate = gate
