@@ -370,8 +370,6 @@ def plot_case(case: EvaluationCase, path: str | Path) -> Path:
 
 
 if __name__ == "__main__":  # python -m tdscr_ctrl.bench.estimation [plant] [figure.png]
-    import sys
-
     name = sys.argv[1] if len(sys.argv) > 1 else "default"
     out = sys.argv[2] if len(sys.argv) > 2 else f"estimation_{name}.png"
     c = evaluate_plant(name, duration_s=8.0, control_rate_hz=250.0, keep_series=True)
