@@ -703,3 +703,27 @@ def test_a_wrong_camera_time_base_is_measured_from_the_motion_and_not_followed(p
     assert (est.counts.restamped > 0) == (stamp_error_s != 0.0)
     err = np.mean([np.hypot(*(e.pose - truth[i])[:2]) for i, e in enumerate(res) if i >= 600])
     assert err < 0.1
+
+
+def test_the_time_base_check_says_nothing_before_it_has_compared_enough_frame_pairs():
+    """The first frame pairs of a run (the catheter moving off from rest) cannot tell 5 ms trial
+    offsets apart: whatever their motion and contrast, the check is not informed (and so never
+    wrong) before MIN_PAIRS pairs; with right stamps it is informed and right after them."""
+    from tdscr_ctrl.estimation.timebase import MIN_PAIRS, TimeBase
+
+    rate, cam_every, latency_s = 250.0, 8, 0.05
+    t = np.arange(0.0, 3.0, 1.0 / rate)
+    pose = np.column_stack([8.0 * np.sin(2.0 * t), 4.0 * np.cos(1.3 * t), 20.0 * np.sin(0.9 * t)])
+    tb = TimeBase(np.array([0.05**2, 0.05**2, 0.2**2]))
+    frames = [(t[i], pose[i]) for i in range(0, t.size, cam_every)]
+    k, seen = 0, []
+    for i, ti in enumerate(t):
+        tb.add_model(float(ti), pose[i])
+        while k < len(frames) and frames[k][0] + latency_s <= ti:
+            tb.add_sample(float(frames[k][0]), frames[k][1])
+            k += 1
+        seen.append((tb._pairs, tb.state))
+    early = [st for n, st in seen if n < MIN_PAIRS]
+    late = [st for n, st in seen if n >= MIN_PAIRS]
+    assert early and not any(st.informed or st.wrong for st in early)
+    assert late and late[-1].informed and abs(late[-1].offset_s) < 0.005 and not any(st.wrong for st in late)

@@ -32,6 +32,9 @@ CLIP = 50.0
 NOISE_FLOOR = (0.05**2, 0.05**2, 0.2**2)
 #: the best offset must beat the median trial offset by this share of the median cost to be informed
 CONTRAST = 0.3
+#: ... and this many frame pairs must have been compared (a third of the memory, ~1 s at 30 Hz): the
+#: first few pairs of a run, moving off from rest, cannot tell 5 ms trial offsets apart
+MIN_PAIRS = MEMORY_FRAMES // 3
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,7 @@ class TimeBase:
         self._prev: tuple[float, np.ndarray] | None = None
         self._cost = np.zeros(OFFSETS_S.size)
         self._motion = 0.0
+        self._pairs = 0
         self._alpha = 1.0 / MEMORY_FRAMES
         self.state = TimeBaseState(0.0, False, False)
 
@@ -105,6 +109,7 @@ class TimeBase:
         a = self._alpha
         self._cost = (1.0 - a) * self._cost + a * cost
         self._motion += float(np.sum(dm[zero] ** 2 * self._w))
+        self._pairs += 1
         k = int(np.argmin(self._cost))
         offset = float(OFFSETS_S[k])
         if 0 < k < OFFSETS_S.size - 1:  # a parabola through the minimum and its neighbours
@@ -113,6 +118,6 @@ class TimeBase:
             if den > 0:
                 offset += 0.5 * (c0 - c2) / den * float(OFFSETS_S[1] - OFFSETS_S[0])
         med = float(np.median(self._cost))
-        informed = (self._motion >= MIN_MOTION and 0 < k < OFFSETS_S.size - 1
+        informed = (self._motion >= MIN_MOTION and self._pairs >= MIN_PAIRS and 0 < k < OFFSETS_S.size - 1
                     and med - float(self._cost[k]) >= CONTRAST * med)
         self.state = TimeBaseState(float(offset), bool(informed), bool(informed and abs(offset) > TOLERANCE_S))
