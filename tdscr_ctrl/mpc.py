@@ -847,10 +847,8 @@ class MPC:
         inc = np.diff(ref, axis=0)  # the plan's moves over steps 1 .. N-1 (step_s each)
         first = inc[:1] * (self.dt_s / self.settings.step_s) if N > 1 else np.zeros((1, 2))
         moves = np.vstack([first, inc])
-        if self.settings.keep_directions and ref_dirs is not None:
-            moves = np.where(moves * np.asarray(ref_dirs, dtype=float) < 0.0, 0.0, moves)
-        lim = self._step_move[:, :2]
-        moves = np.clip(moves, -lim, lim)
+        slo, shi = self.all_step_bounds(ref_dirs)  # the rate limit, one-sided when keeping directions
+        moves = np.clip(moves, slo[:, :2], shi[:, :2])
         lo, hi = self.box(u_prev)
         return np.clip(np.asarray(u_prev, dtype=float)[:2] + np.cumsum(moves, axis=0), lo[:2], hi[:2])
 
@@ -859,8 +857,8 @@ class MPC:
         drive play: the encoders turned, its model's friction has not flipped) moving the tip by
         nothing: the estimate does not respond to them there, and a prediction that
         says they do makes the controller push them on (past what it can take back while keeping
-        directions); they follow the plan's inputs until the filter makes the flip. The same
-        object for the same linearisation and tendons (P stays cached)."""
+        directions); they make the plan's moves (:meth:`play_inputs`) until the filter makes the
+        flip. The same object for the same linearisation and tendons (P stays cached)."""
         if not in_play.any():
             return lin
         c = self._cache_play
