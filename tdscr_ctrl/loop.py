@@ -360,12 +360,17 @@ class PendingStep:
 
     def build(self, sample, score) -> StepRecord:
         """The finished record: ``sample(t) -> (ref, u)`` the run's reference, ``score(t, truth_world)``."""
-        err = head = inside = None
+        scored = (None, None, None)
         if self.record.truth is not None and score is not None:
-            err, head, inside = score(self.record.t_s, self.truth_world)
-        ref_now = sample(np.array([self.t_ref_s]))[0][0]
-        return replace(self.record, reference=np.array([ref_now[0], ref_now[1] - self.ins_mm, ref_now[2]]),  # base
-                       tip_error_mm=err, heading_error_deg=head, inside_corridor=inside)  # frame, as recorded
+            scored = score(self.record.t_s, self.truth_world)
+        return self._finished(sample(np.array([self.t_ref_s]))[0][0], scored)
+
+    def _finished(self, ref_now, scored) -> StepRecord:
+        """The record with the reference ``ref_now`` (world plane; recorded in the base frame) and the
+        scoring ``(err, head, inside)`` of the truth."""
+        err, head, inside = scored
+        return replace(self.record, reference=np.array([ref_now[0], ref_now[1] - self.ins_mm, ref_now[2]]),
+                       tip_error_mm=err, heading_error_deg=head, inside_corridor=inside)
 
     @staticmethod
     def build_many(steps: list, sample, score_many) -> list[StepRecord]:
@@ -378,8 +383,7 @@ class PendingStep:
             got = score_many(np.array([steps[i].record.t_s for i in has]), np.array([steps[i].truth_world for i in has]))
             for i, v in zip(has, got):
                 scored[i] = v
-        return [replace(p.record, reference=np.array([r[0], r[1] - p.ins_mm, r[2]]), tip_error_mm=e,
-                        heading_error_deg=h, inside_corridor=c) for p, r, (e, h, c) in zip(steps, ref, scored)]
+        return [p._finished(r, sc) for p, r, sc in zip(steps, ref, scored)]
 
 
 # ---- a whole run: plant, safety layer, estimator, MPC, recorder --------------------------------
