@@ -179,19 +179,24 @@ def test_the_writer_keeps_up_with_a_loop_that_never_sleeps():
 
 def test_the_writer_builds_and_writes_only_while_the_loop_sleeps():
     """With an idle gate the writer leaves queued steps alone while the loop computes and builds
-    (log_deferred) and writes them once it sleeps; close() drains without the gate."""
+    them (log_pending, the loop's path: the step built with its sampler and scorer) and writes them
+    once it sleeps; close() drains without the gate."""
     import time
 
+    class Pending:  # (loop.PendingStep's interface: built on the writer thread)
+        def build(self, sample, score):
+            return f"built {sample(0)} {score(0, None)}"
+
     got, gate, w = _gated_writer(starve_s=30.0)  # the loop computes
-    w.log_deferred(lambda: "built 0")
+    w.log_pending(Pending(), lambda t: "ref", lambda t, tw: "score")
     time.sleep(0.2)
     assert got == []  # not while the loop computes
     gate.sleeping(10.0)  # the loop sleeps
     end = time.monotonic() + 10.0
     while not got and time.monotonic() < end:
         time.sleep(0.01)
-    assert got == ["built 0"]
+    assert got == ["built ref score"]
     gate.working()
     w.log_step("step 1")
     w.close()  # drains
-    assert got == ["built 0", "step 1"] and w.written == 2 and w.dropped == 0
+    assert got == ["built ref score", "step 1"] and w.written == 2 and w.dropped == 0

@@ -4,6 +4,8 @@ ends the run with its kind, and the wall-clock loop agrees with the simulated-ti
 
 from __future__ import annotations
 
+import gc
+import os
 import threading
 import time
 from pathlib import Path
@@ -505,3 +507,37 @@ def test_a_re_based_schedule_keeps_the_control_period_of_the_clock_check(paper_d
     b.t += 0.5  # the clock jumps ahead of the schedule (the step after the re-base)
     safe.send(sp)
     assert safe.last_report.refused.startswith("clock:") and "control period 0.004 s" in safe.last_report.refused
+
+
+_SEEN: list = []
+
+
+def open_watched(settings, context):
+    """The virtual-clock plant, noting at each wait the CPUs and the collector's freeze."""
+    drv = open_virtual(settings, context)
+    inner = drv.actuator.wait_until
+
+    def wait_until(t_s):
+        _SEEN.append((os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None, gc.get_freeze_count()))
+        inner(t_s)
+
+    drv.actuator.wait_until = wait_until
+    return drv
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux CPU affinity")
+def test_a_real_time_run_is_pinned_and_frozen_only_while_it_runs(paper_model, short_plan, tmp_path):
+    """A rig with control_cpus: every wait of the loop on those CPUs with the heap frozen; after the
+    run the CPUs and the collector are as before; the summary says what the steps lost."""
+    have = os.sched_getaffinity(0)
+    one = min(have)
+    rig = parse_rig({"driver": f"{__name__}:open_watched", "realtime": True,
+                     "deadline": {"control_cpus": [one]}}, str(ROOT / "rigs" / "watched.toml"))
+    task, traj = short_plan
+    _SEEN.clear()
+    res = follow_on(paper_model, task, traj, tmp_path, rig, 100.0, 0.1)
+    assert len(_SEEN) >= 10
+    assert all(cpus == {one} and frozen > 0 for cpus, frozen in _SEEN[1:]), _SEEN[:3]
+    assert os.sched_getaffinity(0) == have and gc.get_freeze_count() == 0
+    st = res.run.timing.stalls
+    assert st and np.isfinite(st["cpu_s"][0]) and st["long"] >= 0

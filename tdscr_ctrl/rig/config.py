@@ -26,6 +26,8 @@ A rig file says which driver runs the bench and how the loop treats it:
     record_queue_steps = 4096  # the recording writer's queue; a step that finds it full is dropped (counted)
     fault_abort_s = 2.0      # a device fault that lasts this long ends the run (exit code names it)
     realtime_priority = 0    # 1..99: the control process under SCHED_FIFO at this priority (rig/priority.py)
+    control_cpus = [1]       # the CPUs the control process runs on (rig/priority.pin; omitted: every CPU)
+    writer_cpus = [0]        # the CPUs of the recording writer process (omitted: every CPU)
 
 Paths inside ``[settings]`` are the factory's business; it gets the rig file's folder
 (``RigContext.base_dir``) to resolve them. Every problem is a one-line
@@ -35,7 +37,7 @@ Paths inside ``[settings]`` are the factory's business; it gets the rig file's f
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -58,11 +60,30 @@ class DeadlineSettings:
     record_queue_steps: int = 4096  # bounded queue of the recording writer thread (steps)
     fault_abort_s: float = 2.0  # a device fault lasting this long (host clock) ends the run
     realtime_priority: int = 0  # 1..99: every thread of the control process under SCHED_FIFO (0: normal)
+    control_cpus: tuple[int, ...] = ()  # CPUs of the control process's threads (rig/priority.pin; (): every CPU)
+    writer_cpus: tuple[int, ...] = ()  # CPUs of the recording writer process ((): every CPU)
 
     def __post_init__(self):
         for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority"):
             schema.whole("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
+        for name in CPU_KEYS:
+            object.__setattr__(self, name, cpu_list("<deadline>", f"deadline.{name}", getattr(self, name)))
         schema.number("<deadline>", "deadline.fault_abort_s", self.fault_abort_s, DEADLINE_RANGES["fault_abort_s"])
+
+
+#: the [deadline] keys that are lists of CPU numbers (not numbers: parsed by cpu_list)
+CPU_KEYS = ("control_cpus", "writer_cpus")
+MAX_CPU = 4095  #: the largest CPU number a rig file may name
+
+
+def cpu_list(path, key: str, value) -> tuple[int, ...]:
+    """A list of distinct CPU numbers 0..MAX_CPU as a sorted tuple (one-line DescriptionError otherwise)."""
+    if not isinstance(value, (list, tuple)) or not all(isinstance(c, int) and not isinstance(c, bool)
+                                                         and 0 <= c <= MAX_CPU for c in value):
+        raise DescriptionError(path, key, f"must be a list of CPU numbers 0..{MAX_CPU}, e.g. [1], got {value!r}")
+    if len(set(value)) != len(value):
+        raise DescriptionError(path, key, f"names a CPU twice: {list(value)!r}")
+    return tuple(sorted(int(c) for c in value))
 
 
 #: physical ranges of a rig file's [deadline] numbers (tdscr_ctrl.schema)
@@ -137,7 +158,9 @@ def parse_rig(data: Mapping[str, Any], path: str = "<rig>") -> RigConfig:
         except DescriptionError as exc:
             raise DescriptionError(path, f"sensors.{exc.key}", exc.problem) from None
     safety = schema.settings(path, data.get("safety", {}), SafetySettings, SAFETY_RANGES, "safety.")
-    deadline = schema.settings(path, data.get("deadline", {}), DeadlineSettings, DEADLINE_RANGES, "deadline.")
+    dl = dict(schema.table(path, data.get("deadline", {}), "deadline"))
+    cpus = {k: cpu_list(path, f"deadline.{k}", dl.pop(k)) for k in CPU_KEYS if k in dl}
+    deadline = replace(schema.settings(path, dl, DeadlineSettings, DEADLINE_RANGES, "deadline."), **cpus)
     return RigConfig(name=name, path=str(path), driver=driver, realtime=realtime, description=desc,
                      settings=dict(settings), sensors=sensors, safety=safety, deadline=deadline)
 

@@ -32,7 +32,7 @@ from ..plant import load_plant
 from ..sensor_spec import sensor_spec_to_tables
 from ..signals import Setpoint
 from . import protocol as P
-from .priority import raise_priority
+from .priority import pin, raise_priority
 
 DEFAULT_RATE_HZ = 500.0  #: encoder readings per second (the device's tick)
 DEFAULT_PLANT_RATE_HZ = 250.0  #: the plant's integration step (as the simulated-time loop at 250 Hz)
@@ -249,6 +249,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the plant's integration rate [Hz] (default %(default)s)")
     p.add_argument("--serve-forever", action="store_true", help="keep serving after a host said bye")
     p.add_argument("--max-s", type=float, default=3600.0, help="end the process after this long [s]")
+    p.add_argument("--cpus", default="",
+                   help="comma-separated CPU numbers the device runs on, e.g. 0 (default: every CPU); a bench "
+                        "controller has its own processor: on one machine, pin it away from the control loop")
     p.add_argument("--realtime-priority", type=int, default=0,
                    help="serve under SCHED_FIFO at this priority, 1..99, as a device's own controller would "
                         "(0: normal; default %(default)s)")
@@ -260,6 +263,10 @@ def main(argv: list[str] | None = None) -> int:
                 raise TdscrError(f"--{name.replace('_', '-')} must be > 0, got {v}")
         if not 0 <= args.realtime_priority <= 99:
             raise TdscrError(f"--realtime-priority must be 0..99, got {args.realtime_priority}")
+        try:
+            cpus = [int(c) for c in args.cpus.split(",") if c.strip()]
+        except ValueError:
+            raise TdscrError(f"--cpus must be comma-separated CPU numbers, e.g. 0 or 0,2; got {args.cpus!r}") from None
 
         plant = load_plant(args.plant, seed=args.seed, control_rate_hz=args.plant_rate_hz)
         dev = SimulatedDevice(plant, port=args.port, rate_hz=args.rate_hz, heartbeat_s=args.heartbeat_s,
@@ -270,9 +277,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tdscr device: error: {exc}", file=sys.stderr)
         return 2
     print(f"tdscr device: plant {plant.name} listening on 127.0.0.1:{dev.port} at {args.rate_hz:g} Hz", flush=True)
-    _, why = raise_priority(args.realtime_priority)
-    if why:
-        print(f"tdscr device: {why}", file=sys.stderr, flush=True)
+    for _, why in (pin(cpus), raise_priority(args.realtime_priority)):
+        if why:
+            print(f"tdscr device: {why}", file=sys.stderr, flush=True)
     try:
         why = dev.serve(serve_forever=args.serve_forever, max_s=args.max_s)
     except KeyboardInterrupt:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import socket
 import subprocess
 import sys
@@ -28,6 +29,7 @@ import numpy as np
 from ..api import closed_loop, load_model, plan
 from ..paths import DEFAULT_PLANT
 from ..tasks import load_task
+from .config import load_rig
 from .socket_driver import PORT_ENV
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -58,6 +60,7 @@ class HilRun:
     uptime_after: str
     recording: str
     reached_end: bool = True  # the reference reached the end of the trajectory (or of ``--duration``)
+    cpu: dict | None = None  # CPU seconds of the run: control, writer, device, and the machine (cpu_times)
 
     @property
     def stage_p99_max_ms(self) -> float:
@@ -86,19 +89,46 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def machine_times() -> tuple[float, float]:
+    """(busy, all) CPU seconds of every CPU of the machine since boot (/proc/stat; NaN elsewhere)."""
+    try:
+        f = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return (float("nan"), float("nan"))
+    tick = os.sysconf("SC_CLK_TCK")
+    idle = f[3] + (f[4] if len(f) > 4 else 0)  # idle + iowait
+    return ((sum(f[:8]) - idle) / tick, sum(f[:8]) / tick)
+
+
+def _cpu_s(ru) -> float:
+    return ru.ru_utime + ru.ru_stime
+
+
+def device_cpus() -> str:
+    """The simulated device's CPUs: the rig's writer_cpus (the core the loop leaves), "" when it has none."""
+    return ",".join(map(str, load_rig(RIG).deadline.writer_cpus))
+
+
 def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) -> HilRun:
     """Start the device process, follow the plan through it at ``rate_hz``, stop the device."""
     port = free_port()
     dev = subprocess.Popen([sys.executable, "-m", "tdscr_ctrl.rig.device", "--plant", str(DEFAULT_PLANT),
-                            "--port", str(port), "--max-s", "3600", "--realtime-priority", str(DEVICE_PRIORITY)],
+                            "--port", str(port), "--max-s", "3600", "--realtime-priority", str(DEVICE_PRIORITY),
+                            "--cpus", device_cpus()],
                            stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
+    self0, kids0, m0 = _cpu_s(resource.getrusage(resource.RUSAGE_SELF)), \
+        _cpu_s(resource.getrusage(resource.RUSAGE_CHILDREN)), machine_times()
+    t0 = time.perf_counter()
     old = os.environ.get(PORT_ENV)
     os.environ[PORT_ENV] = str(port)
     try:
         before = uptime()
         res = closed_loop(model, plan, rig=str(RIG), control_rate_hz=rate_hz, logs=logs, duration_s=duration_s)
         after = uptime()
+        wall, m1 = time.perf_counter() - t0, machine_times()
+        self1, kids1 = _cpu_s(resource.getrusage(resource.RUSAGE_SELF)), \
+            _cpu_s(resource.getrusage(resource.RUSAGE_CHILDREN))  # (the writer process has been joined)
     finally:
         if old is None:
             os.environ.pop(PORT_ENV, None)
@@ -109,6 +139,9 @@ def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) ->
         except subprocess.TimeoutExpired:
             dev.terminate()
             dev.wait(10.0)
+    kids2 = _cpu_s(resource.getrusage(resource.RUSAGE_CHILDREN))
+    cpu = {"wall_s": wall, "control_s": self1 - self0, "writer_s": kids1 - kids0, "device_s": kids2 - kids1,
+           "machine_busy_s": m1[0] - m0[0], "machine_s": m1[1] - m0[1]}
     sc = res.path_score
     r = res.follow.run
     end_s = plan.trajectory.duration_s if duration_s is None else min(duration_s, plan.trajectory.duration_s)
@@ -117,7 +150,7 @@ def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) ->
     return HilRun(rate_hz, r.timing, float(sc.inside_pct) if sc else float("nan"),
                   float(sc.centre_max_mm) if sc else float("nan"),
                   res.simulated_s / r.wall_s if r.wall_s > 0 else float("nan"), before, after, res.follow.recording,
-                  reached)
+                  reached, cpu)
 
 
 def _ms(v: float) -> str:
@@ -169,9 +202,18 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     row("simulated / wall time", [f"{r.real_time_factor:.2f} x" for r in runs], "1 x")
     row("verdict", ["MET" if all(r.met.values()) else "NOT MET (" + ", ".join(k for k, v in r.met.items() if not v)
                     + ")" for r in runs], "")
-    out += ["", "Load of the machine (`uptime`):", ""]
+    out += ["", "What stalled the control thread (rig/stalls.py, per step):", ""]
     for r in runs:
-        out.append(f"- {r.rate_hz:g} Hz: before `{r.uptime_before}`; after `{r.uptime_after}`")
+        out += [f"- {r.rate_hz:g} Hz: " + "; ".join(r.timing.stall_lines()) if r.timing.stalls else
+                f"- {r.rate_hz:g} Hz: not probed"]
+    out += ["", "Load of the machine (`uptime`) and CPU time of the run (s; the machine: every CPU, "
+                "the other engineers' processes included):", ""]
+    for r in runs:
+        c = r.cpu or {}
+        cpu = (f"; wall {c['wall_s']:.1f}, control process {c['control_s']:.1f}, writer {c['writer_s']:.1f}, "
+               f"device {c['device_s']:.1f}, the machine busy {c['machine_busy_s']:.1f} of {c['machine_s']:.1f}"
+               if c else "")
+        out.append(f"- {r.rate_hz:g} Hz: before `{r.uptime_before}`; after `{r.uptime_after}`{cpu}")
     out.append("")
     return "\n".join(out)
 

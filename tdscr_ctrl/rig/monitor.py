@@ -32,6 +32,8 @@ from typing import Callable
 
 import numpy as np
 
+from .stalls import FIELDS as STALL_FIELDS
+
 STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
 _INDEX = {s: i for i, s in enumerate(STAGES)}
 
@@ -75,6 +77,7 @@ class TimingSummary:
     streak_episodes: int = 0  # ... grouped into episodes (one alarm each: streaks less than episode_gap_s apart)
     faults: int = 0  # device fault onsets
     fault_episodes: int = 0  # ... alarmed: an onset of the kind that cleared less than episode_gap_s ago is not
+    stalls: dict = field(default_factory=dict)  # what stalled the steps (StepMonitor.probe; rig/stalls.py): see stall_lines
 
     def lines(self) -> list[str]:
         ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
@@ -98,6 +101,7 @@ class TimingSummary:
             lat = ", ".join(f"{v * 1e3:.2f}" for v in self.hold_latency_s)
             out.append(f"device faults: {self.faults} onsets in {self.fault_episodes} alarmed episodes, "
                        f"{self.fault_holds} steps held; fault -> hold out (ms): {lat or '-'}")
+        out += self.stall_lines()
         if self.alarms:
             out.append(f"alarms: {len(self.alarms)}")
             out += [f"  step {k}: {a}" for k, a in self.alarms[:10]]
@@ -106,6 +110,49 @@ class TimingSummary:
         if self.stop:
             out.append(f"run ended by a device fault: {self.stop}")
         return out
+
+
+    def stall_lines(self) -> list[str]:
+        """What the control thread lost in its steps (empty without a probe)."""
+        s = self.stalls
+        if not s:
+            return []
+        ms = lambda v: f"{v * 1e3:.2f}" if np.isfinite(v) else "nan"  # noqa: E731
+        three = lambda k: "/".join(map(ms, s[k]))  # noqa: E731
+        return [f"control thread per step median/p99/max (ms): on a CPU {three('cpu_s')}; runnable but not running "
+                f"{three('desched_s')}; blocked (interpreter lock, I/O) {three('blocked_s')}; "
+                f"switches {s['invol']} involuntary, {s['vol']} voluntary; page faults {s['faults']} "
+                f"(max {s['faults_max']} in a step); collector {s['gc_count']} pauses in steps, {ms(s['gc_s'])} ms in all, "
+                f"the longest {ms(s['gc_max_s'])} ms ({s['gc_full']} full)",
+                f"woke after an on-time step this late (ms) median/p99/max {three('wake_s')}; "
+                f"steps over {ms(LONG_STEP_S)} ms: {s['long']}, of them mostly computing {s['long_cpu']}, "
+                f"descheduled {s['long_desched']}, blocked {s['long_blocked']}, the collector {s['long_gc']}"]
+
+
+#: a step this long (s) is a stall: the summary says what it mostly was
+LONG_STEP_S = 0.010
+
+
+def stall_summary(rows: np.ndarray, whole_s: np.ndarray, start_late_s=(), lateness_s=()) -> dict:
+    """The summary of per-step probe rows (n, len(stalls.FIELDS)) beside the whole step times (s);
+    ``wake_s``: how late the steps that follow an on-time step began (the sleep's wake-up latency)."""
+    if not len(rows):
+        return {}
+    start, late = np.asarray(start_late_s, float), np.asarray(lateness_s, float)
+    after_on_time = np.r_[False, late[:-1] <= 0] if len(late) == len(start) and len(start) else np.zeros(0, bool)
+    cpu, d, inv, vol, flt, g, full = (rows[:, i] for i in range(len(STALL_FIELDS)))
+    blocked = np.maximum(whole_s - np.nan_to_num(cpu) - np.nan_to_num(d), 0.0)
+    long = whole_s > LONG_STEP_S
+    return {"cpu_s": _pct(cpu), "desched_s": _pct(d), "blocked_s": _pct(blocked),
+            "wake_s": _pct(start[after_on_time]) if after_on_time.any() else (math.nan,) * 3,
+            "invol": int(np.nansum(inv)), "vol": int(np.nansum(vol)), "faults": int(np.nansum(flt)),
+            "faults_max": int(np.nanmax(flt)) if len(flt) else 0, "gc_count": int(np.count_nonzero(g > 0)),
+            "gc_s": float(np.sum(g)), "gc_max_s": float(np.max(g)), "gc_full": int(np.sum(full)),
+            "long": int(np.count_nonzero(long)),
+            "long_desched": int(np.count_nonzero(long & (np.nan_to_num(d) > 0.5 * whole_s))),
+            "long_blocked": int(np.count_nonzero(long & (blocked > 0.5 * whole_s))),
+            "long_cpu": int(np.count_nonzero(long & (np.nan_to_num(cpu) > 0.5 * whole_s))),
+            "long_gc": int(np.count_nonzero(long & (g > 0.5 * whole_s)))}
 
 
 def _pct(values) -> tuple[float, float, float]:
@@ -127,6 +174,7 @@ class StepMonitor:
     health: Callable | None = None  # () -> Fault | None
     alarms_source: Callable | None = None  # () -> list[str]
     fault_abort_s: float = 2.0
+    probe: object = None  # a rig.stalls.StallProbe opened on the control thread: what each step lost (summary.stalls)
     episode_gap_s: float = 1.0  # a miss streak within this long of the last one's end is the same episode (no alarm)
     stop: object = None  # the Fault that ended the run
     _stages: list = field(default_factory=list)
@@ -136,6 +184,7 @@ class StepMonitor:
     _alarms: list = field(default_factory=list)
     _hold_latency: list = field(default_factory=list)
     _queued: list = field(default_factory=list)  # alarms raised before the first step (note())
+    _probed: list = field(default_factory=list)  # per step: the probe's counters over the step (stalls.FIELDS)
 
     def __post_init__(self):
         self._streak = 0
@@ -158,6 +207,7 @@ class StepMonitor:
         self.last_mark = ""
         self._slips = 0
         self._slip_s = 0.0
+        self._p0 = None
 
     # ---- per step -------------------------------------------------------------------------
     def begin(self, k: int, t0_s: float, t_s: float) -> float:
@@ -194,6 +244,7 @@ class StepMonitor:
                     self._episodes += 1
                     self.alarm(f"deadline: {self._streak} missed in a row; holding the catheter")
                 self._streak_alarmed = True
+        self._p0 = self.probe.read() if self.probe is not None else None
         self._t_mark = time.perf_counter()
         self.last_mark = "begin"
         return t0_s
@@ -269,6 +320,8 @@ class StepMonitor:
         return StepTiming(tuple(st), self._late, bool(self._late > 0), self._start)
 
     def end(self) -> None:
+        if self._p0 is not None:
+            self._probed.append(self.probe.delta(self._p0, self.probe.read()))
         self._stages.append(list(self._cur))
         self._lateness.append(self._late)
         self._start_late.append(self._start)
@@ -304,6 +357,8 @@ class StepMonitor:
             record_dropped=int(record_dropped), record_written=int(record_written),
             slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
             faults=self.faults, fault_episodes=self.fault_episodes,
+            stalls=stall_summary(np.array(self._probed, float).reshape(-1, len(STALL_FIELDS)), whole,
+                                 self._start_late, self._lateness) if len(self._probed) == len(st) and len(st) else {},
         )
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -14,6 +14,15 @@ The loop sleeps every period, and Linux keeps 5 % of every second for normal pro
 Without the permission (not root, no ``CAP_SYS_NICE``, another system) the run goes on at
 normal priority and says why (:func:`raise_priority` returns the reason; the session
 raises it as an alarm). :func:`restore` puts back what each thread had.
+
+*CPU affinity* (``[deadline] control_cpus`` / ``writer_cpus``, :func:`pin`): Linux throttles
+real-time tasks per CPU once they used ``sched_rt_runtime_us`` (950 ms) of a second there,
+for the rest of that second (50 ms: measured as the control thread's ~50 ms stalls, runnable
+but not running, rig/stalls.py). The loop alone uses ~75 % of a core at 250 Hz; with the
+device and the writer, also real-time, landing on the same core now and then, that core's
+budget ran out. Pinned (the loop on one core, the device and the writer on the other) no
+core's real-time share reaches the budget, and the loop keeps its caches. :func:`pin` sets
+every thread of this process (threads started later inherit it); :func:`unpin` restores.
 """
 
 from __future__ import annotations
@@ -55,6 +64,40 @@ def restore(saved: dict) -> None:
         policy, prio = saved.get(tid, (os.SCHED_OTHER, 0))
         try:
             os.sched_setscheduler(tid, policy & ~getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(prio))
+        except (OSError, ProcessLookupError):
+            pass
+
+
+def pin(cpus) -> tuple[dict, str]:
+    """Every thread of this process to the CPUs ``cpus`` (empty: unchanged): (what to restore, "" or why not)."""
+    cpus = {int(c) for c in cpus or ()}
+    if not cpus:
+        return {}, ""
+    if not hasattr(os, "sched_setaffinity"):
+        return {}, "CPU affinity: not available on this system; the loop runs on every CPU"
+    have = os.sched_getaffinity(0)
+    if not cpus <= have:
+        return {}, (f"CPU affinity: CPU(s) {sorted(cpus - have)} not available (this process may use "
+                    f"{sorted(have)}); the loop runs on every CPU it may use")
+    saved: dict = {}
+    try:
+        for tid in _threads():
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, cpus)
+    except (OSError, ProcessLookupError) as exc:
+        unpin(saved)
+        return {}, f"CPU affinity: CPUs {sorted(cpus)} refused ({exc.strerror or exc}); the loop runs on every CPU"
+    return saved, ""
+
+
+def unpin(saved: dict) -> None:
+    """Give every thread back the CPUs it had (threads started since: those of the process's first thread)."""
+    if not saved:
+        return
+    default = next(iter(saved.values()))
+    for tid in _threads():
+        try:
+            os.sched_setaffinity(tid, saved.get(tid, default))
         except (OSError, ProcessLookupError):
             pass
 

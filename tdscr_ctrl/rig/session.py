@@ -9,6 +9,7 @@ made elsewhere: rig/writer.py).
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -19,7 +20,8 @@ from .config import RigConfig
 from .idle import IdleGate
 from .monitor import StepMonitor, TimedBackend
 from .plugin import RigDriver, open_rig
-from .priority import raise_priority, restore
+from .priority import pin, raise_priority, restore, unpin
+from .stalls import StallProbe
 from .writer import ThreadedRecorder
 from .writer_process import ProcessRecorder, fork_available
 
@@ -30,6 +32,14 @@ SWITCH_INTERVAL_S = 2e-4
 #: the device, before the machine's other processes (at normal priority, or niceness -10, on a loaded machine
 #: it fell behind and dropped steps)
 WRITER_PRIORITY = 1
+
+
+def preload(mpc) -> None:
+    """Load before the clock starts what the controller would load on first use: the MPC's
+    qpsolvers fallback (its import inside a step took ~35 ms and ~1400 page faults)."""
+    s = getattr(mpc, "settings", None)
+    if s is not None and (getattr(s, "fallback", False) or getattr(s, "backend", "") == "qpsolvers"):
+        import qpsolvers  # noqa: F401
 
 
 @dataclass(eq=False)
@@ -79,8 +89,10 @@ class RigSession:
         """The run's recorder: a writer process on a real-time rig (started by :meth:`run`), else a RunRecorder."""
         if self.config.realtime and fork_available():
             # with real-time scheduling the writer is ahead of the machine's other processes too (below the loop's)
-            return ProcessRecorder(task_name, logs_dir, max_backlog_steps=self.config.deadline.record_queue_steps,
-                                   realtime_priority=WRITER_PRIORITY if self.config.deadline.realtime_priority else 0)
+            d = self.config.deadline
+            return ProcessRecorder(task_name, logs_dir, max_backlog_steps=d.record_queue_steps,
+                                   realtime_priority=WRITER_PRIORITY if d.realtime_priority else 0,
+                                   cpus=d.writer_cpus)
 
         return RunRecorder(task_name, logs_dir)
 
@@ -93,6 +105,8 @@ class RigSession:
         rec = kw.get("recorder")
         sink = None
         saved: dict = {}
+        pinned: dict = {}
+        frozen = False
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
@@ -108,12 +122,27 @@ class RigSession:
                     sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gate=gate)
                     kw["recorder"] = sink
                 sys.setswitchinterval(SWITCH_INTERVAL_S)
+                preload(kw.get("mpc"))
+                # the heap built so far (models, solvers, libraries) is never collected again during the run:
+                # a full collection then walks only what the run allocates
+                gc.collect()
+                gc.freeze()
+                frozen = True
+                self.monitor.probe = StallProbe().open()  # what each step lost (this is the control thread)
+                pinned, why = pin(self.config.deadline.control_cpus)  # (after the writer's fork: it has its own)
+                if why:
+                    self.monitor.note(why)
                 saved, why = raise_priority(self.config.deadline.realtime_priority)
                 if why:
                     self.monitor.note(why)
             run = run_loop(monitor=self.monitor, **kw)
         finally:
+            if self.monitor.probe is not None:
+                self.monitor.probe.close()
             restore(saved)
+            unpin(pinned)
+            if frozen:
+                gc.unfreeze()
             sys.setswitchinterval(old)
             if self.backend.gate is not None:
                 self.backend.gate.release()

@@ -1,12 +1,11 @@
 """Recording off the control thread: a writer thread behind a bounded queue (where the
 writer cannot be its own process: rig/writer_process.py, the default of a real-time run).
 
-:class:`ThreadedRecorder` has the recorder's ``log_step``, ``log_deferred(build)`` and
-``log_pending(pending, sample, score)`` (loop.PendingStep);
-the control thread only puts the step (or ``build``, a function that makes the step
-record: the scoring of the truth and the reference sample happen there, loop._record)
-into a queue (``put_nowait``: it never waits). A writer thread takes them out, builds
-what was deferred and hands the records to the real recorder (``RunRecorder.log_step``,
+:class:`ThreadedRecorder` has the recorder's ``log_step`` and ``log_pending(pending, sample,
+score)`` (loop.PendingStep: the record less the scoring of the truth and the reference
+sample, which happen on the writer thread); the control thread only puts the step into a
+queue (``put_nowait``: it never waits). A writer thread takes them out, builds the
+pending ones and hands the records to the real recorder (``RunRecorder.log_step``,
 which builds and writes the batches). A step that finds the queue full is dropped and
 counted (``dropped``); the recording then lacks that step (its reader sees a gap in the
 step numbers). ``close()`` drains the queue and joins the thread; an error of the writer
@@ -61,10 +60,6 @@ class ThreadedRecorder:
             self._q.put_nowait(rec)
         except queue.Full:
             self.dropped += 1
-
-    def log_deferred(self, build) -> None:
-        """Queue ``build() -> StepRecord``: it is called on the writer thread."""
-        self.log_step(_Deferred(build))
 
     def log_pending(self, pending, sample, score) -> None:
         """Queue a loop.PendingStep: its record is built on the writer thread."""

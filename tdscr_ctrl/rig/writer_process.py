@@ -13,7 +13,8 @@ a batch; every ``batch_steps`` steps the batch is pickled and written to a pipe 
 blocks (``O_NONBLOCK``; what the pipe cannot take yet waits in a bounded backlog, written
 at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dropped and
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
-step numbers). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
+step numbers). ``cpus``: the CPUs the writer runs on (rig/priority.pin; the session gives it the
+rig's ``[deadline] writer_cpus``). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
 gives it 1 when the control process runs under real-time scheduling, rig/priority.py:
 the loop and the device come first, the writer before the machine's other processes; at
 normal priority, on a loaded machine, it fell behind and dropped steps); 0: normal.
@@ -47,7 +48,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..recording.sink import RunRecorder
-from .priority import raise_priority
+from .priority import pin, raise_priority
 
 _LEN = struct.Struct("<Q")  # frame header: the pickled message's length (bytes)
 #: the pipe's buffer is raised to this (Linux F_SETPIPE_SZ; the default is 64 KiB), a few seconds of steps
@@ -76,11 +77,12 @@ class ProcessRecorder:
     __exit__ = RunRecorder.__exit__  # the same statuses as the recorder it stands in for
 
     def __init__(self, task_name: str, logs_dir="logs", *, batch_steps: int = 8, max_backlog_steps: int = 4096,
-                 realtime_priority: int = 0):
+                 realtime_priority: int = 0, cpus: tuple[int, ...] = ()):
         self.task_name, self.logs_dir = str(task_name), logs_dir
         self.batch_steps = max(1, int(batch_steps))
         self.max_backlog_steps = max(1, int(max_backlog_steps))
         self.realtime_priority = int(realtime_priority)
+        self.cpus = tuple(cpus)  # the writer process's CPUs (rig/priority.pin; (): those of the control process)
         self.dropped = 0  # steps the backlog could not take
         self.sent = 0  # steps handed to the pipe
         self.written = 0  # steps the writer wrote (known once closed)
@@ -118,7 +120,7 @@ class ProcessRecorder:
             pass
         self._proc = ctx.Process(target=_writer_main, name="tdscr-recording-writer",
                                  args=(r, w, res_w, self.task_name, self.logs_dir, self._calls, sample, score,
-                                       self.realtime_priority))
+                                       self.realtime_priority, self.cpus))
         self._proc.start()
         os.close(r)
         res_w.close()
@@ -377,13 +379,15 @@ def _messages(fd: int):
         buf += data
 
 
-def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, score, priority: int) -> None:
+def _writer_main(r: int, w: int, result, task_name, logs_dir, calls, sample, score, priority: int,
+                 cpus: tuple = ()) -> None:
     """The writer process: open the recording, replay the static calls, write every step until told to close
     (or until the pipe ends: the control process is gone)."""
     os.close(w)  # (the parent's end: else the pipe never ends)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the process group's signals are the control process's
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise_priority(priority)  # (refused: normal priority; the threads rerun starts inherit it)
+    pin(cpus)  # (refused or absent: the CPUs it was forked with; inherited by rerun's threads too)
     written = 0
     many = _batch_scorer(score)
     try:
