@@ -35,8 +35,10 @@ demo-calibrated: $(STAMP)
 # The device exits when the host says bye; it is stopped here if the host failed before that.
 HIL_PORT ?= 7700
 HIL_RATE_HZ ?= 250
+# the simulated device's CPUs: away from the loop's (rigs/hil_socket.toml: control_cpus = [1])
+HIL_DEVICE_CPUS ?= 0
 demo-hil: $(STAMP)
-	$(BIN)/python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port $(HIL_PORT) --max-s 1200 --realtime-priority 40 & \
+	$(BIN)/python -m tdscr_ctrl.rig.device --plant models/plants/default.toml --port $(HIL_PORT) --max-s 1200 --realtime-priority 40 --cpus $(HIL_DEVICE_CPUS) & \
 	dev=$$!; \
 	TDSCR_DEVICE_PORT=$(HIL_PORT) $(BIN)/tdscr follow planners/paper_path.toml --rig rigs/hil_socket.toml \
 		--rate-hz $(HIL_RATE_HZ) --strict; rc=$$?; \
