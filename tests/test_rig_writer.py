@@ -4,6 +4,8 @@ on a normal close, and a control process killed outright leaves a closed, verifi
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -20,7 +22,7 @@ RERUN = Path(sys.executable).parent / "rerun"
 
 pytestmark = pytest.mark.skipif(not fork_available(), reason="the writer process needs fork")
 
-#: makes ``pending(k)``: a loop.PendingStep of step k (the same in this process and in the killed one)
+#: makes ``pending(k)``: a loop.PendingStep of step k
 STEPS = textwrap.dedent('''
     import numpy as np
     from tdscr_ctrl.loop import PendingStep
@@ -89,31 +91,38 @@ def test_another_scorer_than_the_writers_is_refused(tmp_path):
 
 
 def test_a_killed_control_process_leaves_a_closed_verifiable_recording(tmp_path):
-    """SIGKILL of the control process: the writer sees its pipe end, writes what came and closes the file."""
+    """SIGKILL of the control process: the writer sees its pipe end, writes what came and closes the file.
+    The control process is a fork of this one (no new interpreter to start): it starts the writer,
+    hands it 40 steps in batches of 5 and a 41st that stays unsent, and kills itself."""
     from tdscr_ctrl.recording.read import read_run
+    from tdscr_ctrl.rig.writer_process import ProcessRecorder
 
-    script = STEPS + textwrap.dedent(f'''
-        import os, signal
-        from tdscr_ctrl.rig.writer_process import ProcessRecorder
+    def sample(t):
+        return np.zeros((np.size(t), 3)), None
 
-        def sample(t):
-            return np.zeros((np.size(t), 3)), None
-
-        rec = ProcessRecorder("killed", {str(tmp_path)!r}, batch_steps=5)
-        rec.start(sample, None)
-        print(rec.path, flush=True)
-        for k in range(40):
-            rec.log_pending(pending(k), sample, None)
-        rec.log_pending(pending(40), sample, None)  # in the unsent batch: lost with the process
-        os.kill(os.getpid(), signal.SIGKILL)
-    ''')
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert out.returncode == -9, out.stderr
-    path = Path(out.stdout.split()[0])
+    steps = [_pending(k) for k in range(41)]  # (made before the fork: the child only logs and dies)
+    pid = os.fork()
+    if pid == 0:  # the control process
+        try:
+            rec = ProcessRecorder("killed", tmp_path, batch_steps=5)
+            rec.start(sample, None)
+            for p in steps:  # the 41st stays in the unsent batch: lost with the process
+                rec.log_pending(p, sample, None)
+            os.kill(os.getpid(), signal.SIGKILL)
+        finally:
+            os._exit(3)  # (never back into pytest)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
     end = time.monotonic() + 60.0
+    paths = list(tmp_path.glob("*.rrd"))
+    while not paths and time.monotonic() < end:
+        time.sleep(0.05)
+        paths = list(tmp_path.glob("*.rrd"))
+    assert len(paths) == 1, paths
+    path = paths[0]
     run = read_run(path)
     while run.end is None and time.monotonic() < end:  # the writer (orphaned) finishes by itself
-        time.sleep(0.2)
+        time.sleep(0.05)
         run = read_run(path)
     assert run.status.startswith("interrupted: the control process ended"), run.status
     assert list(run.step) == list(range(40))
