@@ -8,6 +8,12 @@ a Function, compiles it once into a shared object cached under :func:`cache_dir`
 (keyed by a hash of the source, the compiler and its flags) and returns a callable
 with the Function's signature. When no compiler works, it says so once on stderr and
 falls back to the Function itself (same results, slower).
+
+:func:`compile_cached` does the same for a Function that is expensive to *build* (the fast
+IK loop: ~0.5 s of symbolic work before any C exists): it is given a builder and a recipe
+key (:func:`tdscr_ctrl.function_cache.key_of`), and a later process loads the compiled object
+of that key without building anything; the Function itself is built only if it is needed
+(the CasADi fallback, :attr:`CompiledFunction.function`).
 """
 
 from __future__ import annotations
@@ -26,20 +32,14 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .. import function_cache
+from ..function_cache import cache_dir
+
 #: Compiler command and flags. -O2: -O3/-march=native gain < 10 % here and make the cache machine-specific.
 CC = os.environ.get("CC", "gcc")
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _CC_VERSION: str | None = None
 _WARNED: set[str] = set()
-
-
-def cache_dir() -> Path:
-    """Where compiled objects live: $TDSCR_CACHE_DIR, else $XDG_CACHE_HOME/tdscr_ctrl, else ~/.cache/tdscr_ctrl."""
-    env = os.environ.get("TDSCR_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "tdscr_ctrl"
 
 
 def _compiler_version() -> str:
@@ -67,23 +67,36 @@ class CompiledFunction:
     reused between calls: copy what you keep.
     """
 
-    def __init__(self, f: ca.Function, library: Path | None):
-        self.function = f
-        self.name = f.name()
-        self.n_in, self.n_out = f.n_in(), f.n_out()
-        self.in_sizes = [f.nnz_in(i) for i in range(self.n_in)]
-        self.out_names = tuple(f.name_out())  #: read once: ``Function.name_out()`` costs microseconds a call
-        self.out_sizes = [f.nnz_out(i) for i in range(self.n_out)]
-        for i in range(self.n_in):
-            if not f.sparsity_in(i).is_dense():
-                raise ValueError(f"{self.name}: input {i} must be dense")
+    def __init__(self, f: ca.Function | None, library: Path | None, build=None):
+        self._function, self._build = f, build
         self.backend = "casadi"
         self.library = library
+        lib = None
+        if f is None:  # a cached library, its signature read from it (the Function is built only if needed)
+            lib = ctypes.CDLL(str(library))
+            self.name = build.function_name
+            sig = _library_signature(lib, self.name)
+        else:
+            self.name = f.name()
+            sig = ([f.nnz_in(i) for i in range(f.n_in())], tuple(f.name_out()),
+                   [f.nnz_out(i) for i in range(f.n_out())], [f.sparsity_in(i).is_dense() for i in range(f.n_in())])
+        self.in_sizes, self.out_names, self.out_sizes, dense = sig  # out_names read once (microseconds a call)
+        self.n_in, self.n_out = len(self.in_sizes), len(self.out_sizes)
+        for i in range(self.n_in):
+            if not dense[i]:
+                raise ValueError(f"{self.name}: input {i} must be dense")
         if library is not None:
-            self._load(library)
+            self._load(library, lib)
 
-    def _load(self, library: Path) -> None:
-        lib = ctypes.CDLL(str(library))
+    @property
+    def function(self) -> ca.Function:
+        """The CasADi Function (built now if the compiled object came from the cache)."""
+        if self._function is None:
+            self._function = self._build()
+        return self._function
+
+    def _load(self, library: Path, lib=None) -> None:
+        lib = lib or ctypes.CDLL(str(library))
         fn = getattr(lib, self.name)
         work = getattr(lib, f"{self.name}_work")
         ci = ctypes.c_longlong
@@ -147,6 +160,30 @@ class CompiledFunction:
         return tuple(np.asarray(o, dtype=float).ravel(order="F") for o in out)
 
 
+def _library_signature(lib, name: str):
+    """(input sizes, output names, output sizes, inputs dense) of the generated C of Function ``name``."""
+    ci = ctypes.c_longlong
+    for sym, res in (("n_in", ci), ("n_out", ci), ("name_in", ctypes.c_char_p), ("name_out", ctypes.c_char_p),
+                     ("sparsity_in", ctypes.POINTER(ci)), ("sparsity_out", ctypes.POINTER(ci))):
+        g = getattr(lib, f"{name}_{sym}")
+        g.restype = res
+        if sym.startswith(("name", "sparsity")):
+            g.argtypes = [ci]
+
+    def nnz_dense(sp):  # CasADi's compressed pattern: nrow, ncol, then 1 (dense) or colind[ncol + 1], row[nnz]
+        nrow, ncol = sp[0], sp[1]
+        if sp[2] == 1:  # (a column index list starts with 0)
+            return nrow * ncol, True
+        nnz = sp[2 + ncol]
+        return nnz, nnz == nrow * ncol
+
+    f = lambda sym: getattr(lib, f"{name}_{sym}")  # noqa: E731
+    ins = [nnz_dense(f("sparsity_in")(i)) for i in range(f("n_in")())]
+    outs = [nnz_dense(f("sparsity_out")(i)) for i in range(f("n_out")())]
+    names = tuple(f("name_out")(i).decode() for i in range(f("n_out")()))
+    return [n for n, _ in ins], names, [n for n, _ in outs], [d for _, d in ins]
+
+
 def _serialised(f: ca.Function) -> str:
     """``f.serialize()`` (the same text in every process for the same graph); a Function that cannot be
     serialised is keyed on its generated C."""
@@ -206,3 +243,42 @@ def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True)
     except (OSError, AttributeError) as exc:
         _say(f"load:{f.name()}", f"cannot load {target} ({exc}); using the CasADi VM (slower)")
         return CompiledFunction(f, None)
+
+
+def compile_cached(build, *, name: str, key: str, purpose: str = "", enabled: bool = True) -> CompiledFunction:
+    """:func:`compile_function` of ``build()`` (a Function named ``name``), cached under a recipe ``key``
+    (:func:`tdscr_ctrl.function_cache.key_of` of what ``build`` makes it from): when an object of
+    that key is cached it is loaded and nothing is built; else the Function is built, compiled
+    (or found by its content) and filed under the key too. A file that does not load is rebuilt."""
+    if not enabled or os.environ.get("TDSCR_NO_COMPILE") or not _compiler_version():
+        return compile_function(build(), purpose=purpose, enabled=enabled)
+    link = cache_dir() / f"{name}_r{key}.so"
+    if link.exists():
+        try:
+            return CompiledFunction(None, link, _named(build, name))
+        except (OSError, AttributeError, ValueError):
+            function_cache._remove(link)  # (a damaged file: rebuilt below)
+    f = build()
+    out = compile_function(f, purpose=purpose, enabled=enabled)
+    if out.backend == "c" and out.library is not None:
+        part = link.with_suffix(f".{os.getpid()}.part")
+        try:
+            try:
+                os.link(out.library, part)  # the same file under its recipe's name (no copy)
+            except OSError:
+                shutil.copyfile(out.library, part)
+            os.replace(part, link)
+        except OSError:
+            function_cache._remove(part)
+    return out
+
+
+def _named(build, name: str):
+    """``build`` with the Function name it makes (how a cached library is read before anything is built)."""
+    def make():
+        f = build()
+        if f.name() != name:
+            raise ValueError(f"the builder of {name!r} made a Function named {f.name()!r}")
+        return f
+    make.function_name = name
+    return make

@@ -34,7 +34,8 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M
-from .compiled import compile_function
+from ..function_cache import key_of
+from .compiled import compile_cached
 from .guess import compiled_pcc_guess, pcc_guess_function
 from .problem import LimitBox, Problem, RawSolution, assemble, cold_segment_angles, make_problem, solve_with_directions, warm_start, start_directions
 from .result import IKResult
@@ -204,8 +205,8 @@ class FastIK:
         self.limits = LimitBox(model)
         self.limits.prepare(model.p_nominal)
         self.layout = _Layout(len(model.p_nominal))
-        self.loop = compile_function(build_loop(model), purpose=f"fast IK of {model.desc.name}/{model.variant}",
-                                     enabled=self.settings.compile)
+        self.loop = compile_cached(lambda: build_loop(model), name="fastik", key=key_of("fastik", model.cache_key),
+                                   purpose=f"fast IK of {model.desc.name}/{model.variant}", enabled=self.settings.compile)
         self.backend = self.loop.backend
         self._u = np.zeros(self.layout.nu)
         self._b0 = self.layout.u_head + self.layout.b.start

@@ -20,7 +20,8 @@ import casadi as ca
 import numpy as np
 
 from ..model.geometry import chain_step
-from .compiled import compile_function
+from ..function_cache import key_of
+from .compiled import compile_cached
 
 PCC_SAMPLES = 41  #: samples of theta_I on its feasible interval
 PCC_NEWTON = 4  #: safeguarded Newton steps on the chosen bracket
@@ -85,11 +86,14 @@ def compiled_pcc_guess(desc, enabled: bool = True):
     key = (float(desc.bending_limit_deg), desc.segments[0].length_mm, desc.segments[1].length_mm, enabled)
     f = _COMPILED.get(key)
     if f is None:
-        xs, ps = ca.SX.sym("x_mm"), ca.SX.sym("phi_deg")
-        th = pcc_guess_function()(x_mm=xs, phi_deg=ps, theta_max_rad=float(np.radians(key[0])), L1_mm=key[1],
-                                  L2_mm=key[2])["theta"]
-        f = _COMPILED[key] = compile_function(ca.Function("pcc_guess_c", [xs, ps], [th], ["x_mm", "phi_deg"], ["theta"]),
-                                              purpose="PCC guess", enabled=enabled)
+        def build():
+            xs, ps = ca.SX.sym("x_mm"), ca.SX.sym("phi_deg")
+            th = pcc_guess_function()(x_mm=xs, phi_deg=ps, theta_max_rad=float(np.radians(key[0])), L1_mm=key[1],
+                                      L2_mm=key[2])["theta"]
+            return ca.Function("pcc_guess_c", [xs, ps], [th], ["x_mm", "phi_deg"], ["theta"])
+
+        f = _COMPILED[key] = compile_cached(build, name="pcc_guess_c", key=key_of("pcc_guess_c", repr(key[:3])),
+                                            purpose="PCC guess", enabled=enabled)
     return f
 
 

@@ -28,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M, m_to_mm, mm_to_m, rad_to_deg
+from .. import function_cache
 from ..description import Description, Effect, MODEL_VARIANTS, description_to_toml
 from ..errors import InputError
 from . import param_names
@@ -47,6 +48,8 @@ CSE = False  #: common-subexpression elimination when building Functions
 #: ``model.fk(q=q, s=s, p=p)["tau"]``, or unpack all of them in this order)
 CHAIN_OUTPUTS = ("pose", "q", "tension", "points", "phis", "total_angle")
 FK_OUTPUTS = ("pose", "tension", "tau", "total_angle", "q_residual")
+#: The model's Functions (attributes of CatheterModel, each built or loaded on first use)
+FUNCTIONS = ("chain", "fk", "jac_tau", "fk_jac", "fk_warm", "shape", "fk_tension")
 
 
 @dataclass(frozen=True)
@@ -183,6 +186,16 @@ def _build_chain(desc: Description, variant: Variant, tau, s, p, m_in=None) -> C
     )
 
 
+class _ModelFunction:
+    """A CatheterModel attribute holding one of its Functions, made on first use (:meth:`CatheterModel.function`)."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, model, owner=None):
+        return self if model is None else model.function(self.name)
+
+
 class CatheterModel:
     """The symbolic model of one description and one propagation variant.
 
@@ -195,7 +208,20 @@ class CatheterModel:
     - ``fk_tension(T, s, p) -> (pose, q, points)``: force control.
 
     Numeric helpers in mm/deg (:meth:`tip_pose`) convert at the boundary.
+
+    Each Function is made on first use: loaded from the on-disk cache
+    (:mod:`tdscr_ctrl.function_cache`, keyed on :attr:`cache_key`) when an earlier process
+    saved it, else built with all the others (one symbolic pass, :meth:`_build`) and saved.
+    A loaded Function is the built one's serialised form: the same graph, the same numbers.
     """
+
+    chain = _ModelFunction()
+    fk = _ModelFunction()
+    jac_tau = _ModelFunction()
+    fk_jac = _ModelFunction()
+    fk_warm = _ModelFunction()
+    shape = _ModelFunction()
+    fk_tension = _ModelFunction()
 
     def __init__(self, desc: Description, variant: Variant = "improved"):
         if variant not in VARIANTS:
@@ -207,18 +233,43 @@ class CatheterModel:
         self.ncells = sum(s.cells for s in desc.segments)
         self.has_tip_load = any(e.name == "tip_load" for e in desc.effects)
         self._D0_m = desc.D0_mm / MM_PER_M
-        self._build()
+        #: on-disk cache key: the description's TOML form (name and provenance aside) and the variant
+        self.cache_key = function_cache.key_of("CatheterModel", _content_toml(desc), variant)
+        self._functions: dict[str, ca.Function] = {}  # made so far (shared by copies of this model)
+        self._unsaved: set[str] = set()  # built here, not in the disk cache yet
+
+    def function(self, name: str) -> ca.Function:
+        """The model's Function ``name`` (one of :data:`FUNCTIONS`): in memory, else from the disk
+        cache, else built (with all the others) and saved for the next process."""
+        f = self._functions.get(name)
+        if f is None:
+            if name not in FUNCTIONS:
+                raise KeyError(f"the model has no Function {name!r}; it has {', '.join(FUNCTIONS)}")
+            f = function_cache.load(name, self.cache_key)
+            if f is None:
+                built = self._build()
+                self._unsaved |= {n for n in built if n not in self._functions}
+                for n, g in built.items():
+                    self._functions.setdefault(n, g)
+                f = self._functions[name]
+            else:
+                self._functions[name] = f
+        if name in self._unsaved:
+            self._unsaved.discard(name)
+            function_cache.save(f, self.cache_key)
+        return f
 
     @property
     def p_nominal(self) -> np.ndarray:
         return self.layout.nominal.copy()
 
-    def _build(self) -> None:
+    def _build(self) -> dict[str, ca.Function]:
+        """Every Function of the model, built from one symbolic pass of the chain."""
         nseg, npar = self.nseg, len(self.layout.names)
         tau, s, p = ca.SX.sym("tau", nseg), ca.SX.sym("s", nseg), ca.SX.sym("p", npar)
         c = _build_chain(self.desc, self.variant, tau, s, p)
         opts = {"cse": CSE}
-        self.chain = ca.Function(
+        chain = ca.Function(
             "chain", [tau, s, p], [c.pose, c.q, c.tension, c.points, c.phis, c.total_angle],
             ["tau", "s", "p"], list(CHAIN_OUTPUTS), opts,
         )
@@ -252,9 +303,9 @@ class CatheterModel:
                 qm, J = q_of_tau(t, s, p)
                 t = t - ca.solve(J, qm - q_cmd)
             q_res = q_of_tau(tau=t, s=s, p=p)["q"] - q_cmd
-            c_at = self.chain(tau=t, s=s, p=p)
+            c_at = chain(tau=t, s=s, p=p)
         pose, tension, points, total = c_at["pose"], c_at["tension"], c_at["points"], c_at["total_angle"]
-        self.fk = ca.Function(
+        fk = ca.Function(
             "fk", [q_cmd, s, p], [pose, tension, t, total, q_res],
             ["q", "s", "p"], list(FK_OUTPUTS), opts,
         )
@@ -263,7 +314,7 @@ class CatheterModel:
         ts = ca.SX.sym("tau_star", nseg)
         cs = _build_chain(self.desc, self.variant, ts, s, p)
         Jp, Jq = ca.jacobian(cs.pose, ts), ca.jacobian(cs.q, ts)
-        self.jac_tau = ca.Function(
+        jac_tau = ca.Function(
             "jac_tau", [ts, s, p], [cs.pose, cs.q, Jp, Jq, cs.total_angle, cs.tension],
             ["tau", "s", "p"], ["pose", "q", "dpose_dtau", "dq_dtau", "total_angle", "tension"], opts,
         )
@@ -274,9 +325,9 @@ class CatheterModel:
                              ["tau", "s", "p", "m"], ["dpose_dtau", "dq_dtau"], opts)
             J_t = Jm(tau=t, s=s, p=p, m=m_val)
         else:
-            J_t = self.jac_tau(tau=t, s=s, p=p)
+            J_t = jac_tau(tau=t, s=s, p=p)
         Jp_t, Jq_t = J_t["dpose_dtau"], J_t["dq_dtau"]
-        self.fk_jac = ca.Function(
+        fk_jac = ca.Function(
             "fk_jac", [q_cmd, s, p], [pose, ca.mtimes(Jp_t, ca.inv(Jq_t))],
             ["q", "s", "p"], ["pose", "dpose_dq"], opts,
         )
@@ -285,29 +336,31 @@ class CatheterModel:
         # (With a tip load the load fixed point is restarted anyway: fk_warm is fk.)
         tw = ca.SX.sym("tau_guess", nseg)
         if self.has_tip_load:
-            f = self.fk(q=q_cmd, s=s, p=p)
+            f = fk(q=q_cmd, s=s, p=p)
             fw = [f[k] for k in FK_OUTPUTS]
         else:
             t2 = tw
             for _ in range(FK_WARM_ITERATIONS):
                 qm, J = q_of_tau(t2, s, p)
                 t2 = t2 - ca.solve(J, qm - q_cmd)
-            cw = self.chain(tau=t2, s=s, p=p)
+            cw = chain(tau=t2, s=s, p=p)
             fw = [cw["pose"], cw["tension"], t2, cw["total_angle"], q_of_tau(tau=t2, s=s, p=p)["q"] - q_cmd]
-        self.fk_warm = ca.Function(
+        fk_warm = ca.Function(
             "fk_warm", [q_cmd, s, p, tw], list(fw),
             ["q", "s", "p", "tau_guess"], list(FK_OUTPUTS), opts,
         )
-        self.shape = ca.Function("shape", [q_cmd, s, p], [points], ["q", "s", "p"], ["points"], opts)
+        shape = ca.Function("shape", [q_cmd, s, p], [points], ["q", "s", "p"], ["points"], opts)
         T = ca.SX.sym("T", nseg)
         k = ca.vertcat(*[
             self._D0_m * seg.l0_mm / MM_PER_M / p[self.layout.index(param_names.EI(j))]
             for j, seg in enumerate(self.desc.segments, start=1)
         ])
-        ct = self.chain(tau=k * T, s=s, p=p)
-        self.fk_tension = ca.Function(
+        ct = chain(tau=k * T, s=s, p=p)
+        fk_tension = ca.Function(
             "fk_tension", [T, s, p], [ct["pose"], ct["q"], ct["points"]], ["T", "s", "p"], ["pose", "q", "points"], opts
         )
+        return {"chain": chain, "fk": fk, "jac_tau": jac_tau, "fk_jac": fk_jac, "fk_warm": fk_warm, "shape": shape,
+                "fk_tension": fk_tension}
 
     def capstan_start(self, q_cmd, s, p, n_cells):
         """Start of the Newton inversion: tensions decaying geometrically along the segment.
@@ -403,6 +456,11 @@ class CatheterModel:
 _MODELS: dict[tuple[str, str], CatheterModel] = {}
 
 
+def _content_toml(desc: Description) -> str:
+    """The description's TOML form without its name and provenance: what the model is built from."""
+    return description_to_toml(replace(desc, name="", text="", source=""))
+
+
 def build_model(desc: Description, variant: Variant = "improved") -> CatheterModel:
     """Build (or fetch the already built) symbolic model of a description and variant.
 
@@ -411,7 +469,7 @@ def build_model(desc: Description, variant: Variant = "improved") -> CatheterMod
     """
 
 
-    key = (description_to_toml(replace(desc, name="", text="", source="")), variant)
+    key = (_content_toml(desc), variant)
     m = _MODELS.get(key)
     if m is None:
         m = _MODELS[key] = CatheterModel(desc, variant)
