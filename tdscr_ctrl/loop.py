@@ -151,7 +151,7 @@ def through_planned_reversal(ctrl, mpc, estimator, trajectory, t: float, u_prev)
         return ctrl
     _, u_plan = trajectory.sample(np.array([t]))
     lo, hi = mpc.first_move_box(u_prev, trajectory.dirs_at(np.array([t])))
-    mpc.counts["feedforward"] = mpc.counts.get("feedforward", 0) + 1
+    mpc.counts["feedforward"] += 1
     return replace(ctrl, u=np.clip(u_plan[0], lo, hi))
 
 

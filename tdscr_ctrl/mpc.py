@@ -59,6 +59,7 @@ import casadi as ca
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from numpy.linalg import _umath_linalg  # the LAPACK inverse behind np.linalg.inv (see _inverse)
 
 from .conventions import DEG_PER_RAD, MM_PER_M
 from .description import Description
@@ -72,6 +73,7 @@ NU = 4  #: inputs q1_mm, q2_mm, rot_deg, ins_mm
 NY = 3  #: outputs x_mm, z_mm, phi_deg (world plane)
 INPUT_NAMES = ("q1_mm", "q2_mm", "rot_deg", "ins_mm")
 INTERRUPTED = "interrupted"  #: a QP status: the solver caught a SIGINT (the run stops)
+_OSQP_SOLVED, _OSQP_SIGINT = osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SIGINT
 #: a solved answer may exceed its constraints by answer_tol + this x OSQP's own residual tolerance
 ANSWER_TOL_FACTOR = 10.0
 
@@ -161,6 +163,22 @@ class MPCSettings:
 
 
 # ---- linearisation ------------------------------------------------------------------------
+_J_UNITS = np.array([[1.0], [1.0], [DEG_PER_RAD / MM_PER_M]])  #: rows of d pose / d q from (m/m, rad/m) to (mm/mm, deg/mm)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)`` for two arrays (without its conversions)."""
+    return a.shape == b.shape and bool((a == b).all())
+
+
+def _inverse(M: np.ndarray) -> np.ndarray | None:
+    """``np.linalg.inv(M)`` (the same LAPACK routine, the same numbers) without its wrapper's
+    checks, which cost more than the inversion of a 2x2 matrix; None where ``M`` is singular."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore"):
+        inv = _umath_linalg.inv(M, signature="d->d")
+    return inv if np.isfinite(inv).all() else None
+
+
 @dataclass(frozen=True)
 class Linearisation:
     """The model at the encoder reading, in user units.
@@ -242,12 +260,13 @@ class Linearizer:
     def __call__(self, q_mm, dirs, p) -> Linearisation:
         q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
         s = np.asarray(dirs, dtype=float)
-        tau = self._tau if (self._tau is not None and self._s is not None and np.array_equal(s, self._s)) else None
+        last = self._s
+        tau = self._tau if (self._tau is not None and last is not None and _same(s, last)) else None
         out = None
         if tau is not None:
             out = self._at(tau, s, p)
             dq = q_m - out[1]
-            if not float(np.max(np.abs(dq))) * MM_PER_M <= self.newton_max_mm:
+            if not float(np.abs(dq).max()) * MM_PER_M <= self.newton_max_mm:
                 out = None
         if out is None:
             self.full_calls += 1
@@ -261,26 +280,25 @@ class Linearizer:
             out = self._at(tau, s, p)
             dq = q_m - out[1]
         pose, _, Jp, Jq, T, dT, total, dtot = out
-        try:
-            inv = np.linalg.inv(Jq)
-        except np.linalg.LinAlgError:
+        inv = _inverse(Jq)
+        if inv is None:
             self.reset()
-            raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs)) from None
+            raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs))
         dtau = inv @ dq  # Newton step to the reading (first order in what follows)
         pose = pose.ravel() + Jp @ dtau
         J, JT, Jb = Jp @ inv, dT @ inv, dtot @ inv
         lin = Linearisation(
-            pose=np.array([pose[0] * MM_PER_M, pose[1] * MM_PER_M, pose[2] * DEG_PER_RAD]),
-            J=J * np.array([[1.0], [1.0], [DEG_PER_RAD / MM_PER_M]]),
-            tension_N=T.ravel() + JT @ dq,
-            dT_dq=JT / MM_PER_M,
-            bend_deg=(total.ravel() + Jb @ dq) * DEG_PER_RAD,
-            dbend_dq=Jb * DEG_PER_RAD / MM_PER_M,
-            tau=tau + dtau,
-            q_jac_mm=(q_m - dq) * MM_PER_M,
+            np.array([pose[0] * MM_PER_M, pose[1] * MM_PER_M, pose[2] * DEG_PER_RAD]),  # pose
+            J * _J_UNITS,  # J
+            T.ravel() + JT @ dq,  # tension_N
+            JT / MM_PER_M,  # dT_dq
+            (total.ravel() + Jb @ dq) * DEG_PER_RAD,  # bend_deg
+            Jb * DEG_PER_RAD / MM_PER_M,  # dbend_dq
+            tau + dtau,  # tau
+            (q_m - dq) * MM_PER_M,  # q_jac_mm
         )
-        if not all(np.all(np.isfinite(v)) for v in (lin.pose, lin.J, lin.tension_N, lin.dT_dq, lin.bend_deg,
-                                                     lin.dbend_dq, lin.tau)):
+        if not np.isfinite(np.concatenate((lin.pose, lin.J.ravel(), lin.tension_N, lin.dT_dq.ravel(), lin.bend_deg,
+                                           lin.dbend_dq.ravel(), lin.tau))).all():
             self.reset()
             raise SolverError(f"the linearisation at q = {q_mm} mm is not finite", problem=(q_mm, dirs))
         self._tau, self._s = lin.tau, s.copy()
@@ -438,6 +456,7 @@ class PersistentOSQP:
         self.structure = structure
         self.settings = settings
         self.solver: osqp.OSQP | None = None
+        self._ext = None  # the solver's extension object (osqp.OSQP._solver), called directly
         self.setups = 0
         self.warm_starts = 0
         self.matrix_updates = 0  # calls that changed P or A (OSQP refactors its KKT matrix)
@@ -461,43 +480,51 @@ class PersistentOSQP:
             self.solver = self._osqp.OSQP()
             self.solver.setup(qp.P, qp.q, qp.A, qp.l, qp.u, **self._options())
             self.setups += 1
+            self._ext = getattr(self.solver, "_solver", None)
         else:
             st = self.structure
-            kw = {}
+            Px = Ax = None
             if P_dense is not self._P_last:
-                kw["Px"] = st.values(P_dense, "P")
+                Px = st.values(P_dense, "P")
                 self.matrix_updates += 1
             if A_dense is not self._A_last:
-                kw["Ax"] = st.values(A_dense, "A")
-                self.matrix_updates += "Px" not in kw
-            ext = getattr(self.solver, "_solver", None)  # the extension's solver: osqp.OSQP.update less its
-            if ext is not None and not kw:  # bookkeeping for derivatives (the bounds are finite: no clamping)
+                Ax = st.values(A_dense, "A")
+                self.matrix_updates += Px is None
+            ext = self._ext  # the extension's solver: osqp.OSQP.update less its bookkeeping for
+            if ext is not None:  # derivatives (the bounds are finite: no clamping at OSQP's infinity)
                 ext.update_data_vec(q=qp.q, l=qp.l, u=qp.u)
+                if Px is not None or Ax is not None:
+                    ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
             else:
+                kw = {k: v for k, v in (("Px", Px), ("Ax", Ax)) if v is not None}
                 self.solver.update(q=qp.q, l=qp.l, u=qp.u, **kw)
             if self._x_prev is not None:
                 x = np.concatenate([self._x_prev[NU:], self._x_prev[-NU:]])  # shift by one step
-                self.solver.warm_start(x=x, y=self._y_prev)
+                if ext is not None:
+                    ext.warm_start(x, self._y_prev)
+                else:
+                    self.solver.warm_start(x=x, y=self._y_prev)
                 self.warm_starts += 1
         self._P_last, self._A_last = P_dense, A_dense
-        ext = getattr(self.solver, "_solver", None)
+        ext = self._ext
         if ext is not None:  # osqp.OSQP.solve less building a results namespace of every info field
             ext.solve()
             info, sol = ext.info, ext.solution
-            status_val, iters, status = info.status_val, int(info.iter), info.status
-            x_sol, y_sol = sol.x, sol.y
+            status_val, iters = info.status_val, int(info.iter)
+            x_sol = sol.x
+            status = None  # (read below, only when not solved)
         else:
             res = self.solver.solve(raise_error=False)
-            status_val, iters, status, x_sol, y_sol = (res.info.status_val, int(res.info.iter), res.info.status,
-                                                       res.x, res.y)
+            info, sol = res.info, res
+            status_val, iters, status, x_sol = res.info.status_val, int(res.info.iter), res.info.status, res.x
         dt = time.perf_counter() - t0
-        if status_val == self._osqp.SolverStatus.OSQP_SOLVED and np.isfinite(x_sol).all():
-            self._x_prev, self._y_prev = np.array(x_sol), np.array(y_sol)
+        if status_val == _OSQP_SOLVED and np.isfinite(x_sol).all():
+            self._x_prev, self._y_prev = np.array(x_sol), np.array(sol.y)
             return QPAnswer(self._x_prev.copy(), "solved", iters, dt, "osqp")
         self._x_prev = self._y_prev = None
-        if status_val == self._osqp.SolverStatus.OSQP_SIGINT:
+        if status_val == _OSQP_SIGINT:
             return QPAnswer(None, INTERRUPTED, iters, dt, "osqp")
-        return QPAnswer(None, str(status), iters, dt, "osqp")
+        return QPAnswer(None, str(info.status if status is None else status), iters, dt, "osqp")
 
     def reset_warm_start(self) -> None:
         self._x_prev = self._y_prev = None
@@ -536,6 +563,17 @@ def solve_with_qpsolvers(qp: QPData, settings: MPCSettings, initvals=None) -> QP
 
 
 # ---- the controller -------------------------------------------------------------------------
+def path_axes(heading_deg) -> tuple[np.ndarray, np.ndarray]:
+    """The direction ``t = (sin phi, cos phi)`` of a reference heading ``phi`` (deg; a number or
+    an (N,) array) in the world plane's (x, z), and its normal ``n = (cos phi, -sin phi)``:
+    arrays of shape (2,) or (N, 2). A position error ``e`` is ``e.t`` along the path (progress)
+    and ``e.n`` across it (towards the corridor's edge): the contouring split of
+    :meth:`MPC.tracking_weights` and :meth:`MPC.tracking_error_mm`."""
+    a = np.radians(heading_deg)
+    sin, cos = np.sin(a), np.cos(a)
+    return np.stack([sin, cos], axis=-1), np.stack([cos, -sin], axis=-1)
+
+
 @dataclass(frozen=True)
 class ControlStep:
     """What one MPC step decided: the command ``u`` (q1_mm, q2_mm, rot_deg, ins_mm) and how."""
@@ -629,10 +667,10 @@ class RelinearisePolicy:
 
     def may_reuse(self, q_mm: np.ndarray, dirs: np.ndarray) -> bool:
         st = self.settings
-        if self.base is None or st.relin_error_mm <= 0 or not np.array_equal(dirs, self.dirs):
+        if self.base is None or st.relin_error_mm <= 0 or not _same(dirs, self.dirs):
             return False
         self.age += 1
-        d = float(np.max(np.abs(q_mm - self.q_mm)))
+        d = float(np.abs(q_mm - self.q_mm).max())
         return (self.age < st.relin_max_steps and d <= st.relin_max_mm
                 and self.kappa * d * self.travel_mm <= st.relin_error_mm)
 
@@ -640,16 +678,16 @@ class RelinearisePolicy:
         """A new linearisation, its Jacobians exact at ``q_mm`` (its values at the reading
         ``q_read_mm``, default ``q_mm``): measure kappa against the last one (same directions)."""
         self.q_read_mm = np.array(q_mm if q_read_mm is None else q_read_mm, dtype=float)
-        if self.base is not None and np.array_equal(dirs, self.dirs):
-            d = float(np.max(np.abs(q_mm - self.q_mm)))
+        if self.base is not None and _same(dirs, self.dirs):
+            d = float(np.abs(q_mm - self.q_mm).max())
             if d >= self.MIN_MEASURE_MM:
-                k = float(np.max(np.sum(np.abs(lin.J[:2] - self.base.J[:2]), axis=1))) / d
+                k = float(np.abs(lin.J[:2] - self.base.J[:2]).sum(axis=1).max()) / d
                 self.kappas = (self.kappas + [k])[-self.KAPPA_MEMORY:]
         self.base, self.q_mm, self.dirs, self.age = lin, np.array(q_mm, dtype=float), np.array(dirs, dtype=float), 0
 
     def planned(self, moves_mm: np.ndarray) -> None:
         """The tendon moves (N, 2) of the plan just made, from the reading: the next bound's travel."""
-        self.travel_mm = max(float(np.max(np.abs(moves_mm))), 1e-6)
+        self.travel_mm = max(float(np.abs(moves_mm).max()), 1e-6)
 
 
 class MPC:
@@ -704,6 +742,9 @@ class MPC:
         self._step_move = self.limits.rate[None, :] * self.dt_steps[:, None]  # (N, 4) rate x dt
         self._wf_t = np.tile(self._wf, N)
         self._model_limit = np.array([self.limits.tension_N, [self.limits.bend_deg] * 2])  # (kind, j)
+        self._model_floor = -self._model_limit
+        self._P_lower = np.tril_indices(NU * N, -1)  # P is handed over as its upper part
+        self._step_factor3 = self._step_factor[:, None, None]
         self._bound_rows = slice(0, NU * N)
         self._rate_rows = slice(NU * N, 2 * NU * N)
         self._model_rows = slice(2 * NU * N, self.structure.m)
@@ -716,7 +757,10 @@ class MPC:
         self._play_released = np.zeros(2, dtype=bool)  # used as seen again for the rest of this stay (the error grew)
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
-        self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0}
+        # steps, solved, holds, qpsolvers fallbacks, model linearisations, pinned QPs solved again
+        # unpinned, steps on the plan's inputs through a planned reversal (loop.through_planned_reversal)
+        self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0, "unpinned": 0,
+                       "feedforward": 0}
         self.hold_reasons: dict[str, int] = {}
 
     # ---- public ------------------------------------------------------------------------
@@ -742,7 +786,8 @@ class MPC:
         self.counts["steps"] += 1
         u_prev = np.asarray(u_prev, dtype=float)
         try:
-            y_est, u_meas, ref_y, ref_u = (np.asarray(v, dtype=float) for v in (y_est, u_meas, ref_y, ref_u))
+            y_est, u_meas = np.asarray(y_est, dtype=float), np.asarray(u_meas, dtype=float)
+            ref_y, ref_u = np.asarray(ref_y, dtype=float), np.asarray(ref_u, dtype=float)
             N = self.settings.horizon
             if y_est.shape != (3,) or u_meas.shape != (4,) or ref_y.shape != (N, 3) or ref_u.shape != (N, 4):
                 return self._hold(u_prev, "bad input shapes", t0)
@@ -757,7 +802,10 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
-            blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
+            if in_play is not None and self.settings.play_blind and np.any(in_play):
+                blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
+            else:  # (no tendon in its play: the error decides nothing)
+                blind = self.blind_tendons(in_play)
             pinned = None
             if blind.any():
                 lin = self._in_play(lin, blind)
@@ -772,7 +820,7 @@ class MPC:
             qp_time = ans.qp_time_s
             if ans.x is None and pinned is not None and ans.status != INTERRUPTED:
                 # the plan's moves of a tendon in its play do not fit (a model limit, say): free it for this step
-                self.counts["unpinned"] = self.counts.get("unpinned", 0) + 1
+                self.counts["unpinned"] += 1
                 qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
                 self.last_qp = qp
                 ans = self.solve(qp, P, A)
@@ -819,6 +867,10 @@ class MPC:
             self._play_released[:] = False
             return np.zeros(2, dtype=bool)
         now = np.asarray(in_play, dtype=bool).reshape(-1)[:2]
+        if not now.any():  # (the stays end)
+            self._play_steps[:] = 0
+            self._play_released[:] = False
+            return np.zeros(2, dtype=bool)
         self._play_steps = np.where(now, self._play_steps + 1, 0)
         blind = now & (self._play_steps * self.dt_s <= self.settings.play_blind_max_s)
         self._play_released = now & (self._play_released | (blind & (error_mm > self.settings.play_blind_error_mm)))
@@ -831,8 +883,8 @@ class MPC:
         e = np.asarray(y_est, dtype=float)[:2] - np.asarray(ref_y0, dtype=float)[:2]
         if self.settings.weight_tangential is None:
             return float(np.hypot(e[0], e[1]))
-        a = math.radians(float(ref_y0[2]))
-        return abs(float(e[0] * math.cos(a) - e[1] * math.sin(a)))  # the normal of t = (sin a, cos a)
+        n = path_axes(float(ref_y0[2]))[1]
+        return abs(float(e[0] * n[0] + e[1] * n[1]))
 
     def play_inputs(self, u_prev, ref_u, ref_dirs) -> np.ndarray:
         """(N, 2) tendon inputs that make the plan's moves from the last command ``u_prev``: what a
@@ -878,10 +930,10 @@ class MPC:
         base = self.relin.base
         if base is not None and self.relin.may_reuse(q, s):
             dq = q - self.relin.q_read_mm  # the values are the model's at the base's reading
-            return replace(base, pose=base.pose + base.J @ dq, tension_N=base.tension_N + base.dT_dq @ dq,
-                           bend_deg=base.bend_deg + base.dbend_dq @ dq)
+            return Linearisation(base.pose + base.J @ dq, base.J, base.tension_N + base.dT_dq @ dq, base.dT_dq,
+                                 base.bend_deg + base.dbend_dq @ dq, base.dbend_dq, base.tau, base.q_jac_mm)
         lin = self.lin(q, s, self.p)
-        if float(np.max(np.abs(q - lin.q_jac_mm))) > self.relin.MIN_MEASURE_MM:
+        if float(np.abs(q - lin.q_jac_mm).max()) > self.relin.MIN_MEASURE_MM:
             lin = self.lin(q, s, self.p)  # the Jacobians at the reading itself (the first call's are at the carried tau)
         self.counts["linearisations"] += 1
         self.relin.linearised(lin.q_jac_mm, s, lin, q_read_mm=q)
@@ -914,13 +966,19 @@ class MPC:
 
     def all_step_bounds(self, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
         """(N, 4) bounds of every move of the horizon (:meth:`step_bounds`); new arrays."""
-        hi = self._step_move.copy()
-        lo = -hi
+        N = self.settings.horizon
+        lo, hi = np.empty((N, NU)), np.empty((N, NU))
+        self._step_bounds_into(lo, hi, ref_dirs)
+        return lo, hi
+
+    def _step_bounds_into(self, lo: np.ndarray, hi: np.ndarray, ref_dirs) -> None:
+        """:meth:`all_step_bounds` written into the (N, 4) arrays ``lo``, ``hi`` (e.g. views of the QP's bounds)."""
+        hi[:] = self._step_move
+        np.negative(self._step_move, out=lo)
         if self.settings.keep_directions and ref_dirs is not None:
             d = np.asarray(ref_dirs, dtype=float)
             lo[:, :2][d > 0] = 0.0
             hi[:, :2][d < 0] = 0.0
-        return lo, hi
 
     def first_move_box(self, u_prev, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
         """Where the first move may go: the input box intersected with its step bounds."""
@@ -947,7 +1005,8 @@ class MPC:
         arrays are returned (the persistent solver then keeps its factorisation)."""
         st, N, n = self.structure, self.settings.horizon, self.structure.n
         ref = ref_y.copy()
-        ref[:, 2] = y_est[2] + ((ref[:, 2] - y_est[2] + 180.0) % 360.0 - 180.0)  # unwrap headings
+        h = ref[:, 2]
+        h[:] = y_est[2] + ((h - y_est[2] + 180.0) % 360.0 - 180.0)  # unwrap headings
         Wy = self._weights(ref)
         c = self._cache_P
         if c is not None and c[0] is lin.J and c[1] is Wy:
@@ -957,8 +1016,10 @@ class MPC:
             GW = np.matmul(G.T[None, :, :], Wy)  # (N, 4, 3): G' Wy_i
             Pf = self._P_const.copy()
             Pf[st.diag_rows, st.diag_cols] += np.matmul(GW, G).ravel()
-            P = 2.0 * np.triu(Pf)  # the upper part (OSQP's form), x2 for the 1/2 z'Pz convention
-            self._cache_P = (lin.J, Wy, P, GW, G, 2.0 * Pf)  # 2 Pf: the objective's full matrix
+            P2 = 2.0 * Pf  # x2 for the 1/2 z'Pz convention: the objective's full matrix
+            P = P2.copy()
+            P[self._P_lower] = 0.0  # the upper part (OSQP's form)
+            self._cache_P = (lin.J, Wy, P, GW, G, P2)
         e0 = y_est - G @ u_meas  # y_i = G u_i + e0
         qv = np.matmul(GW, (e0 - ref)[:, :, None]).ravel() - self._wf_t * ref_u.ravel()
         qv[:NU] -= self._wd[0] * u_prev
@@ -979,15 +1040,13 @@ class MPC:
             mask, u_pin = pinned
             for box in (lo, hi):
                 box[:n].reshape(N, NU)[:, :2][:, mask] = np.asarray(u_pin)[:, mask]
-        slo, shi = self.all_step_bounds(ref_dirs)
-        lo[n:2 * n] = slo.ravel()
-        hi[n:2 * n] = shi.ravel()
+        self._step_bounds_into(lo[n:2 * n].reshape(N, NU), hi[n:2 * n].reshape(N, NU), ref_dirs)
         lo[n:n + NU] += u_prev
         hi[n:n + NU] += u_prev
-        value = np.stack([lin.tension_N, lin.bend_deg])  # (kind, j) at the reading
+        value = np.array([lin.tension_N, lin.bend_deg])  # (kind, j) at the reading
         c0 = value - jac @ u_meas[:2]  # value(q) ~ c0 + jac q
         top = np.maximum(self._model_limit, value)  # already beyond a limit: do not get worse
-        bot = np.minimum(-self._model_limit, value)
+        bot = np.minimum(self._model_floor, value)
         lo[2 * n:].reshape(2, N, 2)[:] = (bot - c0)[:, None, :]
         hi[2 * n:].reshape(2, N, 2)[:] = (top - c0)[:, None, :]
         qp = QPData(P, qv, A, lo, hi, st.row_kind, N, st)
@@ -1001,7 +1060,8 @@ class MPC:
             return self._Wy
         c = self._cache_W
         h = ref_y[:, 2]
-        if c is not None and float(np.max(np.abs((h - c[0] + 180.0) % 360.0 - 180.0))) <= self.settings.reweight_deg:
+        if c is not None and ((h == c[0]).all() or  # (the same headings: no turn)
+                              float(np.abs((h - c[0] + 180.0) % 360.0 - 180.0).max()) <= self.settings.reweight_deg):
             return c[1]
         W = self.tracking_weights(ref_y)
         self._cache_W = (h.copy(), W)
@@ -1016,13 +1076,10 @@ class MPC:
         wt = self.settings.weight_tangential
         if wt is None:
             return self._Wy
-        a = np.radians(np.asarray(ref_y[:, 2], dtype=float))
-        t = np.stack([np.sin(a), np.cos(a)], axis=1)  # (N, 2)
-        nrm = np.stack([t[:, 1], -t[:, 0]], axis=1)
+        t, nrm = path_axes(np.asarray(ref_y[:, 2], dtype=float))  # (N, 2) each
         out = self._Wy.copy()
-        f = self._step_factor[:, None, None]
-        out[:, :2, :2] = f * (self.settings.weight_position * nrm[:, :, None] * nrm[:, None, :]
-                              + wt * t[:, :, None] * t[:, None, :])
+        out[:, :2, :2] = self._step_factor3 * (self.settings.weight_position * nrm[:, :, None] * nrm[:, None, :]
+                                               + wt * t[:, :, None] * t[:, None, :])
         return out
 
     def check_answer(self, qp: QPData, P: np.ndarray, x, u_prev) -> str:
@@ -1034,16 +1091,20 @@ class MPC:
             return "answer non-finite"
         A = qp.A_dense
         Ax = A @ x
-        b = np.concatenate([qp.l, qp.u])
-        fin = np.isfinite(b)
-        scale = max(float(np.abs(Ax).max()), float(np.abs(b[fin]).max()) if fin.any() else 0.0)
+        b_max = max(float(np.abs(qp.l).max()), float(np.abs(qp.u).max()))
+        if not math.isfinite(b_max):  # (the MPC's own bounds are finite)
+            b = np.concatenate([qp.l, qp.u])
+            fin = np.isfinite(b)
+            b_max = float(np.abs(b[fin]).max()) if fin.any() else 0.0
+        scale = max(float(np.abs(Ax).max()), b_max)
         st = self.settings  # OSQP's own residual test is eps_abs + eps_rel x this scale (inf-norms)
         tol = st.answer_tol + ANSWER_TOL_FACTOR * (st.eps_abs + st.eps_rel * scale)
         over = np.maximum(qp.l - Ax, Ax - qp.u)
         if (over > tol).any():
             i = int(np.argmax(over))
             return f"answer outside the {qp.row_kind[i]} constraints"
-        hold = np.broadcast_to(np.asarray(u_prev, dtype=float), (qp.n_steps, NU)).ravel()
+        hold = np.empty(qp.n_steps * NU)
+        hold.reshape(qp.n_steps, NU)[:] = u_prev
         Ah = A @ hold
         if (Ah >= qp.l - tol).all() and (Ah <= qp.u + tol).all():
             c = self._cache_P

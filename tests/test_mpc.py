@@ -305,3 +305,39 @@ def test_a_standing_linearisation_is_reused_only_within_its_error_bound(paper_mo
     n = mpc.counts["linearisations"]
     mpc.linearise(q, -d)
     assert mpc.counts["linearisations"] == n + 1
+
+
+def test_tracking_error_is_the_across_part_of_the_contouring_weights(paper_model):
+    """One path frame (mpc.path_axes) for the weights and the blind guard's error: an error along the
+    reference heading is progress (error 0, tangential weight), across it the corridor (full weight)."""
+    from tdscr_ctrl.mpc import path_axes
+
+    mpc = _mpc(paper_model, weight_tangential=0.05)
+    N = mpc.settings.horizon
+    rng = np.random.default_rng(3)
+    for heading in rng.uniform(-400.0, 400.0, 25):
+        t, n = path_axes(heading)
+        assert t @ n == pytest.approx(0.0, abs=1e-15) and t @ t == pytest.approx(1.0) and n @ n == pytest.approx(1.0)
+        ref = np.zeros((N, 3))
+        ref[:, 2] = heading
+        W = mpc.tracking_weights(ref)[0][:2, :2]
+        for along, across in ((0.0, 0.3), (0.7, 0.0), (-0.2, 0.45)):
+            e = along * t + across * n
+            y, r0 = np.array([e[0] + 5.0, e[1] - 2.0, 0.0]), np.array([5.0, -2.0, heading])
+            assert mpc.tracking_error_mm(y, r0) == pytest.approx(abs(across), abs=1e-12)
+            assert e @ W @ e == pytest.approx(1.0 * across**2 + 0.05 * along**2, abs=1e-12)
+    ts, ns = path_axes(np.array([0.0, 90.0]))  # the vector form, row by row
+    np.testing.assert_allclose(ts, [[0.0, 1.0], [1.0, 0.0]], atol=1e-15)
+    np.testing.assert_allclose(ns, [[1.0, 0.0], [0.0, -1.0]], atol=1e-15)
+
+
+def test_counters_are_declared_and_the_fast_inverse_is_numpys(paper_model):
+    from tdscr_ctrl.mpc import _inverse
+
+    mpc = _mpc(paper_model)
+    assert {k: mpc.counts[k] for k in ("steps", "solved", "hold", "fallback", "linearisations", "unpinned",
+                                       "feedforward")} == dict.fromkeys(mpc.counts, 0)
+    rng = np.random.default_rng(4)
+    for M in rng.normal(size=(200, 2, 2)):  # the same numbers as np.linalg.inv (the MPC must not change)
+        assert np.array_equal(_inverse(M), np.linalg.inv(M))
+    assert _inverse(np.array([[1.0, 2.0], [2.0, 4.0]])) is None and _inverse(np.zeros((2, 2))) is None
