@@ -1,5 +1,5 @@
 """What stalls a real-time step (rig/stalls.py, monitor.stall_summary) and where the loop runs
-(rig/priority.pin, a rig file's control_cpus / writer_cpus, the device's --cpus): no timing assertions."""
+(rig/priority.pin, a rig file's control_cpus / helper_cpus, the device's --cpus): no timing assertions."""
 
 from __future__ import annotations
 
@@ -86,16 +86,16 @@ def test_a_probed_monitor_summarises_its_steps():
 
 
 def test_rig_files_name_the_cpus_of_the_loop_and_the_writer():
-    cfg = parse_rig({"driver": "a.b:c", "deadline": {"control_cpus": [1], "writer_cpus": [0, 2]}}, "r.toml")
-    assert cfg.deadline.control_cpus == (1,) and cfg.deadline.writer_cpus == (0, 2)
+    cfg = parse_rig({"driver": "a.b:c", "deadline": {"control_cpus": [1], "helper_cpus": [0, 2]}}, "r.toml")
+    assert cfg.deadline.control_cpus == (1,) and cfg.deadline.helper_cpus == (0, 2)
     assert parse_rig({"driver": "a.b:c"}, "r.toml").deadline.control_cpus == ()
     hil = load_rig(ROOT / "rigs" / "hil_socket.toml").deadline
-    assert hil.control_cpus and hil.writer_cpus and not set(hil.control_cpus) & set(hil.writer_cpus)
+    assert hil.control_cpus and hil.helper_cpus and not set(hil.control_cpus) & set(hil.helper_cpus)
     for bad in (1, [-1], ["0"], [True], [0, 0], [5000]):
         with pytest.raises(DescriptionError, match=r"deadline\.control_cpus"):
             parse_rig({"driver": "a.b:c", "deadline": {"control_cpus": bad}}, "r.toml")
-    with pytest.raises(DescriptionError, match="writer_cpus"):
-        DeadlineSettings(writer_cpus=("x",))
+    with pytest.raises(DescriptionError, match="helper_cpus"):
+        DeadlineSettings(helper_cpus=("x",))
 
 
 @linux

@@ -26,8 +26,8 @@ A rig file says which driver runs the bench and how the loop treats it:
     record_queue_steps = 4096  # the recording writer's queue; a step that finds it full is dropped (counted)
     fault_abort_s = 2.0      # a device fault that lasts this long ends the run (exit code names it)
     realtime_priority = 0    # 1..99: the control process under SCHED_FIFO at this priority (rig/priority.py)
-    control_cpus = [1]       # the CPUs the control process runs on (rig/priority.pin; omitted: every CPU)
-    writer_cpus = [0]        # the CPUs of the recording writer process (omitted: every CPU)
+    control_cpus = [1]       # the CPUs of the control process's threads (rig/priority.pin; omitted: every CPU)
+    helper_cpus = [0]        # the CPUs of the recording writer process (omitted: every CPU)
 
 Paths inside ``[settings]`` are the factory's business; it gets the rig file's folder
 (``RigContext.base_dir``) to resolve them. Every problem is a one-line
@@ -61,7 +61,7 @@ class DeadlineSettings:
     fault_abort_s: float = 2.0  # a device fault lasting this long (host clock) ends the run
     realtime_priority: int = 0  # 1..99: every thread of the control process under SCHED_FIFO (0: normal)
     control_cpus: tuple[int, ...] = ()  # CPUs of the control process's threads (rig/priority.pin; (): every CPU)
-    writer_cpus: tuple[int, ...] = ()  # CPUs of the recording writer process ((): every CPU)
+    helper_cpus: tuple[int, ...] = ()  # CPUs of the recording writer process (and a simulated device's) ((): every)
 
     def __post_init__(self):
         for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority"):
@@ -72,7 +72,7 @@ class DeadlineSettings:
 
 
 #: the [deadline] keys that are lists of CPU numbers (not numbers: parsed by cpu_list)
-CPU_KEYS = ("control_cpus", "writer_cpus")
+CPU_KEYS = ("control_cpus", "helper_cpus")
 MAX_CPU = 4095  #: the largest CPU number a rig file may name
 
 

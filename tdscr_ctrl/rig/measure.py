@@ -105,8 +105,8 @@ def _cpu_s(ru) -> float:
 
 
 def device_cpus() -> str:
-    """The simulated device's CPUs: the rig's writer_cpus (the core the loop leaves), "" when it has none."""
-    return ",".join(map(str, load_rig(RIG).deadline.writer_cpus))
+    """The simulated device's CPUs: the rig's helper_cpus (the core the loop leaves), "" when it has none."""
+    return ",".join(map(str, load_rig(RIG).deadline.helper_cpus))
 
 
 def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) -> HilRun:

@@ -15,14 +15,17 @@ Without the permission (not root, no ``CAP_SYS_NICE``, another system) the run g
 normal priority and says why (:func:`raise_priority` returns the reason; the session
 raises it as an alarm). :func:`restore` puts back what each thread had.
 
-*CPU affinity* (``[deadline] control_cpus`` / ``writer_cpus``, :func:`pin`): Linux throttles
+*CPU affinity* (``[deadline] control_cpus`` / ``helper_cpus``, :func:`pin`): Linux throttles
 real-time tasks per CPU once they used ``sched_rt_runtime_us`` (950 ms) of a second there,
 for the rest of that second (50 ms: measured as the control thread's ~50 ms stalls, runnable
 but not running, rig/stalls.py). The loop alone uses ~75 % of a core at 250 Hz; with the
 device and the writer, also real-time, landing on the same core now and then, that core's
-budget ran out. Pinned (the loop on one core, the device and the writer on the other) no
-core's real-time share reaches the budget, and the loop keeps its caches. :func:`pin` sets
-every thread of this process (threads started later inherit it); :func:`unpin` restores.
+budget ran out. Pinned (the control process on one core, the writer and the device on the
+other) no core's real-time share reaches the budget, and the loop keeps its caches. The
+driver's receiver thread stays with the loop: on the same core the interpreter lock passes
+between them at once (put on the other core, the loop waited up to 14 ms for the lock while
+the receiver was stalled there, and camera frames came ~50 ms late). :func:`pin` sets every
+thread of this process (threads started later inherit it); :func:`unpin` restores.
 """
 
 from __future__ import annotations
@@ -91,13 +94,10 @@ def pin(cpus) -> tuple[dict, str]:
 
 
 def unpin(saved: dict) -> None:
-    """Give every thread back the CPUs it had (threads started since: those of the process's first thread)."""
-    if not saved:
-        return
-    default = next(iter(saved.values()))
-    for tid in _threads():
+    """Give the threads :func:`pin` moved back the CPUs they had."""
+    for tid, cpus in (saved or {}).items():
         try:
-            os.sched_setaffinity(tid, saved.get(tid, default))
+            os.sched_setaffinity(tid, cpus)
         except (OSError, ProcessLookupError):
             pass
 

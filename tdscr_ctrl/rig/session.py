@@ -92,7 +92,7 @@ class RigSession:
             d = self.config.deadline
             return ProcessRecorder(task_name, logs_dir, max_backlog_steps=d.record_queue_steps,
                                    realtime_priority=WRITER_PRIORITY if d.realtime_priority else 0,
-                                   cpus=d.writer_cpus)
+                                   cpus=d.helper_cpus)
 
         return RunRecorder(task_name, logs_dir)
 
@@ -129,7 +129,9 @@ class RigSession:
                 gc.freeze()
                 frozen = True
                 self.monitor.probe = StallProbe().open()  # what each step lost (this is the control thread)
-                pinned, why = pin(self.config.deadline.control_cpus)  # (after the writer's fork: it has its own)
+                # every thread of the control process (the driver's receiver too: it hands the interpreter
+                # lock to the loop on the same CPU) on the control CPUs; after the writer's fork (it pins itself)
+                pinned, why = pin(self.config.deadline.control_cpus)
                 if why:
                     self.monitor.note(why)
                 saved, why = raise_priority(self.config.deadline.realtime_priority)

@@ -14,7 +14,7 @@ blocks (``O_NONBLOCK``; what the pipe cannot take yet waits in a bounded backlog
 at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dropped and
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
 step numbers). ``cpus``: the CPUs the writer runs on (rig/priority.pin; the session gives it the
-rig's ``[deadline] writer_cpus``). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
+rig's ``[deadline] helper_cpus``). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
 gives it 1 when the control process runs under real-time scheduling, rig/priority.py:
 the loop and the device come first, the writer before the machine's other processes; at
 normal priority, on a loaded machine, it fell behind and dropped steps); 0: normal.
