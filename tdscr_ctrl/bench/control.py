@@ -15,11 +15,17 @@ the horizon, the last command is the MPC's own. Rows:
 - the linearisation alone: compiled C (the default) vs the CasADi VM;
 - the same QPs solved by the persistent OSQP problem and by qpsolvers (which sets up a
   new OSQP problem on every call): the ratio is qpsolvers / persistent;
-- the trajectory optimisation of the paper path (IK warm start + Opti/Ipopt rounds).
+- the trajectory optimisation of the paper path (IK warm start + Opti/Ipopt rounds), warm
+  (in this process, after a first plan);
+- ``tdscr plan`` of the paper path in a new process (cold): CPU time until the trajectory is
+  written, with the on-disk caches warm and with the Function cache off; the plot's time
+  and the whole command's beside it.
 """
 
 from __future__ import annotations
 
+import os
+import re
 import resource
 import subprocess
 import sys
@@ -97,22 +103,40 @@ def _run_sequence(mpc, seq):
     return np.array(step_t[k:]), np.array(qp_cpu[k:]), np.array(iters[k:])
 
 
-def _cold_plan_row(reps: int) -> Row:
-    """``tdscr plan planners/paper_path.toml`` as a user runs it: a new process each time
-    (imports, model and solver set-up, the plan, its CSV and PNG), wall and CPU time."""
-    times, cpu = [], []
+_PLANNED = re.compile(r"trajectory written ([0-9.]+) s CPU.*then the plot ([0-9.]+) s CPU")
+
+
+def _cold_plan_rows(reps: int) -> list[Row]:
+    """``tdscr plan planners/paper_path.toml`` as a user runs it, in a new process each time: the whole
+    command's wall and CPU time (imports, model, plan, CSV, PNG) and, as the command reports them,
+    its CPU time until the trajectory is written and the plot's after it. With the on-disk caches
+    warm (an untimed run first: the model's Functions, the compiled IK and linearisation), and with
+    the Function cache off (TDSCR_FUNCTION_CACHE=0: every Function built, as before the cache;
+    compiled objects still found by their content)."""
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(reps):
-            c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-c", "import sys; from tdscr_ctrl.cli import main; sys.exit(main(sys.argv[1:]))",
-                            "plan", str(ROOT / "planners" / "paper_path.toml"), "--out", f"{tmp}/plan.csv", "--quiet"],
-                           check=True, capture_output=True)
-            times.append(time.perf_counter() - t0)
-            c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            cpu.append(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime)
-    return timing_row(SECTION, "tdscr plan paper_path, cold (a new process: imports, set-up, plan, CSV, PNG)",
-                      np.array(times), "s", note=f"CPU median {np.median(cpu):.2f} s (with its children), target < 3 s")
+        cmd = [sys.executable, "-c", "import sys; from tdscr_ctrl.cli import main; sys.exit(main(sys.argv[1:]))",
+               "plan", str(ROOT / "planners" / "paper_path.toml"), "--out", f"{tmp}/plan.csv", "--quiet"]
+        subprocess.run(cmd, check=True, capture_output=True)  # fills the caches
+        for label, env in (("warm disk cache", {}), ("Function cache off", {"TDSCR_FUNCTION_CACHE": "0"})):
+            times, cpu, planned, plot = [], [], [], []
+            for _ in range(reps):
+                c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                t0 = time.perf_counter()
+                out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **env}).stdout
+                times.append(time.perf_counter() - t0)
+                c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu.append(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime)
+                m = _PLANNED.search(out)
+                planned.append(float(m.group(1)) if m else float("nan"))
+                plot.append(float(m.group(2)) if m else float("nan"))
+            rows.append(timing_row(
+                SECTION, f"tdscr plan paper_path, a new process, {label}: until the trajectory is written (CPU)",
+                np.array(planned), "s",
+                note=f"imports, model, IK, optimisation, CSV; target < 3 s (issue 13); then the plot "
+                     f"{np.median(plot):.2f} s CPU; whole command {np.median(times):.2f} s wall, "
+                     f"{np.median(cpu):.2f} s CPU (user + sys)"))
+    return rows
 
 
 def run(quick: bool) -> list[Row]:
@@ -134,7 +158,7 @@ def run(quick: bool) -> list[Row]:
     rows.append(timing_row(SECTION, "trajectory optimisation, paper path (IK + Opti/Ipopt)", np.array(times), "s",
                            note=f"{plan.rounds} rounds, {plan.ipopt_iterations} Ipopt iterations, CPU median "
                                 f"{np.median(cpu):.2f} s, target < 3 s (issue 13)"))
-    rows.append(_cold_plan_row(reps))
+    rows += _cold_plan_rows(reps)
 
     # the MPC step on consecutive periods, persistent OSQP, CPU time
     n_states = 60 if quick else 300

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 from ..description import load_description
@@ -30,6 +31,7 @@ def add_arguments(p) -> None:
     add_out(p, "FILE.csv", "trajectory file (default: logs/<task>_trajectory.csv; the plot beside it, .png)")
     p.add_argument("--knot-dt", type=number("knot_dt_s"), default=0.1, metavar="S",
                    help="time between knots [s] (default: %(default)s)")
+    p.add_argument("--no-plot", action="store_true", help="write the trajectory only, no PNG")
     add_quiet(p)
 
 
@@ -43,10 +45,17 @@ def run(args) -> int:
         res = plan_task(task, model, st, progress=say)
     out = Path(args.out) if args.out else Path("logs") / f"{task.name}_trajectory.csv"
     write_trajectory(res.trajectory, out)
-    png = plot_plan(res, task, out.with_suffix(".png"), model)
+    planned_cpu_s, planned_wall_s = time.process_time(), say.elapsed_s()  # (from the process's start)
+    png = None
+    if not args.no_plot:
+        t0 = time.process_time()
+        png = plot_plan(res, task, out.with_suffix(".png"), model)
+        plot_cpu_s = time.process_time() - t0
     tr = res.trajectory
     print(f"status: {res.status} after {res.rounds} rounds, {res.ipopt_iterations} Ipopt iterations")
     print(f"time: {res.solve_time_s:.2f} s in all (IK warm start {res.ik_time_s:.2f} s, optimisation {res.opt_time_s:.2f} s)")
+    print(f"command: trajectory written {planned_cpu_s:.2f} s CPU after the process started (imports, model, plan, "
+          f"file; {planned_wall_s:.2f} s wall after the imports)" + ("" if png is None else f", then the plot {plot_cpu_s:.2f} s CPU"))
     centre = (f", to the centre line {res.max_centre_distance_mm:.3f} mm" if math.isfinite(res.max_centre_distance_mm)
               else ", to a centre line n/a (the task has no path)")
     rms = (f"RMS {res.rms_heading_error_deg:.2f} deg" if math.isfinite(res.rms_heading_error_deg)
@@ -56,5 +65,6 @@ def run(args) -> int:
     for n in res.notes:
         print(f"note: {n}")
     print(f"trajectory: {out} ({len(tr.t_s)} rows, {tr.duration_s:.1f} s)")
-    print(f"plot: {png}")
+    if png is not None:
+        print(f"plot: {png}")
     return 0

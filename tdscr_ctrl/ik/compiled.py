@@ -249,9 +249,10 @@ def compile_cached(build, *, name: str, key: str, purpose: str = "", enabled: bo
     """:func:`compile_function` of ``build()`` (a Function named ``name``), cached under a recipe ``key``
     (:func:`tdscr_ctrl.function_cache.key_of` of what ``build`` makes it from): when an object of
     that key is cached it is loaded and nothing is built; else the Function is built, compiled
-    (or found by its content) and filed under the key too. A file that does not load is rebuilt."""
-    if not enabled or os.environ.get("TDSCR_NO_COMPILE") or not _compiler_version():
-        return compile_function(build(), purpose=purpose, enabled=enabled)
+    (or found by its content) and filed under the key too. A file that does not load is rebuilt.
+    With ``TDSCR_FUNCTION_CACHE=0`` the Function is always built (its object found by content)."""
+    if not (enabled and function_cache.enabled()) or os.environ.get("TDSCR_NO_COMPILE") or not _compiler_version():
+        return compile_function(build(), purpose=purpose, enabled=enabled)  # (TDSCR_FUNCTION_CACHE=0: by content)
     link = cache_dir() / f"{name}_r{key}.so"
     if link.exists():
         try:

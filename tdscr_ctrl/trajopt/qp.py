@@ -13,6 +13,8 @@ import numpy as np
 
 from ..conventions import DEG_PER_RAD, MM_PER_M
 from ..errors import SolverError
+from ..function_cache import key_of
+from ..ik.compiled import compile_cached
 from ..model.catheter import CatheterModel
 from ..mpc import Linearizer
 from .moves import rates_of
@@ -172,8 +174,11 @@ class ExactLinearisation:
 
     def __init__(self, model: CatheterModel):
         self.model = model
-        self.lin = Linearizer(model)  # its at_tau Function, compiled once (cached C)
-        self._at = self.lin.evaluate.outputs(  # one C call, the outputs by name (resolved once)
+        # mpc.Linearizer's at_tau Function, compiled (cached C, found by the model's recipe: a later
+        # process loads it without building the Function)
+        self.evaluate = compile_cached(lambda: Linearizer(model, compile=False).at_tau, name="lin_at_tau",
+                                       key=key_of("lin_at_tau", model.cache_key), purpose="the MPC linearisation")
+        self._at = self.evaluate.outputs(  # one C call, the outputs by name (resolved once)
             "pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau")
         self._tau: np.ndarray | None = None  # (K, 2) the last call's angles, the next call's warm start
         self.full_solves = 0
