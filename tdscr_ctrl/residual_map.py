@@ -64,6 +64,9 @@ class ResidualMap:
     coef: np.ndarray | None = None  # (n_basis, 3) on the camera, (n_basis, 1) on a tendon
     sd: tuple[float, ...] = (0.0, 0.0, 0.0)  # per output: x, y, phi (camera) or q (tendon)
     acts_on: str = "camera"  # "camera" | "tendon1" | "tendon2"
+    # how it was fitted (not in the file: evaluation needs neither): ridge weight and degree per channel
+    ridge: tuple[float, ...] = ()
+    channel_degrees: tuple[int, ...] = ()
 
     @property
     def tendon(self) -> int | None:
@@ -118,6 +121,14 @@ def basis(m: ResidualMap, values: dict[str, np.ndarray], dirs: np.ndarray) -> np
         cols.append(legendre.legvander(np.clip(u[0], -1.5, 1.5), 3) * d[:, None])
         cols += [(d * qj)[:, None] for k, qj in enumerate(q) if k != j]  # (none for a tendon map)
     return np.column_stack(cols)
+
+
+def column_degrees(m: ResidualMap) -> np.ndarray | None:
+    """Total polynomial degree of each basis column of a two-input smooth map (its columns of degree
+    <= d are the map of degree d: a channel fitted at a lower degree has zeros beyond); None otherwise."""
+    if m.kind != "smooth" or len(m.inputs) != 2:
+        return None
+    return np.array([a + b for a in range(m.degree + 1) for b in range(m.degree + 1) if 0 < a + b <= m.degree])
 
 
 def inside(m: ResidualMap, values: dict[str, np.ndarray]) -> np.ndarray:

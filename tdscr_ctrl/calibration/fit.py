@@ -16,7 +16,7 @@ condition number that say what the data cannot separate.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -28,6 +28,10 @@ from .evaluate import Evaluator
 Loss = Literal["soft_l1", "huber", "linear"]
 T_FLOOR_N = 1e-3  #: tension sigma never below 1 mN (a tension sensor's resolution, not a perfect one)
 _BAD_RESIDUAL = 1e3  # stands in for a non-finite prediction (the step is then rejected)
+#: least first-order loss decrease (sigma^2 units per typical size) into the interior from a bound a fit
+#: stopped on, for a second start inside (stuck_on_bound); below it no held-out test could tell the gain
+BOUND_RESTART_GAIN = 1.0
+RESTART_STEP = 1.0  #: how far inside the bound (typical sizes) the second fit starts
 
 
 @dataclass(frozen=True)
@@ -124,8 +128,13 @@ def fit(
     rows: np.ndarray,
     noise: Noise,
     settings: FitSettings = FitSettings(),
+    restart: bool = True,
 ) -> FitResult:
-    """Fit the ``free`` parameters of ``values0`` to the measurements at ``rows``."""
+    """Fit the ``free`` parameters of ``values0`` to the measurements at ``rows``.
+
+    A fit that stops on a bound although the cost falls into the interior (:func:`stuck_on_bound`)
+    is fitted once more from ``RESTART_STEP`` typical sizes inside that bound, as a fresh start
+    (``restart``: whether it may); the lower cost is kept."""
     t0 = time.perf_counter()
     rows = np.asarray(rows)
     free = tuple(free)
@@ -157,14 +166,27 @@ def fit(
         return FitResult(dict(values0), (), {}, np.zeros((0, 0)), 1.0, cost, z.size, 1, 0, "nothing to fit",
                          time.perf_counter() - t0, noise)
     lb, ub = (lo - x0) / typ, (hi - x0) / typ
-    try:
-        res = least_squares(
-            fun, np.zeros(len(free)), jac=jac, bounds=(lb, ub), method="trf", loss=settings.loss,
-            f_scale=settings.f_scale, max_nfev=settings.max_nfev, xtol=settings.xtol, ftol=settings.ftol,
-            x_scale=1.0,
-        )
-    except (ValueError, np.linalg.LinAlgError) as exc:
-        raise SolverError(f"least squares of {', '.join(free)} failed: {exc}", problem=free, answer=None) from exc
+
+    def solve(u0):
+        try:
+            return least_squares(
+                fun, u0, jac=jac, bounds=(lb, ub), method="trf", loss=settings.loss,
+                f_scale=settings.f_scale, max_nfev=settings.max_nfev, xtol=settings.xtol, ftol=settings.ftol,
+                x_scale=1.0,
+            )
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise SolverError(f"least squares of {', '.join(free)} failed: {exc}", problem=free, answer=None) from exc
+
+    res = solve(np.zeros(len(free)))
+    inward = stuck_on_bound(res.x, 2.0 * res.grad, lb, ub) if restart else np.zeros(len(free), bool)
+    if inward.any():  # stopped on a bound the cost falls away from: a second fit from inside it
+        u1 = res.x.copy()
+        u1[inward] = np.where(res.x[inward] <= lb[inward], np.minimum(lb[inward] + RESTART_STEP, ub[inward]),
+                              np.maximum(ub[inward] - RESTART_STEP, lb[inward]))
+        again = fit(ev, values_of(u1), free, rows, noise, settings, restart=False)
+        if again.cost < float(np.sum(robust_loss(res.fun, settings.f_scale, settings.loss))):
+            return replace(again, nfev=again.nfev + int(res.nfev), seconds=time.perf_counter() - t0,
+                           extra={**again.extra, "restarted_from_bound": [n for n, i in zip(free, inward) if i]})
     values = values_of(res.x)
     z = res.fun
     cost = float(np.sum(robust_loss(z, settings.f_scale, settings.loss)))
@@ -183,6 +205,21 @@ def fit(
     sd_cond = {n: float(s * t) for n, s, t in zip(free, sd1, typ)}
     return FitResult(values, free, sd, corr, condition, cost, m, int(res.nfev), int(res.status), str(res.message),
                      time.perf_counter() - t0, noise, sd_cond)
+
+
+def stuck_on_bound(u: np.ndarray, grad: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                   min_gain: float = BOUND_RESTART_GAIN) -> np.ndarray:
+    """Parameters (in typical sizes) that a fit left on a bound although the cost falls into the interior
+    by more than ``min_gain`` (sigma^2 units) per typical size at first order: not a minimum there.
+
+    A trust-region-reflective step from a point on a bound is cut at the bound when the Gauss-Newton
+    step of the coupled parameters points out of it; the cut step is ~0, which the ``ftol``/``xtol``
+    tests then take for convergence (a compliance starting at its neutral 0 = its lower bound, whose
+    mu and EI move with it, stopped at 0 after 2 evaluations with the training loss lower at 0.1)."""
+    u, g = np.asarray(u, float), np.asarray(grad, float)
+    at_lo = u <= lb + 1e-6  # (least_squares starts 1e-10 inside a bound)
+    at_hi = u >= ub - 1e-6
+    return (at_lo & (g < -min_gain)) | (at_hi & (g > min_gain))
 
 
 def estimate_noise(z_pos_mm: np.ndarray, z_ang_deg: np.ndarray, z_T_N: np.ndarray | None = None) -> Noise:

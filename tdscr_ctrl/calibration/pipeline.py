@@ -45,7 +45,8 @@ from .locate import InputTest, Location, locate
 from .metrics import Metrics, metrics
 from .noise_floor import NoiseFloor, noise_floor, verdict
 from .reduce import reduce_for_calibration
-from .residual_fit import choose_map, cv_map_correction, fit_map, fit_tendon_map, map_correction, mappable, tendon_of
+from .residual_fit import (camera_capacity, choose_map, cv_map_correction, fit_map, fit_tendon_map, map_correction,
+                           mappable, tendon_of)
 from .sampling import Sampling, detect_sampling
 from .structure import Gain, StructureTest, held_out_gain
 
@@ -333,8 +334,9 @@ def calibrate(
             test_m = loc.best
         else:  # in the pose or in both readings: a camera-side correction
             pose1 = ev.predict(search.fit.values).pose
-            m1 = fit_map(loc.best, ev.q_enc_mm, _dirs(ev, search.fit.values),
-                         -_residual_all(ev, search.fit.values, usable), split.train, pose=pose1)
+            dirs1 = _dirs(ev, search.fit.values)
+            cap1 = camera_capacity(loc.best, ev.q_enc_mm, dirs1, r1, pose1, blocks, sigma)
+            m1 = fit_map(loc.best, ev.q_enc_mm, dirs1, r1, split.train, cap1.channels, pose1, cap1.degree, cap1.ridge)
             ev1 = _with_map(desc, data, m1, _dirs(ev, search.fit.values), settings.variant, sampling, excluded, pose1)
             nominal1 = fit(ev1, nominal_start.values, nominal_start.free, split.train, nominal_fit.noise, fs)
             search2 = Search(ev1, split, tuple(nominal_free), search_settings, say, filed).run(start2, nominal1)
@@ -342,8 +344,11 @@ def calibrate(
             test2 = loc2.best if (loc2.best is not None and mappable(loc2.best) is None) else loc.best
             dirs2 = _dirs(ev, search2.fit.values)
             pose2 = ev.predict(search2.fit.values).pose
-            m2 = fit_map(test2, ev.q_enc_mm, dirs2, -_residual_all(ev, search2.fit.values, usable), split.train,
-                         pose=pose2)
+            r2 = -_residual_all(ev, search2.fit.values, usable)
+            cap2 = camera_capacity(test2, ev.q_enc_mm, dirs2, r2, pose2, blocks, sigma)
+            m2 = fit_map(test2, ev.q_enc_mm, dirs2, r2, split.train, cap2.channels, pose2, cap2.degree, cap2.ridge)
+            capacity = {"degree": list(cap2.degree), "ridge": list(cap2.ridge),
+                        "channels": [c for c, u in zip(("x", "y", "phi"), cap2.channels) if u]}
             ev2 = _with_map(desc, data, m2, dirs2, settings.variant, sampling, excluded, pose2)
             test_m = test2
         g = _map_gain(ev, search.fit.values, search2.fit.values, m2, test_m, split, search.noise, fs, search_settings)
@@ -351,6 +356,8 @@ def calibrate(
                     "t_stat": g.t_stat, "acts_on": m2.acts_on, "choice_cv_error": cv,
                     "search_with_structure_removed": [c.key for c in search2.structure],
                     "search_as_first_run": [c.key for c in search.structure]}
+        if m2.tendon is None:  # the camera map's capacity, chosen leave-one-training-block-out
+            map_info["capacity"] = capacity
         if g.significant:
             say(f"   residual_map on the {m2.acts_on} kept (held-out loss gain {g.gain:.1f}, t {g.t_stat:.1f});"
                 f" effects with it: {', '.join(c.key for c in search2.structure) or 'none'}")
@@ -391,7 +398,9 @@ def calibrate(
         d_all = _dirs(ev_orig, final.values)
         final_map = fit_map(loc.best if mappable(loc.best) is None else _test_of(rmap), ev_orig.q_enc_mm, d_all,
                             -_residual_all(ev_orig, final.values, usable), rows_all,
-                            channels=np.any(np.asarray(rmap.coef) != 0, axis=0), pose=ev_orig.predict(final.values).pose)
+                            channels=np.any(np.asarray(rmap.coef) != 0, axis=0),
+                            pose=ev_orig.predict(final.values).pose, degree=rmap.channel_degrees or rmap.degree,
+                            ridge=rmap.ridge or None)
     timings["final_fit_s"] = time.perf_counter() - t0
     name = desc.name if desc.name.endswith("_calibrated") else f"{desc.name}_calibrated"
     calibrated = description_with(desc, final.values, structure, name=name)

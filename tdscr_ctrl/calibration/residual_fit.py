@@ -3,7 +3,9 @@
 The map is fitted to ``measured - predicted`` (camera pose, mm/deg) of the physics on the
 given rows (the training blocks, or all usable rows for the written model), by ridge least
 squares per channel, the deviations from the fit winsorised at ``WINSOR`` robust sigmas of
-themselves and refitted (camera outliers do not bend it). Its uncertainty is the RMS over the fitted rows of the prediction's standard
+themselves and refitted (camera outliers do not bend it). A camera map's capacity (per channel: the
+polynomial degree, the ridge weight, whether it is corrected at all) is chosen by leave-one-training-
+block-out prediction with the one-standard-error rule (:func:`camera_capacity`). Its uncertainty is the RMS over the fitted rows of the prediction's standard
 deviation ``sqrt(diag(A Cov A^T))``, ``Cov = s^2 (A^T A + lam I)^-1`` with ``s`` the robust
 residual scale of the fit. Only structure along the encoder readings or the tip pose becomes a
 map. Readings do not depend on the physics' parameters, and the pose only through a model that
@@ -13,7 +15,7 @@ the map, at the current model's pose, subtracted).
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -54,36 +56,54 @@ def channels_of(test: InputTest) -> np.ndarray:
     return np.array([per.get(c, 0.0) > 0 for c in ("x", "y", "phi")])
 
 
+def default_degree(test: InputTest) -> int:
+    """The polynomial degree of a camera map of ``test``'s inputs when no capacity was chosen."""
+    return 6 if len(test.inputs) == 1 else 4
+
+
 def fit_map(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
-            rows: np.ndarray, channels: np.ndarray | None = None, pose: np.ndarray | None = None) -> rm.ResidualMap:
+            rows: np.ndarray, channels: np.ndarray | None = None, pose: np.ndarray | None = None,
+            degree=None, ridge=None, uncertainty: bool = True) -> rm.ResidualMap:
     """A residual map of ``test``'s inputs and kind fitted on ``rows`` (see the module docstring);
     ``channels`` (3 booleans, default :func:`channels_of`) are corrected, the others left at zero;
-    ``pose`` (n, 3): the model's camera pose at every row, for a map of the pose."""
+    ``pose`` (n, 3): the model's camera pose at every row, for a map of the pose; ``degree`` and
+    ``ridge`` (per row, relative to the basis' mean square), each one value or one per channel x, y,
+    phi: its capacity (:func:`camera_capacity` chooses them from the data; default
+    :func:`default_degree`, ``RIDGE``). Channels of different degrees (a two-input map only) share
+    the basis of the highest, a lower one with zeros beyond its degree. ``uncertainty`` False: ``sd``
+    left at zero (a map fitted only to predict left-out blocks)."""
     values = map_values(q_enc_mm, pose)
     q = np.atleast_2d(q_enc_mm)
     rng = tuple((float(values[n][rows].min()), float(values[n][rows].max())) for n in test.inputs)
     q_rng = tuple((float(q[rows, j].min()), float(q[rows, j].max())) for j in range(q.shape[1]))
     kind = test.kind if test.kind in rm.KINDS else "smooth"
-    degree = 6 if len(test.inputs) == 1 else 4
-    m = rm.ResidualMap(tuple(test.inputs), kind, rng, q_rng, float(test.period or 0.0), 2, degree, None)
-    sub = {k: v[rows] for k, v in values.items()}
-    A = rm.basis(m, sub, dirs[rows])
-    r = np.asarray(meas_minus_pred, float)[rows]
-    lam = RIDGE * len(A) * max(float(np.mean(A**2)), 1e-300)
-    H = A.T @ A + lam * np.eye(A.shape[1])
-    coef = np.linalg.solve(H, A.T @ r)
-    for _ in range(2):  # winsorise the deviations from the fit (camera outliers), refit
-        e = r - A @ coef
-        s = np.maximum(1.4826 * np.median(np.abs(e), axis=0), 1e-12)
-        coef = np.linalg.solve(H, A.T @ (A @ coef + np.clip(e, -WINSOR * s, WINSOR * s)))
     keep = channels_of(test) if channels is None else np.asarray(channels, bool)
-    coef[:, ~keep] = 0.0
-    e = r - A @ coef
-    s = 1.4826 * np.median(np.abs(e), axis=0) * keep
-    Hinv = np.linalg.inv(H)
-    lev = np.einsum("ij,jk,ik->i", A, Hinv, A)
-    sd = tuple(float(np.sqrt(np.mean(lev)) * sc) for sc in s)
-    return rm.ResidualMap(m.inputs, kind, rng, q_rng, m.period, m.harmonics, m.degree, coef, sd)
+    degrees = np.broadcast_to(np.asarray(default_degree(test) if degree is None else degree, int), (3,))
+    ridges = np.broadcast_to(np.asarray(RIDGE if ridge is None else ridge, float), (3,))
+    top = int(degrees[keep].max()) if keep.any() else int(degrees.max())
+    m = rm.ResidualMap(tuple(test.inputs), kind, rng, q_rng, float(test.period or 0.0), 2, top, None)
+    sub = {k: v[rows] for k, v in values.items()}
+    A_all = rm.basis(m, sub, dirs[rows])
+    col_deg = rm.column_degrees(m)
+    r = np.asarray(meas_minus_pred, float)[rows]
+    coef = np.zeros((A_all.shape[1], 3))
+    sd = [0.0, 0.0, 0.0]
+    for c in np.flatnonzero(keep):
+        cols = np.ones(A_all.shape[1], bool) if col_deg is None else col_deg <= degrees[c]
+        A = A_all[:, cols]
+        H = A.T @ A + ridges[c] * len(A) * max(float(np.mean(A**2)), 1e-300) * np.eye(A.shape[1])
+        cc = np.linalg.solve(H, A.T @ r[:, c])
+        for _ in range(2):  # winsorise the deviations from the fit (camera outliers), refit
+            e = r[:, c] - A @ cc
+            s = max(1.4826 * float(np.median(np.abs(e))), 1e-12)
+            cc = np.linalg.solve(H, A.T @ (A @ cc + np.clip(e, -WINSOR * s, WINSOR * s)))
+        coef[cols, c] = cc
+        if not uncertainty:
+            continue
+        lev = np.einsum("ij,jk,ik->i", A, np.linalg.inv(H), A)
+        sd[c] = float(np.sqrt(np.mean(lev)) * 1.4826 * np.median(np.abs(r[:, c] - A @ cc)))
+    return rm.ResidualMap(m.inputs, kind, rng, q_rng, m.period, m.harmonics, m.degree, coef, tuple(sd),
+                          ridge=tuple(float(v) for v in ridges), channel_degrees=tuple(int(v) for v in degrees))
 
 
 def map_correction(m: rm.ResidualMap, q_enc_mm: np.ndarray, dirs: np.ndarray, warn: bool = False,
@@ -165,6 +185,82 @@ def _cv(fit_one, predict_one, meas_minus_pred: np.ndarray, blocks: list[np.ndarr
     return float(np.sum(np.minimum(e**2, WINSOR**2)))
 
 
+#: capacities a camera map is chosen from (leave-one-training-block-out): polynomial degrees by number
+#: of inputs and ridge weights per row. A block of time is a stretch of the excitation's path, so a
+#: left-out block lies partly where the other blocks have few rows: a map must predict a little outside
+#: what it saw, and there a high degree with almost no ridge shoots off (a cubic image distortion over a
+#: 120 x 100 mm workspace: degree 4 at ridge 1e-6 left 1.6x the noise held out, degree 3 at 0.03 1.0x)
+CAMERA_DEGREES = {1: (2, 4, 6), 2: (2, 3, 4)}
+CAMERA_RIDGES = (1e-6, 1e-3, 1e-2, 3e-2, 1e-1)
+
+
+@dataclass(frozen=True)
+class Capacity:
+    """The per-channel degree and ridge and the corrected channels a camera map is fitted with, and why."""
+
+    degree: tuple[int, int, int]  # per channel x, y, phi
+    ridge: tuple[float, float, float]  # per channel x, y, phi
+    channels: np.ndarray  # (3,) bool: x, y, phi
+    cv_error: float  # leave-one-training-block-out error of the chosen map (winsorised, sigma^2 units)
+    cv_none: np.ndarray  # (3,) the same per channel without any correction
+    cv_map: np.ndarray  # (3,) the same per channel with the chosen capacity
+
+
+def camera_capacity(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, meas_minus_pred: np.ndarray,
+                    pose: np.ndarray | None, blocks: list[np.ndarray], sigma: np.ndarray,
+                    channels: np.ndarray | None = None) -> Capacity:
+    """The capacity of a camera map of ``test`` that predicts left-out training blocks best.
+
+    Each channel (fitted independently of the others) is predicted block by block from maps fitted on
+    the other ``blocks`` at every degree of ``CAMERA_DEGREES`` (a periodic map: its one basis; a
+    one-input map: one degree for all channels, the one its channels predict best with) and ridge of
+    ``CAMERA_RIDGES``, and takes the simplest (lowest degree, then the largest ridge) whose error is
+    within one standard error of the least (the one-standard-error rule: a left-out block is a stretch
+    of the path, the error of a few such blocks is noisy, and the capacity that merely won that noise
+    extrapolates worst). A channel is corrected only where its map beats no correction by more than the
+    price of a parameter, ``n ln(E0/E) > ln n`` (among ``channels``, default :func:`channels_of`).
+    Nothing of the held-out blocks is used."""
+    r = np.asarray(meas_minus_pred, float)
+    rows = np.concatenate(blocks)
+    sig = np.asarray(sigma, float)[:3]
+    allowed = channels_of(test) if channels is None else np.asarray(channels, bool)
+    ok = np.all(np.isfinite(r[rows]), axis=1)
+    n = int(ok.sum())
+
+    def err(pred):  # (n, 3) per row, winsorised, sigma^2 units
+        e = ((r[rows] - pred[rows]) / sig)[ok]
+        return np.minimum(e**2, WINSOR**2)
+
+    none = err(np.zeros_like(r)).sum(axis=0)
+    degrees = (default_degree(test),) if test.kind == "periodic" else CAMERA_DEGREES[min(len(test.inputs), 2)]
+    values = map_values(q_enc_mm, pose)
+    grid = [(deg, lam) for deg in degrees for lam in CAMERA_RIDGES]
+    per_row = np.array([err(np.nan_to_num(cv_prediction(
+        lambda fit_rows, deg=deg, lam=lam: fit_map(test, q_enc_mm, dirs, r, fit_rows, np.ones(3, bool), pose, deg, lam,
+                                                   False),
+        lambda m, pr: rm.evaluate(m, {k: v[pr] for k, v in values.items()}, dirs[pr], warn=False),
+        blocks, len(r)))) for deg, lam in grid])  # (n_grid, n, 3)
+    per = per_row.sum(axis=1)  # (n_grid, 3)
+    simplest_first = sorted(range(len(grid)), key=lambda i: (grid[i][0], -grid[i][1]))
+
+    def one_se(cands: list[int], c: int) -> int:
+        best = min(cands, key=lambda i: per[i, c])
+        se = float(np.sqrt(n) * np.std(per_row[best, :, c]))
+        return next(i for i in simplest_first if i in cands and per[i, c] <= per[best, c] + se)
+
+    if len(test.inputs) == 2:  # each channel its own degree and ridge
+        pick = np.array([one_se(list(range(len(grid))), c) for c in range(3)])
+    else:  # one degree for all channels (the basis has no nested degrees), each channel its ridge
+        of = {d: [i for i, g in enumerate(grid) if g[0] == d] for d in degrees}
+        d_best = min(degrees, key=lambda d: float(np.sum(np.minimum(per[of[d]].min(axis=0), none))))
+        pick = np.array([one_se(of[d_best], c) for c in range(3)])
+    e = per[pick, np.arange(3)]
+    with np.errstate(divide="ignore"):
+        use = allowed & (n * np.log(none / np.maximum(e, 1e-300)) > np.log(max(n, 2)))
+    return Capacity(tuple(int(grid[i][0]) for i in pick), tuple(float(grid[i][1]) for i in pick), use,
+                    float(np.sum(np.where(use, e, none))), none, e)
+
+
 PERIOD_SCAN = np.linspace(-0.08, 0.08, 81)  #: relative period offsets a tendon map's period is scanned over
 FOLD_SCAN = np.linspace(-0.03, 0.03, 13)  #: the same in each fold of the map-keep decision, about the scanned period
 
@@ -196,9 +292,7 @@ def choose_map(loc_tests, best: InputTest, n_segments: int, q_enc_mm: np.ndarray
     held-out blocks stay unseen). Returns also every candidate's error."""
     errs: dict[str, float] = {}
     values = map_values(q_enc_mm, pose)
-    cam = _cv(lambda rows: fit_map(best, q_enc_mm, dirs, meas_minus_pred, rows, pose=pose),
-              lambda m, rows: rm.evaluate(m, {k: v[rows] for k, v in values.items()}, dirs[rows], warn=False),
-              meas_minus_pred, blocks, sigma)
+    cam = camera_capacity(best, q_enc_mm, dirs, meas_minus_pred, pose, blocks, sigma).cv_error
     errs[f"camera {best.kind}"] = cam
     choice = ("camera", best, cam)
     j = tendon_of(best, n_segments)
@@ -247,7 +341,8 @@ def cv_map_correction(m: rm.ResidualMap, test: InputTest, q_enc_mm: np.ndarray, 
         channels = np.any(np.asarray(m.coef) != 0, axis=0)
 
         def fit_one(rows):
-            return fit_map(test, q_enc_mm, dirs, meas_minus_pred, rows, channels, pose)
+            return fit_map(test, q_enc_mm, dirs, meas_minus_pred, rows, channels, pose, m.channel_degrees or m.degree,
+                           m.ridge or None)
 
         def predict_one(mk, rows):
             return rm.evaluate(mk, {k: v[rows] for k, v in values.items()}, dirs[rows], warn=False)
