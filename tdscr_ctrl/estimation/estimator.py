@@ -38,6 +38,11 @@ from .subcount import SubcountFit
 from .timebase import TimeBase, TimeBaseState
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)`` for two arrays (without its conversions)."""
+    return a.shape == b.shape and bool((a == b).all())
+
+
 @dataclass(frozen=True)
 class Rejection:
     """A camera sample the filter did not use: why, and how far it was from the estimate."""
@@ -107,6 +112,7 @@ class TipEstimator:
         self.counts = EstimatorCounts()
         self.pose_cov = np.full((3, 3), np.nan)
         self._pending: list[CameraSample] = []
+        self._z_base: dict[tuple[float, float, float], np.ndarray] = {}  # camera poses in the base frame (_base_pose)
         self._q_enc_last = np.full(model.nseg, np.nan)  # the last accepted encoder reading (mm)
         self._s_prev: np.ndarray | None = None
         self._tendon_prev: np.ndarray | None = None
@@ -238,7 +244,7 @@ class TipEstimator:
         if q_enc.shape != (self.model.nseg,) or not np.isfinite(q_enc).all() or not math.isfinite(t):
             return False
         hist = self._hist
-        if hist and t == hist.t[-1] and np.array_equal(q_enc, self._q_enc_last):
+        if hist and t == hist.t[-1] and _same(q_enc, self._q_enc_last):
             # the same reading again (a real-time driver's read() between two device readings): nothing
             # new to predict; the same stamp with another reading is bad input (below)
             return True
@@ -256,12 +262,13 @@ class TipEstimator:
         sub, qvar = self._fit(q_enc, t)
         q_t = self._rev.tendon(q_drv, sub)
         started = self._rev.waiting & ~was_waiting
+        here = False  # (not solved yet)
         if started.any() and self._sol is not None:
-            self._judge_stand_in(np.flatnonzero(started), q_t, s)
+            here = self._judge_stand_in(np.flatnonzero(started), q_t, s)
         key = self._fk_key
-        if key is None or not (np.array_equal(key[0], q_t) and np.array_equal(key[1], s)):
-            sol = self._solver.solve(q_t / MM_PER_M, s, self._sol)  # (nothing moved, a hold: the same pose)
-            self.counts.fk_fallbacks = self._solver.cold_solves
+        if key is None or not (_same(key[0], q_t) and _same(key[1], s)):
+            # (nothing moved, a hold: the same pose; a stand-in judgement has solved this very reading)
+            sol = self._solve(q_t, s, self._sol) if here is False else here
             if sol is None:
                 return False
             self._sol, self._fk_key = sol, (q_t.copy(), s.copy())
@@ -280,7 +287,7 @@ class TipEstimator:
             Qe = (self._J * (self._enc_var * qvar)) @ self._J.T
         # model-error random walk: bias_sigma^2 per bias_travel_mm of tendon travel and per bias_time_s
         if hist:
-            travel = float(np.sum(np.abs(q_t - self._tendon_prev)))
+            travel = float(np.abs(q_t - self._tendon_prev).sum())
             dt = t - hist.t[-1]
             n_rev = int(np.count_nonzero(s != self._s_prev))
             C = kalman.renewed(hist.C[-1], n_rev, self._keep2, self._rev2) if n_rev else hist.C[-1].copy()
@@ -302,16 +309,27 @@ class TipEstimator:
     def _time_base(self, camera: Sequence[CameraSample]) -> list[CameraSample]:
         """Every finite sample goes to the time-base check at its own stamp; while that says the
         stamps are wrong, the samples are applied at their stamp plus the measured offset."""
-        frame = self.settings.camera_frame
         for smp in camera:
             if smp.valid and math.isfinite(smp.t_taken_s) and math.isfinite(smp.x_mm + smp.y_mm + smp.phi_deg):
-                self._timebase.add_sample(smp.t_taken_s, np.array(base_from_camera(smp.x_mm, smp.y_mm, smp.phi_deg, *frame),
-                                                                  dtype=float))
+                self._timebase.add_sample(smp.t_taken_s, self._base_pose(smp.x_mm, smp.y_mm, smp.phi_deg))
         tb = self._timebase.state
         if not (tb.wrong and self.settings.restamp):
             return list(camera)
         self.counts.restamped += len(camera)
         return [replace(smp, t_taken_s=smp.t_taken_s + tb.offset_s) for smp in camera]
+
+    def _base_pose(self, x_mm: float, y_mm: float, phi_deg: float) -> np.ndarray:
+        """A camera pose in the base frame (the settings' camera frame; read-only). Each sample is
+        mapped once: the time-base check and the filter both use it (kept until it is applied)."""
+        key = (x_mm, y_mm, phi_deg)
+        z = self._z_base.get(key)
+        if z is None:
+            if len(self._z_base) > 64:  # (samples that were never applied)
+                self._z_base.clear()
+            z = np.array(base_from_camera(x_mm, y_mm, phi_deg, *self.settings.camera_frame), dtype=float)
+            z.flags.writeable = False
+            self._z_base[key] = z
+        return z
 
     def _gap(self, a: Anchor, t: float, C: np.ndarray) -> np.ndarray:
         """Model-error variance a camera gap adds from anchor ``a`` to time ``t`` (kalman.gap_noise)."""
@@ -328,17 +346,18 @@ class TipEstimator:
                 out = out + np.square(self._J[:, j]) * ev.travel_mm**2 / 3.0
         return out
 
-    def _judge_stand_in(self, js, q_t: np.ndarray, s: np.ndarray) -> None:
+    def _judge_stand_in(self, js, q_t: np.ndarray, s: np.ndarray) -> PoseSolution | None:
         """A reversal of the tendons ``js`` begins (they wait in an unknown play): wait for the
         camera, or let the first engagement from rest stand in for the play? Flipping at that
         lower bound is wrong by the model's friction jump until the tendon really turns;
         waiting leaves the model's tendon standing while the real one moves on, wrong by about
         the lower bound's travel through the Jacobian (and the controller, seeing no response,
         pushes on). The camera decides only where the jump is the larger error
-        (reversals.ReversalTracker.play_limit)."""
+        (reversals.ReversalTracker.play_limit). Returns the model at (q_t, s) from the last step's
+        solution (None: not placed), the step's own model pose."""
         here = self._solve(q_t, s, self._sol)
         if here is None:
-            return
+            return None
         J = here.jacobian_mm()
         for j in js:
             lower = float(self._rev.play_lower_mm[j])
@@ -352,6 +371,7 @@ class TipEstimator:
             jump_mm = float(np.hypot(*(other.pose[:2] - here.pose[:2])))
             standing_mm = lower * float(np.hypot(*J[:2, j]))
             self._rev.stand_in[j] = not jump_mm > standing_mm
+        return here
 
     def _unconfirmed_jump2(self, m: np.ndarray) -> np.ndarray:
         """In a camera gap, with a tendon waiting in its unknown play: the square of the jump (mm^2, deg^2)
@@ -420,7 +440,11 @@ class TipEstimator:
         if self._has_map:  # the model's data-driven camera term (residual_map.py): what the camera adds
             q_t = hist.lerp_q(hist.q, t)[None, :]
             zc = zc - residual_map.correction(self.model.desc, q_t, self._s_prev[None, :], None, zc[None, :], warn=False)[0]
-        z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
+            z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
+        else:
+            z_base = self._z_base.pop((smp.x_mm, smp.y_mm, smp.phi_deg), None)
+            if z_base is None:
+                z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
         m, C, Qe = hist.at(t)
         meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)
         waiting = rev.waiting

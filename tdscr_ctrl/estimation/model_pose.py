@@ -107,7 +107,7 @@ class PoseSolver:
         r = q_m - q
         pose_c = pose + Jp @ (Jqi @ r)
         sol = PoseSolution(q_m, s, pose_c, tau, q, Jp, Jqi)
-        return sol, float(np.max(np.abs(r)))
+        return sol, float(np.abs(r).max())
 
     def _converged(self, r: float, r_prev: float) -> bool:
         # the corrected pose's error ~ |r|^3 / |r_prev|^2 once in the quadratic regime
@@ -121,16 +121,16 @@ class PoseSolver:
         sol = None
         if warm is not None:
             tau, q_tau, Jqi = warm.tau, warm.q_tau, warm.Jq_inv
-            if not np.array_equal(warm.s, s):  # other friction directions: the chain at the carried tau first
-                sol, _ = self._eval(tau, s, q_m)
+            if not (warm.s.shape == s.shape and (warm.s == s).all()):  # other friction directions: the chain at
+                sol, _ = self._eval(tau, s, q_m)  # the carried tau first
                 tau, q_tau, Jqi = sol.tau, sol.q_tau, sol.Jq_inv
-            r_prev = float(np.max(np.abs(q_m - q_tau)))
+            r_prev = float(np.abs(q_m - q_tau).max())
             if r_prev <= self.tol_m and sol is not None:
                 return sol if self._ok(sol) else None
             for _ in range(NEWTON_STEPS):
                 tau = tau + Jqi @ (q_m - q_tau)
                 sol, r = self._eval(tau, s, q_m)
-                if not np.all(np.isfinite(sol.pose_si)):
+                if not np.isfinite(sol.pose_si).all():
                     break
                 if self._converged(r, r_prev):
                     return sol

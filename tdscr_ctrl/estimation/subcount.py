@@ -22,8 +22,17 @@ class SubcountFit:
         self.steps = int(steps)
         self.count_mm = float(count_mm)
         self._hist: deque[tuple[float, np.ndarray]] = deque(maxlen=max(self.steps, 1))
+        self._const: tuple[np.ndarray, np.ndarray] | None = None  # (zero, one) while the fit is off
         i = np.arange(max(self.steps, 3))  # with independent count errors, the share of their variance the fit keeps
         self.share = 1.0 / i.size + ((i.size - 1) / 2.0) ** 2 / float(np.sum((i - i.mean()) ** 2))
+
+    def _off(self, q_enc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self._const
+        if c is None or c[0].shape != q_enc.shape:
+            zero, full = np.zeros_like(q_enc), np.ones_like(q_enc)
+            zero.flags.writeable = full.flags.writeable = False
+            c = self._const = (zero, full)
+        return c
 
     @property
     def on(self) -> bool:
@@ -31,9 +40,9 @@ class SubcountFit:
 
     def __call__(self, q_enc: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         n = self.steps
+        if n < 3:  # (off: nothing to correct; read-only arrays, the same every step)
+            return self._off(q_enc)
         zero, full = np.zeros_like(q_enc), np.ones_like(q_enc)
-        if n < 3:
-            return zero, full
         self._hist.append((t, q_enc.copy()))
         if len(self._hist) < n:
             return zero, full

@@ -30,6 +30,7 @@ CLIP = 50.0
 #: the noise variance a residual is normalised by is at least this (mm^2, mm^2, deg^2): the model's
 #: own frame-to-frame errors (quantisation, reversal transients) where the camera is near perfect
 NOISE_FLOOR = (0.05**2, 0.05**2, 0.2**2)
+_ZERO = int(np.argmin(np.abs(OFFSETS_S)))  # the trial offset 0
 #: the best offset must beat the median trial offset by this share of the median cost to be informed
 CONTRAST = 0.3
 #: ... and this many frame pairs must have been compared (a third of the memory, ~1 s at 30 Hz): the
@@ -87,9 +88,11 @@ class TimeBase:
         encoders cover its latest trial instant."""
         self._pending.append((float(t_taken_s), np.asarray(z, dtype=float)))
 
-    def _model_at(self, t: np.ndarray) -> np.ndarray | None:
+    def _model_at(self, t: np.ndarray, t_first: float, t_last: float) -> np.ndarray | None:
+        """The model's poses interpolated at the instants ``t`` (None when the history does not
+        cover ``t_first`` .. ``t_last``, the earliest and the latest of them)."""
         ts, M = self._ts[: self._n], self._ms[: self._n]
-        if ts.size < 2 or t[0] < ts[0] or t[-1] > ts[-1]:
+        if ts.size < 2 or t_first < ts[0] or t_last > ts[-1]:
             return None
         return np.column_stack([np.interp(t, ts, M[:, i]) for i in range(3)])
 
@@ -97,15 +100,17 @@ class TimeBase:
         prev, self._prev = self._prev, (t, z)
         if prev is None or not t > prev[0] or t - prev[0] > 0.5:
             return
-        now, before = self._model_at(t + OFFSETS_S), self._model_at(prev[0] + OFFSETS_S)
-        if now is None or before is None:
+        t_now, t_before = t + OFFSETS_S, prev[0] + OFFSETS_S  # (the frame before is the earlier)
+        both = self._model_at(np.concatenate([t_now, t_before]), float(t_before[0]), float(t_now[-1]))
+        if both is None:
             return
+        now, before = both[:OFFSETS_S.size], both[OFFSETS_S.size:]
         dz = z - prev[1]
         dm = now - before
         r = dz[None, :] - dm
         r[:, 2] = (r[:, 2] + 180.0) % 360.0 - 180.0
         cost = np.minimum(np.sum(r * r * self._w, axis=1), CLIP)
-        zero = int(np.argmin(np.abs(OFFSETS_S)))
+        zero = _ZERO
         a = self._alpha
         self._cost = (1.0 - a) * self._cost + a * cost
         self._motion += float(np.sum(dm[zero] ** 2 * self._w))
