@@ -69,6 +69,7 @@ class CompiledFunction:
 
     def __init__(self, f: ca.Function | None, library: Path | None, build=None):
         self._function, self._build = f, build
+        self._vm_shapes = None  # (input shapes, outputs dense) of the CasADi VM path, read on its first call
         self.backend = "casadi"
         self.library = library
         lib = None
@@ -154,10 +155,19 @@ class CompiledFunction:
             if self._fn(a, r, iw, w, self._mem) != 0:
                 raise FloatingPointError(f"compiled function {self.name} reported an evaluation error")
             return tuple(self._out_bufs)
-        f = self.function
-        out = f.call([ca.DM(np.reshape(np.asarray(x, float), (f.size1_in(i), f.size2_in(i)), order="F"))
-                      for i, x in enumerate(inputs)])
-        return tuple(np.asarray(o, dtype=float).ravel(order="F") for o in out)
+        return self._vm(inputs)
+
+    def _vm(self, inputs) -> tuple[np.ndarray, ...]:
+        """The CasADi VM's answer in the same form (shapes of the Function read once)."""
+        if self._vm_shapes is None:
+            f = self.function
+            self._vm_shapes = ([None if f.size2_in(i) == 1 else (f.size1_in(i), f.size2_in(i)) for i in range(self.n_in)],
+                               [f.sparsity_out(i).is_dense() for i in range(self.n_out)])
+        shapes, dense = self._vm_shapes
+        out = self.function.call([x if sh is None else np.reshape(np.asarray(x, float), sh, order="F")
+                                  for x, sh in zip(inputs, shapes)])
+        return tuple(np.array(o.nonzeros(), dtype=float) if d else np.asarray(o, dtype=float).ravel(order="F")
+                     for o, d in zip(out, dense))
 
 
 def _library_signature(lib, name: str):

@@ -213,7 +213,7 @@ class FastIK:
         self._templates: dict[tuple, np.ndarray] = {}
         self._p_nominal = model.p_nominal
         #: the PCC guess alone (its signs give the directions of a cold start)
-        self._pcc_fn = compiled_pcc_guess(model.desc, enabled=self.settings.compile)
+        self._pcc_fn = compiled_pcc_guess(model.desc, enabled=self.settings.compile).outputs("theta")
 
     def solve(self, x_mm, phi_deg, warm=None, dirs=None, mode: IKMode = "I", q_held_mm=None, p=None,
               settings: FastSettings | None = None) -> IKResult:

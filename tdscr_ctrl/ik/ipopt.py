@@ -17,10 +17,14 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M
+from .compiled import CompiledFunction
 from .guess import compiled_pcc_guess
 from .problem import LimitBox, Problem, RawSolution, solve_from_start
 from .result import IKResult
 from .settings import IKMode, IpoptSettings
+
+
+TIP_OUTPUTS = ("pose", "q", "tension", "total_angle")  #: the model's chain outputs a solution reports
 
 
 class IpoptIK:
@@ -36,13 +40,15 @@ class IpoptIK:
         P = ca.SX.sym("P", 2 + npar + 10 + 2)
         s, p, A, b = P[0:2], P[2:2 + npar], ca.reshape(P[2 + npar:12 + npar], 2, 5), P[12 + npar:]
         c = model.chain(tau=tau, s=s, p=p)  # outputs by name
-        pose, q, tension, total = c["pose"], c["q"], c["tension"], c["total_angle"]
+        pose, q, tension, total = (c[n] for n in TIP_OUTPUTS)
         r = ca.mtimes(A, ca.vertcat(pose, q)) - b
         self._nlp = {"x": tau, "p": P, "f": ca.dot(r, r), "g": ca.vertcat(total, q, tension)}
-        self._out = ca.Function("ipopt_tip", [tau, s, p], [pose, q, tension, total])
+        self._out = CompiledFunction(  # the tip outputs at the solution, by name (the CasADi VM)
+            ca.Function("ipopt_tip", [tau, s, p], [pose, q, tension, total], ["tau", "s", "p"], list(TIP_OUTPUTS)),
+            None).outputs(*TIP_OUTPUTS)
         self._solvers: dict[IpoptSettings, ca.Function] = {}
         desc = model.desc
-        self.guess = compiled_pcc_guess(desc)
+        self.guess = compiled_pcc_guess(desc).outputs("theta")
         self._cells = np.array([seg.cells for seg in desc.segments], dtype=float)
         tm = np.radians(desc.bending_limit_deg)
         (qlo, qhi), T = desc.limits.q_mm, desc.limits.tension_N
@@ -82,7 +88,7 @@ class IpoptIK:
         out = solver(x0=np.clip(tau0, lo, hi), p=P, lbx=lo, ubx=hi, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         tau = np.asarray(out["x"]).ravel()
-        pose, q, tension, total = (np.asarray(v).ravel() for v in self._out(tau, s, p))
+        pose, q, tension, total = self._out(tau, s, p)
         ok = stats.get("success", False)
         rs = stats.get("return_status", "")
         stop = "converged" if ok else ("max_iterations" if "Maximum" in rs else "unreachable")

@@ -33,11 +33,14 @@ import casadi as ca
 import numpy as np
 
 from ..conventions import MM_PER_M, deg_to_rad
-from .compiled import compile_function
+from .compiled import CompiledFunction, compile_function
 from .guess import compiled_pcc_guess, first_cell_angles
 from .problem import LimitBox, Problem, RawSolution, solve_from_start
 from .result import IKResult
 from .settings import IKMode, PaperSettings
+
+
+FKM_OUTPUTS = ("pose", "q", "tension", "total_angle")  #: outputs of the FKM (the model's chain, at the tip)
 
 
 class PaperIK:
@@ -51,24 +54,28 @@ class PaperIK:
         self.limits.prepare(model.p_nominal)
         tau, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", len(model.p_nominal))
         c = model.chain(tau=tau, s=s, p=p)  # outputs by name
-        pose, q, tension, total = c["pose"], c["q"], c["tension"], c["total_angle"]
+        tip = [c[n] for n in FKM_OUTPUTS]
         #: the forward kinematics in first-cell angles: the model's chain, tip outputs only
-        fkm = ca.Function("paper_fkm", [tau, s, p], [pose, q, tension, total])
-        fkm_pose = ca.Function("paper_fkm_pose", [tau, s, p], [pose])  # the perturbed poses of eq. (20)
+        fkm = ca.Function("paper_fkm", [tau, s, p], tip, ["tau", "s", "p"], list(FKM_OUTPUTS))
         if compiled_fkm:  # one compiled function serves both (the extra outputs cost little in C)
-            cf = compile_function(ca.Function("paper_fkm_c", [tau, s, p], fkm.call([tau, s, p]), {"cse": True}),
-                                  purpose=f"paper IK forward kinematics of {model.desc.name}")
-            self.fkm = lambda *a: cf(*a)
-            self.fkm_pose = lambda *a: cf(*a)[0]
-        else:
-            self.fkm, self.fkm_pose = fkm, fkm_pose
+            cf = compile_function(ca.Function("paper_fkm_c", [tau, s, p], tip, ["tau", "s", "p"], list(FKM_OUTPUTS),
+                                              {"cse": True}), purpose=f"paper IK forward kinematics of {model.desc.name}")
+            fkm_pose = cf
+        else:  # the CasADi VM; the perturbed poses of eq. (20) from a Function of the pose alone
+            cf = CompiledFunction(fkm, None)
+            fkm_pose = CompiledFunction(ca.Function("paper_fkm_pose", [tau, s, p], [c["pose"]], ["tau", "s", "p"],
+                                                    ["pose"]), None)
+        #: (tau, s, p) -> the FKM_OUTPUTS (buffers reused by the next call); the pose alone
+        self.fkm = cf.outputs(*FKM_OUTPUTS)
+        self.fkm_pose = fkm_pose.outputs("pose")
         desc = model.desc
-        self.guess = compiled_pcc_guess(desc)
+        self.guess = compiled_pcc_guess(desc).outputs("theta")
         self._cells = np.array([seg.cells for seg in desc.segments], dtype=float)
 
     def initial_guess(self, x_mm: float, phi_deg: float) -> np.ndarray:
         """Eq. (19) solved for (theta_I, theta_II), as first-cell angles theta / n (rad)."""
-        return first_cell_angles(self.guess(x_mm, phi_deg)[0], self._cells)
+        (theta,) = self.guess(x_mm, phi_deg)
+        return first_cell_angles(theta, self._cells)
 
     def solve(self, x_mm, phi_deg, *, warm=None, dirs=None, mode: IKMode = "I", q_held_mm=None, p=None,
               settings: PaperSettings | None = None) -> IKResult:
@@ -102,7 +109,7 @@ class PaperIK:
                 for j in range(2):
                     pj = pk.copy()
                     pj[j] += h
-                    pose_j = np.asarray(self.fkm_pose(pj, s, p)).ravel()
+                    (pose_j,) = self.fkm_pose(pj, s, p)
                     J[:, j] = (np.array([pose_j[0], pose_j[2]]) - psi) / h
                 try:
                     step = np.linalg.solve(J, err)
@@ -112,7 +119,7 @@ class PaperIK:
             else:
                 pj = pk.copy()
                 pj[1] += h
-                dphi = (float(np.asarray(self.fkm_pose(pj, s, p)).ravel()[2]) - psi[1]) / h
+                dphi = (float(self.fkm_pose(pj, s, p)[0][2]) - psi[1]) / h
                 if dphi != 0.0:
                     pk[1] = float(np.clip(pk[1] + err[1] / dphi, lo[1], hi[1]))
             k += 1

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..conventions import DEG_PER_RAD, MM_PER_M, initial_direction
 from ..errors import InputError
+from .compiled import CompiledFunction
 from .guess import first_cell_angles
 from .result import IKResult
 from .settings import HOLD_TOL_MM, MODES, POSE_METRIC_MM_PER_DEG, IKMode, IKSettings
@@ -42,6 +43,8 @@ HOLD_WEIGHT = 1e5  #: Mode II: weight of the held-tendon row (10 nm of q1 counts
 LIMIT_SLACK = 1e-9  #: relative slack of the final limit check (round-off of the box)
 BOX_SHRINK = 1e-11  #: the box is shrunk by this relative amount so that results sit inside the limits
 TAU_CAP = 1.0  #: rad of first-cell angle: a limit not reached below this does not bound tau
+#: outputs of the limit terms: each limit's value and its derivative in the segment's own tau (diagonal)
+LIMIT_TERMS = ("total_angle", "dtotal_dtau", "q", "dq_dtau", "tension", "dtension_dtau")
 
 
 def _finite(name: str, v) -> float:
@@ -122,11 +125,11 @@ class LimitBox:
         tau, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", len(model.p_nominal))
         c = model.chain(tau=tau, s=s, p=p)  # outputs by name
         q, tension, total = c["q"], c["tension"], c["total_angle"]
-        self._fn = ca.Function(
+        self._fn = CompiledFunction(ca.Function(  # the CasADi VM, read by name
             "limit_terms", [tau, s, p],
             [total, ca.diag(ca.jacobian(total, tau)), q, ca.diag(ca.jacobian(q, tau)), tension,
-             ca.diag(ca.jacobian(tension, tau))],
-        )
+             ca.diag(ca.jacobian(tension, tau))], ["tau", "s", "p"], list(LIMIT_TERMS),
+        ), None).outputs(*LIMIT_TERMS)
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def prepare(self, p) -> None:
@@ -150,7 +153,7 @@ class LimitBox:
     def _terms(self, j: int, t: float, s, p):
         tau = np.zeros(2)
         tau[j] = t
-        total, dtotal, q, dq, T, dT = (np.asarray(v).ravel()[j] for v in self._fn(tau, s, p))
+        total, dtotal, q, dq, T, dT = (v[j] for v in self._fn(tau, s, p))  # in LIMIT_TERMS' order
         return float(total), float(dtotal), float(q), float(dq), float(T), float(dT)
 
     def _edge(self, j: int, sign: int, s, p) -> float:
@@ -337,7 +340,8 @@ def solve_from_start(solver, x_mm, phi_deg, warm, dirs, mode, q_held_mm, p, sett
     cold from the PCC guess (:func:`cold_segment_angles`) or from ``warm``, run ``inner(prob, s,
     p, tau0, settings)`` for consistent tendon directions, and assemble the result.
 
-    ``solver`` provides ``model``, ``settings``, ``guess`` (eq. 19), ``_cells`` and ``limits``.
+    ``solver`` provides ``model``, ``settings``, ``guess`` (eq. 19: ``(x_mm, phi_deg) -> (theta,)``, the
+    compiled guess's output by name), ``_cells`` and ``limits``.
     """
     t0 = time.perf_counter()
     st = settings or solver.settings
