@@ -61,7 +61,11 @@ def test_stall_summary_names_what_a_long_step_mostly_was():
     s = stall_summary(rows, whole, start_late_s=[0.0, 1e-4, 0.05, 2e-4, 3e-4],
                       lateness_s=[-1e-3, 0.05, 0.02, -1e-3, -2e-3])
     assert s["long"] == int(np.sum(whole > LONG_STEP_S)) == 3
-    assert (s["long_desched"], s["long_cpu"], s["long_blocked"], s["long_gc"]) == (1, 1, 1, 1)  # step 3: gc + blocked
+    assert (s["long_desched"], s["long_cpu"], s["long_stolen"], s["long_gc"]) == (1, 1, 1, 1)  # step 3: gc + lost
+    assert s["long_blocked"] == 0  # (no voluntary switch in step 3: not a wait for the lock)
+    rows[3, FIELDS.index("vol")] = 2  # with voluntary switches the lost time is a wait (the lock, I/O)
+    s2 = stall_summary(rows, whole)
+    assert (s2["long_blocked"], s2["long_stolen"]) == (1, 0) and np.all(np.isnan(s2["wake_s"]))  # (no lateness)
     assert s["gc_full"] == 1 and s["desched_s"][2] == pytest.approx(0.052)
     # woke: the steps after an on-time one (1 and 4), not step 2 (after a late step)
     assert s["wake_s"][2] == pytest.approx(3e-4) and s["wake_s"][0] == pytest.approx(2e-4)
@@ -125,4 +129,5 @@ def test_the_device_refuses_a_bad_cpu_list_in_one_line():
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "--cpus" in out.stderr and "Traceback" not in out.stderr
+
 

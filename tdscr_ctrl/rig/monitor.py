@@ -120,13 +120,15 @@ class TimingSummary:
         ms = lambda v: f"{v * 1e3:.2f}" if np.isfinite(v) else "nan"  # noqa: E731
         three = lambda k: "/".join(map(ms, s[k]))  # noqa: E731
         return [f"control thread per step median/p99/max (ms): on a CPU {three('cpu_s')}; runnable but not running "
-                f"{three('desched_s')}; blocked (interpreter lock, I/O) {three('blocked_s')}; "
+                f"{three('desched_s')}; blocked (interpreter lock, I/O) {three('blocked_s')}; off a CPU without "
+                f"a switch (the hypervisor's steal) {three('stolen_s')}; "
                 f"switches {s['invol']} involuntary, {s['vol']} voluntary; page faults {s['faults']} "
                 f"(max {s['faults_max']} in a step); collector {s['gc_count']} pauses in steps, {ms(s['gc_s'])} ms in all, "
                 f"the longest {ms(s['gc_max_s'])} ms ({s['gc_full']} full)",
                 f"woke after an on-time step this late (ms) median/p99/max {three('wake_s')}; "
                 f"steps over {ms(LONG_STEP_S)} ms: {s['long']}, of them mostly computing {s['long_cpu']}, "
-                f"descheduled {s['long_desched']}, blocked {s['long_blocked']}, the collector {s['long_gc']}"]
+                f"descheduled {s['long_desched']}, blocked {s['long_blocked']}, stolen {s['long_stolen']}, "
+                f"the collector {s['long_gc']}"]
 
 
 #: a step this long (s) is a stall: the summary says what it mostly was
@@ -141,9 +143,11 @@ def stall_summary(rows: np.ndarray, whole_s: np.ndarray, start_late_s=(), latene
     start, late = np.asarray(start_late_s, float), np.asarray(lateness_s, float)
     after_on_time = np.r_[False, late[:-1] <= 0] if len(late) == len(start) and len(start) else np.zeros(0, bool)
     cpu, d, inv, vol, flt, g, full = (rows[:, i] for i in range(len(STALL_FIELDS)))
-    blocked = np.maximum(whole_s - np.nan_to_num(cpu) - np.nan_to_num(d), 0.0)
+    lost = np.maximum(whole_s - np.nan_to_num(cpu) - np.nan_to_num(d), 0.0)  # neither on a CPU nor runnable
+    blocked = np.where(vol > 0, lost, 0.0)  # ... with a voluntary switch: the interpreter lock, I/O
+    stolen = np.where(vol > 0, 0.0, lost)  # ... without one: the thread ran as far as Linux knows (a VM's steal)
     long = whole_s > LONG_STEP_S
-    return {"cpu_s": _pct(cpu), "desched_s": _pct(d), "blocked_s": _pct(blocked),
+    return {"cpu_s": _pct(cpu), "desched_s": _pct(d), "blocked_s": _pct(blocked), "stolen_s": _pct(stolen),
             "wake_s": _pct(start[after_on_time]) if after_on_time.any() else (math.nan,) * 3,
             "invol": int(np.nansum(inv)), "vol": int(np.nansum(vol)), "faults": int(np.nansum(flt)),
             "faults_max": int(np.nanmax(flt)) if len(flt) else 0, "gc_count": int(np.count_nonzero(g > 0)),
@@ -151,6 +155,7 @@ def stall_summary(rows: np.ndarray, whole_s: np.ndarray, start_late_s=(), latene
             "long": int(np.count_nonzero(long)),
             "long_desched": int(np.count_nonzero(long & (np.nan_to_num(d) > 0.5 * whole_s))),
             "long_blocked": int(np.count_nonzero(long & (blocked > 0.5 * whole_s))),
+            "long_stolen": int(np.count_nonzero(long & (stolen > 0.5 * whole_s))),
             "long_cpu": int(np.count_nonzero(long & (np.nan_to_num(cpu) > 0.5 * whole_s))),
             "long_gc": int(np.count_nonzero(long & (g > 0.5 * whole_s)))}
 

@@ -10,8 +10,11 @@ garbage collector stopped every thread, or the step touched new memory (page fau
 - ``cpu_s``: the time the control thread ran on a CPU (``time.thread_time``): the step's own computing;
 - ``desched_s``: the time it waited on a run queue (``/proc/self/task/<tid>/schedstat``, its second
   field, ns; Linux only, NaN elsewhere) — preemption and real-time throttling;
-- ``blocked_s`` (derived: the step's wall time less ``cpu_s`` and ``desched_s``): the time it slept
-  inside the step, i.e. waited for the interpreter lock (another thread of the process held it) or I/O;
+- derived (rig/monitor.stall_summary): the step's wall time less ``cpu_s`` and ``desched_s`` is time
+  the thread was neither on a CPU nor runnable: with a voluntary switch in the step it slept
+  (``blocked``: the interpreter lock, another thread of the process held it, or I/O); without one,
+  Linux saw it run but did not count the time as its CPU time (``stolen``: in a virtual machine,
+  the hypervisor ran something else on that CPU — steal time, excluded from a task's CPU time);
 - ``invol`` / ``vol``: its involuntary / voluntary context switches (``getrusage(RUSAGE_THREAD)``;
   a voluntary one inside a step is a wait for the interpreter lock or I/O);
 - ``faults``: its page faults, minor + major (same call);
