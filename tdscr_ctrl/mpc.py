@@ -260,6 +260,33 @@ class Linearizer:
     def __call__(self, q_mm, dirs, p) -> Linearisation:
         q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
         s = np.asarray(dirs, dtype=float)
+        return self._linearisation(*self._evaluated(q_m, s, p, q_mm, dirs), q_m, s, q_mm, dirs)
+
+    def at_reading(self, q_mm, dirs, p, tol_mm: float) -> Linearisation:
+        """As a call, but with the Jacobians exact at the reading itself (within ``tol_mm``): when
+        the carried ``tau``'s ``q(tau)`` is farther from ``q_mm``, ``tau`` is carried by the Newton
+        step and the model evaluated there once more. The same as ``lin = self(q, s, p)`` and,
+        if ``|q - lin.q_jac_mm| > tol_mm``, ``lin = self(q, s, p)`` again, without building the
+        first linearisation (its finiteness is checked on the model's outputs it comes from)."""
+        q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
+        s = np.asarray(dirs, dtype=float)
+        out, dq, tau = self._evaluated(q_m, s, p, q_mm, dirs)
+        if not float(np.abs(np.asarray(q_mm, dtype=float) - (q_m - dq) * MM_PER_M).max()) > tol_mm:
+            return self._linearisation(out, dq, tau, q_m, s, q_mm, dirs)
+        inv = _inverse(out[3])
+        if inv is None:
+            self.reset()
+            raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs))
+        tau = tau + inv @ dq  # (the Newton step a call makes: its Linearisation.tau)
+        if not (np.isfinite(np.concatenate([v.ravel() for v in out])).all() and np.isfinite(tau).all()):
+            self.reset()
+            raise SolverError(f"the linearisation at q = {q_mm} mm is not finite", problem=(q_mm, dirs))
+        self._tau, self._s = tau, s.copy()
+        return self(q_mm, dirs, p)
+
+    def _evaluated(self, q_m: np.ndarray, s: np.ndarray, p, q_mm, dirs) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """The model's outputs (:meth:`_at`) at the carried ``tau`` (solved from scratch on the first
+        call or when the reading ``q_m`` (m) jumped), the residual ``q_m - q(tau)`` and that ``tau``."""
         last = self._s
         tau = self._tau if (self._tau is not None and last is not None and _same(s, last)) else None
         out = None
@@ -279,6 +306,11 @@ class Linearizer:
                                   problem=(q_mm, dirs), answer=np.asarray(res))
             out = self._at(tau, s, p)
             dq = q_m - out[1]
+        return out, dq, tau
+
+    def _linearisation(self, out, dq, tau, q_m, s, q_mm, dirs) -> Linearisation:
+        """The Linearisation from the model's outputs at ``tau`` (:meth:`_evaluated`), one Newton
+        step to the reading; ``tau`` carried to the next call."""
         pose, _, Jp, Jq, T, dT, total, dtot = out
         inv = _inverse(Jq)
         if inv is None:
@@ -932,9 +964,8 @@ class MPC:
             dq = q - self.relin.q_read_mm  # the values are the model's at the base's reading
             return Linearisation(base.pose + base.J @ dq, base.J, base.tension_N + base.dT_dq @ dq, base.dT_dq,
                                  base.bend_deg + base.dbend_dq @ dq, base.dbend_dq, base.tau, base.q_jac_mm)
-        lin = self.lin(q, s, self.p)
-        if float(np.abs(q - lin.q_jac_mm).max()) > self.relin.MIN_MEASURE_MM:
-            lin = self.lin(q, s, self.p)  # the Jacobians at the reading itself (the first call's are at the carried tau)
+        # the Jacobians at the reading itself (a call's are at its carried tau)
+        lin = self.lin.at_reading(q, s, self.p, self.relin.MIN_MEASURE_MM)
         self.counts["linearisations"] += 1
         self.relin.linearised(lin.q_jac_mm, s, lin, q_read_mm=q)
         return lin

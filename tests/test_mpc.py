@@ -341,3 +341,23 @@ def test_counters_are_declared_and_the_fast_inverse_is_numpys(paper_model):
     for M in rng.normal(size=(200, 2, 2)):  # the same numbers as np.linalg.inv (the MPC must not change)
         assert np.array_equal(_inverse(M), np.linalg.inv(M))
     assert _inverse(np.array([[1.0, 2.0], [2.0, 4.0]])) is None and _inverse(np.zeros((2, 2))) is None
+
+
+def test_at_reading_is_two_calls_without_the_first_linearisation(paper_model):
+    """Linearizer.at_reading (the MPC's re-linearisation) gives what a call and, where its Jacobians
+    are not at the reading, a second call give: the same numbers, the same carried tau."""
+    p, tol = paper_model.p_nominal, 1e-4
+    a, b = Linearizer(paper_model, compile=False), Linearizer(paper_model, compile=False)
+    q, d = np.array([0.4, 1.2]), np.array([1.0, 1.0])
+    seconds = 0
+    for k in range(12):
+        q = q + np.array([0.02, -0.01]) * (1 + k % 3)
+        ref = a(q, d, p)
+        if float(np.max(np.abs(q - ref.q_jac_mm))) > tol:
+            ref = a(q, d, p)
+            seconds += 1
+        got = b.at_reading(q, d, p, tol)
+        for f in ("pose", "J", "tension_N", "dT_dq", "bend_deg", "dbend_dq", "tau", "q_jac_mm"):
+            assert np.array_equal(getattr(got, f), getattr(ref, f)), f
+        assert np.array_equal(a._tau, b._tau)
+    assert seconds > 0  # the second evaluation was exercised
