@@ -131,3 +131,25 @@ def test_the_device_refuses_a_bad_cpu_list_in_one_line():
     assert out.stderr.strip().count("\n") == 0 and "--cpus" in out.stderr and "Traceback" not in out.stderr
 
 
+
+
+def test_the_hil_page_says_what_stalled_the_steps_and_the_cpu_time():
+    from tdscr_ctrl.rig.measure import HilRun, page
+
+    clock = iter(np.arange(0, 10, 0.003)).__next__  # every reading 3 ms on: each step late
+    mon = StepMonitor(0.004, clock, realtime=True, probe=StallProbe().open())
+    try:
+        for k in range(4):
+            mon.begin(k, 0.0, k * 0.004)
+            for s in ("read", "estimate", "mpc", "safety", "send", "record"):
+                mon.mark(s)
+            mon.end()
+    finally:
+        mon.probe.close()
+    cpu = {"wall_s": 2.0, "control_s": 1.5, "writer_s": 0.25, "device_s": 0.5, "machine_busy_s": 3.5,
+           "machine_s": 4.0, "machine_stolen_s": 0.125}
+    run = HilRun(250.0, mon.summary(), 100.0, 0.3, 1.0, "up before", "up after", "", True, cpu)
+    text = page([run], 1.0, "python -m tdscr_ctrl.rig.measure --rates 250")
+    assert f"| deadline misses | {run.timing.misses} of 4 |" in text and run.timing.misses > 0
+    assert "runnable but not running" in text and "NOT MET (deadline misses" in text
+    assert "control process 1.5, writer 0.2, device 0.5, the machine busy 3.5 of 4.0 (stolen by the hypervisor 0.1)" in text

@@ -89,15 +89,25 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def machine_times() -> tuple[float, float]:
-    """(busy, all) CPU seconds of every CPU of the machine since boot (/proc/stat; NaN elsewhere)."""
+def machine_times() -> tuple[float, float, float]:
+    """(busy, all, stolen) CPU seconds of every CPU of the machine since boot (/proc/stat; NaN elsewhere;
+    stolen: what the hypervisor of a virtual machine gave to others)."""
     try:
         f = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
     except (OSError, ValueError):
-        return (float("nan"), float("nan"))
+        return (float("nan"),) * 3
     tick = os.sysconf("SC_CLK_TCK")
     idle = f[3] + (f[4] if len(f) > 4 else 0)  # idle + iowait
-    return ((sum(f[:8]) - idle) / tick, sum(f[:8]) / tick)
+    return ((sum(f[:8]) - idle) / tick, sum(f[:8]) / tick, (f[7] if len(f) > 7 else 0) / tick)
+
+
+def rt_budget() -> str:
+    """Linux's real-time budget: sched_rt_runtime_us of sched_rt_period_us ("" where unknown)."""
+    try:
+        k = Path("/proc/sys/kernel")
+        return f"{int((k / 'sched_rt_runtime_us').read_text())} us of every {int((k / 'sched_rt_period_us').read_text())} us"
+    except (OSError, ValueError):
+        return ""
 
 
 def _cpu_s(ru) -> float:
@@ -141,7 +151,7 @@ def run_at(rate_hz: float, model, plan, logs: Path, duration_s: float | None) ->
             dev.wait(10.0)
     kids2 = _cpu_s(resource.getrusage(resource.RUSAGE_CHILDREN))
     cpu = {"wall_s": wall, "control_s": self1 - self0, "writer_s": kids1 - kids0, "device_s": kids2 - kids1,
-           "machine_busy_s": m1[0] - m0[0], "machine_s": m1[1] - m0[1]}
+           "machine_busy_s": m1[0] - m0[0], "machine_s": m1[1] - m0[1], "machine_stolen_s": m1[2] - m0[2]}
     sc = res.path_score
     r = res.follow.run
     end_s = plan.trajectory.duration_s if duration_s is None else min(duration_s, plan.trajectory.duration_s)
@@ -202,7 +212,9 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     row("simulated / wall time", [f"{r.real_time_factor:.2f} x" for r in runs], "1 x")
     row("verdict", ["MET" if all(r.met.values()) else "NOT MET (" + ", ".join(k for k, v in r.met.items() if not v)
                     + ")" for r in runs], "")
-    out += ["", "What stalled the control thread (rig/stalls.py, per step):", ""]
+    budget = rt_budget()
+    out += ["", "What stalled the control thread (rig/stalls.py, per step"
+            + (f"; real-time tasks may run {budget} on each CPU" if budget else "") + "):", ""]
     for r in runs:
         out += [f"- {r.rate_hz:g} Hz: " + "; ".join(r.timing.stall_lines()) if r.timing.stalls else
                 f"- {r.rate_hz:g} Hz: not probed"]
@@ -211,7 +223,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     for r in runs:
         c = r.cpu or {}
         cpu = (f"; wall {c['wall_s']:.1f}, control process {c['control_s']:.1f}, writer {c['writer_s']:.1f}, "
-               f"device {c['device_s']:.1f}, the machine busy {c['machine_busy_s']:.1f} of {c['machine_s']:.1f}"
+               f"device {c['device_s']:.1f}, the machine busy {c['machine_busy_s']:.1f} of {c['machine_s']:.1f} "
+               f"(stolen by the hypervisor {c['machine_stolen_s']:.1f})"
                if c else "")
         out.append(f"- {r.rate_hz:g} Hz: before `{r.uptime_before}`; after `{r.uptime_after}`{cpu}")
     out.append("")
