@@ -38,6 +38,14 @@ CONTRAST = 0.3
 MIN_PAIRS = MEMORY_FRAMES // 3
 
 
+def _median(v: np.ndarray) -> float:
+    """``np.median`` of an odd number of values (the trial offsets), without its overhead: the middle one."""
+    if v.size % 2 == 0 or np.isnan(v).any():
+        return float(np.median(v))
+    h = v.size // 2
+    return float(np.partition(v, h)[h])
+
+
 @dataclass(frozen=True)
 class TimeBaseState:
     """What :class:`TimeBase` says now: the stamps' offset (s; the camera's true instant minus its
@@ -58,7 +66,7 @@ class TimeBase:
         self._w = 1.0 / np.maximum(np.asarray(noise_var, dtype=float), NOISE_FLOOR)
         self._history_s = float(history_s) + float(np.max(np.abs(OFFSETS_S)))
         self._ts = np.empty(1024)  # model poses in time order, compacted when full (amortised O(1))
-        self._ms = np.empty((1024, 3))
+        self._ms = np.empty((3, 1024))  # (one row per axis: each interpolated as it is stored)
         self._n = 0
         self._pending: deque[tuple[float, np.ndarray]] = deque()
         self._prev: tuple[float, np.ndarray] | None = None
@@ -73,12 +81,15 @@ class TimeBase:
         if self._n == self._ts.size:  # keep what the history needs, at the front
             k = int(np.searchsorted(self._ts, t_s - self._history_s))
             if k == 0:  # (a control rate above 1024 poses per history: grow)
-                self._ts, self._ms = np.resize(self._ts, 2 * self._n), np.resize(self._ms, (2 * self._n, 3))
+                ms = np.empty((3, 2 * self._n))
+                ms[:, :self._n] = self._ms
+                self._ts, self._ms = np.resize(self._ts, 2 * self._n), ms
             else:
                 keep = self._n - k
-                self._ts[:keep], self._ms[:keep] = self._ts[k:self._n], self._ms[k:self._n]
+                self._ts[:keep], self._ms[:, :keep] = self._ts[k:self._n], self._ms[:, k:self._n]
                 self._n = keep
-        self._ts[self._n], self._ms[self._n] = t_s, m
+        self._ts[self._n] = t_s
+        self._ms[:, self._n] = m
         self._n += 1
         while self._pending and self._pending[0][0] + OFFSETS_S[-1] <= t_s:
             self._compare(*self._pending.popleft())
@@ -91,10 +102,10 @@ class TimeBase:
     def _model_at(self, t: np.ndarray, t_first: float, t_last: float) -> np.ndarray | None:
         """The model's poses interpolated at the instants ``t`` (None when the history does not
         cover ``t_first`` .. ``t_last``, the earliest and the latest of them)."""
-        ts, M = self._ts[: self._n], self._ms[: self._n]
+        ts, M = self._ts[: self._n], self._ms[:, : self._n]
         if ts.size < 2 or t_first < ts[0] or t_last > ts[-1]:
             return None
-        return np.column_stack([np.interp(t, ts, M[:, i]) for i in range(3)])
+        return np.column_stack([np.interp(t, ts, M[i]) for i in range(3)])
 
     def _compare(self, t: float, z: np.ndarray) -> None:
         prev, self._prev = self._prev, (t, z)
@@ -109,20 +120,20 @@ class TimeBase:
         dm = now - before
         r = dz[None, :] - dm
         r[:, 2] = (r[:, 2] + 180.0) % 360.0 - 180.0
-        cost = np.minimum(np.sum(r * r * self._w, axis=1), CLIP)
+        cost = np.minimum((r * r * self._w).sum(axis=1), CLIP)
         zero = _ZERO
         a = self._alpha
         self._cost = (1.0 - a) * self._cost + a * cost
-        self._motion += float(np.sum(dm[zero] ** 2 * self._w))
+        self._motion += float((dm[zero] ** 2 * self._w).sum())
         self._pairs += 1
-        k = int(np.argmin(self._cost))
+        k = int(self._cost.argmin())
         offset = float(OFFSETS_S[k])
         if 0 < k < OFFSETS_S.size - 1:  # a parabola through the minimum and its neighbours
             c0, c1, c2 = self._cost[k - 1], self._cost[k], self._cost[k + 1]
             den = c0 - 2.0 * c1 + c2
             if den > 0:
                 offset += 0.5 * (c0 - c2) / den * float(OFFSETS_S[1] - OFFSETS_S[0])
-        med = float(np.median(self._cost))
+        med = _median(self._cost)
         informed = (self._motion >= MIN_MOTION and self._pairs >= MIN_PAIRS and 0 < k < OFFSETS_S.size - 1
                     and med - float(self._cost[k]) >= CONTRAST * med)
         self.state = TimeBaseState(float(offset), bool(informed), bool(informed and abs(offset) > TOLERANCE_S))
