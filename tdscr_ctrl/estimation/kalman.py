@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.linalg import _umath_linalg  # the LAPACK solve behind np.linalg.solve (see solve)
 
 from ..conventions import wrap_deg
 
@@ -126,13 +127,22 @@ def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: 
     return m + b, b, cov
 
 
+def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve(A, b)`` for a vector ``b``: the same LAPACK routine and numbers without the
+    wrapper's checks (which cost more than a 3x3 solve); a singular ``A`` goes to np.linalg.solve,
+    which raises as before."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore"):
+        x = _umath_linalg.solve1(A, b, signature="dd->d")
+    return x if np.isfinite(x).all() else np.linalg.solve(A, b)
+
+
 def distance2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZERO3) -> float:
     """Squared Mahalanobis distance of a sample from the prediction of anchor ``a`` (the gate's and
     the hypothesis tests' measure), from the pose part of the prediction only."""
     pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
     y = meas.z - pose
     y[2] = float(wrap_deg(y[2]))
-    return float(y @ np.linalg.solve(cov + meas.R, y))
+    return float(y @ solve(cov + meas.R, y))
 
 
 def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndarray, np.ndarray, float]:
@@ -140,7 +150,7 @@ def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndar
     z = meas.z.copy()
     z[2] = x[2] + float(wrap_deg(z[2] - x[2]))  # the camera may wrap phi to [-180, 180)
     y = z - x[:3]
-    d2 = float(y @ np.linalg.solve(P[:3, :3] + meas.R, y))
+    d2 = float(y @ solve(P[:3, :3] + meas.R, y))
     return z, y, d2
 
 
