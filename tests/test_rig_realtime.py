@@ -117,9 +117,10 @@ def open_virtual(settings, context):
     return RigDriver(actuator=drv, camera=drv, sensors=plant.sensors, truth=PlantTruth(plant), name="virtual")
 
 
-def virtual_rig(streak=3):
+def virtual_rig(streak=3, late_start_hold_periods=0.0):
     return parse_rig({"driver": f"{__name__}:open_virtual", "realtime": True,
-                      "deadline": {"miss_streak_hold": streak}}, str(ROOT / "rigs" / "virtual.toml"))
+                      "deadline": {"miss_streak_hold": streak, "late_start_hold_periods": late_start_hold_periods}},
+                     str(ROOT / "rigs" / "virtual.toml"))
 
 
 def test_deadline_accounting_is_exact_on_a_virtual_clock(paper_model, short_plan, tmp_path):
@@ -153,6 +154,32 @@ def test_deadline_accounting_is_exact_on_a_virtual_clock(paper_model, short_plan
     assert [k for k, a in t.alarms if a.startswith("deadline:")] == [43], t.alarms
     assert t.slips == 1 and t.slip_s == pytest.approx(2.5 * dt, abs=1e-9)
     assert np.all(np.isfinite(t.lateness_s))
+
+
+def test_a_step_that_begins_late_holds_instead_of_missing_too(paper_model, short_plan, tmp_path):
+    """late_start_hold_periods = 0.25: after a slow step (1.5 periods: missed) the next begins half a
+    period late and holds (no MPC: it meets its deadline), counted, without an alarm; a step beginning
+    0.2 periods late (after a 1.2-period step) still runs the MPC."""
+    task, traj = short_plan
+    rate = 100.0
+    dt = 1.0 / rate
+    slow, mild = {5, 15}, 25
+
+    def delay(k):
+        if k in slow:
+            _VIRTUAL["drv"].spend(1.5 * dt)
+        elif k == mild:
+            _VIRTUAL["drv"].spend(1.2 * dt)
+
+    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(late_start_hold_periods=0.25), rate, 0.4,
+                    lambda m: SlowMPC(m, delay))
+    t = res.run.timing
+    status = list(res.run.status)
+    late = [k for k, s in enumerate(status) if s == "hold:deadline: the step began late"]
+    assert late == [k + 1 for k in sorted(slow)] and t.late_holds == len(slow)
+    assert t.misses == len(slow) + 1  # the slow steps and the mild one; none of the held ones
+    assert status[mild + 1] == "solved"
+    assert not any("began late" in a for _, a in t.alarms)
 
 
 def test_wall_clock_deadline_misses_are_counted(paper_model, short_plan, tmp_path):

@@ -23,6 +23,7 @@ A rig file says which driver runs the bench and how the loop treats it:
 
     [deadline]          # realtime rigs: what the loop does with its deadlines and faults
     miss_streak_hold = 3     # this many missed deadlines in a row: hold and raise an alarm
+    late_start_hold_periods = 0.25  # a step beginning this late (periods) holds instead of the MPC (0: never)
     record_queue_steps = 4096  # the recording writer's queue; a step that finds it full is dropped (counted)
     fault_abort_s = 2.0      # a device fault that lasts this long ends the run (exit code names it)
     realtime_priority = 0    # 1..99: the control process under SCHED_FIFO at this priority (rig/priority.py)
@@ -57,6 +58,7 @@ class DeadlineSettings:
     """What a real-time loop does with its deadlines, its recording queue and device faults."""
 
     miss_streak_hold: int = 3  # consecutive missed deadlines that hold the catheter (alarm)
+    late_start_hold_periods: float = 0.0  # a step beginning later than this (periods) holds, no MPC (0: never)
     record_queue_steps: int = 4096  # bounded queue of the recording writer thread (steps)
     fault_abort_s: float = 2.0  # a device fault lasting this long (host clock) ends the run
     realtime_priority: int = 0  # 1..99: every thread of the control process under SCHED_FIFO (0: normal)
@@ -68,7 +70,8 @@ class DeadlineSettings:
             schema.whole("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
         for name in CPU_KEYS:
             object.__setattr__(self, name, cpu_list("<deadline>", f"deadline.{name}", getattr(self, name)))
-        schema.number("<deadline>", "deadline.fault_abort_s", self.fault_abort_s, DEADLINE_RANGES["fault_abort_s"])
+        for name in ("fault_abort_s", "late_start_hold_periods"):
+            schema.number("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
 
 
 #: the [deadline] keys that are lists of CPU numbers (not numbers: parsed by cpu_list)
@@ -91,6 +94,7 @@ DEADLINE_RANGES = {
     "miss_streak_hold": Range(1, 1_000_000, "missed deadlines in a row before the loop holds"),
     "record_queue_steps": Range(1, 100_000_000, "steps the recording writer's queue holds"),
     "fault_abort_s": Range(0.0, 3600.0, "how long a device fault may last before the run ends", low_open=True),
+    "late_start_hold_periods": Range(0.0, 1.0, "periods a step may begin late and still run the MPC (0: always)"),
     "realtime_priority": Range(0, 99, "a SCHED_FIFO priority (0: normal scheduling)"),
 }
 #: physical ranges of a rig file's [safety] numbers (actuator.SafetySettings; tdscr_ctrl.schema)

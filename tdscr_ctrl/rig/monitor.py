@@ -13,7 +13,9 @@ is the actuator's clock at the end of ``send`` (the command is out) minus the de
 positive lateness is a deadline miss. In simulated time the actuator's clock does not run
 while the loop computes, so there is no lateness (NaN) and no miss: one loop body serves both.
 
-Holds: ``miss_streak_hold`` misses in a row make ``hold_reason()`` say so (the loop holds
+Holds: a step that begins more than ``late_start_hold_periods`` behind its schedule (after a
+long step; 0: never) holds instead of running the MPC, so that it meets its deadline (counted,
+``late_holds``; no alarm); ``miss_streak_hold`` misses in a row make ``hold_reason()`` say so (the loop holds
 the catheter) until a step meets its deadline again; an alarm is raised once per *episode*
 (a streak that begins less than ``episode_gap_s`` after the last one ended belongs to its
 episode: an overloaded machine gives one alarm, not one per streak; counted in the summary);
@@ -35,6 +37,8 @@ import numpy as np
 from .stalls import FIELDS as STALL_FIELDS
 
 STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
+#: the hold reason of a step that began too late to run the MPC (StepMonitor.late_start_hold_periods)
+LATE_START_HOLD = "deadline: the step began late"
 _INDEX = {s: i for i, s in enumerate(STAGES)}
 
 
@@ -77,6 +81,7 @@ class TimingSummary:
     streak_episodes: int = 0  # ... grouped into episodes (one alarm each: streaks less than episode_gap_s apart)
     faults: int = 0  # device fault onsets
     fault_episodes: int = 0  # ... alarmed: an onset of the kind that cleared less than episode_gap_s ago is not
+    late_holds: int = 0  # steps held because they began late (StepMonitor.late_start_hold_periods)
     stalls: dict = field(default_factory=dict)  # what stalled the steps (StepMonitor.probe; rig/stalls.py): see stall_lines
 
     def lines(self) -> list[str]:
@@ -86,6 +91,7 @@ class TimingSummary:
             out.append(f"deadline misses: {self.misses} of {self.steps} steps (period {self.period_s * 1e3:.3f} ms; "
                        f"longest streak {self.longest_streak}; {self.streak_holds} steps held on {self.streaks} "
                        f"streaks in {self.streak_episodes} episodes; "
+                       f"{self.late_holds} held for beginning late; "
                        f"schedule re-based {self.slips} times, {self.slip_s:.3f} s in all)")
             out.append("lateness at send vs the deadline (ms): median {}, p99 {}, max {}".format(*map(ms, self.lateness_s)))
         parts = [f"{s} {ms(v[0])}/{ms(v[1])}/{ms(v[2])}" for s, v in self.stage_s.items() if np.isfinite(v[0])]
@@ -179,6 +185,7 @@ class StepMonitor:
     health: Callable | None = None  # () -> Fault | None
     alarms_source: Callable | None = None  # () -> list[str]
     fault_abort_s: float = 2.0
+    late_start_hold_periods: float = 0.0  # a step that begins later than this (periods) holds instead of the MPC (0: never)
     probe: object = None  # a rig.stalls.StallProbe opened on the control thread: what each step lost (summary.stalls)
     episode_gap_s: float = 1.0  # a miss streak within this long of the last one's end is the same episode (no alarm)
     stop: object = None  # the Fault that ended the run
@@ -196,6 +203,7 @@ class StepMonitor:
         self._longest = 0
         self._streak_alarmed = False
         self._streak_holds = 0
+        self._late_holds = 0
         self._episodes = 0  # deadline episodes: streaks closer than episode_gap_s to the last one are one
         self._streaks = 0
         self._last_streak_end = -math.inf  # the actuator clock when the last streak ended
@@ -290,6 +298,9 @@ class StepMonitor:
         if self.realtime and self._streak >= self.miss_streak_hold:
             self._holding = "deadline"  # one reason for the whole streak: the loop's alarm is raised once per streak
             return f"deadline: {self.miss_streak_hold} or more missed in a row"
+        if self.realtime and self.late_start_hold_periods > 0 and self._start > self.late_start_hold_periods * self.period_s:
+            self._holding = "late"  # (no alarm: a late start after one long step is counted, late_holds)
+            return LATE_START_HOLD
         return None
 
     def mark(self, stage: str) -> None:
@@ -334,6 +345,8 @@ class StepMonitor:
         self._missed.append(missed)
         if self._holding == "deadline":
             self._streak_holds += 1
+        elif self._holding == "late":
+            self._late_holds += 1
         elif self._holding == "fault":
             self._fault_holds += 1
         if missed:
@@ -356,6 +369,7 @@ class StepMonitor:
         return TimingSummary(
             realtime=self.realtime, period_s=self.period_s, steps=len(self._stages), misses=self.misses,
             longest_streak=self._longest, streak_holds=self._streak_holds, fault_holds=self._fault_holds,
+            late_holds=self._late_holds,
             stage_s={s: _pct(st[:, i]) for i, s in enumerate(STAGES)}, step_s=_pct(whole),
             lateness_s=_pct(self._lateness), alarms=tuple(self._alarms), hold_latency_s=tuple(self._hold_latency),
             stop=str(self.stop) if self.stop is not None else "", stop_kind=getattr(self.stop, "kind", "") or "",

@@ -57,7 +57,7 @@ class RigSession:
         d = cfg.deadline
         mon = StepMonitor(1.0 / float(control_rate_hz), drv.actuator.now, realtime=cfg.realtime,
                           miss_streak_hold=d.miss_streak_hold, health=drv.health, alarms_source=drv.alarms,
-                          fault_abort_s=d.fault_abort_s)
+                          fault_abort_s=d.fault_abort_s, late_start_hold_periods=d.late_start_hold_periods)
         return cls(cfg, drv, mon, TimedBackend(drv.actuator, mon, host_clock=time.monotonic if cfg.realtime else None))
 
     # ---- what follow needs ------------------------------------------------------------------
