@@ -191,8 +191,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
                 ("to the end of the path" if r.reached_end else "cut short: the reference did not reach the end")
                 for r in runs], "to the end")
     row("deadline misses", [f"{r.timing.misses} of {r.timing.steps}" for r in runs], f"{TARGET_MISSES}")
-    row("longest miss streak / steps held on a streak", [f"{r.timing.longest_streak} / {r.timing.streak_holds}"
-                                                          for r in runs], "")
+    row("longest miss streak / steps held on a streak / held for beginning late",
+        [f"{r.timing.longest_streak} / {r.timing.streak_holds} / {r.timing.late_holds}" for r in runs], "")
     row("schedule re-based (slips)", [f"{r.timing.slips} ({r.timing.slip_s:.2f} s)" for r in runs], "")
     row("lateness at send p50 / p99 / max (ms)", ["{} / {} / {}".format(*map(_ms, r.timing.lateness_s)) for r in runs],
         "< 0")
