@@ -1,8 +1,10 @@
 """The ``tdscr`` command: one subcommand per module in ``tdscr_ctrl/commands``.
 
-Each command module defines ``DESCRIPTION`` (its help text), ``add_arguments(parser)`` and
-``run(args) -> int``; modules are imported only when their command runs, so
-``tdscr --help`` stays fast. Project errors (:class:`TdscrError`) end the command
+Each verb has two modules: ``tdscr_ctrl/commands/args/<verb>.py`` defines ``DESCRIPTION`` (its
+help text) and ``add_arguments(parser)`` and imports only the option helpers;
+``tdscr_ctrl/commands/<verb>.py`` defines ``run(args) -> int`` and imports the library it runs.
+The first is imported to parse the command line, the second only once it parsed, so that
+``tdscr --help``, ``tdscr VERB --help`` and a bad option stay fast. Project errors (:class:`TdscrError`) end the command
 with their message and exit code 2, never a traceback; so do a bad option (one line, not
 argparse's usage block) and a file the system cannot read or write (:class:`OSError`).
 """
@@ -52,13 +54,20 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+def interface_module(module_name: str) -> str:
+    """The module with a verb's help and arguments: ``tdscr_ctrl.commands.args.<verb>`` of ``tdscr_ctrl.commands.<verb>``."""
+    package, _, verb = module_name.rpartition(".")
+    return f"{package}.args.{verb}"
+
+
 def build_parser(name: str):
-    """The argument parser of one verb (``tdscr <name>``); tests/test_cli_convention.py walks every verb's."""
+    """(the module that runs verb ``name``, its argument parser): the parser is built from the verb's
+    interface module alone (the job's module is not imported); tests/test_cli_convention.py walks every verb's."""
     module_name, help_ = COMMANDS[name]
-    module = importlib.import_module(module_name)
-    cmd = _Parser(prog=f"tdscr {name}", description=getattr(module, "DESCRIPTION", help_))
-    module.add_arguments(cmd)
-    return module, cmd
+    interface = importlib.import_module(interface_module(module_name))
+    cmd = _Parser(prog=f"tdscr {name}", description=getattr(interface, "DESCRIPTION", help_))
+    interface.add_arguments(cmd)
+    return module_name, cmd
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,13 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     if name not in COMMANDS:
         parser.error(f"unknown command {name!r}; see 'tdscr --help'")
-    module, cmd = build_parser(name)
+    module_name, cmd = build_parser(name)
     try:
         args = cmd.parse_args(argv[1:])
     except SystemExit as exc:  # --help (0) or a bad option (2, its one line already printed): a status, not an exit
         return exc.code if isinstance(exc.code, int) else 2
     try:
-        return int(module.run(args) or 0)
+        return int(importlib.import_module(module_name).run(args) or 0)
     except TdscrError as exc:
         print(f"tdscr {name}: error: {exc}", file=sys.stderr)
         return 2

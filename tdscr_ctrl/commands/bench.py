@@ -10,24 +10,7 @@ import sys
 import time
 
 from ..bench import Row, SECTIONS
-from ._options import add_out, add_quiet
 from ._progress import Progress
-
-DESCRIPTION = (
-    "Measure, in one run on this machine, the timings and accuracies of the project's "
-    "solvers and loops. Prints medians, p95 and ratios to named baselines; --json for machines."
-)
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--only", nargs="+", choices=list(SECTIONS), metavar="SECTION",
-                   help=f"run only these sections ({', '.join(SECTIONS)})")
-    p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, noisier figures)")
-    p.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE.json",
-                   help="print all rows as JSON on stdout, the table on stderr (the old '--json FILE.json' writes "
-                        "FILE.json: use --out)")
-    add_out(p, "FILE.json", "also write all rows as JSON to FILE.json")
-    add_quiet(p)
 
 
 def machine() -> dict:

@@ -19,22 +19,10 @@ from ..description import load_description
 from ..errors import DataError, InputError
 from ..model import build_model
 from ..outputs import staged_file
-from ._options import add_model, add_out, add_variant, model_path
+from ._options import model_path
 
-DESCRIPTION = (
-    "Forward kinematics of a catheter description on a CSV of tendon displacements and motion directions "
-    "(columns q1_mm, q2_mm, dir1, dir2). Writes the rows with x_mm, y_mm, phi_deg, T1_N, T2_N added."
-)
 IN_COLUMNS = ("q1_mm", "q2_mm", "dir1", "dir2")
 OUT_COLUMNS = ("x_mm", "y_mm", "phi_deg", "T1_N", "T2_N")
-
-
-def add_arguments(p) -> None:
-    add_model(p, default=None, positional_alias=True)
-    p.add_argument("--in", dest="inp", metavar="FILE.csv", required=True,
-                   help="input CSV with columns q1_mm, q2_mm, dir1, dir2 (other columns are kept)")
-    add_out(p, "OUT.csv", "output CSV: the input rows with x_mm, y_mm, phi_deg, T1_N, T2_N", required=True)
-    add_variant(p)
 
 
 def read_inputs(path: Path, q_range_mm: tuple[float, float]):

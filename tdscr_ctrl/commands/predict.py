@@ -20,24 +20,7 @@ from ..calibration.source import read_data
 from ..data import write_measured
 from ..description import load_description
 from ..outputs import staged_file
-from ._options import add_model, add_out, add_variant, model_path
-
-DESCRIPTION = (
-    "Predict the tip poses (x_mm, y_mm, phi_deg, what the description's camera reports) of any "
-    "description on any measured-data file, one row per input row, motion directions from the row "
-    "order; prints the errors against the file's camera poses when it has them."
-)
-
-
-def add_arguments(p) -> None:
-    add_model(p, default=None, help_="a description, e.g. DIR/model.toml from tdscr calibrate",
-              positional_alias=True)  # the old 'tdscr predict MODEL DATA' (before DATA: argparse fills it first)
-    p.add_argument("data", metavar="DATA", help="measured data: DATA.csv (CONVENTIONS format) or RUN.rrd")
-    add_out(p, "PRED.csv", "predictions to write", required=True)
-    add_variant(p)
-    p.add_argument("--rows", choices=("auto", "settled", "stream"), default="auto",
-                   help="how the rows were sampled: one per settled pose, or a stream of frames (default: detect;"
-                        " matters only for a drift effect, see docs/calibration.md)")
+from ._options import model_path
 
 
 def run(args) -> int:
