@@ -72,18 +72,23 @@ def test_stall_summary_names_what_a_long_step_mostly_was():
     assert period  # (the summary does not need the period)
 
 
-def test_a_probed_monitor_summarises_its_steps():
-    clock = iter(np.arange(0, 10, 0.001)).__next__
+def _probed_run(clock, steps: int):
+    """A real-time StepMonitor with a probe, ``steps`` steps of a 4 ms period on ``clock``: its summary."""
     mon = StepMonitor(0.004, clock, realtime=True, probe=StallProbe().open())
     try:
-        for k in range(5):
+        for k in range(steps):
             mon.begin(k, 0.0, k * 0.004)
             for s in ("read", "estimate", "mpc", "safety", "send", "record"):
                 mon.mark(s)
             mon.end()
     finally:
         mon.probe.close()
-    t = mon.summary()
+    return mon.summary()
+
+
+def test_a_probed_monitor_summarises_its_steps():
+    clock = iter(np.arange(0, 10, 0.001)).__next__
+    t = _probed_run(clock, 5)
     assert set(t.stalls) >= {"cpu_s", "desched_s", "blocked_s", "wake_s", "gc_s", "long"}
     assert any("runnable but not running" in line for line in t.lines())
     assert StepMonitor(0.004, clock).summary().stalls == {}  # no probe: nothing said
@@ -136,19 +141,10 @@ def test_the_device_refuses_a_bad_cpu_list_in_one_line():
 def test_the_hil_page_says_what_stalled_the_steps_and_the_cpu_time():
     from tdscr_ctrl.rig.measure import HilRun, page
 
-    clock = iter(np.arange(0, 10, 0.003)).__next__  # every reading 3 ms on: each step late
-    mon = StepMonitor(0.004, clock, realtime=True, probe=StallProbe().open())
-    try:
-        for k in range(4):
-            mon.begin(k, 0.0, k * 0.004)
-            for s in ("read", "estimate", "mpc", "safety", "send", "record"):
-                mon.mark(s)
-            mon.end()
-    finally:
-        mon.probe.close()
+    summary = _probed_run(iter(np.arange(0, 10, 0.003)).__next__, 4)  # every reading 3 ms on: each step late
     cpu = {"wall_s": 2.0, "control_s": 1.5, "writer_s": 0.25, "device_s": 0.5, "machine_busy_s": 3.5,
            "machine_s": 4.0, "machine_stolen_s": 0.125}
-    run = HilRun(250.0, mon.summary(), 100.0, 0.3, 1.0, "up before", "up after", "", True, cpu)
+    run = HilRun(250.0, summary, 100.0, 0.3, 1.0, "up before", "up after", "", True, cpu)
     text = page([run], 1.0, "python -m tdscr_ctrl.rig.measure --rates 250")
     assert f"| deadline misses | {run.timing.misses} of 4 |" in text and run.timing.misses > 0
     assert "runnable but not running" in text and "NOT MET (deadline misses" in text
