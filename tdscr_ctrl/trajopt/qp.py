@@ -193,6 +193,7 @@ class ExactLinearisation:
 
     def _solve_tau(self, q_m: np.ndarray, s: np.ndarray, p, tau0) -> tuple[np.ndarray, tuple]:
         tau = None if tau0 is None or not np.all(np.isfinite(tau0)) else np.array(tau0, dtype=float)
+        qm0, qm1 = q_m.tolist()  # (Python floats: the same IEEE arithmetic as numpy's scalars, a fraction of the cost)
         for attempt in range(2):
             if tau is None:
                 self.full_solves += 1
@@ -204,12 +205,13 @@ class ExactLinearisation:
                                       problem=(q_m, s), answer=np.asarray(res))
             for _ in range(EXACT_NEWTON_ITERS):
                 out = self._at(tau, s, p)  # (buffers reused by the next call)
-                _, q, _, Jq, *_ = out  # q, dq_dtau (column-major 2x2)
-                dq0, dq1 = q_m[0] - q[0], q_m[1] - q[1]
-                det = Jq[0] * Jq[3] - Jq[2] * Jq[1]
+                q0, q1 = out[1].tolist()  # q
+                j0, j1, j2, j3 = out[3].tolist()  # dq_dtau (column-major 2x2)
+                dq0, dq1 = qm0 - q0, qm1 - q1
+                det = j0 * j3 - j2 * j1
                 if not (math.isfinite(det) and det != 0.0):
                     break
-                d0, d1 = (Jq[3] * dq0 - Jq[2] * dq1) / det, (Jq[0] * dq1 - Jq[1] * dq0) / det
+                d0, d1 = (j3 * dq0 - j2 * dq1) / det, (j0 * dq1 - j1 * dq0) / det
                 if max(abs(d0), abs(d1)) <= EXACT_TAU_TOL_RAD:  # converged: the values at tau + d to first
                     pose, q, Jp, Jq_, T, dT, tot, dtot = (np.array(o, dtype=float) for o in out)  # order (O(d^2))
                     d = np.array([d0, d1])
