@@ -18,10 +18,12 @@ raises it as an alarm). :func:`restore` puts back what each thread had.
 *CPU affinity* (``[deadline] control_cpus`` / ``helper_cpus``, :func:`pin`): Linux throttles
 real-time tasks per CPU once they used ``sched_rt_runtime_us`` (950 ms) of a second there,
 for the rest of that second (50 ms: measured as the control thread's ~50 ms stalls, runnable
-but not running, rig/stalls.py). The loop alone uses ~75 % of a core at 250 Hz; with the
+but not running, rig/stalls.py). The control process uses 60-70 % of a core at 250 Hz; with the
 device and the writer, also real-time, landing on the same core now and then, that core's
 budget ran out. Pinned (the control process on one core, the writer and the device on the
-other) no core's real-time share reaches the budget, and the loop keeps its caches. The
+other) no core's real-time share reaches the budget unless the loop's own computing fills
+the second (seen once in a 20 s run at 250 Hz: 90 % of the core in the second before), and
+the loop keeps its caches. The
 driver's receiver thread stays with the loop: on the same core the interpreter lock passes
 between them at once (put on the other core, the loop waited up to 14 ms for the lock while
 the receiver was stalled there, and camera frames came ~50 ms late). :func:`pin` sets every
