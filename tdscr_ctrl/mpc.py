@@ -603,7 +603,10 @@ def path_axes(heading_deg) -> tuple[np.ndarray, np.ndarray]:
     :meth:`MPC.tracking_weights` and :meth:`MPC.tracking_error_mm`."""
     a = np.radians(heading_deg)
     sin, cos = np.sin(a), np.cos(a)
-    return np.stack([sin, cos], axis=-1), np.stack([cos, -sin], axis=-1)
+    t, n = np.empty(np.shape(a) + (2,)), np.empty(np.shape(a) + (2,))
+    t[..., 0], t[..., 1], n[..., 0] = sin, cos, cos
+    n[..., 1] = -sin
+    return t, n
 
 
 @dataclass(frozen=True)
