@@ -64,7 +64,7 @@ SEEDS = range(8)
 def test_a_lens_like_field_in_x_y_is_halved_by_the_map_on_held_out_blocks():
     """On 120 poses of a path, three time blocks held out (each a stretch of the path the map must reach
     into): the map whose capacity the training blocks chose halves the held-out MAE in at least 6 of 8
-    noise seeds, and in the median; a fixed high-capacity map (degree 4, ridge 1e-6) does not."""
+    noise seeds, and in the median; a fixed high-capacity map (degree 4, ridge 1e-6) does not (2 of 8)."""
     chosen, fixed = [], []
     for seed in SEEDS:
         before, after, noise = _held_out_mae(seed, choose=True)

@@ -302,9 +302,21 @@ def calibrate(
             search = replace(search, structure=search.structure + (c,), fit=took.fit)
             loc = took.location
             map_info = {"kept": False, "reason": mappable(loc.best) or ""}
+            # the search goes on from there (bounded by its max_rounds): effects the located structure
+            # hid behind it (the other tendon's) may pay for themselves now
+            say("   the effect search continues with it ...")
+            cont = Search(ev, split, tuple(nominal_free), search_settings, say, filed).run(search.structure, took.fit)
+            added = [k.key for k in cont.structure if k not in search.structure]
+            info["library_before_map"]["search_continued"] = added
+            if added:
+                say(f"   the search with {c.key} added {', '.join(added)}")
+                search = replace(cont, rounds=search.rounds + cont.rounds)
+                loc = _locate(ev, data, search.fit.values, split, search.noise, fs, floor_pos, settings)
+                map_info = {"kept": False, "reason": mappable(loc.best) or ""}
+            taken = (c,) + tuple(k for k in search.structure if k.key in added)
             v = dict(nominal_fit.values)
-            v.update({n: took.fit.values[n] for n in c.param_names})
-            start2 = structure0 + (c,)
+            v.update({n: search.fit.values[n] for k in taken for n in k.param_names})
+            start2 = structure0 + taken
             nominal_start = fit(ev, v, free_names(tuple(nominal_free), start2), split.train, nominal_fit.noise, fs)
     if loc.best is not None and mappable(loc.best) is None:
         say("   effect search again with that structure removed ...")

@@ -5,7 +5,7 @@ given rows (the training blocks, or all usable rows for the written model), by r
 squares per channel, the deviations from the fit winsorised at ``WINSOR`` robust sigmas of
 themselves and refitted (camera outliers do not bend it). A camera map's capacity (per channel: the
 polynomial degree, the ridge weight, whether it is corrected at all) is chosen by leave-one-training-
-block-out prediction with the one-standard-error rule (:func:`camera_capacity`). Its uncertainty is the RMS over the fitted rows of the prediction's standard
+block-out prediction (:func:`camera_capacity`). Its uncertainty is the RMS over the fitted rows of the prediction's standard
 deviation ``sqrt(diag(A Cov A^T))``, ``Cov = s^2 (A^T A + lam I)^-1`` with ``s`` the robust
 residual scale of the fit. Only structure along the encoder readings or the tip pose becomes a
 map. Readings do not depend on the physics' parameters, and the pose only through a model that
@@ -214,12 +214,9 @@ def camera_capacity(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, mea
     Each channel (fitted independently of the others) is predicted block by block from maps fitted on
     the other ``blocks`` at every degree of ``CAMERA_DEGREES`` (a periodic map: its one basis; a
     one-input map: one degree for all channels, the one its channels predict best with) and ridge of
-    ``CAMERA_RIDGES``, and takes the simplest (lowest degree, then the largest ridge) whose error is
-    within one standard error of the least (the one-standard-error rule: a left-out block is a stretch
-    of the path, the error of a few such blocks is noisy, and the capacity that merely won that noise
-    extrapolates worst). A channel is corrected only where its map beats no correction by more than the
-    price of a parameter, ``n ln(E0/E) > ln n`` (among ``channels``, default :func:`channels_of`).
-    Nothing of the held-out blocks is used."""
+    ``CAMERA_RIDGES``, and takes the one that predicts it best. A channel is corrected only where its
+    map beats no correction by more than the price of a parameter, ``n ln(E0/E) > ln n`` (among
+    ``channels``, default :func:`channels_of`). Nothing of the held-out blocks is used."""
     r = np.asarray(meas_minus_pred, float)
     rows = np.concatenate(blocks)
     sig = np.asarray(sigma, float)[:3]
@@ -241,19 +238,12 @@ def camera_capacity(test: InputTest, q_enc_mm: np.ndarray, dirs: np.ndarray, mea
         lambda m, pr: rm.evaluate(m, {k: v[pr] for k, v in values.items()}, dirs[pr], warn=False),
         blocks, len(r)))) for deg, lam in grid])  # (n_grid, n, 3)
     per = per_row.sum(axis=1)  # (n_grid, 3)
-    simplest_first = sorted(range(len(grid)), key=lambda i: (grid[i][0], -grid[i][1]))
-
-    def one_se(cands: list[int], c: int) -> int:
-        best = min(cands, key=lambda i: per[i, c])
-        se = float(np.sqrt(n) * np.std(per_row[best, :, c]))
-        return next(i for i in simplest_first if i in cands and per[i, c] <= per[best, c] + se)
-
     if len(test.inputs) == 2:  # each channel its own degree and ridge
-        pick = np.array([one_se(list(range(len(grid))), c) for c in range(3)])
+        pick = np.argmin(per, axis=0)
     else:  # one degree for all channels (the basis has no nested degrees), each channel its ridge
         of = {d: [i for i, g in enumerate(grid) if g[0] == d] for d in degrees}
         d_best = min(degrees, key=lambda d: float(np.sum(np.minimum(per[of[d]].min(axis=0), none))))
-        pick = np.array([one_se(of[d_best], c) for c in range(3)])
+        pick = np.array([of[d_best][int(np.argmin(per[of[d_best], c]))] for c in range(3)])
     e = per[pick, np.arange(3)]
     with np.errstate(divide="ignore"):
         use = allowed & (n * np.log(none / np.maximum(e, 1e-300)) > np.log(max(n, 2)))
