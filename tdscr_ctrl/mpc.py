@@ -124,6 +124,7 @@ class MPCSettings:
     play_blind: bool = True  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
     play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
     play_blind_error_mm: float = 0.15  # ... and only while the estimate is this close to the reference (across a path)
+    play_crawl_mm_s: float = 0.0  # a tendon the filter holds in its play but that is fed back moves at most this fast (0: off)
 
     def __post_init__(self) -> None:
         ok = {
@@ -153,6 +154,7 @@ class MPCSettings:
             "jump_share": 0.0 <= self.jump_share <= 1.0,
             "play_blind_max_s": self.play_blind_max_s >= 0,
             "play_blind_error_mm": self.play_blind_error_mm >= 0,
+            "play_crawl_mm_s": self.play_crawl_mm_s >= 0,
         }
         for name, good in ok.items():
             if not good:
@@ -774,7 +776,8 @@ class MPC:
                 nxt = slice(NU * (i + 1), NU * (i + 1) + NU)
                 Pc[sl, nxt] = Pc[nxt, sl] = -self._Wd[i + 1]
         self._P_const = Pc
-        self._step_move = self.limits.rate[None, :] * self.dt_steps[:, None]  # (N, 4) rate x dt
+        self._step_move = self.limits.rate[None, :] * self.dt_steps[:, None]  # (N, 4) rate x dt, this step's (_crawl)
+        self._step_move_full = self._step_move  # ... the catheter's rate limit
         self._wf_t = np.tile(self._wf, N)
         self._model_limit = np.array([self.limits.tension_N, [self.limits.bend_deg] * 2])  # (kind, j)
         self._model_floor = -self._model_limit
@@ -841,6 +844,7 @@ class MPC:
                 blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
             else:  # (no tendon in its play: the error decides nothing)
                 blind = self.blind_tendons(in_play)
+            self._crawl(in_play, blind)
             pinned = None
             if blind.any():
                 lin = self._in_play(lin, blind)
@@ -910,6 +914,22 @@ class MPC:
         blind = now & (self._play_steps * self.dt_s <= self.settings.play_blind_max_s)
         self._play_released = now & (self._play_released | (blind & (error_mm > self.settings.play_blind_error_mm)))
         return blind & ~self._play_released
+
+    def _crawl(self, in_play, blind) -> None:
+        """This step's rate limit (``_step_move``): a tendon the filter holds in its play that is
+        fed back (not ``blind``) moves at most ``play_crawl_mm_s``. Where it leaves the play the
+        tip jumps by an amount the model does not know; slow, the tendon has not gone far past
+        the jump when the camera (30 Hz, 50 ms late) shows it and the filter makes the flip."""
+        v = self.settings.play_crawl_mm_s
+        crawl = None
+        if v > 0 and in_play is not None:
+            crawl = np.asarray(in_play, dtype=bool).reshape(-1)[:2] & ~blind
+        if crawl is None or not crawl.any():
+            self._step_move = self._step_move_full
+            return
+        m = self._step_move_full.copy()
+        m[:, :2][:, crawl] = np.minimum(m[:, :2][:, crawl], v * self.dt_steps[:, None])
+        self._step_move = m
 
     def tracking_error_mm(self, y_est, ref_y0) -> float:
         """The estimate's distance from the reference (mm): across the reference heading's
