@@ -844,7 +844,7 @@ class MPC:
                 blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
             else:  # (no tendon in its play: the error decides nothing)
                 blind = self.blind_tendons(in_play)
-            self._crawl(in_play, blind)
+            self._crawl(in_play, blind, ref_u)
             pinned = None
             if blind.any():
                 lin = self._in_play(lin, blind)
@@ -915,11 +915,12 @@ class MPC:
         self._play_released = now & (self._play_released | (blind & (error_mm > self.settings.play_blind_error_mm)))
         return blind & ~self._play_released
 
-    def _crawl(self, in_play, blind) -> None:
+    def _crawl(self, in_play, blind, ref_u) -> None:
         """This step's rate limit (``_step_move``): a tendon the filter holds in its play that is
-        fed back (not ``blind``) moves at most ``play_crawl_mm_s``. Where it leaves the play the
-        tip jumps by an amount the model does not know; slow, the tendon has not gone far past
-        the jump when the camera (30 Hz, 50 ms late) shows it and the filter makes the flip."""
+        fed back (not ``blind``) moves at most ``play_crawl_mm_s``, or the plan's own pace over the
+        horizon (``ref_u``) where that is faster. Where it leaves the play the tip jumps by an
+        amount the model does not know; not faster than that, the tendon has not gone far past the
+        jump when the camera (30 Hz, 50 ms late) shows it and the filter makes the flip."""
         v = self.settings.play_crawl_mm_s
         crawl = None
         if v > 0 and in_play is not None:
@@ -927,8 +928,11 @@ class MPC:
         if crawl is None or not crawl.any():
             self._step_move = self._step_move_full
             return
+        ref = np.asarray(ref_u, dtype=float)[:, :2]
+        pace = np.abs(np.diff(ref, axis=0)).max(axis=0) / self.settings.step_s if len(ref) > 1 else np.zeros(2)
+        rate = np.maximum(v, pace[crawl])  # (tendons crawling,) mm/s
         m = self._step_move_full.copy()
-        m[:, :2][:, crawl] = np.minimum(m[:, :2][:, crawl], v * self.dt_steps[:, None])
+        m[:, :2][:, crawl] = np.minimum(m[:, :2][:, crawl], rate[None, :] * self.dt_steps[:, None])
         self._step_move = m
 
     def tracking_error_mm(self, y_est, ref_y0) -> float:
