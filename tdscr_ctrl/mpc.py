@@ -844,7 +844,7 @@ class MPC:
                 blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
             else:  # (no tendon in its play: the error decides nothing)
                 blind = self.blind_tendons(in_play)
-            self._crawl(in_play, blind, ref_u)
+            self._crawl(in_play, blind, ref_u, model_dirs, ref_dirs)
             pinned = None
             if blind.any():
                 lin = self._in_play(lin, blind)
@@ -915,16 +915,19 @@ class MPC:
         self._play_released = now & (self._play_released | (blind & (error_mm > self.settings.play_blind_error_mm)))
         return blind & ~self._play_released
 
-    def _crawl(self, in_play, blind, ref_u) -> None:
-        """This step's rate limit (``_step_move``): a tendon the filter holds in its play that is
-        fed back (not ``blind``) moves at most ``play_crawl_mm_s``, or the plan's own pace over the
-        horizon (``ref_u``) where that is faster. Where it leaves the play the tip jumps by an
-        amount the model does not know; not faster than that, the tendon has not gone far past the
-        jump when the camera (30 Hz, 50 ms late) shows it and the filter makes the flip."""
+    def _crawl(self, in_play, blind, ref_u, model_dirs=None, ref_dirs=None) -> None:
+        """This step's rate limit (``_step_move``): a tendon the plan has reversed and the filter
+        holds in its play (its model's friction not flipped yet: ``model_dirs`` differ from the
+        plan's ``ref_dirs`` now), fed back (not ``blind``), moves at most ``play_crawl_mm_s``, or
+        the plan's own pace over the horizon (``ref_u``) where that is faster. Where it leaves the
+        play the tip jumps by an amount the model does not know; not faster than that, the tendon
+        has not gone far past the jump when the camera (30 Hz, 50 ms late) shows it and the filter
+        makes the flip."""
         v = self.settings.play_crawl_mm_s
         crawl = None
-        if v > 0 and in_play is not None:
-            crawl = np.asarray(in_play, dtype=bool).reshape(-1)[:2] & ~blind
+        if v > 0 and in_play is not None and model_dirs is not None and ref_dirs is not None:
+            reversed_ = np.asarray(model_dirs, dtype=float)[:2] != np.asarray(ref_dirs, dtype=float)[0, :2]
+            crawl = np.asarray(in_play, dtype=bool).reshape(-1)[:2] & ~blind & reversed_
         if crawl is None or not crawl.any():
             self._step_move = self._step_move_full
             return

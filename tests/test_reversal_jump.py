@@ -155,10 +155,11 @@ def test_a_tendon_in_its_play_is_fed_back_again_once_the_tip_moves_off(paper_mod
 
 
 def test_a_tendon_in_its_play_that_is_fed_back_crawls(paper_model):
-    """A tendon the filter still holds in its play but that is fed back again (the tip moved off,
-    or the blind bound passed) moves at most ``play_crawl_mm_s``: where it leaves the play, the tip
-    jumps by an amount the model does not know, and a slow tendon lets the camera see the jump
-    before the tendon has gone far past it. A tendon not in its play keeps the full rate."""
+    """A tendon the plan has reversed that the filter still holds in its play, fed back again (the
+    tip moved off, or the blind bound passed), moves at most ``play_crawl_mm_s`` (or the plan's pace
+    where faster): where it leaves the play, the tip jumps by an amount the model does not know, and
+    a slow tendon lets the camera see the jump before the tendon has gone far past it. A tendon not
+    in its play, or whose model has made the plan's reversal, keeps the full rate."""
     q, s0 = np.array([1.5, 0.8]), np.array([1.0, 1.0])
     r = td.fk(paper_model, q[0], q[1], dirs=s0)
     ins = 100.0
@@ -167,12 +168,12 @@ def test_a_tendon_in_its_play_that_is_fed_back_crawls(paper_model):
     ref = np.tile(y + np.array([2.0, 0.0, 0.0]), (N, 1))  # far off: both tendons want to move fast
     turned = np.array([-1.0, 1.0])
 
-    def first_move(crawl_mm_s, in_play):
+    def first_move(crawl_mm_s, in_play, model_dirs=s0):
         settings = MPCSettings(compile=False, keep_directions=False, horizon=N, jump_share=0.0,
                                play_blind=True, play_blind_error_mm=0.0, play_crawl_mm_s=crawl_mm_s)
         mpc = MPC(paper_model, settings, control_rate_hz=250.0)
         out = mpc.step(y_est=y, u_meas=u, dirs=turned, u_prev=u, ref_y=ref, ref_u=np.tile(u, (N, 1)),
-                       ref_dirs=np.tile(turned, (N, 1)), model_dirs=s0, in_play=in_play)
+                       ref_dirs=np.tile(turned, (N, 1)), model_dirs=model_dirs, in_play=in_play)
         assert out.status == "solved"
         return np.abs(out.u - u), mpc.dt_s
 
@@ -182,5 +183,7 @@ def test_a_tendon_in_its_play_that_is_fed_back_crawls(paper_model):
     assert fast[0] > 2.0 * 0.5 * dt  # without the crawl, the released tendon moves faster than 0.5 mm/s
     assert slow[0] <= 0.5 * dt + 1e-12  # with it, at most the crawl rate
     assert free[0] == pytest.approx(fast[0], rel=1e-6)  # not in its play: the full rate
+    flipped, _ = first_move(0.5, np.array([True, False]), model_dirs=turned)
+    assert flipped[0] == pytest.approx(fast[0], rel=1e-6)  # the model has made the plan's reversal: full rate
     with pytest.raises(Exception):
         MPCSettings(play_crawl_mm_s=-1.0)
