@@ -124,7 +124,7 @@ class MPCSettings:
     play_blind: bool = True  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
     play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
     play_blind_error_mm: float = 0.15  # ... and only while the estimate is this close to the reference (across a path)
-    play_crawl_mm_s: float = 0.0  # a tendon the filter holds in its play but that is fed back moves at most this fast (0: off)
+    play_crawl_mm_s: float = 1.0  # a tendon the plan reversed, held in its play by the filter but fed back, moves at most this fast or at the plan's pace (0: off; docs/control.md)
 
     def __post_init__(self) -> None:
         ok = {
