@@ -114,10 +114,12 @@ class SuperModel:
             nxt = ts - ca.solve(ca.jacobian(c.q, ts), c.q - qc)
             c = build_chain(self.desc, self.variant, nxt, ss, pp, m_in=m_in)
             ins, outs = [qc, ss, pp, ts], [c.pose, c.tension, nxt, c.q - qc]
+            in_names, out_names = ["q", "s", "p", "tau"], list(STEP_OUTPUTS)
             if self.loaded:
                 ins, outs = ins + [mm], outs + [c.m_next]
+                in_names, out_names = in_names + ["m"], out_names + ["m_next"]
             # common subexpressions once: the same operations on the same values, fewer of them
-            return ca.Function("chain_step", ins, ca.cse(outs), {"cse": True})
+            return ca.Function("chain_step", ins, ca.cse(outs), in_names, out_names, {"cse": True})
         if which == "start":  # the capstan start and COLD_NEWTON Newton steps (the steps above finish)
             c = build_chain(self.desc, self.variant, ts, ss, pp)
             q_of = ca.Function("q_of_tau", [ts, ss, pp], [c.q, ca.jacobian(c.q, ts)])
@@ -125,13 +127,14 @@ class SuperModel:
             for _ in range(COLD_NEWTON):
                 qv, J = q_of(t, ss, pp)
                 t = t - ca.solve(J, qv - qc)
-            return ca.Function("cold_start", [qc, ss, pp], ca.cse([t]), {"cse": True})
+            return ca.Function("cold_start", [qc, ss, pp], ca.cse([t]), ["q", "s", "p"], ["tau"], {"cse": True})
         if which == "jac" and not self.loaded:
             c = build_chain(self.desc, self.variant, ts, ss, pp)
             # and d tau / d q, d tau / d p: the next solve of a row starts from the first-order prediction
             Binv = ca.inv(ca.jacobian(c.q, ts))
             outs = _ift(c.pose, c.q, c.tension, ts, pp) + [Binv, -ca.mtimes(Binv, ca.jacobian(c.q, pp))]
-            return ca.Function("pose_jac", [ts, ss, pp], ca.cse(outs), {"cse": True})
+            return ca.Function("pose_jac", [ts, ss, pp], ca.cse(outs), ["tau", "s", "p"],
+                               list(JAC_OUTPUTS + TAU_TANGENT_OUTPUTS), {"cse": True})
         if which == "jac":  # with a tip load: LOAD_TANGENT_PASSES steps of the iteration from its solution
             return self._load_jacobian(LOAD_TANGENT_PASSES)
         if which == "tangent":
@@ -142,7 +145,8 @@ class SuperModel:
             # there only, at about the cost of the unloaded Jacobian.
             first = build_chain(self.desc, self.variant, ts, ss, pp, m_in=ca.SX.zeros(self.ncells))
             c = build_chain(self.desc, self.variant, ts, ss, pp, m_in=first.m_next)
-            return ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp))
+            return ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp),
+                               ["tau", "s", "p"], list(JAC_OUTPUTS))
         raise KeyError(which)
 
     def _load_jacobian(self, steps: int) -> ca.Function:
@@ -169,13 +173,22 @@ class SuperModel:
         nq = self.nseg
         outs = [D[:3, :nq], D[:3, nq:], D[3:, :nq], D[3:, nq:]]
         f = ca.Function("load_steps_jac", [ts, ss, pp, mm, qc, J], outs)
-        return ca.Function(f"pose_jac_load_{steps}", [ts, ss, pp, mm, qc], f(ts, ss, pp, mm, qc, J_held))
+        return ca.Function(f"pose_jac_load_{steps}", [ts, ss, pp, mm, qc], f(ts, ss, pp, mm, qc, J_held),
+                           ["tau", "s", "p", "m", "q"], list(JAC_OUTPUTS))
 
     def function(self, which: str) -> ca.Function:
         f = self._funcs.get(which)
         if f is None:
             f = self._funcs[which] = self._build(which)
         return f
+
+    def named(self, which: str, n: int, *args) -> dict[str, np.ndarray]:
+        """The outputs of :meth:`mapped` ``(which, n)`` at ``args``, by name."""
+        f = self.mapped(which, n)
+        out = f(*args)
+        if f.n_out() == 1:  # (a Function of one output answers it alone, not in a list)
+            out = [out]
+        return dict(zip(f.name_out(), (np.asarray(a) for a in out)))
 
     def mapped(self, which: str, n: int) -> ca.Function:
         f = self._maps.get((which, n))
@@ -185,6 +198,12 @@ class SuperModel:
             base = self.model.fk if which == "fk" else self.function(which)
             f = self._maps[(which, n)] = base.map(n, "serial")
         return f
+
+
+#: the outputs of the built Functions, by name (SuperModel.named)
+STEP_OUTPUTS = ("pose", "tension", "tau_next", "q_residual")  # + "m_next" with a tip load
+JAC_OUTPUTS = ("dpose_dq", "dpose_dp", "dT_dq", "dT_dp")
+TAU_TANGENT_OUTPUTS = ("dtau_dq", "dtau_dp")  # the unloaded Jacobian's: the next solve's first-order start
 
 
 def _ift(pose, q, tension, ts, pp) -> list:
@@ -318,16 +337,17 @@ class Evaluator:
             if idx.size == 0:
                 break
             args = [q_m[:, idx], s[:, idx], P, tau[:, idx]] + ([m[:, idx]] if sm.loaded else [])
-            out = [np.asarray(a) for a in sm.mapped("step", idx.size)(*args)]
-            ok = np.all(np.isfinite(out[3]) & (np.abs(out[3]) <= WARM_TOLERANCE_M), axis=0)
-            ok &= np.all(np.isfinite(out[0]), axis=0)
+            out = sm.named("step", idx.size, *args)
+            res = out["q_residual"]
+            ok = np.all(np.isfinite(res) & (np.abs(res) <= WARM_TOLERANCE_M), axis=0)
+            ok &= np.all(np.isfinite(out["pose"]), axis=0)
             if sm.loaded:
-                ok &= np.all(np.abs(out[4] - m[:, idx]) <= LOAD_TOLERANCE_RAD, axis=0)
+                ok &= np.all(np.abs(out["m_next"] - m[:, idx]) <= LOAD_TOLERANCE_RAD, axis=0)
             done, left = idx[ok], idx[~ok]
-            pose[:, done], T[:, done] = out[0][:, ok], out[1][:, ok]
-            tau[:, idx] = out[2]
+            pose[:, done], T[:, done] = out["pose"][:, ok], out["tension"][:, ok]
+            tau[:, idx] = out["tau_next"]
             if sm.loaded:
-                m[:, left] = out[4][:, ~ok]
+                m[:, left] = out["m_next"][:, ~ok]
             idx = left
         return idx
 
@@ -370,12 +390,12 @@ class Evaluator:
                 m[:, cold] = 0.0
                 limit = LOAD_ITERATIONS
             else:
-                tau[:, cold] = np.asarray(sm.mapped("start", cold.size)(q_m[:, cold], s[:, cold], P))
+                tau[:, cold] = sm.named("start", cold.size, q_m[:, cold], s[:, cold], P)["tau"]
                 limit = COLD_ITERATIONS
             left = self._iterate(sm, cold, q_m, s, P, tau, m, pose, T, limit)
             if left.size:  # the project's full model, as it is (its own fixed steps)
-                pc, Tc, tc, _, _ = sm.mapped("fk", left.size)(q_m[:, left], s[:, left], P)
-                pose[:, left], T[:, left], tau[:, left] = np.asarray(pc), np.asarray(Tc), np.asarray(tc)
+                fk = sm.named("fk", left.size, q_m[:, left], s[:, left], P)
+                pose[:, left], T[:, left], tau[:, left] = fk["pose"], fk["tension"], fk["tau"]
                 if loaded:
                     m[:, left] = 0.0  # not known: the next solve of these rows starts the load from 0
         tau_all[:, rows] = tau
@@ -414,12 +434,12 @@ class Evaluator:
         args = [st["tau"], st["s"], p]
         if sm.loaded and not tangent:
             args += [st["m"], st["q_m"]]
-        out = [np.asarray(a) for a in sm.mapped("tangent" if tangent else "jac", n)(*args)]
-        Jq, Jp, JTq, JTp = out[:4]
-        if len(out) > 4:  # the tangent of tau at this solution: the next solve's first-order prediction
+        out = sm.named("tangent" if tangent else "jac", n, *args)
+        Jq, Jp, JTq, JTp = (out[k] for k in JAC_OUTPUTS)
+        if "dtau_dq" in out:  # the tangent of tau at this solution: the next solve's first-order prediction
             rows = st["rows"]
-            self._tau_dq[:, :, rows] = out[4].reshape(nseg, n, nseg).transpose(0, 2, 1)
-            self._tau_dp[:, :, rows] = out[5].reshape(nseg, n, npar).transpose(0, 2, 1)
+            self._tau_dq[:, :, rows] = out["dtau_dq"].reshape(nseg, n, nseg).transpose(0, 2, 1)
+            self._tau_dp[:, :, rows] = out["dtau_dp"].reshape(nseg, n, npar).transpose(0, 2, 1)
             self._tau_p[:, rows] = p
             self._tau[False][:, rows], self._tau_q[False][:, rows] = st["tau"], st["q_m"]  # the solution it holds at
             self._tangent_ok[rows] = True
