@@ -196,7 +196,8 @@ class Supervisor:
         elif (math.isfinite(sig) and math.isfinite(self._sig_prev) and sig > s.jump_factor * self._sig_prev
               and t_s - self._t_jump > s.reacquire_grace_s):
             self._t_jump, self._sig_hold = t_s, self._sig_prev
-            self._alarm(f"filter re-acquired on the camera: its 2-sigma bound jumped to {s.k_sigma * sig:.2f} mm; "
+            self._alarm(f"filter's 2-sigma bound jumped to {s.k_sigma * sig:.2f} mm (re-acquired on the camera, or "
+                        f"its model flipped at a reversal); "
                         f"judged on the bound before ({s.k_sigma * self._sig_hold:.2f} mm) for up to "
                         f"{s.reacquire_grace_s:g} s while the camera sees the tip")
         if not stale and t_s - self._t_jump <= s.reacquire_grace_s:
