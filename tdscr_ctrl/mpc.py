@@ -61,6 +61,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.linalg import _umath_linalg  # the LAPACK inverse behind np.linalg.inv (see _inverse)
 
+from .arrays import same
 from .conventions import DEG_PER_RAD, MM_PER_M
 from .description import Description
 from .errors import InputError, SolverError
@@ -166,11 +167,6 @@ class MPCSettings:
 
 # ---- linearisation ------------------------------------------------------------------------
 _J_UNITS = np.array([[1.0], [1.0], [DEG_PER_RAD / MM_PER_M]])  #: rows of d pose / d q from (m/m, rad/m) to (mm/mm, deg/mm)
-
-
-def _same(a: np.ndarray, b: np.ndarray) -> bool:
-    """``np.array_equal(a, b)`` for two arrays (without its conversions)."""
-    return a.shape == b.shape and bool((a == b).all())
 
 
 def _inverse(M: np.ndarray) -> np.ndarray | None:
@@ -290,7 +286,7 @@ class Linearizer:
         """The model's outputs (:meth:`_at`) at the carried ``tau`` (solved from scratch on the first
         call or when the reading ``q_m`` (m) jumped), the residual ``q_m - q(tau)`` and that ``tau``."""
         last = self._s
-        tau = self._tau if (self._tau is not None and last is not None and _same(s, last)) else None
+        tau = self._tau if (self._tau is not None and last is not None and same(s, last)) else None
         out = None
         if tau is not None:
             out = self._at(tau, s, p)
@@ -704,7 +700,7 @@ class RelinearisePolicy:
 
     def may_reuse(self, q_mm: np.ndarray, dirs: np.ndarray) -> bool:
         st = self.settings
-        if self.base is None or st.relin_error_mm <= 0 or not _same(dirs, self.dirs):
+        if self.base is None or st.relin_error_mm <= 0 or not same(dirs, self.dirs):
             return False
         self.age += 1
         d = float(np.abs(q_mm - self.q_mm).max())
@@ -715,7 +711,7 @@ class RelinearisePolicy:
         """A new linearisation, its Jacobians exact at ``q_mm`` (its values at the reading
         ``q_read_mm``, default ``q_mm``): measure kappa against the last one (same directions)."""
         self.q_read_mm = np.array(q_mm if q_read_mm is None else q_read_mm, dtype=float)
-        if self.base is not None and _same(dirs, self.dirs):
+        if self.base is not None and same(dirs, self.dirs):
             d = float(np.abs(q_mm - self.q_mm).max())
             if d >= self.MIN_MEASURE_MM:
                 k = float(np.abs(lin.J[:2] - self.base.J[:2]).sum(axis=1).max()) / d

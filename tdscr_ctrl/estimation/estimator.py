@@ -21,6 +21,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from ..arrays import same
 from ..conventions import MM_PER_M, wrap_deg
 from ..errors import InputError
 from .. import residual_map
@@ -36,11 +37,6 @@ from .reversals import ReversalEvent, ReversalTracker
 from .settings import FLIP_FRACTIONS, FilterSettings
 from .subcount import SubcountFit
 from .timebase import TimeBase, TimeBaseState
-
-
-def _same(a: np.ndarray, b: np.ndarray) -> bool:
-    """``np.array_equal(a, b)`` for two arrays (without its conversions)."""
-    return a.shape == b.shape and bool((a == b).all())
 
 
 @dataclass(frozen=True)
@@ -244,7 +240,7 @@ class TipEstimator:
         if q_enc.shape != (self.model.nseg,) or not np.isfinite(q_enc).all() or not math.isfinite(t):
             return False
         hist = self._hist
-        if hist and t == hist.t[-1] and _same(q_enc, self._q_enc_last):
+        if hist and t == hist.t[-1] and same(q_enc, self._q_enc_last):
             # the same reading again (a real-time driver's read() between two device readings): nothing
             # new to predict; the same stamp with another reading is bad input (below)
             return True
@@ -266,7 +262,7 @@ class TipEstimator:
         if started.any() and self._sol is not None:
             here = self._judge_stand_in(np.flatnonzero(started), q_t, s)
         key = self._fk_key
-        if key is None or not (_same(key[0], q_t) and _same(key[1], s)):
+        if key is None or not (same(key[0], q_t) and same(key[1], s)):
             # (nothing moved, a hold: the same pose; a stand-in judgement has solved this very reading)
             sol = self._solve(q_t, s, self._sol) if here is False else here
             if sol is None:
