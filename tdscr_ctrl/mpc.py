@@ -1002,6 +1002,7 @@ class MPC:
         self.jump.reset()
         self._play_steps[:] = 0
         self._play_released[:] = False
+        self._step_move = self._step_move_full  # (no crawl carried over: the next step sets its own)
         self.relin.reset()
         self.osqp.reset_warm_start()
 
