@@ -38,6 +38,17 @@ def test_non_finite_numbers_travel_as_null():
     assert not back.valid and math.isnan(back.x_mm)
 
 
+def test_the_setpoint_fast_path_writes_the_bytes_of_encode():
+    rng = np.random.default_rng(5)
+    specials = [0.0, -0.0, math.nan, math.inf, -math.inf, 1e308, -1e-320, 5e-324, 0.1, 1 / 3, 123456789.123, -3.665]
+    values = specials + list(rng.normal(0.0, 2.0, 200)) + list(10.0 ** rng.uniform(-12, 12, 100))
+    for i in range(400):
+        seq = int(rng.integers(0, 2**40))
+        q1, q2, rot, ins = (values[int(j)] for j in rng.integers(0, len(values), 4))
+        assert P.encode_setpoint(seq, np.float64(q1), q2, rot, ins) == \
+            P.encode(P.SetpointMsg(seq, (q1, q2), rot, ins)), (seq, q1, q2, rot, ins)
+
+
 @pytest.mark.parametrize("line, what", [
     (b"not json", "not JSON"),
     (b"[1, 2]", "JSON object"),

@@ -90,6 +90,37 @@ def test_another_scorer_than_the_writers_is_refused(tmp_path):
     rec.close()
 
 
+def test_deferred_batches_go_in_the_loops_sleep_when_they_fit_and_inside_a_step_only_when_too_long(tmp_path):
+    """defer_to_idle: no hand-off inside a step before idle_batch_steps; idle(sleep_s) hands the batch
+    over only when its estimated cost fits in the sleep; every step still reaches the recording."""
+    from tdscr_ctrl.recording.read import read_run
+    from tdscr_ctrl.rig.writer_process import IDLE_MARGIN_S, ProcessRecorder
+
+    def sample(t):
+        return np.zeros((np.size(t), 3)), None
+
+    rec = ProcessRecorder("deferred", tmp_path, batch_steps=2, idle_batch_steps=10)
+    rec.start(sample, None)
+    rec.defer_to_idle()
+    for k in range(5):
+        rec.log_pending(_pending(k), sample, None)
+    assert rec.sent == 0  # (without deferral batch_steps=2 would have sent 4)
+    rec.idle(IDLE_MARGIN_S)  # a sleep that leaves no room for the hand-off
+    rec.idle(-0.001)  # a late loop does not sleep
+    assert rec.sent == 0
+    rec.idle(1.0)
+    assert rec.sent == 5 and rec.handoff_summary()["in_sleep"] == 1
+    for k in range(5, 15):  # the loop never sleeps: the 10th step pays the hand-off
+        rec.log_pending(_pending(k), sample, None)
+    assert rec.sent == 15
+    h = rec.handoff_summary()
+    assert (h["in_sleep"], h["in_step"]) == (1, 1) and h["wall_s"][2] > 0
+    rec.log_pending(_pending(15), sample, None)
+    rec.flush()
+    rec.close()
+    assert rec.written == 16 and list(read_run(rec.path).step) == list(range(16))
+
+
 def test_a_killed_control_process_leaves_a_closed_verifiable_recording(tmp_path):
     """SIGKILL of the control process: the writer sees its pipe end, writes what came and closes the file.
     The control process is a fork of this one (no new interpreter to start): it starts the writer,

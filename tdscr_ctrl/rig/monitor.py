@@ -75,6 +75,7 @@ class TimingSummary:
     record_written: int = 0
     record_ungated: int = 0  # steps the writer wrote without waiting for the loop's sleep (a backlog)
     record_writer: str = "thread"  # "process": record_written counts the steps handed to the writer process
+    record_handoffs: dict = field(default_factory=dict)  # the writer process's batches: writer_process.handoff_summary
     slips: int = 0  # steps that started a period or more late and re-based the schedule
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
     streaks: int = 0  # miss streaks that held the catheter
@@ -98,8 +99,12 @@ class TimingSummary:
         out.append("stage times median/p99/max (ms): " + "; ".join(parts))
         out.append("whole step (read .. record) median/p99/max (ms): {}/{}/{}".format(*map(ms, self.step_s)))
         if self.realtime and self.record_writer == "process":
-            out.append(f"recording: {self.record_written} steps handed to the writer process, {self.record_dropped} "
-                       "dropped (its backlog full)")
+            h = self.record_handoffs
+            how = (f" in {h['in_sleep'] + h['in_step']} batches ({h['in_sleep']} in the loop's sleep, {h['in_step']} "
+                   "inside a step; a batch's hand-off median/p99/max {} ms)".format("/".join(map(ms, h["wall_s"])))
+                   if h else "")
+            out.append(f"recording: {self.record_written} steps handed to the writer process{how}, "
+                       f"{self.record_dropped} dropped (its backlog full)")
         elif self.realtime:
             out.append(f"recording: {self.record_written} steps written ({self.record_ungated} while the loop computed: "
                        f"a backlog), {self.record_dropped} dropped (writer queue full)")
@@ -390,7 +395,9 @@ class TimedBackend:
     """An Actuator in front of a backend that splits the loop's ``send`` stage: the time up
     to the backend's ``send`` is the safety layer's (``safety``), the rest the driver's.
     ``host_clock`` (a real-time rig: ``time.monotonic``) is the clock the safety layer checks
-    the backend's against (actuator.SafeActuator: a forward jump is refused)."""
+    the backend's against (actuator.SafeActuator: a forward jump is refused). ``idle_work``:
+    callables ``f(sleep_s)`` the control thread runs before it sleeps until its next period,
+    with the time it is about to sleep (the recording's hand-off: rig/writer_process.py)."""
 
     def __init__(self, backend, monitor: StepMonitor, gate=None, host_clock=None):
         self.backend = backend
@@ -398,6 +405,7 @@ class TimedBackend:
         self.gate = gate  # a rig.idle.IdleGate: helper threads work while the loop waits for its next period
         self.host_clock = host_clock
         self.description = getattr(backend, "description", None)
+        self.idle_work: list = []
 
     def send(self, setpoint) -> None:
         if self.monitor.last_mark == "mpc":  # the loop's command (not a watchdog hold inside read)
@@ -411,6 +419,8 @@ class TimedBackend:
         return self.backend.now()
 
     def wait_until(self, t_s: float) -> None:
+        for f in self.idle_work:  # (before the gate opens: the helpers do not compete with it)
+            f(t_s - self.backend.now())
         g = self.gate
         if g is None:
             self.backend.wait_until(t_s)

@@ -191,6 +191,19 @@ def encode(m) -> bytes:
     return (json.dumps(to_dict(m), separators=(",", ":"), allow_nan=False) + "\n").encode()
 
 
+def encode_setpoint(seq: int, q1_mm: float, q2_mm: float, rot_deg: float, ins_mm: float) -> bytes:
+    """``encode(SetpointMsg(seq, (q1_mm, q2_mm), rot_deg, ins_mm))`` without the message and its
+    dictionary (the host sends one every period): the same bytes (tested)."""
+    return (f'{{"type":"setpoint","seq":{int(seq)},"q_mm":[{_json_number(q1_mm)},{_json_number(q2_mm)}],'
+            f'"rot_deg":{_json_number(rot_deg)},"ins_mm":{_json_number(ins_mm)}}}\n').encode()
+
+
+def _json_number(v) -> str:
+    """A float as ``json.dumps`` writes it (``float.__repr__``), ``null`` when not finite."""
+    v = float(v)
+    return float.__repr__(v) if math.isfinite(v) else "null"
+
+
 def decode(line: bytes | str):
     """One line (without or with its ``\\n``) -> a message; :class:`ProtocolError` if it is not one."""
     if isinstance(line, bytes):

@@ -118,6 +118,8 @@ class RigSession:
                     attach(gate)
                 if isinstance(rec, ProcessRecorder):  # the records are built with the loop's sampler and scorer
                     rec.start(kw.get("reference") or kw["trajectory"].sample, kw.get("score"))
+                    rec.defer_to_idle()  # its batches are pickled in the loop's sleep, not inside a step
+                    self.backend.idle_work.append(rec.idle)
                 elif rec is not None:
                     sink = ThreadedRecorder(rec, self.config.deadline.record_queue_steps, gate=gate)
                     kw["recorder"] = sink
@@ -146,6 +148,7 @@ class RigSession:
             if frozen:
                 gc.unfreeze()
             sys.setswitchinterval(old)
+            self.backend.idle_work.clear()
             if self.backend.gate is not None:
                 self.backend.gate.release()
                 self.backend.gate = None
@@ -160,5 +163,5 @@ class RigSession:
         elif isinstance(rec, ProcessRecorder) and self.config.realtime:  # (written: once the recording is closed)
             rec.flush()
             run.timing = replace(run.timing, record_dropped=rec.dropped, record_written=rec.sent,
-                                 record_writer="process")
+                                 record_writer="process", record_handoffs=rec.handoff_summary())
         return run

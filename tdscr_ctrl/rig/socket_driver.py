@@ -226,9 +226,9 @@ class SocketDevice:
 
     # ---- Actuator ------------------------------------------------------------------------------
     def send(self, setpoint: Setpoint) -> None:
-        a = setpoint.as_array()
         self._seq += 1
-        line = P.encode(P.SetpointMsg(self._seq, (float(a[0]), float(a[1])), float(a[2]), float(a[3])))
+        q = setpoint.q_mm
+        line = P.encode_setpoint(self._seq, q[0], q[1], setpoint.rot_deg, setpoint.ins_mm)
         with self._send_lock:
             s = self._sock
             if s is None:

@@ -13,7 +13,12 @@ a batch; every ``batch_steps`` steps the batch is pickled and written to a pipe 
 blocks (``O_NONBLOCK``; what the pipe cannot take yet waits in a bounded backlog, written
 at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dropped and
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
-step numbers). ``cpus``: the CPUs the writer runs on (rig/priority.pin; the session gives it the
+step numbers). With :meth:`defer_to_idle` (a real-time run: rig/session.py) the batch is
+not pickled inside a step but in the loop's sleep: the loop's actuator (rig/monitor.TimedBackend)
+calls :meth:`idle` with the time it is about to sleep, and the batch goes when its pickling
+(estimated from the hand-offs so far) fits in that time with ``IDLE_MARGIN_S`` to spare; a batch
+that reached ``idle_batch_steps`` (a loop too late to sleep) goes inside the step. Every
+hand-off's wall time and where it happened are kept (:meth:`handoff_summary`). ``cpus``: the CPUs the writer runs on (rig/priority.pin; the session gives it the
 rig's ``[deadline] helper_cpus``). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
 gives it 1 when the control process runs under real-time scheduling, rig/priority.py:
 the loop and the device come first, the writer before the machine's other processes; at
@@ -55,6 +60,10 @@ _LEN = struct.Struct("<Q")  # frame header: the pickled message's length (bytes)
 PIPE_BYTES = 1 << 20
 #: close() waits this long for the writer to finish the file
 CLOSE_TIMEOUT_S = 60.0
+#: a hand-off in the loop's sleep leaves at least this much of the sleep (s) (ProcessRecorder.idle)
+IDLE_MARGIN_S = 3e-4
+#: the first estimate of a hand-off's cost per step (s), before one was measured
+FIRST_COST_PER_STEP_S = 2e-4
 _OPEN: set["ProcessRecorder"] = set()
 
 
@@ -77,9 +86,13 @@ class ProcessRecorder:
     __exit__ = RunRecorder.__exit__  # the same statuses as the recorder it stands in for
 
     def __init__(self, task_name: str, logs_dir="logs", *, batch_steps: int = 8, max_backlog_steps: int = 4096,
-                 realtime_priority: int = 0, cpus: tuple[int, ...] = ()):
+                 realtime_priority: int = 0, cpus: tuple[int, ...] = (), idle_batch_steps: int = 64):
         self.task_name, self.logs_dir = str(task_name), logs_dir
         self.batch_steps = max(1, int(batch_steps))
+        self.idle_batch_steps = max(1, int(idle_batch_steps))  # deferred: a batch this long goes inside a step
+        self._deferred = False  # defer_to_idle: batches go in the loop's sleep (idle)
+        self._cost_per_step_s = FIRST_COST_PER_STEP_S  # a hand-off's pickling and write, per step (running estimate)
+        self.handoffs: list[tuple[float, bool]] = []  # per hand-off of a batch: (wall s, in the loop's sleep)
         self.max_backlog_steps = max(1, int(max_backlog_steps))
         self.realtime_priority = int(realtime_priority)
         self.cpus = tuple(cpus)  # the writer process's CPUs (rig/priority.pin; (): those of the control process)
@@ -146,8 +159,39 @@ class ProcessRecorder:
             raise DataError("recording: a step was logged with another sampler or scorer than the writer process "
                             "was started with")
         self._batch.append(pending)
-        if len(self._batch) >= self.batch_steps:
-            self._send_batch()
+        if len(self._batch) >= (self.idle_batch_steps if self._deferred else self.batch_steps):
+            self._handoff(in_sleep=False)
+
+    def defer_to_idle(self) -> None:
+        """Hand the batches over in the loop's sleep (:meth:`idle`), not inside its steps."""
+        self._deferred = True
+
+    def idle(self, sleep_s: float) -> None:
+        """The loop is about to sleep ``sleep_s``: hand the batch over if that fits (module docstring)."""
+        if self._proc is None or self._fd < 0:
+            return
+        if self._batch and self._cost_per_step_s * len(self._batch) + IDLE_MARGIN_S <= sleep_s:
+            self._handoff(in_sleep=True)
+        elif self._backlog:
+            self._pump()
+
+    def handoff_summary(self) -> dict:
+        """The hand-offs of batches so far: how many in the loop's sleep and inside a step, and the
+        wall time of each (s: median, p99, max) of both."""
+        if not self.handoffs:
+            return {}
+        d = np.array([h[0] for h in self.handoffs], float)
+        return {"in_sleep": int(sum(1 for h in self.handoffs if h[1])),
+                "in_step": int(sum(1 for h in self.handoffs if not h[1])),
+                "wall_s": (float(np.median(d)), float(np.percentile(d, 99)), float(d.max()))}
+
+    def _handoff(self, in_sleep: bool) -> None:
+        n = len(self._batch)
+        t = time.perf_counter()
+        self._send_batch()
+        d = time.perf_counter() - t
+        self.handoffs.append((d, in_sleep))
+        self._cost_per_step_s = 0.8 * self._cost_per_step_s + 0.2 * d / n
 
     def log_step(self, rec) -> None:
         """A finished StepRecord (no scoring left to do)."""
@@ -155,8 +199,8 @@ class ProcessRecorder:
             self._local_recorder().log_step(rec)
             return
         self._batch.append(_Built(rec))
-        if len(self._batch) >= self.batch_steps:
-            self._send_batch()
+        if len(self._batch) >= (self.idle_batch_steps if self._deferred else self.batch_steps):
+            self._handoff(in_sleep=False)
 
     # ---- after the run --------------------------------------------------------------------------
     def flush(self) -> None:
