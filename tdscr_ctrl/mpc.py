@@ -791,10 +791,11 @@ class MPC:
         self._play_released = np.zeros(2, dtype=bool)  # used as seen again for the rest of this stay (the error grew)
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
-        # steps, solved, holds, qpsolvers fallbacks, model linearisations, pinned QPs solved again
-        # unpinned, steps on the plan's inputs through a planned reversal (loop.through_planned_reversal)
-        self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0, "unpinned": 0,
-                       "feedforward": 0}
+        # steps, solved, holds, qpsolvers fallbacks, model linearisations, QPs whose P was built anew (a new
+        # linearisation or new tracking weights: OSQP refactors), pinned QPs solved again unpinned, steps on
+        # the plan's inputs through a planned reversal (loop.through_planned_reversal)
+        self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0, "P_builds": 0,
+                       "unpinned": 0, "feedforward": 0}
         self.hold_reasons: dict[str, int] = {}
 
     # ---- public ------------------------------------------------------------------------
@@ -1078,6 +1079,7 @@ class MPC:
             P = P2.copy()
             P[self._P_lower] = 0.0  # the upper part (OSQP's form)
             self._cache_P = (lin.J, Wy, P, GW, G, P2)
+            self.counts["P_builds"] += 1
         e0 = y_est - G @ u_meas  # y_i = G u_i + e0
         qv = np.matmul(GW, (e0 - ref)[:, :, None]).ravel() - self._wf_t * ref_u.ravel()
         qv[:NU] -= self._wd[0] * u_prev

@@ -1,17 +1,19 @@
 """``tdscr bench`` section "control": the MPC step, its QP, and the trajectory optimisation.
 
-The MPC step is timed in CPU time (``time.thread_time``: the machine is shared) on
-consecutive control periods of the planned paper path's follow phase
-(planners/paper_path.toml), at 1 kHz and at the demo's 250 Hz: the encoders are the
-plan's inputs at each period, the estimate is the plan's tip reference plus a model
-error of a few tenths of a mm and a slowly wandering filter error (what the filter
-reports on the default plant), the reference and the feed-forward are the plan's over
-the horizon, the last command is the MPC's own. Rows:
+The MPC step and the filter step are timed where the closed loop calls them: the paper path
+(planners/paper_path.toml, planned here) followed on the default plant in simulated time, not
+recorded, at the demo's 250 Hz (the full bench also at 1 kHz), each call timed in CPU time
+(``time.thread_time``: the machine is shared) and wall time (:class:`_StepTimes`). The whole
+path, not a window of it: the model is linearised anew at ~1/3 of its steps, and on the arc
+the contouring weights turn at every step (P built anew, OSQP refactors), which the first
+seconds of the follow phase do not show. Rows:
 
 - the whole MPC step (linearisation when due + building the QP + the QP + the answer
   check), with the persistent OSQP problem (set up once, updated in place,
-  warm-started), its p99 and how often the model was linearised; targets (issue 13):
-  median < 0.5 ms, p99 < 2 ms;
+  warm-started): median, p99, and the share and median/p99 of its three kinds of step
+  (plain, P built anew, linearised anew); targets (issue 13): median < 0.5 ms, p99 < 2 ms;
+- the filter step of the same run (encoder prediction + camera updates), split by whether
+  a camera sample came with it; target (issue 15): the stage's p99 < 2 ms;
 - the linearisation alone: compiled C (the default) vs the CasADi VM;
 - the same QPs solved by the persistent OSQP problem and by qpsolvers (which sets up a
   new OSQP problem on every call): the ratio is qpsolvers / persistent;
@@ -38,6 +40,7 @@ import numpy as np
 from ..description import load_description
 from ..loop import mpc_settings_for
 from ..model import build_model
+from ..estimation import TipEstimator
 from ..mpc import MPC, Linearizer, solve_with_qpsolvers
 from ..tasks import load_task
 from ..trajopt import TrajoptSettings, plan_path
@@ -63,44 +66,96 @@ def _states(model, plan, n: int, horizon_s, lead_s: float, rng):
     return out
 
 
-def _sequence(traj, mpc, rate_hz: float, duration_s: float, rng):
-    """(y_est, u_meas, dirs, ref_y, ref_u, ref_dirs) at consecutive control periods of the follow phase."""
-    t_start = traj.t_s[np.flatnonzero([p == "follow" for p in traj.phase])[0]]
-    look = mpc.horizon_s + mpc.settings.lead_s
-    bias, wander = np.array([0.2, -0.1, 1.0]), np.zeros(3)
-    out = []
-    for k in range(int(duration_s * rate_hz)):
-        t = t_start + k / rate_hz
-        ref, u = traj.sample(np.array([t]))
-        wander = 0.99 * wander + rng.normal(0.0, [0.003, 0.003, 0.02])
-        ry, ru = traj.sample(t + look)
-        out.append((ref[0] + bias + wander, u[0], traj.dirs_at(np.array([t]))[0], ry, ru, traj.dirs_at(t + look)))
-    return out
+class _StepTimes:
+    """Every ``MPC.step`` and ``TipEstimator.step`` of a closed-loop run timed where the loop calls
+    them (``perf_counter`` wall and ``thread_time`` CPU around the call; the methods are wrapped at
+    class level while the context is open and restored after it). Each MPC step is classed by
+    what it did: ``relinearised`` (the model linearised anew: :attr:`MPC.counts` "linearisations"),
+    ``rebuilt P`` (the standing linearisation, but a new P: the contouring weights turned,
+    "P_builds") or ``plain`` (the same P and A: OSQP keeps its factorisation); each filter step by
+    whether a camera sample arrived with it."""
+
+    KINDS = ("plain", "rebuilt P", "relinearised")
+
+    def __init__(self):
+        self.mpc: list[tuple[float, float, int]] = []  # (wall s, CPU s, kind index)
+        self.est: list[tuple[float, float, bool]] = []  # (wall s, CPU s, camera sample(s) this step)
+
+    def __enter__(self):
+        self._orig = MPC.step, TipEstimator.step
+        mpc_step, est_step = self._orig
+        log_mpc, log_est = self.mpc.append, self.est.append
+        clock, cpu = time.perf_counter, time.thread_time
+
+        def timed_mpc(mpc, **kw):
+            n_lin, n_p = mpc.counts["linearisations"], mpc.counts["P_builds"]
+            c0, t0 = cpu(), clock()
+            out = mpc_step(mpc, **kw)
+            t1, c1 = clock(), cpu()
+            log_mpc((t1 - t0, c1 - c0, 2 if mpc.counts["linearisations"] > n_lin else int(mpc.counts["P_builds"] > n_p)))
+            return out
+
+        def timed_est(est, encoder, camera):
+            c0, t0 = cpu(), clock()
+            out = est_step(est, encoder, camera)
+            t1, c1 = clock(), cpu()
+            log_est((t1 - t0, c1 - c0, bool(camera)))
+            return out
+
+        MPC.step, TipEstimator.step = timed_mpc, timed_est
+        return self
+
+    def __exit__(self, *exc):
+        MPC.step, TipEstimator.step = self._orig
+        return None
 
 
-def _run_sequence(mpc, seq):
-    """CPU seconds of every MPC step and of its QP (the QP's share timed inside the persistent solver)."""
-    qp_cpu = []
-    solve = mpc.osqp.solve
+def _split(values_s: np.ndarray, groups: np.ndarray, names) -> str:
+    """'name share % median/p99 ms' of each group of step times (CPU)."""
+    parts = []
+    for k, name in enumerate(names):
+        v = values_s[groups == k] * 1e3
+        if v.size:
+            parts.append(f"{name} {100.0 * v.size / values_s.size:.1f} % {np.median(v):.3f}/{np.percentile(v, 99):.3f}")
+    return "; ".join(parts)
 
-    def timed(qp, P, A):
-        c0 = time.thread_time()
-        ans = solve(qp, P, A)
-        qp_cpu.append(time.thread_time() - c0)
-        return ans
 
-    mpc.osqp.solve = timed
-    step_t, iters = [], []
-    u_prev = seq[0][1]
-    for y, u, d, ry, ru, rd in seq:
-        c0 = time.thread_time()
-        r = mpc.step(y_est=y, u_meas=u, dirs=d, u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=rd)
-        step_t.append(time.thread_time() - c0)
-        iters.append(r.iterations)
-        u_prev = r.u
-    mpc.osqp.solve = solve
-    k = max(1, len(seq) // 10)  # the first tenth warms up (compiled code loaded, caches)
-    return np.array(step_t[k:]), np.array(qp_cpu[k:]), np.array(iters[k:])
+def _closed_loop_rows(model, plan, task, rate_hz: float, duration_s: float | None, what: str) -> list[Row]:
+    """The MPC step and the filter step as the closed loop runs them: the paper path followed on the
+    default plant (simulated time, not recorded), every step timed inside the loop (:class:`_StepTimes`)."""
+    from ..api import closed_loop  # (the whole stack: only this row needs it)
+
+    c0 = time.process_time()
+    with _StepTimes() as log:
+        res = closed_loop(model, plan, task=task, record=False, control_rate_hz=rate_hz, duration_s=duration_s)
+    cpu_run = time.process_time() - c0
+    m, e = np.array(log.mpc), np.array(log.est)
+    kind, cam = m[:, 2].astype(int), e[:, 2].astype(int)
+    score = res.path_score
+    load = os.getloadavg()
+    where = (f"{what} at {rate_hz:g} Hz on the default plant ({len(m)} steps, simulated time; run {cpu_run:.0f} s CPU, "
+             f"load {load[0]:.1f}/{load[1]:.1f}" + (f"; peak {score.centre_max_mm:.3f} mm, {score.inside_pct:.2f} % inside"
+                                                    if score is not None else "") + ")")
+    p99 = lambda v: float(np.percentile(v, 99) * 1e3)  # noqa: E731
+    qp = np.asarray(res.run.qp_time_s)
+    rows = [
+        timing_row(SECTION, f"MPC step in the closed loop, {rate_hz:g} Hz, CPU", m[:, 1], "ms",
+                   note=f"{where}; target median < 0.5 ms, p99 < 2 ms (issue 13): p99 {p99(m[:, 1]):.3f} ms; "
+                        f"plain / rebuilt P / relinearised share, CPU median/p99 ms: {_split(m[:, 1], kind, _StepTimes.KINDS)}; "
+                        f"wall median {np.median(m[:, 0]) * 1e3:.3f}, p99 {p99(m[:, 0]):.3f} ms; "
+                        f"QP (OSQP's update + solve, wall) median {np.median(qp) * 1e3:.3f} ms",
+                   extra={"p99_ms": p99(m[:, 1]), "wall_median_ms": float(np.median(m[:, 0]) * 1e3),
+                          "wall_p99_ms": p99(m[:, 0]), "steps": int(len(m)), "run_cpu_s": cpu_run,
+                          "load_average": load[0],
+                          **{f"{n.replace(' ', '_')}_share": float(np.mean(kind == k))
+                             for k, n in enumerate(_StepTimes.KINDS)}}),
+        timing_row(SECTION, f"filter step in the closed loop, {rate_hz:g} Hz, CPU", e[:, 1], "ms",
+                   note=f"the same run; p99 {p99(e[:, 1]):.3f} ms; without / with a camera sample, CPU median/p99 ms: "
+                        f"{_split(e[:, 1], cam, ('no sample', 'camera'))}; wall median "
+                        f"{np.median(e[:, 0]) * 1e3:.3f}, p99 {p99(e[:, 0]):.3f} ms",
+                   extra={"p99_ms": p99(e[:, 1]), "wall_p99_ms": p99(e[:, 0]), "camera_share": float(np.mean(cam))}),
+    ]
+    return rows
 
 
 _PLANNED = re.compile(r"trajectory written ([0-9.]+) s CPU.*then the plot ([0-9.]+) s CPU")
@@ -160,23 +215,13 @@ def run(quick: bool) -> list[Row]:
                                 f"{np.median(cpu):.2f} s, target < 3 s (issue 13)"))
     rows += _cold_plan_rows(reps)
 
-    # the MPC step on consecutive periods, persistent OSQP, CPU time
+    # the MPC step and the filter step inside the closed loop along the whole paper path, CPU time (also
+    # --quick: a shorter stretch is not representative, the contouring weights turn on the arc at its
+    # end); the full bench also at 1 kHz
+    for rate in ((250.0,) if quick else (250.0, 1000.0)):
+        rows += _closed_loop_rows(model, plan, task, rate, None, "the whole paper path")
     n_states = 60 if quick else 300
-    for rate in (1000.0, 250.0):
-        mpc = MPC(model, mpc_settings_for(task), control_rate_hz=rate)
-        seq = _sequence(plan.trajectory, mpc, rate, 1.5 if quick else 6.0, np.random.default_rng(0))
-        step_t, qp_t, iters = _run_sequence(mpc, seq)
-        share = float(np.median(qp_t) / np.median(step_t))
-        lin_share = mpc.counts["linearisations"] / mpc.counts["steps"]
-        rows.append(timing_row(SECTION, f"MPC step at {rate:g} Hz (linearisation when due + QP + check), CPU",
-                               step_t, "ms",
-                               note=f"target median < 0.5 ms, p99 < 2 ms; p99 {np.percentile(step_t, 99) * 1e3:.3f} ms; "
-                                    f"linearised at {100 * lin_share:.0f} % of the steps; N = {mpc.settings.horizon}, "
-                                    f"{mpc.structure.n} variables, {mpc.structure.m} constraints",
-                               extra={"holds": int(mpc.counts["hold"]), "p99_ms": float(np.percentile(step_t, 99) * 1e3),
-                                      "linearised_share": lin_share, "matrix_updates": int(mpc.osqp.matrix_updates)}))
-        rows.append(timing_row(SECTION, "  of which the QP (OSQP update + warm-started solve), CPU", qp_t, "ms",
-                               note=f"{100 * share:.0f} % of the step; OSQP iterations median {np.median(iters):.0f}"))
+    mpc = MPC(model, mpc_settings_for(task), control_rate_hz=1000.0)
     states = _states(model, plan, n_states, mpc.horizon_s, mpc.settings.lead_s, rng)
 
     # linearisation alone: compiled vs CasADi VM
