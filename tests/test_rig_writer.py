@@ -110,15 +110,19 @@ def test_deferred_batches_go_in_the_loops_sleep_when_they_fit_and_inside_a_step_
     assert rec.sent == 0
     rec.idle(1.0)
     assert rec.sent == 5 and rec.handoff_summary()["in_sleep"] == 1
-    for k in range(5, 15):  # the loop never sleeps: the 10th step pays the hand-off
+    for k in range(5, 8):
         rec.log_pending(_pending(k), sample, None)
-    assert rec.sent == 15
+    rec.idle(IDLE_MARGIN_S + 2.5 * rec._cost_per_step_s)  # room for two of the three (the cost as estimated)
+    assert rec.sent == 7
+    for k in range(8, 17):  # the loop never sleeps: the step that makes 10 waiting pays the hand-off
+        rec.log_pending(_pending(k), sample, None)
+    assert rec.sent == 17
     h = rec.handoff_summary()
-    assert (h["in_sleep"], h["in_step"]) == (1, 1) and h["wall_s"][2] > 0
-    rec.log_pending(_pending(15), sample, None)
+    assert (h["in_sleep"], h["in_step"]) == (2, 1) and h["wall_s"][2] > 0
+    rec.log_pending(_pending(17), sample, None)
     rec.flush()
     rec.close()
-    assert rec.written == 16 and list(read_run(rec.path).step) == list(range(16))
+    assert rec.written == 18 and list(read_run(rec.path).step) == list(range(18))
 
 
 def test_a_killed_control_process_leaves_a_closed_verifiable_recording(tmp_path):

@@ -15,9 +15,9 @@ at the next batch). A batch that finds ``max_backlog_steps`` steps waiting is dr
 counted (``dropped``; the recording then lacks those steps, its reader sees a gap in the
 step numbers). With :meth:`defer_to_idle` (a real-time run: rig/session.py) the batch is
 not pickled inside a step but in the loop's sleep: the loop's actuator (rig/monitor.TimedBackend)
-calls :meth:`idle` with the time it is about to sleep, and the batch goes when its pickling
-(estimated from the hand-offs so far) fits in that time with ``IDLE_MARGIN_S`` to spare; a batch
-that reached ``idle_batch_steps`` (a loop too late to sleep) goes inside the step. Every
+calls :meth:`idle` with the time it is about to sleep, and as many of the batch's steps go as
+their pickling (estimated from the hand-offs so far) fits in that time with ``IDLE_MARGIN_S`` to
+spare; a batch that reached ``idle_batch_steps`` (a loop too late to sleep) goes inside the step. Every
 hand-off's wall time and where it happened are kept (:meth:`handoff_summary`). ``cpus``: the CPUs the writer runs on (rig/priority.pin; the session gives it the
 rig's ``[deadline] helper_cpus``). ``realtime_priority``: the writer's own SCHED_FIFO priority (the session
 gives it 1 when the control process runs under real-time scheduling, rig/priority.py:
@@ -86,7 +86,7 @@ class ProcessRecorder:
     __exit__ = RunRecorder.__exit__  # the same statuses as the recorder it stands in for
 
     def __init__(self, task_name: str, logs_dir="logs", *, batch_steps: int = 8, max_backlog_steps: int = 4096,
-                 realtime_priority: int = 0, cpus: tuple[int, ...] = (), idle_batch_steps: int = 64):
+                 realtime_priority: int = 0, cpus: tuple[int, ...] = (), idle_batch_steps: int = 16):
         self.task_name, self.logs_dir = str(task_name), logs_dir
         self.batch_steps = max(1, int(batch_steps))
         self.idle_batch_steps = max(1, int(idle_batch_steps))  # deferred: a batch this long goes inside a step
@@ -170,8 +170,9 @@ class ProcessRecorder:
         """The loop is about to sleep ``sleep_s``: hand the batch over if that fits (module docstring)."""
         if self._proc is None or self._fd < 0:
             return
-        if self._batch and self._cost_per_step_s * len(self._batch) + IDLE_MARGIN_S <= sleep_s:
-            self._handoff(in_sleep=True)
+        n = min(len(self._batch), int((sleep_s - IDLE_MARGIN_S) / self._cost_per_step_s)) if self._batch else 0
+        if n > 0:
+            self._handoff(in_sleep=True, n=n)
         elif self._backlog:
             self._pump()
 
@@ -185,11 +186,14 @@ class ProcessRecorder:
                 "in_step": int(sum(1 for h in self.handoffs if not h[1])),
                 "wall_s": (float(np.median(d)), float(np.percentile(d, 99)), float(d.max()))}
 
-    def _handoff(self, in_sleep: bool) -> None:
-        n = len(self._batch)
+    def _handoff(self, in_sleep: bool, n: int | None = None) -> None:
+        """Hand over the batch's first ``n`` steps (None: all), timed."""
+        n = len(self._batch) if n is None else n
+        rest, self._batch = self._batch[n:], self._batch[:n]
         t = time.perf_counter()
         self._send_batch()
         d = time.perf_counter() - t
+        self._batch = rest
         self.handoffs.append((d, in_sleep))
         self._cost_per_step_s = 0.8 * self._cost_per_step_s + 0.2 * d / n
 
