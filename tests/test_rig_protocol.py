@@ -38,15 +38,21 @@ def test_non_finite_numbers_travel_as_null():
     assert not back.valid and math.isnan(back.x_mm)
 
 
-def test_the_setpoint_fast_path_writes_the_bytes_of_encode():
+def test_the_setpoint_and_encoder_fast_paths_write_the_bytes_of_encode():
     rng = np.random.default_rng(5)
     specials = [0.0, -0.0, math.nan, math.inf, -math.inf, 1e308, -1e-320, 5e-324, 0.1, 1 / 3, 123456789.123, -3.665]
     values = specials + list(rng.normal(0.0, 2.0, 200)) + list(10.0 ** rng.uniform(-12, 12, 100))
+    finite = [v for v in values if math.isfinite(v)]
     for i in range(400):
         seq = int(rng.integers(0, 2**40))
         q1, q2, rot, ins = (values[int(j)] for j in rng.integers(0, len(values), 4))
         assert P.encode_setpoint(seq, np.float64(q1), q2, rot, ins) == \
             P.encode(P.SetpointMsg(seq, (q1, q2), rot, ins)), (seq, q1, q2, rot, ins)
+        t = abs(finite[int(rng.integers(0, len(finite)))])  # (a stamp is always a number)
+        assert P.encode_encoder(t, q1, np.float64(q2), rot, ins) == \
+            P.encode(P.EncoderMsg(t, (q1, q2), rot, ins)), (t, q1, q2, rot, ins)
+    with pytest.raises(ValueError):  # a stamp that is not a number is refused as encode refuses it
+        P.encode_encoder(math.nan, 0.0, 0.0, 0.0, 0.0)
 
 
 @pytest.mark.parametrize("line, what", [

@@ -196,7 +196,7 @@ class SimulatedDevice:
                     self._hold()
                     holding = True
                 enc = self.plant.actuator.read()
-                out.append(P.encode(P.EncoderMsg(td, enc.q_mm, enc.rot_deg, enc.ins_mm)))
+                out.append(P.encode_encoder(td, enc.q_mm[0], enc.q_mm[1], enc.rot_deg, enc.ins_mm))
                 for c in self.plant.camera.poll(t):
                     out.append(P.encode(P.CameraMsg(self.device_time(c.t_taken_s), c.x_mm, c.y_mm, c.phi_deg, c.valid)))
                 if self.send_truth and t >= next_truth:

@@ -198,6 +198,16 @@ def encode_setpoint(seq: int, q1_mm: float, q2_mm: float, rot_deg: float, ins_mm
             f'"rot_deg":{_json_number(rot_deg)},"ins_mm":{_json_number(ins_mm)}}}\n').encode()
 
 
+def encode_encoder(t_dev_s: float, q1_mm: float, q2_mm: float, rot_deg: float, ins_mm: float) -> bytes:
+    """``encode(EncoderMsg(t_dev_s, (q1_mm, q2_mm), rot_deg, ins_mm))`` without the message and its
+    dictionary (a device sends one every tick): the same bytes (tested)."""
+    t = float(t_dev_s)
+    if not math.isfinite(t):  # (the stamp is never null: encode's error)
+        return encode(EncoderMsg(t, (q1_mm, q2_mm), rot_deg, ins_mm))
+    return (f'{{"type":"encoder","t_dev_s":{float.__repr__(t)},"q_mm":[{_json_number(q1_mm)},'
+            f'{_json_number(q2_mm)}],"rot_deg":{_json_number(rot_deg)},"ins_mm":{_json_number(ins_mm)}}}\n').encode()
+
+
 def _json_number(v) -> str:
     """A float as ``json.dumps`` writes it (``float.__repr__``), ``null`` when not finite."""
     v = float(v)
