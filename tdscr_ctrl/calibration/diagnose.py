@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import combinations
 from typing import Callable
 
@@ -140,7 +140,7 @@ class Search:
     def _fit(self, values, free, noise) -> FitResult:
         """A move's fit: from a good start (linearised step or probe), so fewer evaluations suffice."""
         fs = self.s.fit
-        fs = FitSettings(fs.loss, fs.f_scale, min(fs.max_nfev, MOVE_MAX_NFEV), fs.xtol, fs.ftol, fs.use_tension)
+        fs = replace(fs, max_nfev=min(fs.max_nfev, MOVE_MAX_NFEV))
         return fit(self.ev, values, free, self.split.train, noise, fs)
 
     def _z(self, values, rows, noise, names=()):

@@ -8,6 +8,10 @@ the fit by little. Parameters are optimised in units of their typical size
 (``candidates.FIT_SCALES``) inside their physical bounds, with
 ``scipy.optimize.least_squares`` (trust-region reflective) and the evaluator's Jacobian.
 
+The loss is that of the model with a pre-sliding friction (``presliding.py``, over
+``FitSettings.presliding_mm`` of tendon travel after a reversal): continuous in the drive
+parameters where the model's Coulomb friction steps (a reversal about as long as the play).
+
 Uncertainties: ``cov = s^2 (J^T J)^-1`` with the loss-weighted Jacobian at the solution and
 ``s^2`` the robust residual variance; the same matrix gives correlations and the
 condition number that say what the data cannot separate.
@@ -31,6 +35,10 @@ _BAD_RESIDUAL = 1e3  # stands in for a non-finite prediction (the step is then r
 #: least first-order loss decrease (sigma^2 units per typical size) into the interior from a bound a fit
 #: stopped on, for a second start inside (stuck_on_bound); below it no held-out test could tell the gain
 BOUND_RESTART_GAIN = 1.0
+#: tendon travel (mm) over which the loss's friction turns after a reversal (presliding.py): 10 encoder counts
+#: of 1 um, above the micrometres by which a fitted play decides whether a reversal as long as it moves the
+#: tendon back; a tendon that travels farther has the model's Coulomb friction exactly
+PRESLIDING_MM = 0.01
 RESTART_STEP = 1.0  #: how far inside the bound (typical sizes) the second fit starts
 
 
@@ -57,6 +65,7 @@ class FitSettings:
     xtol: float = 1e-4  #: in typical sizes of the parameters: far below what matters
     ftol: float = 1e-6
     use_tension: bool = True  #: fit tension readings too when the data has them
+    presliding_mm: float = PRESLIDING_MM  #: the loss's pre-sliding travel (0: the model's Coulomb friction)
 
 
 @dataclass(frozen=True)
@@ -106,7 +115,7 @@ def uses_tension(ev: Evaluator, settings: FitSettings) -> bool:
 
 def residuals(ev: Evaluator, values, rows, noise: Noise, settings: FitSettings, jac_names=()):
     """Scaled residuals (n, C) at ``rows`` and, for ``jac_names``, their Jacobian (n, C, k)."""
-    pr = ev.predict(values, rows, jac_names)
+    pr = ev.predict(values, rows, jac_names, settings.presliding_mm)
     with_T = uses_tension(ev, settings)
     sig = noise.vector(with_T, ev.nseg)
     r = pr.pose - ev.measured[rows]

@@ -194,7 +194,7 @@ def calibrate(
         info["notes"].append("tension columns have NaN values on usable rows: tensions not used")
     info["tension_used"] = has_T
     fs = settings.search.fit
-    fs = FitSettings(fs.loss, fs.f_scale, fs.max_nfev, fs.xtol, fs.ftol, has_T)
+    fs = replace(fs, use_tension=has_T)
     search_settings = SearchSettings(**{**settings.search.__dict__, "fit": fs})
 
     t0 = time.perf_counter()
@@ -389,7 +389,7 @@ def calibrate(
     rows_all = np.flatnonzero(usable)
     free = free_names(tuple(nominal_free), structure)
     say(f"6. refit of {len(free)} parameters on all {rows_all.size} usable rows ...")
-    fs_final = FitSettings(fs.loss, fs.f_scale, min(fs.max_nfev, 15), fs.xtol, fs.ftol, fs.use_tension)
+    fs_final = replace(fs, max_nfev=min(fs.max_nfev, 15))
     final = fit(ev, search.fit.values, free, rows_all, noise_of(ev, search.fit.values, rows_all, fs), fs_final)
     unsure = [n for n in nominal_free if param_names.is_friction(n) and not final.sd.get(n, 0.0) <= settings.mu_sd_limit]
     if unsure:
