@@ -63,10 +63,11 @@ from numpy.linalg import _umath_linalg  # the LAPACK inverse behind np.linalg.in
 
 from .arrays import same
 from .conventions import DEG_PER_RAD, MM_PER_M
-from .description import Description
 from .errors import InputError, SolverError
+from .input_limits import InputLimits  # (below mpc.py and trajopt/, which both use it)
 from .ik.compiled import compile_function
 from .model.catheter import CatheterModel
+from .model.linearised import lin_at_tau
 from .reversal_jump import ReversalJump
 
 QPBackend = Literal["osqp", "qpsolvers"]
@@ -213,16 +214,7 @@ class Linearizer:
             raise InputError("the MPC is written for the two-segment catheter")
         self.model = model
         self.newton_max_mm = float(newton_max_mm)
-        npar = len(model.layout.names)
-        ts, s, p = ca.SX.sym("tau", 2), ca.SX.sym("s", 2), ca.SX.sym("p", npar)
-        j = model.jac_tau(tau=ts, s=s, p=p)
-        T, total = j["tension"], j["total_angle"]
-        self.at_tau = ca.Function(
-            "lin_at_tau", [ts, s, p],
-            [ca.densify(v) for v in (j["pose"], j["q"], j["dpose_dtau"], j["dq_dtau"], T, ca.jacobian(T, ts), total,
-                                     ca.jacobian(total, ts))],
-            ["tau", "s", "p"], ["pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau"],
-        )
+        self.at_tau = lin_at_tau(model)  # (model/linearised.py: the planner evaluates the same Function)
 
         self._eval = compile_function(self.at_tau, purpose="the MPC linearisation", enabled=compile)
         self._outputs = self._eval.outputs("pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total",
@@ -622,36 +614,6 @@ class ControlStep:
     @property
     def held(self) -> bool:
         return self.status != "solved"
-
-
-@dataclass(frozen=True)
-class InputLimits:
-    """Box, rate and model limits the MPC enforces (already scaled by the margin)."""
-
-    lo: np.ndarray  # (4,)
-    hi: np.ndarray  # (4,)
-    rate: np.ndarray  # (4,) per second
-    tension_N: np.ndarray  # (2,) |T_j| <= this
-    bend_deg: float
-
-    @classmethod
-    def of(cls, desc: Description, margin: float, stroke_margin: float = 0.5) -> "InputLimits":
-        lim = desc.limits
-        qlo, qhi = (v * margin for v in desc.q_range_mm())
-
-        def shrink(lo, hi):
-            c, h = 0.5 * (lo + hi), max(0.0, 0.5 * (hi - lo) - stroke_margin)
-            return c - h, c + h
-
-        rlo, rhi = shrink(*lim.rot_deg)
-        ilo, ihi = shrink(*lim.ins_mm)
-        return cls(
-            lo=np.array([qlo, qlo, rlo, ilo]),
-            hi=np.array([qhi, qhi, rhi, ihi]),
-            rate=np.array([lim.q_rate_mm_s, lim.q_rate_mm_s, lim.rot_rate_deg_s, lim.ins_rate_mm_s]) * margin,
-            tension_N=np.asarray(lim.tension_N[:2], dtype=float) * margin,
-            bend_deg=desc.bending_limit_deg * margin,
-        )
 
 
 class RelinearisePolicy:

@@ -11,9 +11,9 @@ import numpy as np
 
 from ..conventions import PLAN_DEADBAND_MM, PULL, RELEASE, directions_from_sequence, initial_direction
 from ..errors import InputError
+from ..input_limits import InputLimits
 from ..model.catheter import CatheterModel
 from ..model.effects import REVERSAL_PLAY_MAX_MM, DriveEffects
-from ..mpc import InputLimits
 from .settings import TrajoptSettings
 
 APPROACH_OVERSHOOT_MM = 0.3  #: the approach ends moving the way the path starts: past the start by this, then back

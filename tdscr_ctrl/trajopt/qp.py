@@ -1,4 +1,4 @@
-"""The trajectory QP: the model linearised at every knot (mpc.Linearizer), one Opti + Ipopt problem
+"""The trajectory QP: the model linearised at every knot (``lin_at_tau``, as the MPC does), one Opti + Ipopt problem
 over the actuator trajectories, re-solved round by round until the true model agrees (:func:`optimise_knots`).
 """
 
@@ -16,7 +16,7 @@ from ..errors import SolverError
 from ..function_cache import key_of
 from ..ik.compiled import compile_cached
 from ..model.catheter import CatheterModel
-from ..mpc import Linearizer
+from ..model.linearised import lin_at_tau
 from .moves import rates_of
 from .reversals import monotone_projection, reversal_moves
 from .settings import TrajoptSettings
@@ -174,9 +174,9 @@ class ExactLinearisation:
 
     def __init__(self, model: CatheterModel):
         self.model = model
-        # mpc.Linearizer's at_tau Function, compiled (cached C, found by the model's recipe: a later
+        # the MPC's lin_at_tau Function, compiled (cached C, found by the model's recipe: a later
         # process loads it without building the Function)
-        self.evaluate = compile_cached(lambda: Linearizer(model, compile=False).at_tau, name="lin_at_tau",
+        self.evaluate = compile_cached(lambda: lin_at_tau(model), name="lin_at_tau",
                                        key=key_of("lin_at_tau", model.cache_key), purpose="the MPC linearisation")
         self._at = self.evaluate.outputs(  # one C call, the outputs by name (resolved once)
             "pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau")
