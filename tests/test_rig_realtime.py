@@ -147,6 +147,7 @@ def test_deadline_accounting_is_exact_on_a_virtual_clock(paper_model, short_plan
     t = res.run.timing
     assert t.steps >= 61 and t.realtime  # (the supervisor may slow the reference: more steps)
     assert t.misses == len(isolated) + len(burst) + 1
+    assert t.misses_carried == 0  # (every one of them took a period or more itself)
     assert t.longest_streak == 3 and t.streak_holds == 1
     status = list(res.run.status)
     assert [k for k, s in enumerate(status) if s.startswith("hold:deadline")] == [43]
@@ -154,6 +155,26 @@ def test_deadline_accounting_is_exact_on_a_virtual_clock(paper_model, short_plan
     assert [k for k, a in t.alarms if a.startswith("deadline:")] == [43], t.alarms
     assert t.slips == 1 and t.slip_s == pytest.approx(2.5 * dt, abs=1e-9)
     assert np.all(np.isfinite(t.lateness_s))
+
+
+def test_a_miss_is_told_apart_by_whether_its_own_work_took_a_period():
+    """A step that overran (1.5 periods) misses on its own; the next begins half a period late and
+    misses by 0.2 periods with 0.7 of its own (carried); the third begins 0.2 late and is on time."""
+    from tdscr_ctrl.rig.monitor import StepMonitor
+
+    P = 0.01
+    clock = {"t": 0.0}
+    mon = StepMonitor(P, lambda: clock["t"], realtime=True, miss_streak_hold=5)
+    t0 = 0.0
+    for k, work in enumerate((1.5, 0.7, 0.5)):
+        t0 = mon.begin(k, t0, k * P)
+        clock["t"] += work * P
+        for stage in ("read", "estimate", "mpc", "safety", "send", "record"):
+            mon.mark(stage)
+        mon.end()
+    t = mon.summary()
+    assert (t.misses, t.misses_carried) == (2, 1)
+    assert "1 whose own work took a period or more, 1 begun late after a long step" in t.lines()[0]
 
 
 def test_a_step_that_begins_late_holds_instead_of_missing_too(paper_model, short_plan, tmp_path):

@@ -191,6 +191,8 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
                 ("to the end of the path" if r.reached_end else "cut short: the reference did not reach the end")
                 for r in runs], "to the end")
     row("deadline misses", [f"{r.timing.misses} of {r.timing.steps}" for r in runs], f"{TARGET_MISSES}")
+    row("misses: the step's own work a period or more / begun late after a long step",
+        [f"{r.timing.misses - r.timing.misses_carried} / {r.timing.misses_carried}" for r in runs], "")
     row("longest miss streak / steps held on a streak / held for beginning late",
         [f"{r.timing.longest_streak} / {r.timing.streak_holds} / {r.timing.late_holds}" for r in runs], "")
     row("schedule re-based (slips)", [f"{r.timing.slips} ({r.timing.slip_s:.2f} s)" for r in runs], "")

@@ -83,13 +83,16 @@ class TimingSummary:
     faults: int = 0  # device fault onsets
     fault_episodes: int = 0  # ... alarmed: an onset of the kind that cleared less than episode_gap_s ago is not
     late_holds: int = 0  # steps held because they began late (StepMonitor.late_start_hold_periods)
+    misses_carried: int = 0  # misses of steps that began later than they missed by: their own work fit the period
     stalls: dict = field(default_factory=dict)  # what stalled the steps (StepMonitor.probe; rig/stalls.py): see stall_lines
 
     def lines(self) -> list[str]:
         ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
         out = []
         if self.realtime:
-            out.append(f"deadline misses: {self.misses} of {self.steps} steps (period {self.period_s * 1e3:.3f} ms; "
+            out.append(f"deadline misses: {self.misses} of {self.steps} steps ({self.misses - self.misses_carried} "
+                       f"whose own work took a period or more, {self.misses_carried} begun late after a long step; "
+                       f"period {self.period_s * 1e3:.3f} ms; "
                        f"longest streak {self.longest_streak}; {self.streak_holds} steps held on {self.streaks} "
                        f"streaks in {self.streak_episodes} episodes; "
                        f"{self.late_holds} held for beginning late; "
@@ -380,10 +383,17 @@ class StepMonitor:
             stop=str(self.stop) if self.stop is not None else "", stop_kind=getattr(self.stop, "kind", "") or "",
             record_dropped=int(record_dropped), record_written=int(record_written),
             slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
-            faults=self.faults, fault_episodes=self.fault_episodes,
+            faults=self.faults, fault_episodes=self.fault_episodes, misses_carried=self._carried(),
             stalls=stall_summary(np.array(self._probed, float).reshape(-1, len(STALL_FIELDS)), whole,
                                  self._start_late, self._lateness) if len(self._probed) == len(st) and len(st) else {},
         )
+
+    def _carried(self) -> int:
+        """Misses of steps that began later than they missed by (lateness < start lateness): the
+        step's own work, read .. send, was shorter than a period; it missed because the one before
+        it overran. The others' own work took a period or more."""
+        late, start = np.array(self._lateness, float), np.array(self._start_late, float)
+        return int(np.count_nonzero((late > 0) & (late < start)))
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Per step: stage_s (n, 6), lateness_s (n,), missed (n,)."""
