@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-from importlib.metadata import PackageNotFoundError
-from importlib.metadata import version as _version
 import os
 import sys
 
@@ -39,10 +37,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def version() -> str:
-    """The installed package's version (``unknown`` when run from a tree that is not installed)."""
+    """The installed package's version (``unknown`` when run from a tree that is not installed).
+
+    ``importlib.metadata`` is imported here, not at module top: it costs ~0.1 s, and only
+    ``--version`` and ``--help`` print the version (docs/package.md)."""
+    import importlib.metadata  # (lazy: a verb's start does not pay for it)
+
     try:
-        return _version("tdscr-ctrl")
-    except PackageNotFoundError:
+        return importlib.metadata.version("tdscr-ctrl")
+    except importlib.metadata.PackageNotFoundError:
         return "unknown"
 
 
@@ -70,24 +73,29 @@ def build_parser(name: str):
     return module_name, cmd
 
 
-def main(argv: list[str] | None = None) -> int:
-    os.environ.setdefault("RERUN_ANALYTICS", "false")  # the project never sends rerun analytics
-    argv = sys.argv[1:] if argv is None else argv
+def top_parser() -> argparse.ArgumentParser:
+    """The ``tdscr`` parser: the verbs and ``--version`` (built for ``--help`` and an unknown verb only)."""
     parser = argparse.ArgumentParser(prog="tdscr", description="tdscr-ctrl: model, control and calibration of a TDSCR")
     parser.add_argument("--version", action="version", version=f"tdscr {version()}",
                         help="print the version of tdscr-ctrl and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("RERUN_ANALYTICS", "false")  # the project never sends rerun analytics
+    argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help"):
-        parser.print_help()
+        top_parser().print_help()
         return 0
     if argv[0] == "--version":
         print(f"tdscr {version()}")
         return 0
     name = argv[0]
     if name not in COMMANDS:
-        parser.error(f"unknown command {name!r}; see 'tdscr --help'")
+        top_parser().error(f"unknown command {name!r}; see 'tdscr --help'")
     module_name, cmd = build_parser(name)
     try:
         args = cmd.parse_args(argv[1:])

@@ -154,7 +154,8 @@ def test_two_different_models_are_refused(capsys):
 
 def test_help_and_bad_options_import_no_library():
     """``tdscr VERB --help`` and a bad option parse with the verb's interface module alone
-    (commands/args/): none of the library the verb runs (CasADi, SciPy, the public face) is imported."""
+    (commands/args/): none of the library the verb runs (CasADi, SciPy, the public face) is imported, nor
+    importlib.metadata (only --version and the top-level --help print the version)."""
     import subprocess
     import sys
 
@@ -164,7 +165,8 @@ def test_help_and_bad_options_import_no_library():
         "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):\n"
         "    codes = [main([v, '--help']) for v in COMMANDS] + [main(['follow', 'T.toml', '--seed', 'x'])]\n"
         "heavy = sorted(m for m in ('casadi', 'scipy', 'matplotlib', 'rerun', 'osqp', 'tdscr_ctrl.api',\n"
-        "                           'tdscr_ctrl.model', 'tdscr_ctrl.loop') if m in sys.modules)\n"
+        "                           'tdscr_ctrl.model', 'tdscr_ctrl.loop', 'importlib.metadata')\n"
+        "         if m in sys.modules)\n"
         "print(codes, heavy)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -25,10 +25,12 @@ LAZY = {
     "qpsolvers": "the alternative QP backend (--qp qpsolvers, the MPC's fallback); ~0.2 s after scipy",
     "filterpy": "the Kalman update; filterpy.kalman loads scipy.stats (~1.3 s), imported when an estimator is built",
 }
-#: (file, function) -> why it imports a module of the package inside a function
+#: (file, function) -> why it imports inside a function (a module of the package, or one a start should not pay for)
 LAZY_OWN = {
     ("tdscr_ctrl/__init__.py", "__getattr__"):
         "the public face loads tdscr_ctrl.api (~3 s) on first use, so `import tdscr_ctrl` and `tdscr --help` do not",
+    ("tdscr_ctrl/cli.py", "version"):
+        "importlib.metadata (~0.1 s) only for --version and --help, so that a verb's start does not pay for it",
 }
 
 
@@ -200,3 +202,11 @@ def test_each_module_imports_first():
             "        sys.exit(f'{name}: {exc!r}')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PACKAGE.parent)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_the_planner_imports_no_qp_solver():
+    """``tdscr plan`` (commands/plan.py, trajopt/) imports neither mpc.py nor osqp nor SciPy (docs/package.md)."""
+    code = ("import sys, tdscr_ctrl.commands.plan\n"
+            "print(sorted(m for m in ('tdscr_ctrl.mpc', 'osqp', 'scipy', 'qpsolvers', 'tdscr_ctrl.api') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
