@@ -76,3 +76,48 @@ def test_outputs_by_name_are_the_positional_outputs(compiling, compile_):
     assert set(c.named(xv, pv)) == {"y", "n", "z"}
     with pytest.raises(KeyError, match="no output w; its outputs: y, n, z"):
         c.outputs("y", "w")
+
+
+def test_the_optimisation_level_is_part_of_the_key(compiling):
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("probe_level", [x], [ca.sin(x) * x], ["x"], ["y"])
+    c1 = compiled.compile_function(f, optimise="-O1")
+    c2 = compiled.compile_function(f)
+    assert c1.backend == c2.backend == "c" and c1.library != c2.library
+    assert len(list(compiling.glob("probe_level_*.so"))) == 2
+    np.testing.assert_array_equal(c1(np.array([0.3, -2.0]))[0], c2(np.array([0.3, -2.0]))[0])
+    with pytest.raises(ValueError, match="optimise must be one of"):
+        compiled.compile_function(f, optimise="-Ofast")
+
+
+def test_vm_without_cache_builds_and_compiles_nothing(compiling, monkeypatch):
+    monkeypatch.setenv("TDSCR_FUNCTION_CACHE", "0")
+    x = ca.SX.sym("x")
+    built = []
+
+    def build():
+        built.append(1)
+        return ca.Function("probe_vm", [x], [3 * x], ["x"], ["y"])
+
+    c = compiled.compile_cached(build, name="probe_vm", key="k", vm_without_cache=True)
+    assert c.backend == "casadi" and built == [1] and not list(compiling.glob("probe_vm*"))
+    assert float(c(np.array([2.0]))[0][0]) == 6.0
+
+
+@pytest.mark.slow  # gcc -O1 of the model's fk: ~20 s
+def test_the_planners_compiled_fk_is_tip_pose_bitwise(compiling, paper_model):
+    from tdscr_ctrl.trajopt.tip import ModelTip
+
+    tip = ModelTip(paper_model)
+    assert tip.compiled
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-3.0, 3.0, size=(40, 2))
+    d = rng.choice([-1.0, 1.0], size=(40, 2))
+    want, got = paper_model.tip_pose(q, d), tip.pose(q, d)
+    assert set(got) == set(want)
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    one = tip.solve(q[0] / 1000.0, d[0], paper_model.p_nominal)
+    f = paper_model.fk(q=q[0] / 1000.0, s=d[0], p=paper_model.p_nominal)
+    for k, v in zip(("pose", "tension", "tau", "total_angle", "q_residual"), one):
+        np.testing.assert_array_equal(v, np.asarray(f[k]).ravel(), err_msg=k)

@@ -38,6 +38,9 @@ from ..function_cache import cache_dir
 #: Compiler command and flags. -O2: -O3/-march=native gain < 10 % here and make the cache machine-specific.
 CC = os.environ.get("CC", "gcc")
 CFLAGS = ("-O2", "-fPIC", "-shared")
+#: optimisation levels a Function may be compiled at (``optimise=``): -O1 for the largest graphs
+#: (the model's unrolled ``fk``: ~20 s of gcc at -O1, minutes at -O2, the code as fast within ~10 %)
+OPTIMISE = ("-O1", "-O2")
 _CC_VERSION: str | None = None
 _WARNED: set[str] = set()
 
@@ -212,13 +215,17 @@ def _generate_c(f: ca.Function, folder: str) -> Path:
     return Path(folder, f"{f.name()}.c")
 
 
-def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True) -> CompiledFunction:
+def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True, optimise: str = "-O2") -> CompiledFunction:
     """Compile ``f`` to C (cached) and return a callable; fall back to CasADi if that is impossible.
 
     ``purpose`` names the job in the one-line messages (first compilation, fallback).
     ``enabled=False`` (or the environment variable TDSCR_NO_COMPILE) returns the
-    CasADi-evaluated version directly.
+    CasADi-evaluated version directly. ``optimise``: gcc's level, one of :data:`OPTIMISE`
+    (without -ffast-math either evaluates the graph's operations as CasADi's VM does).
     """
+    if optimise not in OPTIMISE:
+        raise ValueError(f"optimise must be one of {', '.join(OPTIMISE)}, got {optimise!r}")
+    flags = (optimise, *CFLAGS[1:])
     if not enabled or os.environ.get("TDSCR_NO_COMPILE"):
         return CompiledFunction(f, None)
     version = _compiler_version()
@@ -228,7 +235,7 @@ def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True)
         return CompiledFunction(f, None)
     # the cache key: the Function's serialised form (its whole expression graph; about half the cost
     # of generating its C, which is done only when the library is not cached yet)
-    key = hashlib.sha256("\0".join([_serialised(f), version, " ".join(CFLAGS), platform.machine(),
+    key = hashlib.sha256("\0".join([_serialised(f), version, " ".join(flags), platform.machine(),
                                     ca.__version__]).encode()).hexdigest()[:16]
     target = cache_dir() / f"{f.name()}_{key}.so"
     with tempfile.TemporaryDirectory(prefix="tdscr_cg_") as tmp:
@@ -238,7 +245,7 @@ def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True)
             try:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 obj = Path(tmp, f"{f.name()}.so")
-                res = subprocess.run([CC, *CFLAGS, "-o", str(obj), str(src), "-lm"],
+                res = subprocess.run([CC, *flags, "-o", str(obj), str(src), "-lm"],
                                      capture_output=True, text=True, timeout=900)
                 if res.returncode != 0:
                     raise OSError(res.stderr.strip().splitlines()[-1] if res.stderr.strip() else "compiler failed")
@@ -255,22 +262,28 @@ def compile_function(f: ca.Function, *, purpose: str = "", enabled: bool = True)
         return CompiledFunction(f, None)
 
 
-def compile_cached(build, *, name: str, key: str, purpose: str = "", enabled: bool = True) -> CompiledFunction:
+def compile_cached(build, *, name: str, key: str, purpose: str = "", enabled: bool = True, optimise: str = "-O2",
+                   vm_without_cache: bool = False) -> CompiledFunction:
     """:func:`compile_function` of ``build()`` (a Function named ``name``), cached under a recipe ``key``
     (:func:`tdscr_ctrl.function_cache.key_of` of what ``build`` makes it from): when an object of
     that key is cached it is loaded and nothing is built; else the Function is built, compiled
     (or found by its content) and filed under the key too. A file that does not load is rebuilt.
-    With ``TDSCR_FUNCTION_CACHE=0`` the Function is always built (its object found by content)."""
+    With ``TDSCR_FUNCTION_CACHE=0`` the Function is always built (its object found by content;
+    ``vm_without_cache``: evaluated in the CasADi VM instead, for a Function whose serialised
+    form, the content key, costs more than the VM's evaluations it saves)."""
+    if not function_cache.enabled() and vm_without_cache:
+        return CompiledFunction(build(), None)
     if not (enabled and function_cache.enabled()) or os.environ.get("TDSCR_NO_COMPILE") or not _compiler_version():
-        return compile_function(build(), purpose=purpose, enabled=enabled)  # (TDSCR_FUNCTION_CACHE=0: by content)
-    link = cache_dir() / f"{name}_r{key}.so"
+        return compile_function(build(), purpose=purpose, enabled=enabled,  # (TDSCR_FUNCTION_CACHE=0: by content)
+                                optimise=optimise)
+    link = cache_dir() / f"{name}_r{key}{'' if optimise == '-O2' else optimise}.so"  # (the level: part of the recipe)
     if link.exists():
         try:
             return CompiledFunction(None, link, _named(build, name))
         except (OSError, AttributeError, ValueError):
             function_cache._remove(link)  # (a damaged file: rebuilt below)
     f = build()
-    out = compile_function(f, purpose=purpose, enabled=enabled)
+    out = compile_function(f, purpose=purpose, enabled=enabled, optimise=optimise)
     if out.backend == "c" and out.library is not None:
         part = link.with_suffix(f".{os.getpid()}.part")
         try:

@@ -4,6 +4,7 @@ One concept per module; dependencies point down this list, never up::
 
     trajectory   the Trajectory type, its CSV file (write_trajectory, read_trajectory)
     settings     TrajoptSettings, PlanResult
+    tip          the model's tip along a plan (ModelTip: model.fk compiled, the numbers of model.tip_pose)
     moves        minimum-jerk moves, tendon directions, the approach, going past a target and back
     time_law     arc length over time along a path (speed ramps, slower corners)
     reversals    where each tendon reverses along a path, placed where the tip's jump runs along it
@@ -20,6 +21,7 @@ call these planners; nothing here imports a task module.
 
 from .trajectory import PHASES, Trajectory, write_trajectory, read_trajectory, make_trajectory
 from .settings import TrajoptSettings, PlanResult
+from .tip import ModelTip
 from .moves import (
     APPROACH_OVERSHOOT_MM,
     first_motion_directions,
@@ -48,7 +50,7 @@ from .dispatch import plan_task
 from .plot import plot_plan
 
 __all__ = [
-    "APPROACH_OVERSHOOT_MM", "PHASES", "PlanResult", "PoseTarget", "REVERSAL_MIN_MOVE_MM",
+    "APPROACH_OVERSHOOT_MM", "ModelTip", "PHASES", "PlanResult", "PoseTarget", "REVERSAL_MIN_MOVE_MM",
     "Trajectory", "TrajoptSettings", "WaypointLeg", "approach", "approach_via", "corner_time_law", "direction_plan",
     "dwell_spans", "first_motion_directions", "ik_along", "line_targets", "make_trajectory", "min_jerk",
     "model_reference", "monotone_projection", "move_duration_s", "optimise_knots", "path_time_law", "place_reversals",

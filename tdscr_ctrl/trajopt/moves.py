@@ -15,6 +15,7 @@ from ..input_limits import InputLimits
 from ..model.catheter import CatheterModel
 from ..model.effects import REVERSAL_PLAY_MAX_MM, DriveEffects
 from .settings import TrajoptSettings
+from .tip import ModelTip
 
 APPROACH_OVERSHOOT_MM = 0.3  #: the approach ends moving the way the path starts: past the start by this, then back
 
@@ -102,8 +103,9 @@ def approach_via(model: CatheterModel, u_from: np.ndarray, u_to: np.ndarray, dir
 
 
 def model_reference(model: CatheterModel, u: np.ndarray, dirs: np.ndarray, p=None) -> np.ndarray:
-    """The controller model's tip (K, 3) x_mm, z_mm = y + ins, phi_deg for inputs u (K, 4)."""
-    out = model.tip_pose(u[:, :2], dirs, p)
+    """The controller model's tip (K, 3) x_mm, z_mm = y + ins, phi_deg for inputs u (K, 4)
+    (``model.tip_pose``, by its compiled ``fk``: :class:`~tdscr_ctrl.trajopt.tip.ModelTip`)."""
+    out = ModelTip.of(model).pose(u[:, :2], dirs, p)
     return np.column_stack([out["x_mm"], out["y_mm"] + u[:, 3], out["phi_deg"]])
 
 

@@ -20,6 +20,7 @@ from ..model.linearised import lin_at_tau
 from .moves import rates_of
 from .reversals import monotone_projection, reversal_moves
 from .settings import TrajoptSettings
+from .tip import ModelTip
 
 
 def _problem(model: CatheterModel, K: int, dt_s: float, st: TrajoptSettings, rot_free: bool, contour: bool):
@@ -182,6 +183,7 @@ class ExactLinearisation:
             "pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau")
         self._tau: np.ndarray | None = None  # (K, 2) the last call's angles, the next call's warm start
         self.full_solves = 0
+        self.tip = ModelTip.of(model)
 
     @classmethod
     def of(cls, model: CatheterModel) -> "ExactLinearisation":
@@ -197,9 +199,7 @@ class ExactLinearisation:
         for attempt in range(2):
             if tau is None:
                 self.full_solves += 1
-                fk = self.model.fk(q=q_m, s=s, p=p)
-                tau_f, res = fk["tau"], fk["q_residual"]
-                tau = np.asarray(tau_f, dtype=float).ravel()
+                _, _, tau, _, res = self.tip.solve(q_m, s, p)  # (model.fk, compiled)
                 if not (np.all(np.isfinite(tau)) and float(np.max(np.abs(np.asarray(res)))) < 1e-9):
                     raise SolverError(f"trajectory optimisation: the model cannot place q = {q_m * MM_PER_M} mm",
                                       problem=(q_m, s), answer=np.asarray(res))
