@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from .actuator import SafeActuator
-from .conventions import DirectionTracker, direction_deadband_mm
+from .conventions import PLAN_DEADBAND_MM, DirectionTracker, direction_deadband_mm
 from .errors import InputError
 from .estimation import TipEstimator, filter_settings_for
 from .mpc import MPC, ControlStep, MPCSettings
@@ -62,6 +62,7 @@ class LoopSettings:
     shape_every: int = 10  # record the true catheter shape every n steps (0: never)
     progress_every_s: float = 5.0  # print progress every this much simulated time (0: silent)
     feedforward_reversals: bool = False  # follow the plan through its tendon reversals (through_planned_reversal)
+    take_up_mm_s: float = 0.2  # ... and at a dwell, a reversed tendon still in its drive's play goes on this fast
 
 
 @dataclass
@@ -135,24 +136,42 @@ def path_reference(task, trajectory) -> Callable[[np.ndarray], tuple[np.ndarray,
     return sample
 
 
-def through_planned_reversal(ctrl, mpc, estimator, trajectory, t: float, u_prev):
+def through_planned_reversal(ctrl, mpc, estimator, trajectory, t: float, u_prev, take_up_mm_s: float):
     """The plan's inputs instead of the QP's while the plan reverses a tendon (now or within
     the horizon) whose model friction is still the old one (the drive has not turned yet, or
     is taking up its play): the linear model cannot see the friction flip the reversal is
     about to cause, and would chase the reference's jump with the other inputs (measured on
     the pose grid: while q2 was being reversed the MPC pushed q1 0.42 mm past the plan and the
-    tip 5.6 mm past the target). The move stays inside the MPC's first-move box (rate,
-    direction and margin-scaled limits); the safety layer checks it as every command."""
+    tip 5.6 mm past the target).
+
+    Where the plan holds still (a dwell) but the filter still holds a reversed tendon in its
+    drive's play (``estimator.in_play``: the planned reversal was shorter than the play), the
+    plan's input cannot be reached by standing on it: that tendon goes on in the planned
+    direction at ``take_up_mm_s`` (LoopSettings; the others stand on the plan) until the filter sees it engage
+    and flips its model; then the QP's answer is used again. Slow enough that the camera (30 Hz,
+    50 ms late) sees the engagement within ~20 um of travel past it. A tendon the plan holds still
+    that the filter does not hold in a play is fed back (the QP's answer). Every move stays inside
+    the MPC's first-move box (rate, direction and margin-scaled limits); the safety layer checks
+    it as every command."""
     model_dirs = getattr(estimator, "model_directions", None)
     if model_dirs is None:
         return ctrl
     look = np.concatenate([[t], t + np.asarray(mpc.horizon_s) + mpc.settings.lead_s])
-    if not np.any(trajectory.dirs_at(look) != np.asarray(model_dirs)[None, :]):
+    _, u_look = trajectory.sample(look)
+    other = np.any(trajectory.dirs_at(look) != np.asarray(model_dirs)[None, :], axis=0)  # (2,) not the model's
+    if not other.any():
         return ctrl
-    _, u_plan = trajectory.sample(np.array([t]))
-    lo, hi = mpc.first_move_box(u_prev, trajectory.dirs_at(np.array([t])))
+    d_now = trajectory.dirs_at(np.array([t]))
+    u = u_look[0].copy()
+    if not (other & (np.ptp(u_look[:, :2], axis=0) > PLAN_DEADBAND_MM)).any():  # the plan stands still
+        in_play = getattr(estimator, "in_play", None)
+        take = other & (np.zeros(2, dtype=bool) if in_play is None else np.asarray(in_play, dtype=bool)[:2])
+        if not take.any() or take_up_mm_s <= 0:
+            return ctrl
+        u[:2] = np.where(take, np.asarray(u_prev, dtype=float)[:2] + take_up_mm_s * mpc.dt_s * d_now[0], u[:2])
+    lo, hi = mpc.first_move_box(u_prev, d_now)
     mpc.counts["feedforward"] += 1
-    return replace(ctrl, u=np.clip(u_plan[0], lo, hi))
+    return replace(ctrl, u=np.clip(u, lo, hi))
 
 
 def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: LoopSettings, recorder=None,
@@ -242,7 +261,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         else:
             ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":
-            ctrl = through_planned_reversal(ctrl, mpc, estimator, trajectory, tau, u_prev)
+            ctrl = through_planned_reversal(ctrl, mpc, estimator, trajectory, tau, u_prev, settings.take_up_mm_s)
         monitor.mark("mpc")
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
         monitor.mark("send")
