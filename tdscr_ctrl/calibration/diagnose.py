@@ -15,7 +15,14 @@ A move (one effect, or two at once) is accepted when all of these hold:
 
 - held-out information criterion: ``n ln(S / S_move) > k ln n`` (n held-out residuals, k
   added parameters): extra parameters must pay for themselves;
-- significance: paired t statistic of the row-wise held-out gains ``>= t_min``;
+- significance: paired t statistic of the row-wise held-out gains ``>= t_min``, both sets of
+  residuals scaled by the noise the better of the two fits leaves (per channel, the smaller of
+  the round's scale and the move's): the round's scale comes from the residuals of the current
+  fit, which a missing effect inflates (0.45-0.6 mm against a camera of 0.05 mm), and at an
+  inflated scale the robust loss is quadratic, so that a few rows carry the gain and its t is
+  small although the move removes most of the held-out loss; at the scale the move leaves, a
+  residual the move removes counts by its size, not by its square (a gain of a single wild row
+  counts less, not more);
 - relevance: the move explains at least ``alpha`` of the explainable structure, so that an
   effect outside the library is not forced onto a library effect that only mimics a part of
   it; (a pair must also beat each of its members alone by the criterion).
@@ -121,6 +128,19 @@ def noise_of(ev: Evaluator, values, rows, settings: FitSettings) -> Noise:
     if settings.use_tension and ev.T_measured is not None:
         rT = pr.T_N - ev.T_measured[rows]
     return estimate_noise(r[:, :2], r[:, 2], rT)
+
+
+def move_gain(z_h: np.ndarray, z_new: np.ndarray, sig_round: np.ndarray, sig_move: np.ndarray, fs: FitSettings,
+              t_min: float) -> Gain:
+    """Held-out gain of a move (residuals scaled by the round's ``sig_round``), its t statistic with both
+    sets of residuals scaled by the smaller of ``sig_round`` and the move's own noise ``sig_move`` per
+    channel (the module docstring: the noise the better of the two fits leaves)."""
+    gain = held_out_gain(z_h, z_new, fs.f_scale, fs.loss, (), t_min, 0.0)
+    f = sig_round / np.minimum(sig_round, sig_move)
+    if not np.any(f > 1.0):
+        return gain
+    common = held_out_gain(z_h * f, z_new * f, fs.f_scale, fs.loss, (), t_min, 0.0)
+    return replace(gain, t_stat=common.t_stat, significant=common.significant)
 
 
 class Search:
@@ -303,7 +323,9 @@ class Search:
             fr = self._fit(start, free_A + tuple(n for c in move for n in c.param_names), noise)
             z_new, _ = self._z(fr.values, held, noise)
             S_m = float(self._loss(z_new).sum())
-            gain = held_out_gain(z_h, z_new, fs.f_scale, fs.loss, (), self.s.t_min, 0.0)
+            with_T = z_h.shape[1] > 3
+            gain = move_gain(z_h, z_new, noise.vector(with_T, ev.nseg),
+                             noise_of(ev, fr.values, sp.train, fs).vector(with_T, ev.nseg), fs, self.s.t_min)
             k = k_of(move)
             crit = n_res * math.log(S / S_m) - k * math.log(n_res) if S_m > 0 else float("inf")
             share = gain.gain / excess if excess > 0 else float("inf")

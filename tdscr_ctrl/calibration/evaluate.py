@@ -37,7 +37,6 @@ from ..model.catheter import CatheterModel, build_model, param_layout
 from ..model.catheter import _build_chain as build_chain
 from ..model.effects import camera_from_base, drive_to_tendon
 from .candidates import library, param_table
-from .presliding import presliding_directions
 from .sampling import Sampling, with_holds
 
 #: directions follow the tendon sequence with the deadband predict_measured uses
@@ -133,7 +132,7 @@ class SuperModel:
             c = build_chain(self.desc, self.variant, ts, ss, pp)
             # and d tau / d q, d tau / d p: the next solve of a row starts from the first-order prediction
             Binv = ca.inv(ca.jacobian(c.q, ts))
-            outs = _ift(c.pose, c.q, c.tension, ts, pp, ss) + [Binv, -ca.mtimes(Binv, ca.jacobian(c.q, pp))]
+            outs = _ift(c.pose, c.q, c.tension, ts, pp) + [Binv, -ca.mtimes(Binv, ca.jacobian(c.q, pp))]
             return ca.Function("pose_jac", [ts, ss, pp], ca.cse(outs), ["tau", "s", "p"],
                                list(JAC_OUTPUTS + TAU_TANGENT_OUTPUTS), {"cse": True})
         if which == "jac":  # with a tip load: LOAD_TANGENT_PASSES steps of the iteration from its solution
@@ -146,7 +145,7 @@ class SuperModel:
             # there only, at about the cost of the unloaded Jacobian.
             first = build_chain(self.desc, self.variant, ts, ss, pp, m_in=ca.SX.zeros(self.ncells))
             c = build_chain(self.desc, self.variant, ts, ss, pp, m_in=first.m_next)
-            return ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp, ss),
+            return ca.Function("pose_jac_zero_load", [ts, ss, pp], _ift(c.pose, c.q, c.tension, ts, pp),
                                ["tau", "s", "p"], list(JAC_OUTPUTS))
         raise KeyError(which)
 
@@ -169,10 +168,10 @@ class SuperModel:
             t = t - ca.solve(J, c.q - qc)
             c = build_chain(self.desc, self.variant, t, ss, pp, m_in=m)
             m = c.m_next
-        x = ca.vertcat(qc, pp, ss)
+        x = ca.vertcat(qc, pp)
         D = ca.jacobian(ca.vertcat(c.pose, c.tension), x)
-        nq, ne = self.nseg, self.nseg + pp.numel()
-        outs = [D[:3, :nq], D[:3, nq:ne], D[3:, :nq], D[3:, nq:ne], D[:3, ne:], D[3:, ne:]]
+        nq = self.nseg
+        outs = [D[:3, :nq], D[:3, nq:], D[3:, :nq], D[3:, nq:]]
         f = ca.Function("load_steps_jac", [ts, ss, pp, mm, qc, J], outs)
         return ca.Function(f"pose_jac_load_{steps}", [ts, ss, pp, mm, qc], f(ts, ss, pp, mm, qc, J_held),
                            ["tau", "s", "p", "m", "q"], list(JAC_OUTPUTS))
@@ -203,21 +202,18 @@ class SuperModel:
 
 #: the outputs of the built Functions, by name (SuperModel.named)
 STEP_OUTPUTS = ("pose", "tension", "tau_next", "q_residual")  # + "m_next" with a tip load
-JAC_OUTPUTS = ("dpose_dq", "dpose_dp", "dT_dq", "dT_dp", "dpose_ds", "dT_ds")  # s: the friction directions
+JAC_OUTPUTS = ("dpose_dq", "dpose_dp", "dT_dq", "dT_dp")
 TAU_TANGENT_OUTPUTS = ("dtau_dq", "dtau_dp")  # the unloaded Jacobian's: the next solve's first-order start
 
 
-def _ift(pose, q, tension, ts, pp, ss) -> list:
-    """d pose / d q, d pose / d p, d T / d q, d T / d p, d pose / d s, d T / d s at fixed q (implicit
-    function theorem in tau; ``s`` the friction directions, a continuous input of the chain)."""
+def _ift(pose, q, tension, ts, pp) -> list:
+    """d pose / d q, d pose / d p, d T / d q, d T / d p at fixed q (implicit function theorem in tau)."""
     Binv = ca.inv(ca.jacobian(q, ts))
     Jq = ca.mtimes(ca.jacobian(pose, ts), Binv)
     Jp = ca.jacobian(pose, pp) - ca.mtimes(Jq, ca.jacobian(q, pp))
     JTq = ca.mtimes(ca.jacobian(tension, ts), Binv)
     JTp = ca.jacobian(tension, pp) - ca.mtimes(JTq, ca.jacobian(q, pp))
-    Js = ca.jacobian(pose, ss) - ca.mtimes(Jq, ca.jacobian(q, ss))
-    JTs = ca.jacobian(tension, ss) - ca.mtimes(JTq, ca.jacobian(q, ss))
-    return [Jq, Jp, JTq, JTp, Js, JTs]
+    return [Jq, Jp, JTq, JTp]
 
 
 _SUPER: dict[tuple[str, str], SuperModel] = {}
@@ -290,6 +286,8 @@ class Evaluator:
         self._tangent_ok = np.zeros(self.n_rows, bool)  #: the tangent holds at the row's stored solution
         self._super: dict[bool, SuperModel] = {}
         self._last: tuple | None = None
+        self._last_branch: tuple | None = None  #: the last state solved with friction directions given (a branch)
+        self._branch_cache: dict[tuple, np.ndarray | None] = {}
         self.evaluations = 0
         self.jacobian_evaluations = 0
 
@@ -313,30 +311,51 @@ class Evaluator:
 
     def tendon_mm(self, values: dict[str, float], with_dirs: bool = False):
         """Tendon displacement at the catheter (N, nseg) through the drive effects of ``values``
-        (and, with ``with_dirs``, the motion directions), for the data's sampling."""
-        hit = self.drive_state(values)
-        return hit[:2] if with_dirs else hit[0]
-
-    def drive_state(self, values: dict[str, float], presliding_mm: float = 0.0):
-        """(tendon displacement (N, nseg) mm, motion directions (N, nseg), friction directions the chain
-        is given (N, nseg): the motion directions, or with ``presliding_mm`` > 0 their pre-sliding form,
-        ``presliding.py``) through the drive effects of ``values``, for the data's sampling.
+        (and, with ``with_dirs``, the motion directions), for the data's sampling.
 
         The sequence depends on the drive parameters only (most fits move others): it is kept
         for the last ``DRIVE_CACHE`` sets of drive values (read-only arrays)."""
-        key = tuple(values[n] for n in self._drive_names) + (presliding_mm,)
+        key = tuple(values[n] for n in self._drive_names)
         hit = self._drive_cache.pop(key, None)
         if hit is None:
             q = drive_to_tendon(self.drive_description(values), self._drive_q, self._drive_t)
             dirs = directions_from_sequence(q, deadband_mm=DIRECTION_DEADBAND_MM)
-            s = presliding_directions(q, dirs, presliding_mm)
-            hit = (q[self._pick], dirs[self._pick], s[self._pick])
+            hit = (q[self._pick], dirs[self._pick])
             for a in hit:
                 a.flags.writeable = False
             if len(self._drive_cache) >= DRIVE_CACHE:
                 self._drive_cache.pop(next(iter(self._drive_cache)))
         self._drive_cache[key] = hit  # most recent last
-        return hit
+        return hit if with_dirs else hit[0]
+
+    def other_branch(self, values: dict[str, float], band_mm: float) -> np.ndarray | None:
+        """The friction directions (N, nseg) of the other branch where a row's Coulomb direction depends on
+        the play within ``band_mm`` (the row's drive reversal is within ``band_mm`` of the play of ``values``:
+        whether the tendon moved back rests on the play's last micrometres), the row's own directions
+        elsewhere; None when no row is so (or no tendon has a play). Kept with the drive sequences."""
+        plays = [(c.param_names[0], c.segment - 1) for c in self._drive if c.name == "backlash"]
+        key = tuple(values[n] for n in self._drive_names) + (band_mm,)
+        if key in self._branch_cache:
+            return self._branch_cache[key]
+        dirs = self.tendon_mm(values, with_dirs=True)[1]
+        alt = dirs.copy()
+        for n, j in plays:
+            w = values[n]
+            if not w > 0.0:
+                continue
+            for w_other in (max(w - band_mm, 0.0), w + band_mm):
+                v = dict(values)
+                v[n] = w_other
+                d = self.tendon_mm(v, with_dirs=True)[1][:, j]
+                flip = (d != dirs[:, j]) & (alt[:, j] == dirs[:, j])
+                alt[flip, j] = d[flip]
+        out = alt if np.any(alt != dirs) else None
+        if out is not None:
+            out.flags.writeable = False
+        if len(self._branch_cache) >= DRIVE_CACHE:
+            self._branch_cache.pop(next(iter(self._branch_cache)))
+        self._branch_cache[key] = out
+        return out
 
     def camera(self, values: dict[str, float]) -> tuple[float, ...]:
         return () if self._camera is None else tuple(values[n] for n in self._camera.param_names)
@@ -416,30 +435,33 @@ class Evaluator:
             self._m[:, rows] = m
         return pose, T, tau
 
-    def _state(self, values: dict[str, float], rows: np.ndarray, loaded: bool, presliding_mm: float = 0.0):
-        key = (_key(values, rows), loaded, presliding_mm)
-        if self._last is not None and self._last[0] == key:
-            return self._last[1]
+    def _state(self, values: dict[str, float], rows: np.ndarray, loaded: bool, friction=None):
+        key = (_key(values, rows), loaded, None if friction is None else friction.tobytes())
+        last = self._last if friction is None else self._last_branch
+        if last is not None and last[0] == key:
+            return last[1]
         self.evaluations += 1
         sm = self.mechanics(loaded)
-        q_t, dirs, s_all = self.drive_state(values, presliding_mm)
+        q_t, dirs = self.tendon_mm(values, with_dirs=True)
         p = np.array([values[n] for n in sm.layout.names])
         q_m = q_t[rows].T / MM_PER_M
-        s = s_all[rows].T
+        s = (dirs[rows] if friction is None else friction).T.astype(float)
         pose_si, T, tau = self._solve(sm, loaded, rows, q_m, s, p, values)
         base = pose_si.T * _POSE_SCALE
         cam = self.camera(values)
         pose = np.column_stack(camera_from_base(base[:, 0], base[:, 1], base[:, 2], *cam))
         m = self._m[:, rows].copy() if loaded else None
-        state = dict(values=dict(values), sm=sm, rows=rows, q_t=q_t, dirs=dirs, s_all=s_all, p=p, s=s, tau=tau, m=m,
-                     q_m=q_m, base=base, cam=cam, pose=pose, T=T.T, presliding_mm=presliding_mm)
-        self._last = (key, state)
+        state = dict(values=dict(values), sm=sm, rows=rows, q_t=q_t, dirs=dirs, p=p, s=s, tau=tau, m=m, q_m=q_m, base=base, cam=cam,
+                     pose=pose, T=T.T)
+        if friction is None:
+            self._last = (key, state)
+        else:
+            self._last_branch = (key, state)
         return state
 
     def _chain_jacobians(self, st: dict, n: int, tangent: bool = False):
-        """d pose / d q (n, 3, nseg; mm or deg per mm), d pose / d p (n, 3, npar), the same of the tension, and
-        d pose / d s, d T / d s (n, 3 | nseg, nseg; per unit of the friction direction) (``tangent``: at a zero
-        tip load, in the tip-load model's parameters: its Jacobian at m = 0)."""
+        """d pose / d q (n, 3, nseg; mm or deg per mm), d pose / d p (n, 3, npar), and the same of the tension
+        (``tangent``: at a zero tip load, in the tip-load model's parameters: its Jacobian at m = 0)."""
         sm: SuperModel = self.mechanics(True) if tangent else st["sm"]
         names = sm.layout.names
         nseg, npar = self.nseg, len(names)
@@ -448,7 +470,7 @@ class Evaluator:
         if sm.loaded and not tangent:
             args += [st["m"], st["q_m"]]
         out = sm.named("tangent" if tangent else "jac", n, *args)
-        Jq, Jp, JTq, JTp, Js, JTs = (out[k] for k in JAC_OUTPUTS)
+        Jq, Jp, JTq, JTp = (out[k] for k in JAC_OUTPUTS)
         if "dtau_dq" in out:  # the tangent of tau at this solution: the next solve's first-order prediction
             rows = st["rows"]
             self._tau_dq[:, :, rows] = out["dtau_dq"].reshape(nseg, n, nseg).transpose(0, 2, 1)
@@ -461,9 +483,7 @@ class Evaluator:
         Jp = Jp.reshape(3, n, npar).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
         JTq = JTq.reshape(nseg, n, nseg).transpose(1, 0, 2) / MM_PER_M
         JTp = JTp.reshape(nseg, n, npar).transpose(1, 0, 2)
-        Js = Js.reshape(3, n, nseg).transpose(1, 0, 2) * _POSE_SCALE[None, :, None]
-        JTs = JTs.reshape(nseg, n, nseg).transpose(1, 0, 2)
-        return Jq, Jp, JTq, JTp, Js, JTs
+        return Jq, Jp, JTq, JTp
 
     @staticmethod
     def _camera_jacobian(base: np.ndarray, cam) -> np.ndarray:
@@ -486,22 +506,22 @@ class Evaluator:
 
     # ---- prediction -------------------------------------------------------------------
     def predict(self, values: dict[str, float], rows=None, jac_names: tuple[str, ...] = (),
-                presliding_mm: float = 0.0) -> Prediction:
+                friction: np.ndarray | None = None) -> Prediction:
         """Predicted camera pose at ``rows`` (all rows if None) and, for ``jac_names``, its Jacobian;
-        ``presliding_mm`` > 0: with the pre-sliding friction of the calibration's loss (``presliding.py``),
-        else with the model's Coulomb friction."""
+        ``friction`` (len(rows), nseg): the friction directions of the rows (e.g. :meth:`other_branch`'s)
+        instead of their Coulomb directions (CONVENTIONS rule 8)."""
         rows = np.arange(self.n_rows) if rows is None else np.asarray(rows)
         loaded = self.needs_load(values)
         # a tip load's column at zero load: the unloaded solution and the zero-load tangent
         tangent = not loaded and self.needs_load(values, jac_names)
-        st = self._state(values, rows, loaded, presliding_mm)
+        st = self._state(values, rows, loaded, friction)
         q_t, base, cam = st["q_t"], st["base"], st["cam"]
         if not jac_names:
             return Prediction(rows, st["pose"], st["T"], q_t[rows], st["dirs"][rows])
         self.jacobian_evaluations += 1
         n, k, nseg = rows.size, len(jac_names), self.nseg
         layout = self.mechanics(True).layout if tangent else st["sm"].layout
-        Jq, Jp, JTq, JTp, Js, JTs = self._chain_jacobians(st, n, tangent)
+        Jq, Jp, JTq, JTp = self._chain_jacobians(st, n, tangent)
         Jbase, JT, Jcam = np.zeros((n, 3, k)), np.zeros((n, nseg, k)), np.zeros((n, 3, k))
         cam_of = lambda b, c: np.column_stack(camera_from_base(b[:, 0], b[:, 1], b[:, 2], *c))  # noqa: E731
         for i, name in enumerate(jac_names):
@@ -513,14 +533,9 @@ class Evaluator:
                 h = 1e-4 * spec.typical  # forward: a play width stays >= 0
                 hi = dict(values)
                 hi[name] = values[name] + h
-                q_hi, _, s_hi = self.drive_state(hi, st["presliding_mm"])
-                dq = (q_hi[rows] - q_t[rows]) / h  # (n, nseg), mm per unit
+                dq = (self.tendon_mm(hi)[rows] - q_t[rows]) / h  # (n, nseg), mm per unit
                 Jbase[:, :, i] = np.einsum("nij,nj->ni", Jq, dq)
                 JT[:, :, i] = np.einsum("nij,nj->ni", JTq, dq)
-                ds = (s_hi[rows] - st["s_all"][rows]) / h  # nonzero only with pre-sliding, in a turn
-                if np.any(ds):
-                    Jbase[:, :, i] += np.einsum("nij,nj->ni", Js, ds)
-                    JT[:, :, i] += np.einsum("nij,nj->ni", JTs, ds)
             elif spec.where == "camera":
                 a = self._camera.param_names.index(name)
                 h = 1e-6 * spec.typical

@@ -8,9 +8,14 @@ the fit by little. Parameters are optimised in units of their typical size
 (``candidates.FIT_SCALES``) inside their physical bounds, with
 ``scipy.optimize.least_squares`` (trust-region reflective) and the evaluator's Jacobian.
 
-The loss is that of the model with a pre-sliding friction (``presliding.py``, over
-``FitSettings.presliding_mm`` of tendon travel after a reversal): continuous in the drive
-parameters where the model's Coulomb friction steps (a reversal about as long as the play).
+Rows on two friction branches: where a drive reverses by about the width of its play, whether
+the tendon moved back (and its Coulomb friction flipped, CONVENTIONS rule 8) rests on the
+play's last micrometres, and the predicted tensions and pose of that row jump between the two
+branches as the fitted play crosses the reversal: a step in the loss on which a fit stops on
+the side it started. A row whose direction changes when the play moves by
+``FitSettings.play_band_mm`` is scored on both branches and the closer one is taken
+(``Evaluator.other_branch``): the loss is continuous across the reversal, and elsewhere it is
+the model's.
 
 Uncertainties: ``cov = s^2 (J^T J)^-1`` with the loss-weighted Jacobian at the solution and
 ``s^2`` the robust residual variance; the same matrix gives correlations and the
@@ -35,11 +40,10 @@ _BAD_RESIDUAL = 1e3  # stands in for a non-finite prediction (the step is then r
 #: least first-order loss decrease (sigma^2 units per typical size) into the interior from a bound a fit
 #: stopped on, for a second start inside (stuck_on_bound); below it no held-out test could tell the gain
 BOUND_RESTART_GAIN = 1.0
-#: tendon travel (mm) over which the loss's friction turns after a reversal (presliding.py): 10 encoder counts
-#: of 1 um, above the micrometres by which a fitted play decides whether a reversal as long as it moves the
-#: tendon back; a tendon that travels farther has the model's Coulomb friction exactly
-PRESLIDING_MM = 0.01
 RESTART_STEP = 1.0  #: how far inside the bound (typical sizes) the second fit starts
+#: a row whose friction direction changes when the play moves by this (mm) is scored on both branches:
+#: 10 encoder counts of 1 um, above the micrometres by which a fitted play is off while a fit converges
+PLAY_BAND_MM = 0.01
 
 
 @dataclass(frozen=True)
@@ -65,7 +69,7 @@ class FitSettings:
     xtol: float = 1e-4  #: in typical sizes of the parameters: far below what matters
     ftol: float = 1e-6
     use_tension: bool = True  #: fit tension readings too when the data has them
-    presliding_mm: float = PRESLIDING_MM  #: the loss's pre-sliding travel (0: the model's Coulomb friction)
+    play_band_mm: float = PLAY_BAND_MM  #: rows this close to their play's edge: both friction branches (0: off)
 
 
 @dataclass(frozen=True)
@@ -113,11 +117,7 @@ def uses_tension(ev: Evaluator, settings: FitSettings) -> bool:
     return settings.use_tension and ev.T_measured is not None
 
 
-def residuals(ev: Evaluator, values, rows, noise: Noise, settings: FitSettings, jac_names=()):
-    """Scaled residuals (n, C) at ``rows`` and, for ``jac_names``, their Jacobian (n, C, k)."""
-    pr = ev.predict(values, rows, jac_names, settings.presliding_mm)
-    with_T = uses_tension(ev, settings)
-    sig = noise.vector(with_T, ev.nseg)
+def _scaled(ev: Evaluator, pr, rows, sig: np.ndarray, with_T: bool):
     r = pr.pose - ev.measured[rows]
     J = pr.J_pose
     if with_T:
@@ -127,6 +127,28 @@ def residuals(ev: Evaluator, values, rows, noise: Noise, settings: FitSettings, 
     z = r / sig
     if J is not None:
         J = J / sig[None, :, None]
+    return z, J
+
+
+def residuals(ev: Evaluator, values, rows, noise: Noise, settings: FitSettings, jac_names=()):
+    """Scaled residuals (n, C) at ``rows`` and, for ``jac_names``, their Jacobian (n, C, k); a row at
+    its play's edge (``settings.play_band_mm``) on the friction branch that fits it better."""
+    rows = np.asarray(rows)
+    with_T = uses_tension(ev, settings)
+    sig = noise.vector(with_T, ev.nseg)
+    z, J = _scaled(ev, ev.predict(values, rows, jac_names), rows, sig, with_T)
+    alt = ev.other_branch(values, settings.play_band_mm) if settings.play_band_mm > 0 else None
+    if alt is not None:
+        dirs = ev.tendon_mm(values, with_dirs=True)[1]
+        two = np.flatnonzero(np.any(alt[rows] != dirs[rows], axis=1))
+        if two.size:
+            r2 = rows[two]
+            z2, J2 = _scaled(ev, ev.predict(values, r2, jac_names, friction=alt[r2]), r2, sig, with_T)
+            better = (robust_loss(z2, settings.f_scale, settings.loss).sum(axis=1)
+                      < robust_loss(z[two], settings.f_scale, settings.loss).sum(axis=1))
+            z[two[better]] = z2[better]
+            if J is not None:
+                J[two[better]] = J2[better]
     return z, J
 
 
