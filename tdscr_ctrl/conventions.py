@@ -92,19 +92,24 @@ class DirectionTracker:
         """Which tendons are more than the deadband away from their last recorded motion."""
         return np.abs(np.asarray(q_mm, dtype=float) - self.ref_mm) > self.deadband_mm
 
-    def _directions(self, q: np.ndarray, moved: np.ndarray) -> np.ndarray:
-        return np.where(moved, np.where(q - self.ref_mm > 0, PULL, RELEASE), self.dirs).astype(float)
+    def motion(self, q_mm) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`moving`, :meth:`peek`) of one reading, worked out once; :meth:`record` them."""
+        d = np.asarray(q_mm, dtype=float) - self.ref_mm
+        moved = np.abs(d) > self.deadband_mm
+        return moved, np.where(moved, np.where(d > 0, float(PULL), float(RELEASE)), self.dirs)
 
     def peek(self, q_mm) -> np.ndarray:
-        q = np.asarray(q_mm, dtype=float)
-        return self._directions(q, self.moving(q))
+        return self.motion(q_mm)[1]
+
+    def record(self, q_mm, moved: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """:meth:`update` with the reading's :meth:`motion` already worked out (nothing recorded since)."""
+        self.dirs = dirs
+        self.ref_mm = np.where(moved, np.asarray(q_mm, dtype=float), self.ref_mm)
+        return dirs
 
     def update(self, q_mm) -> np.ndarray:
         q = np.asarray(q_mm, dtype=float)
-        moved = self.moving(q)
-        self.dirs = self._directions(q, moved)
-        self.ref_mm = np.where(moved, q, self.ref_mm)
-        return self.dirs
+        return self.record(q, *self.motion(q))
 
 
 def directions_from_sequence(q_mm, deadband_mm: float = 0.0, initial=None) -> np.ndarray:

@@ -61,7 +61,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.linalg import _umath_linalg  # the LAPACK inverse behind np.linalg.inv (see _inverse)
 
-from .arrays import same
+from .arrays import max_abs, same
 from .conventions import DEG_PER_RAD, MM_PER_M
 from .errors import InputError, SolverError
 from .input_limits import InputLimits  # (below mpc.py and trajopt/, which both use it)
@@ -168,6 +168,7 @@ class MPCSettings:
 
 # ---- linearisation ------------------------------------------------------------------------
 _J_UNITS = np.array([[1.0], [1.0], [DEG_PER_RAD / MM_PER_M]])  #: rows of d pose / d q from (m/m, rad/m) to (mm/mm, deg/mm)
+_POSE_UNITS = np.array([MM_PER_M, MM_PER_M, DEG_PER_RAD])  #: pose from (m, m, rad) to (mm, mm, deg)
 
 
 def _inverse(M: np.ndarray) -> np.ndarray | None:
@@ -243,9 +244,13 @@ class Linearizer:
         return self._eval
 
     def _at(self, tau, s, p) -> list[np.ndarray]:
+        """The model's outputs at ``tau``: the vectors as the evaluation's buffers (reused by its next
+        call: nothing here keeps them, every value derived from them is a new array), the Jacobians
+        (C-ordered copies, as every matrix product here is taken in that layout; ``dq_dtau`` a view:
+        only inverted, through a copy)."""
         pose, q, Jp, Jq, T, dT, total, dtot = self._outputs(tau, s, p)
         f = lambda a, r, c: a.reshape((r, c), order="F").copy()  # noqa: E731  (buffers are reused)
-        return [pose.copy(), q.copy(), f(Jp, 3, 2), f(Jq, 2, 2), T.copy(), f(dT, 2, 2), total.copy(), f(dtot, 2, 2)]
+        return [pose, q, f(Jp, 3, 2), Jq.reshape((2, 2), order="F"), T, f(dT, 2, 2), total, f(dtot, 2, 2)]
 
     def __call__(self, q_mm, dirs, p) -> Linearisation:
         q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
@@ -261,7 +266,7 @@ class Linearizer:
         q_m = np.asarray(q_mm, dtype=float) / MM_PER_M
         s = np.asarray(dirs, dtype=float)
         out, dq, tau = self._evaluated(q_m, s, p, q_mm, dirs)
-        if not float(np.abs(np.asarray(q_mm, dtype=float) - (q_m - dq) * MM_PER_M).max()) > tol_mm:
+        if not max_abs(np.asarray(q_mm, dtype=float) - (q_m - dq) * MM_PER_M) > tol_mm:
             return self._linearisation(out, dq, tau, q_m, s, q_mm, dirs)
         inv = _inverse(out[3])
         if inv is None:
@@ -283,7 +288,7 @@ class Linearizer:
         if tau is not None:
             out = self._at(tau, s, p)
             dq = q_m - out[1]
-            if not float(np.abs(dq).max()) * MM_PER_M <= self.newton_max_mm:
+            if not max_abs(dq) * MM_PER_M <= self.newton_max_mm:
                 out = None
         if out is None:
             self.full_calls += 1
@@ -310,7 +315,7 @@ class Linearizer:
         pose = pose.ravel() + Jp @ dtau
         J, JT, Jb = Jp @ inv, dT @ inv, dtot @ inv
         lin = Linearisation(
-            np.array([pose[0] * MM_PER_M, pose[1] * MM_PER_M, pose[2] * DEG_PER_RAD]),  # pose
+            pose * _POSE_UNITS,  # pose
             J * _J_UNITS,  # J
             T.ravel() + JT @ dq,  # tension_N
             JT / MM_PER_M,  # dT_dq
@@ -665,7 +670,7 @@ class RelinearisePolicy:
         if self.base is None or st.relin_error_mm <= 0 or not same(dirs, self.dirs):
             return False
         self.age += 1
-        d = float(np.abs(q_mm - self.q_mm).max())
+        d = max_abs(q_mm - self.q_mm)
         return (self.age < st.relin_max_steps and d <= st.relin_max_mm
                 and self.kappa * d * self.travel_mm <= st.relin_error_mm)
 
@@ -682,7 +687,7 @@ class RelinearisePolicy:
 
     def planned(self, moves_mm: np.ndarray) -> None:
         """The tendon moves (N, 2) of the plan just made, from the reading: the next bound's travel."""
-        self.travel_mm = max(float(np.abs(moves_mm).max()), 1e-6)
+        self.travel_mm = max(max_abs(moves_mm), 1e-6)
 
 
 class MPC:
@@ -749,6 +754,7 @@ class MPC:
         self._cache_A: tuple | None = None  # (dT_dq, dbend_dq, A)
         self._cache_W: tuple | None = None  # (reference headings, weights)
         self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
+        self._first_box: tuple | None = None  # (the last QP built, its input box): _first_move_box
         self._play_steps = np.zeros(2, dtype=int)  # control steps each tendon has sat in its play so far
         self._play_released = np.zeros(2, dtype=bool)  # used as seen again for the rest of this stay (the error grew)
         self.last_qp: QPData | None = None
@@ -841,7 +847,7 @@ class MPC:
             wrong = self.check_answer(qp, P, ans.x, u_prev)
             if wrong:
                 return self._hold(u_prev, wrong, t0, qp_time=qp_time, iterations=ans.iterations, backend=ans.backend)
-            lo1, hi1 = self.first_move_box(u_prev, ref_dirs)
+            lo1, hi1 = self._first_move_box(qp, u_prev, ref_dirs)  # (u_prev + the first move's bounds, in the box)
             u_cmd = np.minimum(np.maximum(ans.x[:NU], lo1), hi1)
             Z = ans.x.reshape(N, NU)
             G = self._cache_P[4] if self._cache_P is not None and self._cache_P[0] is lin.J else self._G(lin)
@@ -1056,8 +1062,8 @@ class MPC:
             A[st.model_rows, st.model_cols] = np.broadcast_to(jac[:, None], (2, N, 2, 2)).ravel()
             self._cache_A = (lin.dT_dq, lin.dbend_dq, A, jac)
         lo, hi = np.empty(st.m), np.empty(st.m)
-        lo[:n].reshape(N, NU)[:] = np.minimum(self.limits.lo, u_prev)  # the box (self.box)
-        hi[:n].reshape(N, NU)[:] = np.maximum(self.limits.hi, u_prev)
+        box1 = np.minimum(self.limits.lo, u_prev), np.maximum(self.limits.hi, u_prev)  # the box (self.box)
+        lo[:n].reshape(N, NU)[:], hi[:n].reshape(N, NU)[:] = box1
         if pinned is not None:
             mask, u_pin = pinned
             for box in (lo, hi):
@@ -1072,7 +1078,17 @@ class MPC:
         lo[2 * n:].reshape(2, N, 2)[:] = (bot - c0)[:, None, :]
         hi[2 * n:].reshape(2, N, 2)[:] = (top - c0)[:, None, :]
         qp = QPData(P, qv, A, lo, hi, st.row_kind, N, st)
+        self._first_box = (qp, box1)
         return qp, P, A
+
+    def _first_move_box(self, qp: QPData, u_prev, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`first_move_box` of the step whose QP ``qp`` is (its box and first rate rows: the same numbers)."""
+        c = self._first_box
+        if c is None or c[0] is not qp:
+            return self.first_move_box(u_prev, ref_dirs)
+        (box_lo, box_hi), n = c[1], self.structure.n
+        return (np.minimum(np.maximum(qp.l[n:n + NU], box_lo), box_hi),
+                np.minimum(np.maximum(qp.u[n:n + NU], box_lo), box_hi))
 
     def _weights(self, ref_y: np.ndarray) -> np.ndarray:
         """The tracking weights of this step: :meth:`tracking_weights`, kept (the same array)
@@ -1113,20 +1129,19 @@ class MPC:
             return "answer non-finite"
         A = qp.A_dense
         Ax = A @ x
-        b_max = max(float(np.abs(qp.l).max()), float(np.abs(qp.u).max()))
-        if not math.isfinite(b_max):  # (the MPC's own bounds are finite)
+        scale = float(np.abs(np.concatenate((Ax, qp.l, qp.u))).max())  # max(|Ax|, |l|, |u|) where all are finite
+        if not math.isfinite(scale):  # (the MPC's own bounds are finite)
             b = np.concatenate([qp.l, qp.u])
             fin = np.isfinite(b)
             b_max = float(np.abs(b[fin]).max()) if fin.any() else 0.0
-        scale = max(float(np.abs(Ax).max()), b_max)
+            scale = max(float(np.abs(Ax).max()), b_max)
         st = self.settings  # OSQP's own residual test is eps_abs + eps_rel x this scale (inf-norms)
         tol = st.answer_tol + ANSWER_TOL_FACTOR * (st.eps_abs + st.eps_rel * scale)
         over = np.maximum(qp.l - Ax, Ax - qp.u)
         if (over > tol).any():
             i = int(np.argmax(over))
             return f"answer outside the {qp.row_kind[i]} constraints"
-        hold = np.empty(qp.n_steps * NU)
-        hold.reshape(qp.n_steps, NU)[:] = u_prev
+        hold = np.tile(np.asarray(u_prev, dtype=float), qp.n_steps)
         Ah = A @ hold
         if (Ah >= qp.l - tol).all() and (Ah <= qp.u + tol).all():
             c = self._cache_P

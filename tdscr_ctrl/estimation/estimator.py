@@ -205,7 +205,7 @@ class TipEstimator:
         if gap is not kalman.ZERO3 and self._rev.waiting.any():
             gap = gap + self._unconfirmed_jump2(m)
         pose, bias, cov = kalman.predict_pose(a, m, C, Qe, self._keep, gap)
-        if not (np.isfinite(pose).all() and np.isfinite(cov).all() and np.isfinite(bias).all()):
+        if not np.isfinite(np.concatenate((pose, cov.ravel(), bias))).all():
             self.counts.resets += 1
             self._anchors = [self._prior_anchor(self._hist.t[-1], m, C, Qe)]
             self._streak = []

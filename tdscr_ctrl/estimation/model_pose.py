@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import max_abs
 from ..conventions import DEG_PER_RAD, MM_PER_M
 from ..ik.compiled import compile_function
 from ..model.catheter import CatheterModel
@@ -56,14 +57,18 @@ class PoseSolution:
         return J
 
 
+def _inverse2(a: float, b: float, c: float, d: float) -> np.ndarray:
+    """Inverse of [[a, b], [c, d]] in closed form (NaN where singular)."""
+    det = a * d - b * c
+    if det == 0.0:
+        return np.full((2, 2), np.nan)
+    return np.array([[d, -b], [-c, a]]) / det
+
+
 def _inverse(A: np.ndarray) -> np.ndarray:
     """Inverse of a small square matrix (closed form for 2x2; NaN where singular)."""
     if A.shape == (2, 2):
-        a, b, c, d = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
-        det = a * d - b * c
-        if det == 0.0:
-            return np.full((2, 2), np.nan)
-        return np.array([[d, -b], [-c, a]]) / det
+        return _inverse2(*A.ravel().tolist())
     try:
         return np.linalg.inv(A)
     except np.linalg.LinAlgError:
@@ -86,6 +91,7 @@ class PoseSolver:
         f = model.jac_tau
         self._out = [f.index_out(name) for name in JAC_OUTPUTS]  # (the outputs by name)
         self._nz = {i: f.sparsity_out(i).get_triplet() for i in self._out}  # (rows, cols) of the nonzeros
+        self._pos2: dict[int, tuple[int, ...]] = {}  # (flat 2x2 positions of the nonzeros, _entries2)
         self._fk_tau, self._fk_res = model.fk.index_out("tau"), model.fk.index_out("q_residual")
 
     def _dense(self, i: int, v: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -101,13 +107,37 @@ class PoseSolver:
         out = self._fn(tau, s, self.p)  # (the output buffers are reused: copied below)
         n = q_m.size
         ip, iq, ijp, ijq = self._out
-        pose, q = self._dense(ip, out[ip], (3, 1))[:, 0], self._dense(iq, out[iq], (n, 1))[:, 0]
-        Jp, Jq = self._dense(ijp, out[ijp], (3, n)), self._dense(ijq, out[ijq], (n, n))
-        Jqi = _inverse(Jq)
+        if n != 2 or out[ijp].size != 6 or out[iq].size != 2 or out[ip].size != 3:
+            pose, q = self._dense(ip, out[ip], (3, 1))[:, 0], self._dense(iq, out[iq], (n, 1))[:, 0]
+            Jp, Jq = self._dense(ijp, out[ijp], (3, n)), self._dense(ijq, out[ijq], (n, n))
+            Jqi = _inverse(Jq)
+            r = q_m - q
+            pose_c = pose + Jp @ (Jqi @ r)
+            return PoseSolution(q_m, s, pose_c, tau, q, Jp, Jqi), float(np.abs(r).max())
+        # two segments: the same numbers as above with fewer array calls (dq/dtau's entries as floats)
+        q = out[iq].copy()
+        Jp = out[ijp].reshape((3, 2), order="F").copy()
+        Jqi = _inverse2(*self._entries2(ijq, out[ijq]))
         r = q_m - q
-        pose_c = pose + Jp @ (Jqi @ r)
-        sol = PoseSolution(q_m, s, pose_c, tau, q, Jp, Jqi)
-        return sol, float(np.abs(r).max())
+        pose_c = out[ip] + Jp @ (Jqi @ r)
+        r0, r1 = r.tolist()
+        a0, a1 = abs(r0), abs(r1)
+        return PoseSolution(q_m, s, pose_c, tau, q, Jp, Jqi), (a0 if (a0 > a1 or a0 != a0) else a1)  # (np.max: NaN wins)
+
+    def _entries2(self, i: int, v: np.ndarray) -> tuple[float, float, float, float]:
+        """The entries (a, b, c, d) = ([0, 0], [0, 1], [1, 0], [1, 1]) of jac_tau's 2x2 output ``i`` from its nonzeros
+        ``v`` (or all four entries, column-major: the CasADi VM's answer, as :meth:`_dense`)."""
+        if v.size == 4:
+            a, c, b, d = v.tolist()
+            return a, b, c, d
+        pos = self._pos2.get(i)
+        if pos is None:
+            rows, cols = self._nz[i]
+            pos = self._pos2[i] = tuple(2 * r + c for r, c in zip(rows, cols))
+        e = [0.0, 0.0, 0.0, 0.0]
+        for k, x in zip(pos, v.tolist()):
+            e[k] = x
+        return e[0], e[1], e[2], e[3]
 
     def _converged(self, r: float, r_prev: float) -> bool:
         # the corrected pose's error ~ |r|^3 / |r_prev|^2 once in the quadratic regime
@@ -124,7 +154,7 @@ class PoseSolver:
             if not (warm.s.shape == s.shape and (warm.s == s).all()):  # other friction directions: the chain at
                 sol, _ = self._eval(tau, s, q_m)  # the carried tau first
                 tau, q_tau, Jqi = sol.tau, sol.q_tau, sol.Jq_inv
-            r_prev = float(np.abs(q_m - q_tau).max())
+            r_prev = max_abs(q_m - q_tau)
             if r_prev <= self.tol_m and sol is not None:
                 return sol if self._ok(sol) else None
             for _ in range(NEWTON_STEPS):

@@ -50,6 +50,7 @@ class ReversalTracker:
     def __init__(self, nseg: int, settings: FilterSettings, backlash_mm: np.ndarray):
         self.settings = settings
         self.tracker = DirectionTracker(nseg, settings.direction_deadband_mm)
+        self._motion: tuple | None = None  # (reading, moving, directions) of directions(), for record()
         pm = np.asarray(settings.reversal_play_max_mm, dtype=float)
         if pm.size not in (0, nseg):
             raise InputError(f"FilterSettings.reversal_play_max_mm needs 0 or {nseg} values, got {pm.size}")
@@ -80,8 +81,8 @@ class ReversalTracker:
 
     def directions(self, q_drv: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(the directions the model uses at the drive positions ``q_drv``, the tracker's motion test)."""
-        moving = self.tracker.moving(q_drv)  # (the tracker does not change before record() below)
-        s_enc = self.tracker.peek(q_drv)
+        moving, s_enc = self.tracker.motion(q_drv)  # (the tracker does not change before record() below)
+        self._motion = (q_drv, moving, s_enc)
         return self._used_directions(s_enc, q_drv, t, moving), moving
 
     def tendon(self, q_drv: np.ndarray, sub: np.ndarray) -> np.ndarray:
@@ -92,7 +93,12 @@ class ReversalTracker:
     def record(self, q_drv: np.ndarray, t: float, moving: np.ndarray) -> None:
         """The step is accepted: the rule-8 tracker records its motion."""
         self.t_moved[moving] = t
-        self.tracker.update(q_drv)
+        c = self._motion
+        if c is not None and c[0] is q_drv and c[1] is moving:  # (this step's motion, worked out in directions())
+            self.tracker.record(q_drv, moving, c[2])
+        else:
+            self.tracker.update(q_drv)
+        self._motion = None
         self.moved |= np.abs(q_drv) > self.tracker.deadband_mm
 
     def _used_directions(self, s_enc: np.ndarray, q_drv: np.ndarray, t: float, moving: np.ndarray) -> np.ndarray:
