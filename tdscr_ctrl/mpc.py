@@ -1141,7 +1141,8 @@ class MPC:
         if (over > tol).any():
             i = int(np.argmax(over))
             return f"answer outside the {qp.row_kind[i]} constraints"
-        hold = np.tile(np.asarray(u_prev, dtype=float), qp.n_steps)
+        hold = np.empty(qp.n_steps * NU)
+        hold.reshape(qp.n_steps, NU)[:] = u_prev
         Ah = A @ hold
         if (Ah >= qp.l - tol).all() and (Ah <= qp.u + tol).all():
             c = self._cache_P

@@ -20,6 +20,7 @@ _Z3 = np.zeros((3, 3))
 _I3 = np.eye(3)
 F = np.block([[_Z3, _I3], [_Z3, _I3]])  # pose_j = m_j + b_i (+ noise); b_j = b_i (+ noise)
 H = np.hstack([_I3, _Z3])
+_I6 = np.eye(6)
 ZERO3 = np.zeros(3)  # (not to be written to)
 
 
@@ -168,8 +169,21 @@ def load():
 
 
 def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The Kalman update with a camera pose ``z`` (filterpy, Joseph form), symmetrised."""
-    x, P = (_kf_update or load())(x, P, z, R, H)
+    """The Kalman update with a camera pose ``z`` (filterpy's ``update``, Joseph form), symmetrised.
+    filterpy's own products in its order (the same numbers) without its argument handling; the
+    inverse of S by the LAPACK routine behind ``np.linalg.inv`` without its wrapper; a singular S
+    goes to filterpy itself (its fallback)."""
+    y = z - np.dot(H, x)
+    S = np.dot(np.dot(H, P), H.T) + R
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore"):
+        S_inv = _umath_linalg.inv(S, signature="d->d")
+    if not np.isfinite(S_inv).all():
+        x, P = (_kf_update or load())(x, P, z, R, H)
+        return x, 0.5 * (P + P.T)
+    K = np.dot(np.dot(P, H.T), S_inv)
+    x = x + np.dot(K, y)
+    I_KH = _I6 - np.dot(K, H)
+    P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)
     return x, 0.5 * (P + P.T)
 
 
