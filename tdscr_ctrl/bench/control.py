@@ -165,9 +165,10 @@ def _cold_plan_rows(reps: int) -> list[Row]:
     """``tdscr plan planners/paper_path.toml`` as a user runs it, in a new process each time: the whole
     command's wall and CPU time (imports, model, plan, CSV, PNG) and, as the command reports them,
     its CPU time until the trajectory is written and the plot's after it. With the on-disk caches
-    warm (an untimed run first: the model's Functions, the compiled IK and linearisation), and with
-    the Function cache off (TDSCR_FUNCTION_CACHE=0: every Function built, as before the cache;
-    compiled objects still found by their content)."""
+    warm (an untimed run first: the model's Functions, the compiled IK, linearisation and fk), and
+    with the Function cache off (TDSCR_FUNCTION_CACHE=0: every Function built, as before the cache;
+    the compiled IK and linearisation found by their content, fk in the CasADi VM). CPU time, with
+    the load average while timed beside it (other work on the machine inflates CPU time too)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-c", "import sys; from tdscr_ctrl.cli import main; sys.exit(main(sys.argv[1:]))",
@@ -175,6 +176,7 @@ def _cold_plan_rows(reps: int) -> list[Row]:
         subprocess.run(cmd, check=True, capture_output=True)  # fills the caches
         for label, env in (("warm disk cache", {}), ("Function cache off", {"TDSCR_FUNCTION_CACHE": "0"})):
             times, cpu, planned, plot = [], [], [], []
+            load0 = os.getloadavg()[0]
             for _ in range(reps):
                 c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                 t0 = time.perf_counter()
@@ -188,9 +190,11 @@ def _cold_plan_rows(reps: int) -> list[Row]:
             rows.append(timing_row(
                 SECTION, f"tdscr plan paper_path, a new process, {label}: until the trajectory is written (CPU)",
                 np.array(planned), "s",
-                note=f"imports, model, IK, optimisation, CSV; target < 3 s (issue 13); then the plot "
-                     f"{np.median(plot):.2f} s CPU; whole command {np.median(times):.2f} s wall, "
-                     f"{np.median(cpu):.2f} s CPU (user + sys)"))
+                note=f"imports, model, IK, optimisation, CSV; target < 3 s (issue 13); min {np.min(planned):.2f} s; "
+                     f"then the plot {np.median(plot):.2f} s CPU; whole command {np.median(times):.2f} s wall, "
+                     f"{np.median(cpu):.2f} s CPU (user + sys); load average {load0:.1f} -> {os.getloadavg()[0]:.1f} "
+                     f"on {os.cpu_count()} cores",
+                extra={"min_s": float(np.min(planned)), "load_avg": [load0, os.getloadavg()[0]]}))
     return rows
 
 

@@ -20,7 +20,7 @@ from ..model.linearised import lin_at_tau
 from .moves import rates_of
 from .reversals import monotone_projection, reversal_moves
 from .settings import TrajoptSettings
-from .tip import ModelTip
+from .tip import ModelTip, one_per_model
 
 
 def _problem(model: CatheterModel, K: int, dt_s: float, st: TrajoptSettings, rot_free: bool, contour: bool):
@@ -191,10 +191,7 @@ class ExactLinearisation:
     @classmethod
     def of(cls, model: CatheterModel) -> "ExactLinearisation":
         """One per model (its compiled Function is loaded once per process)."""
-        ex = _LINEARISERS.get(model)
-        if ex is None:
-            ex = _LINEARISERS[model] = cls(model)
-        return ex
+        return one_per_model(_LINEARISERS, model, cls)
 
     def _solve_tau(self, q_m: np.ndarray, s: np.ndarray, p, tau0) -> tuple[np.ndarray, tuple]:
         tau = None if tau0 is None or not np.all(np.isfinite(tau0)) else np.array(tau0, dtype=float)

@@ -25,6 +25,14 @@ FK_OPTIMISE = "-O1"
 _TIPS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
+def one_per_model(table: "weakref.WeakKeyDictionary", model: CatheterModel, make):
+    """``table[model]``, made by ``make(model)`` on first use (kept as long as the model is)."""
+    obj = table.get(model)
+    if obj is None:
+        obj = table[model] = make(model)
+    return obj
+
+
 class ModelTip:
     """``model.fk`` of one model, compiled (cached by the model's recipe), in planner units."""
 
@@ -37,10 +45,7 @@ class ModelTip:
     @classmethod
     def of(cls, model: CatheterModel) -> "ModelTip":
         """One per model (its compiled object is loaded once per process)."""
-        tip = _TIPS.get(model)
-        if tip is None:
-            tip = _TIPS[model] = cls(model)
-        return tip
+        return one_per_model(_TIPS, model, cls)
 
     @property
     def compiled(self) -> bool:
