@@ -83,7 +83,7 @@ def make_problem(model, x_mm, phi_deg, mode: IKMode, q_held_mm, dirs, settings: 
     d = None
     if dirs is not None:
         d = np.asarray(dirs, dtype=int).ravel()
-        if d.shape != (2,) or not np.all(np.isin(d, (-1, 1))):
+        if d.shape != (2,) or not all(v in (-1, 1) for v in d.tolist()):  # (np.isin: ~50 us a call, per IK solve)
             raise InputError(f"dirs must be two motion directions, each +1 (pulled) or -1 (released), got {dirs!r}")
     A = np.zeros((2, 5))
     b = np.zeros(2)
