@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..api import closed_loop  # (bench/control.py is imported only when its section runs)
 from ..description import load_description
 from ..loop import mpc_settings_for
 from ..model import build_model
@@ -123,8 +124,6 @@ def _split(values_s: np.ndarray, groups: np.ndarray, names) -> str:
 def _closed_loop_rows(model, plan, task, rate_hz: float, duration_s: float | None, what: str) -> list[Row]:
     """The MPC step and the filter step as the closed loop runs them: the paper path followed on the
     default plant (simulated time, not recorded), every step timed inside the loop (:class:`_StepTimes`)."""
-    from ..api import closed_loop  # (the whole stack: only this row needs it)
-
     c0 = time.process_time()
     with _StepTimes() as log:
         res = closed_loop(model, plan, task=task, record=False, control_rate_hz=rate_hz, duration_s=duration_s)
