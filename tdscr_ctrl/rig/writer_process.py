@@ -387,6 +387,11 @@ def _build(steps: list, sample, score, many) -> list:
     return [p.build(sample, score) for p in steps]
 
 
+#: after building what the pipe held the writer waits this long (s) before it reads again: the control
+#: thread hands over a step or two per period (ProcessRecorder.idle); built as they came they cost the writer
+#: 0.70-0.74 ms of CPU a step, gathered for 0.1 s 0.41-0.45 (2000 steps at 250 Hz, interleaved); the pipe
+#: holds seconds of steps
+GATHER_S = 0.1
 #: the writer builds at most this many steps at once (it takes what the pipe holds: the further behind, the
 #: larger its batches, the cheaper each step)
 MAX_BUILD_STEPS = 256
@@ -418,6 +423,7 @@ def _messages(fd: int):
         if steps and not select.select([fd], [], [], 0)[0]:  # nothing more waiting: build what came
             yield ("steps", steps)
             steps = []
+            time.sleep(GATHER_S)  # (then what came meanwhile is built at once: fewer, larger builds)
         data = os.read(fd, PIPE_BYTES)
         if not data:
             if steps:
