@@ -321,11 +321,11 @@ class Search:
                 start = starts[int(np.argmin(losses))]
             self.progress(f"  fitting {' + '.join(key)} ...")
             fr = self._fit(start, free_A + tuple(n for c in move for n in c.param_names), noise)
+            with_T = z_h.shape[1] > 3
+            sig_move = noise_of(ev, fr.values, sp.train, fs).vector(with_T, ev.nseg)  # (the fit's last rows)
             z_new, _ = self._z(fr.values, held, noise)
             S_m = float(self._loss(z_new).sum())
-            with_T = z_h.shape[1] > 3
-            gain = move_gain(z_h, z_new, noise.vector(with_T, ev.nseg),
-                             noise_of(ev, fr.values, sp.train, fs).vector(with_T, ev.nseg), fs, self.s.t_min)
+            gain = move_gain(z_h, z_new, noise.vector(with_T, ev.nseg), sig_move, fs, self.s.t_min)
             k = k_of(move)
             crit = n_res * math.log(S / S_m) - k * math.log(n_res) if S_m > 0 else float("inf")
             share = gain.gain / excess if excess > 0 else float("inf")

@@ -35,7 +35,7 @@ from ..data import MeasuredData
 from ..description import Description, description_to_toml
 from ..model.catheter import CatheterModel, build_model, param_layout
 from ..model.catheter import _build_chain as build_chain
-from ..model.effects import camera_from_base, drive_to_tendon
+from ..model.effects import backlash_sequence, camera_from_base, drive_to_tendon
 from .candidates import library, param_table
 from .sampling import Sampling, with_holds
 
@@ -338,18 +338,24 @@ class Evaluator:
         if key in self._branch_cache:
             return self._branch_cache[key]
         dirs = self.tendon_mm(values, with_dirs=True)[1]
-        alt = dirs.copy()
-        for n, j in plays:
-            w = values[n]
-            if not w > 0.0:
-                continue
-            for w_other in (max(w - band_mm, 0.0), w + band_mm):
-                v = dict(values)
-                v[n] = w_other
-                d = self.tendon_mm(v, with_dirs=True)[1][:, j]
-                flip = (d != dirs[:, j]) & (alt[:, j] == dirs[:, j])
-                alt[flip, j] = d[flip]
-        out = alt if np.any(alt != dirs) else None
+        cols = [(j, w) for n, j in plays if (w := values[n]) > 0.0]
+        out = None
+        if cols:
+            # every tendon's drive sequence without its play, then the plays w -/+ band of those that have
+            # one side by side: one pass of the play operator for all of them
+            v = dict(values)
+            for n, _ in plays:
+                v[n] = 0.0
+            free = drive_to_tendon(self.drive_description(v), self._drive_q, self._drive_t)
+            widths = [x for _, w in cols for x in (max(w - band_mm, 0.0), w + band_mm)]
+            q2 = backlash_sequence(free[:, [j for j, _ in cols for _ in (0, 1)]], np.array(widths))
+            d2 = directions_from_sequence(q2, deadband_mm=DIRECTION_DEADBAND_MM)[self._pick]
+            alt = dirs.copy()
+            for c, (j, _) in enumerate(cols):
+                for d in (d2[:, 2 * c], d2[:, 2 * c + 1]):
+                    flip = (d != dirs[:, j]) & (alt[:, j] == dirs[:, j])
+                    alt[flip, j] = d[flip]
+            out = alt if np.any(alt != dirs) else None
         if out is not None:
             out.flags.writeable = False
         if len(self._branch_cache) >= DRIVE_CACHE:

@@ -202,9 +202,11 @@ def calibrate(
     sampling = settings.sampling or detect_sampling(data)
     info["sampling"] = sampling
     values0 = initial_values(desc)
-    unident = _unidentifiable(desc, data, usable, Evaluator(desc, data, settings.variant, sampling), values0, settings)
+    ev = Evaluator(desc, data, settings.variant, sampling)
+    unident = _unidentifiable(desc, data, usable, ev, values0, settings)
     excluded = frozenset(unident["effects"])
-    ev = Evaluator(desc, data, settings.variant, sampling, excluded)
+    if excluded:  # (else the evaluator goes on from the solutions of its first prediction)
+        ev = Evaluator(desc, data, settings.variant, sampling, excluded)
     if unident["frozen_camera"]:
         say("   " + unident["frozen_camera"])
     structure0: tuple[Candidate, ...] = tuple(candidate_of(e) for e in desc.effects if e.name != rm.NAME)

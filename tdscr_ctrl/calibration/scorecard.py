@@ -191,6 +191,7 @@ class Run:
     shapes: dict = field(default_factory=dict)  # backlash key -> play | smooth | undecided (hysteresis_shape.py)
     notes: tuple = field(default_factory=tuple)
     seconds: float = 0.0
+    poses: int = 0  #: settled poses simulated (0: not recorded)
 
     @property
     def right(self) -> bool:
@@ -246,7 +247,7 @@ def run_case(case: Case, seed: int, n_poses: int = 150, progress: Callable[[str]
                float(res.residual_vs_noise.get("pos_ratio") or math.nan), float(floor),
                float(res.before.pos_mae_mm), float(physics), float(res.after.pos_mae_mm),
                bool(rmap.get("kept", False)), str(rmap.get("acts_on", "") if rmap.get("kept") else ""),
-               shapes, seconds=time.perf_counter() - t0)
+               shapes, seconds=time.perf_counter() - t0, poses=int(n_poses))
 
 
 # ---- table -------------------------------------------------------------------------------------
@@ -350,11 +351,11 @@ def table(runs: list[Run], n_poses, command: str, before: list[Run] | None = Non
     if before:
         lines += _comparison(runs, before)
     lines += ["", "## Every run", "",
-              "| case | seed | plant (drawn) | found | unexplained | right | x floor | MAE before -> physics -> after (mm) | map | s |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "| case | seed | poses | plant (drawn) | found | unexplained | right | x floor | MAE before -> physics -> after (mm) | map | s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         ok = "yes" if r.right else ("named wrong" if not r.named_right else "unexplained wrong")
-        lines.append(f"| {r.case} | {r.seed} | {_truth_text(r.truth)} | {', '.join(_key(k, r.shapes) for k in r.found) or '-'} |"
+        lines.append(f"| {r.case} | {r.seed} | {r.poses or '?'} | {_truth_text(r.truth)} | {', '.join(_key(k, r.shapes) for k in r.found) or '-'} |"
                      f" {_un_text(r.unexplained)} | {ok} | {r.pos_ratio:.2f} |"
                      f" {r.mae_before_mm:.3f} -> {r.mae_physics_mm:.3f} -> {r.mae_after_mm:.3f} |"
                      f" {r.map_on or '-'} | {r.seconds:.0f} |")
@@ -375,11 +376,12 @@ def _run_text(r: Run) -> str:
 
 def _comparison(runs: list[Run], before: list[Run]) -> list[str]:
     """Before -> after per case on the (case, seed) runs both sets have, and every run that changed."""
-    old = {(r.case, r.seed): r for r in before}
-    pairs = [(old[(r.case, r.seed)], r) for r in runs if (r.case, r.seed) in old]
+    old = {(r.case, r.seed, r.poses): r for r in before}
+    pairs = [(old[(r.case, r.seed, r.poses)], r) for r in runs if (r.case, r.seed, r.poses) in old]
     if not pairs:
-        return ["", "## Before -> after", "", "No (case, seed) in both sets of runs."]
+        return ["", "## Before -> after", "", "No (case, seed, poses) in both sets of runs."]
     lines = ["", "## Before -> after (the same cases and seeds, saved from the commit before)", "",
+             "The same case, seed and pose count in both sets of runs.", "",
              "| case | runs | right | `unexplained` in | x floor median [max] | held-out MAE median (mm) |",
              "|---|---|---|---|---|---|"]
     for c in dict.fromkeys(a.case for _, a in pairs):
@@ -425,7 +427,8 @@ def _save(path: str, command: str, poses: int, runs: list[Run], commit: str) -> 
 
 def _load(files: list[str]) -> tuple[list[dict], list[Run]]:
     saved = [json.loads(Path(f).read_text()) for f in files]
-    return saved, [Run(**{**r, "found": tuple(tuple(k) for k in r["found"])}) for s in saved for r in s["runs"]]
+    return saved, [Run(**{"poses": s["poses"], **r, "found": tuple(tuple(k) for k in r["found"])})
+                   for s in saved for r in s["runs"]]
 
 
 def _described(saved: list[dict]) -> str:
@@ -450,6 +453,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="no calibration: write the table of runs saved by --runs-json (e.g. of parallel parts)")
     p.add_argument("--compare", nargs="+", default=None, metavar="FILE",
                    help="with --from-json: runs saved from another commit; the same cases and seeds before -> after")
+    p.add_argument("--compare-commit", default=None, metavar="COMMIT",
+                   help="the commit of --compare files saved without one (before the runs recorded it)")
     a = p.parse_args(argv)
     cmd = "python -m tdscr_ctrl.calibration.scorecard " + " ".join(argv if argv is not None else sys.argv[1:])
     if a.compare and not a.from_json:
@@ -459,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
         before = None
         if a.compare:
             saved_b, before = _load(a.compare)
+            for sv in saved_b:
+                sv.setdefault("commit", a.compare_commit or "?")
             cmd_b = _described(saved_b)
         poses = sorted({s["poses"] for s in saved})
         text = table(runs, "/".join(map(str, poses)), _described(saved), before)
