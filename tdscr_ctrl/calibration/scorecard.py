@@ -396,7 +396,7 @@ def _comparison(runs: list[Run], before: list[Run]) -> list[str]:
                      f" {med(lambda r: r.pos_ratio, 0):.2f} [{max(b.pos_ratio for b, _ in ps):.2f}] ->"
                      f" {med(lambda r: r.pos_ratio, 1):.2f} [{max(a.pos_ratio for _, a in ps):.2f}] |"
                      f" {med(lambda r: r.mae_after_mm, 0):.3f} -> {med(lambda r: r.mae_after_mm, 1):.3f} |")
-    changed = [(b, a) for b, a in pairs if (b.right, b.found, b.unexplained) != (a.right, a.found, a.unexplained)
+    changed = [(b, a) for b, a in pairs if (b.right, b.found, _un_text(b.unexplained)) != (a.right, a.found, _un_text(a.unexplained))
                or abs(b.pos_ratio - a.pos_ratio) > 0.1]
     lines += ["", f"Runs that changed (named, `unexplained`, or x floor by more than 0.1): {len(changed)} of {len(pairs)}.",
               ""]
