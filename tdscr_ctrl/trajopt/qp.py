@@ -102,10 +102,8 @@ class _LinearisedProblem:
         bl = math.radians(model.desc.bending_limit_deg) * m
         o.subject_to(o.bounded(-bl, b, bl))
         o.subject_to(o.bounded(self.P_trust_lo, U, self.P_trust_hi))
-        # not expanded to SX: Ipopt's derivative Functions are made on the MX graph (a few vector operations)
-        # in a fraction of the time the expanded graph's take (~0.3 s of a cold plan); a QP evaluates
-        # them a few times per iteration (Hessian and Jacobians once per solve), so the VM's cost is small
-        o.solver("ipopt", {"print_time": False, "expand": False}, {
+        # expand: the QP as SX (unexpanded, ~0.3 s less to build, but make demo's peak moved 0.318 -> 0.329 mm)
+        o.solver("ipopt", {"print_time": False, "expand": True}, {
             "print_level": st.print_level, "max_iter": st.ipopt_max_iter, "tol": st.ipopt_tol,
             "sb": "yes", "mu_strategy": "adaptive",
             # a QP: its Hessian and constraint Jacobians do not depend on U (evaluated once per solve)
