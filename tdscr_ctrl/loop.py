@@ -416,7 +416,8 @@ def mpc_settings_for(task, **overrides):
     (the model's friction, CONVENTIONS 8); the planner puts the reversal where that jump
     runs along the path, and the contouring weight lets the controller take it as a change
     of progress rather than pull the tip across the path to undo it. A pose set is x and
-    phi (tdscr poses): the axial position is free and the heading weighs 0.1 mm per deg.
+    phi (tdscr poses): the axial position is free, the heading weighs 0.1 mm per deg, and the
+    plan's reversals are fed forward (no crawl).
     Other tasks (rings, arch) track the reference pose itself (MPCSettings defaults).
     """
     kw = {}
@@ -424,7 +425,9 @@ def mpc_settings_for(task, **overrides):
         t = TrajoptSettings()
         kw = dict(weight_heading=t.weight_heading, weight_tangential=t.weight_tangential)
     elif isinstance(task, PoseSet):  # a pose is x and phi (the axial position is free), as tdscr poses
-        kw = dict(weight_axial=0.0, weight_heading=0.1)
+        # its reversals are fed forward (through_planned_reversal), so the path's crawl through a
+        # fed-back reversal is off (docs/control.md: the grid's seeds 1-2 0.083 / 0.085 mm against 0.088 / 0.090)
+        kw = dict(weight_axial=0.0, weight_heading=0.1, play_crawl_mm_s=0.0)
     kw.update(overrides)
     return MPCSettings(**kw)
 
