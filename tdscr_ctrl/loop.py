@@ -158,10 +158,11 @@ def through_planned_reversal(ctrl, mpc, estimator, trajectory, t: float, u_prev,
         return ctrl
     look = np.concatenate([[t], t + np.asarray(mpc.horizon_s) + mpc.settings.lead_s])
     _, u_look = trajectory.sample(look)
-    other = np.any(trajectory.dirs_at(look) != np.asarray(model_dirs)[None, :], axis=0)  # (2,) not the model's
+    dirs_look = trajectory.dirs_at(look)
+    other = np.any(dirs_look != np.asarray(model_dirs)[None, :], axis=0)  # (2,) not the model's
     if not other.any():
         return ctrl
-    d_now = trajectory.dirs_at(np.array([t]))
+    d_now = dirs_look[:1]  # (the plan's directions now: look[0] is t)
     u = u_look[0].copy()
     if not (other & (np.ptp(u_look[:, :2], axis=0) > PLAN_DEADBAND_MM)).any():  # the plan stands still
         in_play = getattr(estimator, "in_play", None)
