@@ -679,7 +679,7 @@ class RelinearisePolicy:
         ``q_read_mm``, default ``q_mm``): measure kappa against the last one (same directions)."""
         self.q_read_mm = np.array(q_mm if q_read_mm is None else q_read_mm, dtype=float)
         if self.base is not None and same(dirs, self.dirs):
-            d = float(np.abs(q_mm - self.q_mm).max())
+            d = max_abs(q_mm - self.q_mm)
             if d >= self.MIN_MEASURE_MM:
                 k = float(np.abs(lin.J[:2] - self.base.J[:2]).sum(axis=1).max()) / d
                 self.kappas = (self.kappas + [k])[-self.KAPPA_MEMORY:]
