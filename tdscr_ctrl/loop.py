@@ -219,6 +219,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     actuator.wait_until(t0)
     look = mpc.horizon_s + mpc.settings.lead_s
     sample = reference or trajectory.sample
+    dirs_at = getattr(reference, "dirs_at", None) or trajectory.dirs_at  # (rig/reference_cache.py: a table)
     n_rejected = len(getattr(estimator, "rejected", ()))
     onsets: dict[str, tuple[str, float]] = {}
     if monitor is None:
@@ -227,12 +228,12 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if k >= n_max + min(n_waited, max_waited):
             break
         t = k * dt  # time since the start of the run
-        tau = t - lag  # the reference's time (exactly t while nothing slowed it)
+        tau = (k - n_waited) * dt - lag  # the reference's time (exactly t while nothing slowed or held it)
         if tau > T + 1e-9:
             break
         t0 = monitor.begin(k, t0, t)  # real time: a step that starts a period late re-bases the schedule
         ref_y, ref_u = sample(tau + speed * look)  # reference over the horizon
-        ref_d = trajectory.dirs_at(tau + speed * look)
+        ref_d = dirs_at(tau + speed * look)
         enc = actuator.read()  # sense
         if getattr(actuator, "encoder_fault", ""):  # a jump no drive can make: sense the last plausible reading
             enc = actuator.trusted_reading
@@ -245,12 +246,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         u_meas = enc.as_array()
         dirs = tracker.update(u_meas[:2]) if np.all(np.isfinite(u_meas[:2])) else tracker.dirs
         y_est = world_from_base(est.pose, u_meas[3])
-        if supervisor is not None:  # the speed of the reference from the next step on
+        if supervisor is not None:
             err = float(np.hypot(*(y_est[:2] - ref_y[0, :2]))) if est.ok else math.inf
-            speed = supervisor.step(t, est, u_meas[:2], err, dt, trajectory.phase_at(tau))
-            supervisor.check_time_base(t, getattr(estimator, "time_base", None))
-            for a in supervisor.take_alarms():
-                monitor.alarm(a)
         hold = mon_hold = monitor.hold_reason()  # a deadline streak or a device fault (the monitor raises its alarm)
         if hold is None and getattr(actuator, "encoder_fault", ""):
             hold = "safety: encoders not trusted"  # the safety layer refuses to move on them anyway
@@ -267,6 +264,11 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
         monitor.mark("send")
         u_prev = actuator.last_report.sent.as_array()
+        if supervisor is not None:  # the speed of the reference from the next step on (after send: not before it)
+            speed = supervisor.step(t, est, u_meas[:2], err, dt, trajectory.phase_at(tau))
+            supervisor.check_time_base(t, getattr(estimator, "time_base", None))
+            for a in supervisor.take_alarms():
+                monitor.alarm(a)
         if ctrl.status.startswith("stop:") and stop is not None:
             stop.request(signal.SIGINT)  # OSQP caught a SIGINT while solving
         if stop is not None and stop.requested:
@@ -277,8 +279,10 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
                 rejected, settings, sample, monitor, t_ref=tau)  # record
-        lag += (1.0 - (0.0 if mon_hold else speed)) * dt  # a held step (deadline streak, device fault): the reference waits
-        n_waited += 1 if mon_hold else 0
+        if mon_hold:  # a held step (deadline streak, device fault): the reference waits a period (n_waited)
+            n_waited += 1
+        else:
+            lag += (1.0 - speed) * dt
         monitor.mark("record")
         monitor.end()
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)

@@ -21,6 +21,7 @@ from .idle import IdleGate
 from .monitor import StepMonitor, TimedBackend
 from .plugin import RigDriver, open_rig
 from .priority import pin, raise_priority, restore, unpin
+from .reference_cache import PrecomputedReference, step_queries
 from .stalls import StallProbe
 from .writer import ThreadedRecorder
 from .writer_process import ProcessRecorder, fork_available
@@ -42,6 +43,18 @@ def preload(mpc) -> None:
         import qpsolvers  # noqa: F401
 
 
+def precomputed_reference(kw: dict) -> PrecomputedReference:
+    """The run's reference sampler (``kw``: run_loop's arguments) with its answers for every step of
+    the run sampled now (rig/reference_cache.py), as the loop forms its queries: ``look`` = the
+    MPC's horizon + its lead, the loop's period, the run's duration."""
+    traj, mpc = kw["trajectory"], kw["mpc"]
+    period_s = 1.0 / kw["settings"].control_rate_hz
+    duration_s = traj.duration_s if kw.get("duration_s") is None else float(kw["duration_s"])
+    look = mpc.horizon_s + mpc.settings.lead_s
+    return PrecomputedReference(kw.get("reference") or traj.sample, traj.dirs_at,
+                                step_queries(duration_s, period_s, look))
+
+
 @dataclass(eq=False)
 class RigSession:
     """An open rig with its step monitor (see the module docstring)."""
@@ -50,6 +63,7 @@ class RigSession:
     driver: RigDriver
     monitor: StepMonitor
     backend: TimedBackend
+    reference: PrecomputedReference | None = None  # a real-time run's reference table (counts its hits)
 
     @classmethod
     def open(cls, rig: RigConfig | str | Path, *, control_rate_hz: float, description, seed=None) -> "RigSession":
@@ -110,6 +124,9 @@ class RigSession:
         old = sys.getswitchinterval()
         try:
             if self.config.realtime:
+                # the reference of every step sampled before the clock starts (the same values: a table;
+                # before the gate: the driver's receiver keeps reading meanwhile)
+                kw["reference"] = self.reference = precomputed_reference(kw)
                 gate = IdleGate()  # the writer and the driver's receiver work while the loop sleeps (idle.py)
                 gate.enabled = True
                 self.backend.gate = gate
@@ -117,7 +134,7 @@ class RigSession:
                 if attach is not None:
                     attach(gate)
                 if isinstance(rec, ProcessRecorder):  # the records are built with the loop's sampler and scorer
-                    rec.start(kw.get("reference") or kw["trajectory"].sample, kw.get("score"))
+                    rec.start(kw["reference"], kw.get("score"))  # (the table's fork: the writer's batches are sampled)
                     rec.defer_to_idle()  # its batches are pickled in the loop's sleep, not inside a step
                     self.backend.idle_work.append(rec.idle)
                 elif rec is not None:
@@ -157,6 +174,8 @@ class RigSession:
                     sink.close()
             finally:
                 self.driver.close()
+        if self.reference is not None:
+            run.timing = replace(run.timing, reference_table=(self.reference.hits, self.reference.misses))
         if sink is not None:
             run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written,
                                  record_ungated=sink.ungated)
