@@ -77,6 +77,7 @@ class TimingSummary:
     record_writer: str = "thread"  # "process": record_written counts the steps handed to the writer process
     record_handoffs: dict = field(default_factory=dict)  # the writer process's batches: writer_process.handoff_summary
     reference_table: tuple = ()  # (steps whose reference came from the table sampled before the run, steps sampled)
+    camera_before_run: int = 0  # camera frames that arrived before the run's clock started (dropped: rig/session.py)
     slips: int = 0  # steps that started a period or more late and re-based the schedule
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
     streaks: int = 0  # miss streaks that held the catheter
@@ -118,7 +119,8 @@ class TimingSummary:
                        f"{self.fault_holds} steps held; fault -> hold out (ms): {lat or '-'}")
         if self.reference_table:
             out.append(f"reference over the horizon: {self.reference_table[0]} steps from the table sampled before "
-                       f"the run, {self.reference_table[1]} sampled in the step (rig/reference_cache.py)")
+                       f"the run, {self.reference_table[1]} sampled in the step (rig/reference_cache.py); "
+                       f"{self.camera_before_run} camera frames from before the run dropped")
         out += self.stall_lines()
         if self.alarms:
             out.append(f"alarms: {len(self.alarms)}")

@@ -64,6 +64,7 @@ class RigSession:
     monitor: StepMonitor
     backend: TimedBackend
     reference: PrecomputedReference | None = None  # a real-time run's reference table (counts its hits)
+    camera_before_run: int = 0  # a real-time run: camera frames that arrived before its clock started (dropped)
 
     @classmethod
     def open(cls, rig: RigConfig | str | Path, *, control_rate_hz: float, description, seed=None) -> "RigSession":
@@ -156,6 +157,10 @@ class RigSession:
                 saved, why = raise_priority(self.config.deadline.realtime_priority)
                 if why:
                     self.monitor.note(why)
+                # the frames that arrived before the run (the resting catheter since the driver connected, seconds of
+                # them) are not the run's: its first step would take them all (15-43 ms of filter updates); the
+                # simulated-time loop starts without any either
+                self.camera_before_run = len(self.driver.camera.poll(self.driver.actuator.now()))
             run = run_loop(monitor=self.monitor, **kw)
         finally:
             if self.monitor.probe is not None:
@@ -175,7 +180,8 @@ class RigSession:
             finally:
                 self.driver.close()
         if self.reference is not None:
-            run.timing = replace(run.timing, reference_table=(self.reference.hits, self.reference.misses))
+            run.timing = replace(run.timing, reference_table=(self.reference.hits, self.reference.misses),
+                                 camera_before_run=self.camera_before_run)
         if sink is not None:
             run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written,
                                  record_ungated=sink.ungated)

@@ -1,6 +1,8 @@
-"""The reference table of a real-time run (rig/reference_cache.py): its answers are the
-sampler's own, bitwise, for every step of the path; a query off the table is sampled; every
-step of a run on a virtual clock, held steps included, is answered from the table."""
+"""What a real-time run prepares before its clock starts (rig/session.py). The reference
+table (rig/reference_cache.py): its answers are the sampler's own, bitwise, for every step of
+the path; a query off the table is sampled; every step of a run on a virtual clock, held
+steps included, is answered from the table. The camera frames that arrived before the run
+are not handed to its first step."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import pytest
 from tdscr_ctrl.rig.reference_cache import PrecomputedReference, step_queries
 
 from test_rig import short_plan  # noqa: F401  (the fixture: a short planned path)
-from test_rig_realtime import SlowMPC, _VIRTUAL, follow_on, virtual_rig
+from test_rig_realtime import SlowMPC, _VIRTUAL, device, follow_on, virtual_rig  # noqa: F401  (device: a fixture)
 
 
 def _sampler_and_look(model, task, traj, rate_hz):
@@ -85,3 +87,22 @@ def test_every_step_of_a_held_real_time_run_takes_its_reference_from_the_table(p
     t_ref = np.asarray(res.run.t_ref_s)
     assert _bits(t_ref) == _bits(np.array([(k - int(m)) * dt - 0.0 for k, m in enumerate(held)]))
     assert any(line.startswith("reference over the horizon:") for line in timing.lines())
+
+
+def test_the_frames_from_before_the_run_are_not_the_first_steps(paper_model, short_plan, tmp_path, device):
+    """Through the socket device: the frames of the seconds between connecting and the clock's
+    start are dropped (counted); the first step gets at most those of its own first period."""
+    import tdscr_ctrl as td
+    from tdscr_ctrl.recording.read import read_run
+
+    task, traj = short_plan
+    rig = tmp_path / "socket.toml"
+    rig.write_text('driver = "tdscr_ctrl.rig.socket_driver:open_socket"\nrealtime = true\n'
+                   f'[settings]\nport = {device.port}\nconnect_timeout_s = 10.0\n'
+                   '[deadline]\nmiss_streak_hold = 1000\n')
+    res = td.closed_loop(paper_model, traj, task=task, rig=str(rig), duration_s=0.5, logs=tmp_path,
+                         control_rate_hz=50.0, compile=False)
+    t = res.follow.run.timing
+    assert t.camera_before_run >= 3  # (building the filter and the MPC after connecting takes > 0.1 s: 30 Hz frames)
+    steps = np.asarray(read_run(res.follow.recording).camera_step)
+    assert np.count_nonzero(steps == 0) < t.camera_before_run
