@@ -222,7 +222,9 @@ class Linearizer:
                                            "dtotal_dtau")  # by name, resolved to positions once
         self._tau: np.ndarray | None = None
         self._s: np.ndarray | None = None
+        self._ahead: tuple | None = None  # (tau, s, p, outputs): the model evaluated at the carried tau ahead (prepare)
         self.full_calls = 0
+        self.prepared = 0  # evaluations made ahead by prepare() and then used by a call
 
     @property
     def backend(self) -> str:
@@ -233,9 +235,34 @@ class Linearizer:
         """A linearizer of the same model and the same (compiled) Function with its own Newton
         start: another branch of directions (reversal_jump.py), nothing built or compiled again."""
         twin = copy.copy(self)
-        twin._tau = twin._s = None
-        twin.full_calls = 0
+        twin._tau = twin._s = twin._ahead = None
+        twin.full_calls = twin.prepared = 0
         return twin
+
+    def pose_sibling(self) -> "PoseLinearizer":
+        """A :meth:`sibling` whose calls give the pose (and the carried ``tau``) only: the same
+        evaluation and Newton step, none of the Jacobians' products (reversal_jump.py needs the
+        branch's pose alone)."""
+        twin = PoseLinearizer.__new__(PoseLinearizer)
+        twin.__dict__.update(self.sibling().__dict__)
+        return twin
+
+    def prepare(self, p) -> None:
+        """Evaluate the model now at the carried ``tau`` (directions and ``p`` as the next call's):
+        the first evaluation of the next re-linearisation (:meth:`at_reading`), which does not
+        depend on the reading. The next call with the same directions and ``p`` uses it instead of
+        evaluating again (the same numbers: a copy of the same evaluation's outputs); any other
+        call forgets it. A step that reuses a linearisation makes it, so that the step which
+        linearises anew evaluates the model once instead of twice."""
+        tau, s = self._tau, self._s
+        if tau is None or s is None or (self._ahead is not None and self._ahead[0] is tau and self._ahead[2] is p):
+            return
+        try:
+            out = [v.copy() for v in self._at(tau, s, p)]
+        except Exception:  # (an evaluation error: the next call evaluates itself and says so)
+            self._ahead = None
+            return
+        self._ahead = (tau, s, p, out)
 
     @property
     def evaluate(self):
@@ -286,7 +313,12 @@ class Linearizer:
         tau = self._tau if (self._tau is not None and last is not None and same(s, last)) else None
         out = None
         if tau is not None:
-            out = self._at(tau, s, p)
+            ahead, self._ahead = self._ahead, None
+            if ahead is not None and ahead[0] is tau and ahead[1] is last and ahead[2] is p:
+                out = ahead[3]  # (prepare: evaluated at this tau, these directions and p)
+                self.prepared += 1
+            else:
+                out = self._at(tau, s, p)
             dq = q_m - out[1]
             if not max_abs(dq) * MM_PER_M <= self.newton_max_mm:
                 out = None
@@ -332,7 +364,39 @@ class Linearizer:
         return lin
 
     def reset(self) -> None:
-        self._tau = self._s = None
+        self._tau = self._s = self._ahead = None
+
+
+@dataclass(frozen=True)
+class PoseAt:
+    """The model's pose at a reading (x_mm, y_mm, phi_deg, base frame) and the first-cell angles
+    ``tau`` (rad) carried to the next call: what a :class:`PoseLinearizer` call gives."""
+
+    pose: np.ndarray
+    tau: np.ndarray
+
+
+class PoseLinearizer(Linearizer):
+    """A :class:`Linearizer` (:meth:`Linearizer.pose_sibling`) whose calls return the pose only
+    (:class:`PoseAt`): the same model evaluation and Newton step, so the same pose and carried
+    ``tau`` as a :class:`Linearisation`'s, without the Jacobians' products. A call that is not
+    finite raises :class:`SolverError` as a Linearizer's does (every output of the evaluation is
+    checked: a finite evaluation with a finite inverse gives finite Jacobians)."""
+
+    def _linearisation(self, out, dq, tau, q_m, s, q_mm, dirs) -> PoseAt:
+        pose, _, Jp, Jq = out[:4]
+        inv = _inverse(Jq)
+        if inv is None:
+            self.reset()
+            raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs))
+        dtau = inv @ dq  # (as Linearizer._linearisation)
+        got = PoseAt((pose.ravel() + Jp @ dtau) * _POSE_UNITS, tau + dtau)
+        if not (np.isfinite(np.concatenate([v.ravel() for v in out])).all() and np.isfinite(got.pose).all()
+                and np.isfinite(got.tau).all()):
+            self.reset()
+            raise SolverError(f"the linearisation at q = {q_mm} mm is not finite", problem=(q_mm, dirs))
+        self._tau, self._s = got.tau, s.copy()
+        return got
 
 
 # ---- the QP ---------------------------------------------------------------------------------
@@ -713,7 +777,8 @@ class MPC:
         self.p = model.p_nominal if p is None else np.asarray(p, dtype=float)
         self.limits = InputLimits.of(model.desc, self.settings.limit_margin, self.settings.stroke_margin)
         self.lin = Linearizer(model, compile=self.settings.compile)
-        self.jump = ReversalJump(self.lin.sibling, self.p, self.settings.jump_share)
+        self._branches: list[PoseLinearizer] = []  # the reversal branches' linearizers (prepare)
+        self.jump = ReversalJump(self._branch, self.p, self.settings.jump_share)
         self.structure = QPStructure(self.settings.horizon)
         self.osqp = PersistentOSQP(self.structure, self.settings)
         N = self.settings.horizon
@@ -766,7 +831,27 @@ class MPC:
                        "unpinned": 0, "feedforward": 0}
         self.hold_reasons: dict[str, int] = {}
 
+    def _branch(self) -> "PoseLinearizer":
+        """A linearizer of its own for a reversal branch (reversal_jump.py needs its pose only)."""
+        twin = self.lin.pose_sibling()
+        self._branches.append(twin)
+        return twin
+
     # ---- public ------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """The next step's model evaluations that do not depend on its reading, made now: to be
+        called between control steps (after the command is sent, before the next reading; the
+        loop does it in the period's remaining time). Each linearizer evaluates the model at the
+        first-cell angles it carries (:meth:`Linearizer.prepare`): the MPC's own (the first of the
+        two evaluations of its next re-linearisation) and, while a planned reversal is pending,
+        each reversal branch's (its only evaluation of the next step). The next step uses them
+        where its directions are the same (the same numbers as evaluating then); an evaluation
+        already made for the same angles is not made again. Optional: a step works the same
+        without it."""
+        self.lin.prepare(self.p)
+        for twin in self._branches:
+            twin.prepare(self.p)
+
     def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None, model_dirs=None,
              in_play=None) -> ControlStep:
         """One control step: the setpoint to send now.

@@ -361,3 +361,58 @@ def test_at_reading_is_two_calls_without_the_first_linearisation(paper_model):
             assert np.array_equal(getattr(got, f), getattr(ref, f)), f
         assert np.array_equal(a._tau, b._tau)
     assert seconds > 0  # the second evaluation was exercised
+
+
+def test_evaluations_made_ahead_change_no_number(paper_model):
+    """Linearizer.prepare (the model at the carried tau, evaluated between steps) gives bitwise what
+    evaluating in the call gives, on re-linearisations (at_reading) and plain calls, through direction
+    changes and a jump past the Newton start; a pose-only sibling gives a Linearisation's pose and tau."""
+    p, tol = paper_model.p_nominal, 1e-4
+    a, b = Linearizer(paper_model, compile=False), Linearizer(paper_model, compile=False)
+    full, pose_only = a.sibling(), b.pose_sibling()
+    rng = np.random.default_rng(7)
+    q, d = np.array([0.4, 1.2]), np.array([1.0, 1.0])
+    for k in range(24):
+        q = q + rng.normal(0.0, 0.01, 2) + (0.2 if k == 15 else 0.0)
+        if k in (8, 19):
+            d = np.array([-d[0], d[1]])
+        b.prepare(p)
+        pose_only.prepare(p)
+        if k % 3 == 2:
+            b.prepare(p)  # (twice: evaluated once)
+        ref, got = (a.at_reading(q, d, p, tol), b.at_reading(q, d, p, tol)) if k % 2 else (a(q, d, p), b(q, d, p))
+        for f in ("pose", "J", "tension_N", "dT_dq", "bend_deg", "dbend_dq", "tau", "q_jac_mm"):
+            assert np.array_equal(getattr(got, f), getattr(ref, f)), (k, f)
+        want, have = full(q, d, p), pose_only(q, d, p)
+        assert np.array_equal(have.pose, want.pose) and np.array_equal(have.tau, want.tau), k
+    assert b.prepared >= 15 and pose_only.prepared >= 15  # the evaluations made ahead were used
+    assert b.full_calls == a.full_calls >= 2  # (the jump and the first call solved from scratch)
+
+
+def test_mpc_prepared_between_steps_commands_the_same(paper_model):
+    """MPC.prepare between steps (the loop calls it after sending) changes no command: along a moving
+    reading with a planned reversal pending (the branches' poses) and re-linearisations, an MPC
+    prepared after every step commands and predicts bitwise what one never prepared does."""
+    from tdscr_ctrl.reversal_jump import ReversalJump  # noqa: F401  (the branches are its linearizers)
+
+    settings = MPCSettings(compile=False, horizon=8)
+    a, b = MPC(paper_model, settings, control_rate_hz=RATE_HZ), MPC(paper_model, settings, control_rate_hz=RATE_HZ)
+    N = settings.horizon
+    s0 = np.array([1.0, -1.0])
+    R = np.tile(s0, (N, 1))
+    R[3:, 0] = -1.0  # tendon 1 reverses within the horizon, the model has not flipped
+    u = np.array([1.5, -1.0, 0.0, 100.0])
+    u_prev = {"a": u.copy(), "b": u.copy()}
+    for k in range(30):
+        u = u + np.array([0.004, -0.002, 0.0, 0.01])
+        y = _world(paper_model, u, s0)
+        kw = dict(y_est=y, u_meas=u, dirs=s0, ref_y=np.tile(y + np.array([0.05, 0.02, 0.1]), (N, 1)),
+                  ref_u=np.tile(u, (N, 1)), ref_dirs=R, model_dirs=s0 if k < 24 else R[-1])
+        ra = a.step(u_prev=u_prev["a"], **kw)
+        rb = b.step(u_prev=u_prev["b"], **kw)
+        b.prepare()
+        assert ra.status == rb.status == "solved", k
+        assert np.array_equal(ra.u, rb.u) and np.array_equal(ra.predicted, rb.predicted), k
+        u_prev = {"a": ra.u, "b": rb.u}
+    assert a.counts["linearisations"] == b.counts["linearisations"] >= 2
+    assert b.lin.prepared >= 1 and sum(t.prepared for t in b._branches) >= 20

@@ -12,6 +12,8 @@ seconds of the follow phase do not show. Rows:
   check), with the persistent OSQP problem (set up once, updated in place,
   warm-started): median, p99, and the share and median/p99 of its three kinds of step
   (plain, P built anew, linearised anew); targets (issue 13): median < 0.5 ms, p99 < 2 ms;
+  the loop's ``MPC.prepare`` between steps (after send: the next step's model evaluations that
+  need no new reading) is timed apart and given beside it;
 - the filter step of the same run (encoder prediction + camera updates), split by whether
   a camera sample came with it; target (issue 15): the stage's p99 < 2 ms;
 - the linearisation alone: compiled C (the default) vs the CasADi VM;
@@ -81,11 +83,12 @@ class _StepTimes:
     def __init__(self):
         self.mpc: list[tuple[float, float, int]] = []  # (wall s, CPU s, kind index)
         self.est: list[tuple[float, float, bool]] = []  # (wall s, CPU s, camera sample(s) this step)
+        self.prepare: list[tuple[float, float]] = []  # (wall s, CPU s) of each MPC.prepare between steps
 
     def __enter__(self):
-        self._orig = MPC.step, TipEstimator.step
-        mpc_step, est_step = self._orig
-        log_mpc, log_est = self.mpc.append, self.est.append
+        self._orig = MPC.step, TipEstimator.step, MPC.prepare
+        mpc_step, est_step, mpc_prepare = self._orig
+        log_mpc, log_est, log_prep = self.mpc.append, self.est.append, self.prepare.append
         clock, cpu = time.perf_counter, time.thread_time
 
         def timed_mpc(mpc, **kw):
@@ -103,11 +106,17 @@ class _StepTimes:
             log_est((t1 - t0, c1 - c0, bool(camera)))
             return out
 
-        MPC.step, TipEstimator.step = timed_mpc, timed_est
+        def timed_prepare(mpc):
+            c0, t0 = cpu(), clock()
+            mpc_prepare(mpc)
+            t1, c1 = clock(), cpu()
+            log_prep((t1 - t0, c1 - c0))
+
+        MPC.step, TipEstimator.step, MPC.prepare = timed_mpc, timed_est, timed_prepare
         return self
 
     def __exit__(self, *exc):
-        MPC.step, TipEstimator.step = self._orig
+        MPC.step, TipEstimator.step, MPC.prepare = self._orig
         return None
 
 
@@ -129,6 +138,7 @@ def _closed_loop_rows(model, plan, task, rate_hz: float, duration_s: float | Non
         res = closed_loop(model, plan, task=task, record=False, control_rate_hz=rate_hz, duration_s=duration_s)
     cpu_run = time.process_time() - c0
     m, e = np.array(log.mpc), np.array(log.est)
+    pr = np.array(log.prepare).reshape(-1, 2)
     kind, cam = m[:, 2].astype(int), e[:, 2].astype(int)
     score = res.path_score
     load = os.getloadavg()
@@ -142,10 +152,15 @@ def _closed_loop_rows(model, plan, task, rate_hz: float, duration_s: float | Non
                    note=f"{where}; target median < 0.5 ms, p99 < 2 ms (issue 13): p99 {p99(m[:, 1]):.3f} ms; "
                         f"plain / rebuilt P / relinearised share, CPU median/p99 ms: {_split(m[:, 1], kind, _StepTimes.KINDS)}; "
                         f"wall median {np.median(m[:, 0]) * 1e3:.3f}, p99 {p99(m[:, 0]):.3f} ms; "
-                        f"QP (OSQP's update + solve, wall) median {np.median(qp) * 1e3:.3f} ms",
+                        f"QP (OSQP's update + solve, wall) median {np.median(qp) * 1e3:.3f} ms; "
+                        + (f"MPC.prepare between steps (the next step's evaluations that need no reading, after send; "
+                           f"not in the step) CPU median {np.median(pr[:, 1]) * 1e3:.3f}, p99 {p99(pr[:, 1]):.3f} ms, "
+                           f"mean {np.mean(pr[:, 1]) * 1e3:.3f} ms" if len(pr) else "no MPC.prepare"),
                    extra={"p99_ms": p99(m[:, 1]), "wall_median_ms": float(np.median(m[:, 0]) * 1e3),
                           "wall_p99_ms": p99(m[:, 0]), "steps": int(len(m)), "run_cpu_s": cpu_run,
                           "load_average": load[0],
+                          "prepare_median_ms": float(np.median(pr[:, 1]) * 1e3) if len(pr) else None,
+                          "prepare_p99_ms": p99(pr[:, 1]) if len(pr) else None,
                           **{f"{n.replace(' ', '_')}_share": float(np.mean(kind == k))
                              for k, n in enumerate(_StepTimes.KINDS)}}),
         timing_row(SECTION, f"filter step in the closed loop, {rate_hz:g} Hz, CPU", e[:, 1], "ms",
