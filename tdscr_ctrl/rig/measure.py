@@ -193,6 +193,12 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     row("deadline misses", [f"{r.timing.misses} of {r.timing.steps}" for r in runs], f"{TARGET_MISSES}")
     row("misses: the step's own work a period or more / begun late after a long step",
         [f"{r.timing.misses - r.timing.misses_carried} / {r.timing.misses_carried}" for r in runs], "")
+    row("misses replayed from the stage times: as measured / only the controller's computation (estimate + mpc) / "
+        "all but it", [" / ".join(str(r.timing.attribution[k][0]) for k in ("replayed", "controller_only",
+                                                                          "without_controller"))
+                       if r.timing.attribution else "-" for r in runs], "")
+    row("steps whose controller computation alone took a period or more",
+        [str(r.timing.attribution.get("controller_over_period", "-")) for r in runs], "0")
     row("longest miss streak / steps held on a streak / held for beginning late",
         [f"{r.timing.longest_streak} / {r.timing.streak_holds} / {r.timing.late_holds}" for r in runs], "")
     row("schedule re-based (slips)", [f"{r.timing.slips} ({r.timing.slip_s:.2f} s)" for r in runs], "")

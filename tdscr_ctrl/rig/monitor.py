@@ -34,6 +34,7 @@ from typing import Callable
 
 import numpy as np
 
+from .attribution import attribution
 from .stalls import FIELDS as STALL_FIELDS
 
 STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
@@ -78,6 +79,7 @@ class TimingSummary:
     record_handoffs: dict = field(default_factory=dict)  # the writer process's batches: writer_process.handoff_summary
     reference_table: tuple = ()  # (steps whose reference came from the table sampled before the run, steps sampled)
     camera_before_run: int = 0  # camera frames that arrived before the run's clock started (dropped: rig/session.py)
+    attribution: dict = field(default_factory=dict)  # whose time the misses are (rig/attribution.py; real time only)
     slips: int = 0  # steps that started a period or more late and re-based the schedule
     slip_s: float = 0.0  # the time the schedule was moved by in all (s)
     streaks: int = 0  # miss streaks that held the catheter
@@ -121,6 +123,7 @@ class TimingSummary:
             out.append(f"reference over the horizon: {self.reference_table[0]} steps from the table sampled before "
                        f"the run, {self.reference_table[1]} sampled in the step (rig/reference_cache.py); "
                        f"{self.camera_before_run} camera frames from before the run dropped")
+        out += self.attribution_lines()
         out += self.stall_lines()
         if self.alarms:
             out.append(f"alarms: {len(self.alarms)}")
@@ -131,6 +134,17 @@ class TimingSummary:
             out.append(f"run ended by a device fault: {self.stop}")
         return out
 
+
+    def attribution_lines(self) -> list[str]:
+        """The misses replayed from the stage times with parts of the work taken out (rig/attribution.py)."""
+        a = self.attribution
+        if not a:
+            return []
+        f = lambda v: f"{v[0]} ({v[1]} begun late)"  # noqa: E731
+        return [f"misses replayed from the stage times: {f(a['replayed'])}; with only the controller's computation "
+                f"(estimate + mpc stages) {f(a['controller_only'])}; with everything but it "
+                f"{f(a['without_controller'])}; steps whose controller computation alone took a period or more: "
+                f"{a['controller_over_period']} (own work read .. send: {a['own_work_over_period']})"]
 
     def stall_lines(self) -> list[str]:
         """What the control thread lost in its steps (empty without a probe)."""
@@ -390,6 +404,7 @@ class StepMonitor:
             record_dropped=int(record_dropped), record_written=int(record_written),
             slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
             faults=self.faults, fault_episodes=self.fault_episodes, misses_carried=self._carried(),
+            attribution=attribution(st, self.period_s) if self.realtime and len(st) else {},
             stalls=stall_summary(np.array(self._probed, float).reshape(-1, len(STALL_FIELDS)), whole,
                                  self._start_late, self._lateness) if len(self._probed) == len(st) and len(st) else {},
         )
