@@ -56,7 +56,10 @@ def test_a_real_time_summary_and_the_hil_page_say_whose_time_the_misses_are():
                 time.sleep(0.005)  # the controller's computation: more than a period of the wall clock
             mon.mark(s)
         mon.end()
+        time.sleep(0.002)  # work between the steps (MPC.prepare), before the loop waits
+        mon.waiting()
     t = mon.summary()
+    assert t.attribution["between_steps_s"][0] >= 0.002
     assert t.misses == 4
     assert t.attribution["controller_over_period"] == 4 and t.attribution["controller_only"][0] == 4
     assert t.attribution["without_controller"] == (0, 0)

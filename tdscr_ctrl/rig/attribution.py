@@ -7,11 +7,16 @@ time or when the step before it has ended, whichever is later; one that begins a
 more late re-bases the schedule, as StepMonitor.begin does; it misses when its work up to
 ``send`` ends after its due time plus a period) with a part of the work taken out:
 
+The step's work between the steps (after its ``record`` stage, before the loop waits for its next
+period: ``MPC.prepare``, the next step's model evaluations that need no new reading;
+``after_s``, StepMonitor.waiting) delays the next step as ``record`` does and is the
+controller's computation.
+
 - ``replayed``: every stage as measured (how well the replay reproduces the counted misses:
   it knows neither the wake-up latency nor the cheaper held steps a streak brings);
 - ``controller_only``: only the controller's computation, the ``estimate`` stage (the filter
-  step) and the ``mpc`` stage (the MPC step, with the direction tracker and the hold check,
-  a few tens of microseconds); everything else (the reference and the sensors, the safety
+  step), the ``mpc`` stage (the MPC step, with the direction tracker and the hold check,
+  a few tens of microseconds) and the work between the steps; everything else (the reference and the sensors, the safety
   layer, the driver's send, the record) taken as free;
 - ``without_controller``: everything but the controller's computation, that taken as free.
 
@@ -47,14 +52,21 @@ def replay(pre_s, post_s, period_s: float) -> tuple[int, int]:
     return misses, carried
 
 
-def attribution(stage_s: np.ndarray, period_s: float) -> dict:
-    """The replays of the module docstring from per-step stage times (n, 6) in monitor.STAGES order (s)."""
+def attribution(stage_s: np.ndarray, period_s: float, after_s=None) -> dict:
+    """The replays of the module docstring from per-step stage times (n, 6) in monitor.STAGES order (s)
+    and the work between the steps ``after_s`` (n,; default none)."""
     st = np.nan_to_num(np.asarray(stage_s, float).reshape(-1, 6))
+    after = np.zeros(len(st)) if after_s is None else np.nan_to_num(np.asarray(after_s, float))
     pre = st[:, _PRE].sum(axis=1)
     ctrl = st[:, list(_CONTROLLER)].sum(axis=1)
-    post = st[:, _RECORD]
+    post = st[:, _RECORD] + after
     return {"replayed": replay(pre, post, period_s),
-            "controller_only": replay(ctrl, np.zeros(len(st)), period_s),
-            "without_controller": replay(pre - ctrl, post, period_s),
+            "controller_only": replay(ctrl, after, period_s),
+            "without_controller": replay(pre - ctrl, st[:, _RECORD], period_s),
+            "between_steps_s": _pct(after),
             "controller_over_period": int(np.count_nonzero(ctrl >= period_s)),
             "own_work_over_period": int(np.count_nonzero(pre >= period_s))}
+
+
+def _pct(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(np.median(v)), float(np.percentile(v, 99)), float(v.max())) if len(v) else (np.nan,) * 3

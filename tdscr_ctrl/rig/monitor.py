@@ -144,7 +144,9 @@ class TimingSummary:
         return [f"misses replayed from the stage times: {f(a['replayed'])}; with only the controller's computation "
                 f"(estimate + mpc stages) {f(a['controller_only'])}; with everything but it "
                 f"{f(a['without_controller'])}; steps whose controller computation alone took a period or more: "
-                f"{a['controller_over_period']} (own work read .. send: {a['own_work_over_period']})"]
+                f"{a['controller_over_period']} (own work read .. send: {a['own_work_over_period']}); the work "
+                "between the steps (MPC.prepare) median/p99/max (ms): "
+                + "/".join(f"{v * 1e3:.3f}" for v in a.get("between_steps_s", (math.nan,) * 3))]
 
     def stall_lines(self) -> list[str]:
         """What the control thread lost in its steps (empty without a probe)."""
@@ -225,6 +227,7 @@ class StepMonitor:
     _hold_latency: list = field(default_factory=list)
     _queued: list = field(default_factory=list)  # alarms raised before the first step (note())
     _probed: list = field(default_factory=list)  # per step: the probe's counters over the step (stalls.FIELDS)
+    _after: list = field(default_factory=list)  # per step: end() .. the loop's next wait (s): work between the steps
 
     def __post_init__(self):
         self._streak = 0
@@ -363,7 +366,14 @@ class StepMonitor:
         st[_INDEX["record"]] = prev_record
         return StepTiming(tuple(st), self._late, bool(self._late > 0), self._start)
 
+    def waiting(self) -> None:
+        """The loop is about to wait for its next period (TimedBackend.wait_until): the time since
+        :meth:`end` is the step's work between the steps (``MPC.prepare``, the progress line)."""
+        if len(self._after) < len(self._stages):
+            self._after.append(time.perf_counter() - self._t_end)
+
     def end(self) -> None:
+        self._t_end = time.perf_counter()
         if self._p0 is not None:
             self._probed.append(self.probe.delta(self._p0, self.probe.read()))
         self._stages.append(list(self._cur))
@@ -404,10 +414,16 @@ class StepMonitor:
             record_dropped=int(record_dropped), record_written=int(record_written),
             slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
             faults=self.faults, fault_episodes=self.fault_episodes, misses_carried=self._carried(),
-            attribution=attribution(st, self.period_s) if self.realtime and len(st) else {},
+            attribution=attribution(st, self.period_s, self._after_s(len(st))) if self.realtime and len(st) else {},
             stalls=stall_summary(np.array(self._probed, float).reshape(-1, len(STALL_FIELDS)), whole,
                                  self._start_late, self._lateness) if len(self._probed) == len(st) and len(st) else {},
         )
+
+    def _after_s(self, n: int) -> np.ndarray:
+        """Per step the work between it and the next wait (s; 0 where the loop did not wait after it)."""
+        out = np.zeros(n)
+        out[:min(n, len(self._after))] = self._after[:n]
+        return out
 
     def _carried(self) -> int:
         """Misses of steps that began later than they missed by (lateness < start lateness): the
@@ -450,6 +466,7 @@ class TimedBackend:
         return self.backend.now()
 
     def wait_until(self, t_s: float) -> None:
+        self.monitor.waiting()
         for f in self.idle_work:  # (before the gate opens: the helpers do not compete with it)
             f(t_s - self.backend.now())
         g = self.gate
