@@ -222,7 +222,8 @@ class Linearizer:
                                            "dtotal_dtau")  # by name, resolved to positions once
         self._tau: np.ndarray | None = None
         self._s: np.ndarray | None = None
-        self._ahead: tuple | None = None  # (tau, s, p, outputs): the model evaluated at the carried tau ahead (prepare)
+        self._ahead: tuple | None = None  # (tau, s, p, outputs, inverse, finite): evaluated at the carried tau ahead (prepare)
+        self._used: tuple | None = None  # (outputs, inverse of dq/dtau, all finite) of the prepared evaluation in use
         self.full_calls = 0
         self.prepared = 0  # evaluations made ahead by prepare() and then used by a call
 
@@ -235,7 +236,7 @@ class Linearizer:
         """A linearizer of the same model and the same (compiled) Function with its own Newton
         start: another branch of directions (reversal_jump.py), nothing built or compiled again."""
         twin = copy.copy(self)
-        twin._tau = twin._s = twin._ahead = None
+        twin._tau = twin._s = twin._ahead = twin._used = None
         twin.full_calls = twin.prepared = 0
         return twin
 
@@ -262,7 +263,17 @@ class Linearizer:
         except Exception:  # (an evaluation error: the next call evaluates itself and says so)
             self._ahead = None
             return
-        self._ahead = (tau, s, p, out)
+        self._ahead = (tau, s, p, out, _inverse(out[3]), bool(np.isfinite(np.concatenate([v.ravel() for v in out])).all()))
+
+    def _inverse_of(self, out) -> np.ndarray | None:
+        """``_inverse(dq/dtau)`` of the evaluation ``out`` (made ahead with it by :meth:`prepare`)."""
+        u = self._used
+        return u[1] if (u is not None and u[0] is out) else _inverse(out[3])
+
+    def _finite(self, out) -> bool:
+        """Whether every output of the evaluation ``out`` is finite (found ahead by :meth:`prepare`)."""
+        u = self._used
+        return u[2] if (u is not None and u[0] is out) else bool(np.isfinite(np.concatenate([v.ravel() for v in out])).all())
 
     @property
     def evaluate(self):
@@ -295,12 +306,12 @@ class Linearizer:
         out, dq, tau = self._evaluated(q_m, s, p, q_mm, dirs)
         if not max_abs(np.asarray(q_mm, dtype=float) - (q_m - dq) * MM_PER_M) > tol_mm:
             return self._linearisation(out, dq, tau, q_m, s, q_mm, dirs)
-        inv = _inverse(out[3])
+        inv = self._inverse_of(out)
         if inv is None:
             self.reset()
             raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs))
         tau = tau + inv @ dq  # (the Newton step a call makes: its Linearisation.tau)
-        if not (np.isfinite(np.concatenate([v.ravel() for v in out])).all() and np.isfinite(tau).all()):
+        if not (self._finite(out) and np.isfinite(tau).all()):
             self.reset()
             raise SolverError(f"the linearisation at q = {q_mm} mm is not finite", problem=(q_mm, dirs))
         self._tau, self._s = tau, s.copy()
@@ -313,9 +324,10 @@ class Linearizer:
         tau = self._tau if (self._tau is not None and last is not None and same(s, last)) else None
         out = None
         if tau is not None:
-            ahead, self._ahead = self._ahead, None
+            ahead, self._ahead, self._used = self._ahead, None, None
             if ahead is not None and ahead[0] is tau and ahead[1] is last and ahead[2] is p:
                 out = ahead[3]  # (prepare: evaluated at this tau, these directions and p)
+                self._used = (out, ahead[4], ahead[5])
                 self.prepared += 1
             else:
                 out = self._at(tau, s, p)
@@ -339,7 +351,7 @@ class Linearizer:
         """The Linearisation from the model's outputs at ``tau`` (:meth:`_evaluated`), one Newton
         step to the reading; ``tau`` carried to the next call."""
         pose, _, Jp, Jq, T, dT, total, dtot = out
-        inv = _inverse(Jq)
+        inv = self._inverse_of(out)
         if inv is None:
             self.reset()
             raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs))
@@ -364,7 +376,7 @@ class Linearizer:
         return lin
 
     def reset(self) -> None:
-        self._tau = self._s = self._ahead = None
+        self._tau = self._s = self._ahead = self._used = None
 
 
 @dataclass(frozen=True)
@@ -384,15 +396,14 @@ class PoseLinearizer(Linearizer):
     checked: a finite evaluation with a finite inverse gives finite Jacobians)."""
 
     def _linearisation(self, out, dq, tau, q_m, s, q_mm, dirs) -> PoseAt:
-        pose, _, Jp, Jq = out[:4]
-        inv = _inverse(Jq)
+        pose, _, Jp = out[:3]
+        inv = self._inverse_of(out)
         if inv is None:
             self.reset()
             raise SolverError(f"dq/dtau is singular at q = {q_mm} mm", problem=(q_mm, dirs))
         dtau = inv @ dq  # (as Linearizer._linearisation)
         got = PoseAt((pose.ravel() + Jp @ dtau) * _POSE_UNITS, tau + dtau)
-        if not (np.isfinite(np.concatenate([v.ravel() for v in out])).all() and np.isfinite(got.pose).all()
-                and np.isfinite(got.tau).all()):
+        if not (self._finite(out) and np.isfinite(got.pose).all() and np.isfinite(got.tau).all()):
             self.reset()
             raise SolverError(f"the linearisation at q = {q_mm} mm is not finite", problem=(q_mm, dirs))
         self._tau, self._s = got.tau, s.copy()
@@ -745,7 +756,9 @@ class RelinearisePolicy:
         if self.base is not None and same(dirs, self.dirs):
             d = max_abs(q_mm - self.q_mm)
             if d >= self.MIN_MEASURE_MM:
-                k = float(np.abs(lin.J[:2] - self.base.J[:2]).sum(axis=1).max()) / d
+                (a0, a1), (a2, a3) = lin.J[:2].tolist()  # (np.abs(dJ).sum(axis=1).max() in floats: the same
+                (b0, b1), (b2, b3) = self.base.J[:2].tolist()  # sums; a linearisation's J is finite)
+                k = max(abs(a0 - b0) + abs(a1 - b1), abs(a2 - b2) + abs(a3 - b3)) / d
                 self.kappas = (self.kappas + [k])[-self.KAPPA_MEMORY:]
         self.base, self.q_mm, self.dirs, self.age = lin, np.array(q_mm, dtype=float), np.array(dirs, dtype=float), 0
 
@@ -820,6 +833,8 @@ class MPC:
         self._cache_W: tuple | None = None  # (reference headings, weights)
         self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
         self._first_box: tuple | None = None  # (the last QP built, its input box): _first_move_box
+        self._planned: tuple | None = None  # (the plan Z, the reading) of the last solved step: _hand_planned
+        self._bounds: tuple | None = None  # (step moves, planned directions' bytes, lo, hi): _step_bounds_into
         self._play_steps = np.zeros(2, dtype=int)  # control steps each tendon has sat in its play so far
         self._play_released = np.zeros(2, dtype=bool)  # used as seen again for the rest of this stay (the error grew)
         self.last_qp: QPData | None = None
@@ -848,9 +863,18 @@ class MPC:
         where its directions are the same (the same numbers as evaluating then); an evaluation
         already made for the same angles is not made again. Optional: a step works the same
         without it."""
+        self._hand_planned()
         self.lin.prepare(self.p)
         for twin in self._branches:
             twin.prepare(self.p)
+
+    def _hand_planned(self) -> None:
+        """The last solved plan's tendon moves to the re-linearisation policy (its next bound's travel),
+        after that step: in :meth:`prepare`, else at the next linearisation (the same numbers)."""
+        pl, self._planned = self._planned, None
+        if pl is not None:
+            Z, u_meas = pl
+            self.relin.planned(Z[:, :2] - u_meas[:2])
 
     def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None, model_dirs=None,
              in_play=None) -> ControlStep:
@@ -937,7 +961,7 @@ class MPC:
             Z = ans.x.reshape(N, NU)
             G = self._cache_P[4] if self._cache_P is not None and self._cache_P[0] is lin.J else self._G(lin)
             pred = y_est + (Z - u_meas) @ G.T + (0.0 if d is None else d)
-            self.relin.planned(Z[:, :2] - u_meas[:2])
+            self._planned = (Z, u_meas)  # the plan's tendon moves: the next step's bound (RelinearisePolicy.planned)
             self.counts["solved"] += 1
             return ControlStep(u_cmd, "solved", ans.iterations, time.perf_counter() - t0, qp_time, ans.backend, pred)
         except Exception as exc:  # never let the hot loop die: anything unforeseen is a hold
@@ -1039,6 +1063,7 @@ class MPC:
         ``relin_error_mm``, else the standing Jacobians with the values carried to ``q_mm``."""
         q = np.asarray(q_mm, dtype=float)
         s = np.asarray(dirs, dtype=float)
+        self._hand_planned()
         base = self.relin.base
         if base is not None and self.relin.may_reuse(q, s):
             dq = q - self.relin.q_read_mm  # the values are the model's at the base's reading
@@ -1057,6 +1082,7 @@ class MPC:
         self._play_steps[:] = 0
         self._play_released[:] = False
         self._step_move = self._step_move_full  # (no crawl carried over: the next step sets its own)
+        self._planned = None
         self.relin.reset()
         self.osqp.reset_warm_start()
 
@@ -1085,12 +1111,19 @@ class MPC:
 
     def _step_bounds_into(self, lo: np.ndarray, hi: np.ndarray, ref_dirs) -> None:
         """:meth:`all_step_bounds` written into the (N, 4) arrays ``lo``, ``hi`` (e.g. views of the QP's bounds)."""
+        keep = self.settings.keep_directions and ref_dirs is not None
+        key = np.asarray(ref_dirs, dtype=float).tobytes() if keep else b""
+        c = self._bounds
+        if c is not None and c[0] is self._step_move and c[1] == key and c[2].shape == lo.shape:
+            lo[:], hi[:] = c[2], c[3]  # (the same rate limits and planned directions as the last call)
+            return
         hi[:] = self._step_move
         np.negative(self._step_move, out=lo)
-        if self.settings.keep_directions and ref_dirs is not None:
+        if keep:
             d = np.asarray(ref_dirs, dtype=float)
             lo[:, :2][d > 0] = 0.0
             hi[:, :2][d < 0] = 0.0
+        self._bounds = (self._step_move, key, lo.copy(), hi.copy())
 
     def first_move_box(self, u_prev, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
         """Where the first move may go: the input box intersected with its step bounds."""

@@ -416,3 +416,34 @@ def test_mpc_prepared_between_steps_commands_the_same(paper_model):
         u_prev = {"a": ra.u, "b": rb.u}
     assert a.counts["linearisations"] == b.counts["linearisations"] >= 2
     assert b.lin.prepared >= 1 and sum(t.prepared for t in b._branches) >= 20
+
+
+def test_fast_bookkeeping_is_numpys(paper_model):
+    """The policy's kappa (floats) is numpy's row-sum norm of the Jacobians' change, and the step
+    bounds kept for the same rate limits and planned directions are those computed afresh."""
+    from dataclasses import replace
+
+    from tdscr_ctrl.mpc import RelinearisePolicy
+
+    mpc = _mpc(paper_model)
+    rng = np.random.default_rng(11)
+    pol = RelinearisePolicy(mpc.settings, np.array([1.0, 1.0]))
+    lin = mpc.lin(np.array([0.5, 0.5]), [1, 1], paper_model.p_nominal)
+    q, d = np.array([0.5, 0.5]), np.array([1.0, 1.0])
+    pol.linearised(q, d, lin)
+    for _ in range(40):
+        J = rng.normal(0.0, 3.0, (3, 2))
+        q2 = q + rng.uniform(1e-3, 0.02, 2)
+        expect = float(np.abs(J[:2] - pol.base.J[:2]).sum(axis=1).max()) / float(np.max(np.abs(q2 - q)))
+        pol.linearised(q2, d, replace(lin, J=J))
+        assert pol.kappas[-1] == expect
+        q = q2
+    N = mpc.settings.horizon
+    for k in range(12):
+        dirs = rng.choice([-1, 1], size=(N, 2)) if k % 3 else np.tile([1, -1], (N, 1))
+        mpc.all_step_bounds(dirs)
+        got = mpc.all_step_bounds(dirs)  # (kept from the call before)
+        mpc._bounds = None
+        want = mpc.all_step_bounds(dirs)  # (afresh)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert (want[0][:, :2][dirs > 0] == 0.0).all() and (want[1][:, :2][dirs < 0] == 0.0).all()
