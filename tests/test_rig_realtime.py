@@ -1,6 +1,8 @@
 """The real-time loop: deadline accounting (exact, on a virtual clock; and on the wall clock),
 a miss streak holds, a device that stops answering holds and the run resumes, a lasting fault
-ends the run with its kind, and the wall-clock loop agrees with the simulated-time loop."""
+ends the run with its kind, and the wall-clock loop agrees with the simulated-time loop. What a
+real-time run prepares before its clock starts: the reference table (its answers the sampler's
+own, bitwise, for every step of the path), the camera frames from before the run dropped."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import numpy as np
 import pytest
 
 from tdscr_ctrl.rig import RigDriver, parse_rig
+from tdscr_ctrl.rig.reference_cache import PrecomputedReference, step_queries
 
 from test_rig import short_plan  # noqa: F401  (the fixture: a short planned path)
 
@@ -367,6 +370,12 @@ def test_closed_loop_api_runs_on_a_rig_file(paper_model, short_plan, tmp_path, d
     assert device.setpoints - before >= res.steps  # every step's setpoint went to the device
     assert res.follow.plant_name == device.name
     assert np.all(np.isfinite(np.asarray(res.follow.run.truth_world)[-10:]))  # scored on the device's truth
+    # the camera frames of the seconds between connecting and the clock's start are not the first step's
+    # (dropped, counted: rig/session.py); it gets at most those of its own first period
+    from tdscr_ctrl.recording.read import read_run
+
+    assert t.camera_before_run >= 3  # (building the filter and the MPC after connecting takes > 0.1 s: 30 Hz frames)
+    assert np.count_nonzero(np.asarray(read_run(res.follow.recording).camera_step) == 0) < t.camera_before_run
 
 
 def test_miss_streaks_close_together_are_one_alarm_episode():
@@ -529,6 +538,11 @@ def test_a_late_or_held_loop_slows_the_reference_never_jumps_it(paper_model, sho
     np.testing.assert_allclose(d[held], 0.0, atol=1e-12)  # a held step: the reference waits for the catheter
     n_held = sum(s.startswith("hold:deadline") for s in status)
     assert len(status) == 61 + n_held and t_ref[-1] == pytest.approx(0.6, abs=1e-9)  # the whole reference ran
+    # the reference's time stays on the grid of the reference table, (k - held) dt: every step's reference
+    # came from it (rig/reference_cache.py)
+    before = np.cumsum([0] + [s.startswith("hold:deadline") for s in status[:-1]])
+    assert t_ref.tobytes() == np.array([(k - int(m)) * dt - 0.0 for k, m in enumerate(before)]).tobytes()
+    assert res.run.timing.reference_table == (res.run.timing.steps, 0)
 
 
 def test_a_re_based_schedule_keeps_the_control_period_of_the_clock_check(paper_desc):
@@ -589,3 +603,53 @@ def test_a_real_time_run_is_pinned_and_frozen_only_while_it_runs(paper_model, sh
     assert os.sched_getaffinity(0) == have and gc.get_freeze_count() == 0
     st = res.run.timing.stalls
     assert st and np.isfinite(st["cpu_s"][0]) and st["long"] >= 0
+
+
+# ---- the reference table of a real-time run (rig/reference_cache.py) ----------------------------
+def _sampler_and_look(model, task, traj, rate_hz):
+    from tdscr_ctrl.loop import MPC, mpc_settings_for, path_reference
+
+    mpc = MPC(model, mpc_settings_for(task, compile=False), control_rate_hz=rate_hz)
+    return path_reference(task, traj), mpc.horizon_s + mpc.settings.lead_s
+
+
+def _bits(a) -> bytes:
+    a = np.asarray(a)
+    return a.dtype.str.encode() + str(a.shape).encode() + a.tobytes()
+
+
+def test_the_table_answers_every_step_as_the_sampler_does_bitwise(paper_model, short_plan):
+    task, traj = short_plan
+    rate_hz = 250.0
+    sample, look = _sampler_and_look(paper_model, task, traj, rate_hz)
+    queries = step_queries(traj.duration_s, 1.0 / rate_hz, look)
+    assert len(queries) == int(np.floor(traj.duration_s * rate_hz + 1e-9)) + 1
+    table = PrecomputedReference(sample, traj.dirs_at, queries)
+    assert len(table) == len(queries)  # (no two steps ask the same times)
+    for q in queries:
+        ref, u = table(q.copy())
+        ref0, u0 = sample(q.copy())
+        assert _bits(ref) == _bits(ref0) and _bits(u) == _bits(u0)
+        assert _bits(table.dirs_at(q.copy())) == _bits(traj.dirs_at(q))
+    assert table.hits == len(queries) and table.misses == 0
+    # the reference's time as the loop forms it for step k after m held steps, (k - m) dt - 0.0, is on the table
+    k, m, dt = 40, 7, 1.0 / rate_hz
+    assert _bits(table.dirs_at(((k - m) * dt - 0.0) + 1.0 * look)) == _bits(traj.dirs_at(queries[k - m]))
+    assert table.hits == len(queries) + 1
+
+
+def test_a_query_off_the_table_is_sampled_and_answers_are_copies(paper_model, short_plan):
+    task, traj = short_plan
+    sample, look = _sampler_and_look(paper_model, task, traj, 250.0)
+    queries = step_queries(1.0, 0.004, look)
+    table = PrecomputedReference(sample, traj.dirs_at, queries)
+    off = queries[10] + 1e-6  # a slowed reference: other times
+    ref, u = table(off)
+    ref0, u0 = sample(off)
+    assert _bits(ref) == _bits(ref0) and _bits(u) == _bits(u0)
+    assert _bits(table.dirs_at(off)) == _bits(traj.dirs_at(off))
+    assert table.misses == 1 and table.hits == 0
+    got, _ = table(queries[3])
+    got[:] = np.nan  # the loop's copy, not the table's
+    assert np.all(np.isfinite(table(queries[3])[0]))
+    assert np.all(np.isfinite(table(list(queries[3]))[0]))  # (another type: sampled)
