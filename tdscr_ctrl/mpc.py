@@ -315,7 +315,11 @@ class Linearizer:
             self.reset()
             raise SolverError(f"the linearisation at q = {q_mm} mm is not finite", problem=(q_mm, dirs))
         self._tau, self._s = tau, s.copy()
-        return self(q_mm, dirs, p)
+        out = self._at(tau, s, p)  # (what the second call evaluates: the carried tau, these directions)
+        dq = q_m - out[1]
+        if not max_abs(dq) * MM_PER_M <= self.newton_max_mm:  # (a reading the Newton step cannot reach)
+            return self(q_mm, dirs, p)
+        return self._linearisation(out, dq, tau, q_m, s, q_mm, dirs)
 
     def _evaluated(self, q_m: np.ndarray, s: np.ndarray, p, q_mm, dirs) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
         """The model's outputs (:meth:`_at`) at the carried ``tau`` (solved from scratch on the first
