@@ -841,6 +841,7 @@ class MPC:
         self._bounds: tuple | None = None  # (step moves, planned directions' bytes, lo, hi): _step_bounds_into
         self._play_steps = np.zeros(2, dtype=int)  # control steps each tendon has sat in its play so far
         self._play_released = np.zeros(2, dtype=bool)  # used as seen again for the rest of this stay (the error grew)
+        self._play_any = False  # whether _play_steps / _play_released may hold anything but zeros
         self.last_qp: QPData | None = None
         self.last_lin: Linearisation | None = None
         # steps, solved, holds, qpsolvers fallbacks, model linearisations, QPs whose P was built anew (a new
@@ -918,11 +919,15 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
-            if in_play is not None and self.settings.play_blind and np.any(in_play):
-                blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
-            else:  # (no tendon in its play: the error decides nothing)
-                blind = self.blind_tendons(in_play)
-            self._crawl(in_play, blind, ref_u, model_dirs, ref_dirs)
+            if in_play is None or not np.asarray(in_play).any():  # (the usual case: what the two below give then)
+                blind = self._no_play()
+                self._step_move = self._step_move_full
+            else:
+                if self.settings.play_blind:
+                    blind = self.blind_tendons(in_play, self.tracking_error_mm(y_est, ref_y[0]))
+                else:  # (no tendon blind: the error decides nothing)
+                    blind = self.blind_tendons(in_play)
+                self._crawl(in_play, blind, ref_u, model_dirs, ref_dirs)
             pinned = None
             if blind.any():
                 lin = self._in_play(lin, blind)
@@ -989,9 +994,18 @@ class MPC:
             self._play_released[:] = False
             return np.zeros(2, dtype=bool)
         self._play_steps = np.where(now, self._play_steps + 1, 0)
+        self._play_any = True  # (the stays' counts to be cleared when they end: _no_play)
         blind = now & (self._play_steps * self.dt_s <= self.settings.play_blind_max_s)
         self._play_released = now & (self._play_released | (blind & (error_mm > self.settings.play_blind_error_mm)))
         return blind & ~self._play_released
+
+    def _no_play(self) -> np.ndarray:
+        """:meth:`blind_tendons` when no tendon is in its play: every stay ends, none is blind."""
+        if self._play_any:
+            self._play_steps[:] = 0
+            self._play_released[:] = False
+            self._play_any = False
+        return np.zeros(2, dtype=bool)
 
     def _crawl(self, in_play, blind, ref_u, model_dirs=None, ref_dirs=None) -> None:
         """This step's rate limit (``_step_move``): a tendon the plan has reversed and the filter
