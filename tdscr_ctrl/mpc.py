@@ -522,6 +522,13 @@ class QPStructure:
         self.model_rows = np.broadcast_to(model_rows[..., None], (2, N, 2, 2)).ravel()
         self.model_cols = np.broadcast_to((NU * np.arange(N))[None, :, None, None] + two[None, None, None, :],
                                           (2, N, 2, 2)).ravel()
+        # the same maps as flat positions (one-dimensional takes and puts: the same entries, cheaper)
+        self.P_flat, self.A_flat = self.P_rows * n + self.P_cols, self.A_rows * n + self.A_cols
+        self.diag_flat = self.diag_rows * n + self.diag_cols
+        self.model_flat = self.model_rows * n + self.model_cols
+        #: (kind, step, j, a) -> the entry (kind, j, a) of the (2, 2, 2) model-row Jacobians
+        self.model_take = np.broadcast_to(np.arange(8).reshape(2, 1, 2, 2), (2, N, 2, 2)).ravel()
+        self.upper = np.triu(np.ones((n, n), dtype=bool))  # P's upper part (OSQP's form)
 
     @staticmethod
     def _csc(rows, cols, shape) -> sp.csc_matrix:
@@ -536,8 +543,7 @@ class QPStructure:
 
     def values(self, dense: np.ndarray, which: str) -> np.ndarray:
         """The pattern's values (CSC order) read from a dense matrix."""
-        r, c = (self.P_rows, self.P_cols) if which == "P" else (self.A_rows, self.A_cols)
-        return dense[r, c]
+        return dense.ravel().take(self.P_flat if which == "P" else self.A_flat)  # (dense[rows, cols])
 
     def csc(self, dense: np.ndarray, which: str) -> sp.csc_matrix:
         pat = self.P_pattern if which == "P" else self.A_pattern
@@ -826,7 +832,6 @@ class MPC:
         self._wf_t = np.tile(self._wf, N)
         self._model_limit = np.array([self.limits.tension_N, [self.limits.bend_deg] * 2])  # (kind, j)
         self._model_floor = -self._model_limit
-        self._P_lower = np.tril_indices(NU * N, -1)  # P is handed over as its upper part
         self._step_factor3 = self._step_factor[:, None, None]
         self._bound_rows = slice(0, NU * N)
         self._rate_rows = slice(NU * N, 2 * NU * N)
@@ -1178,10 +1183,9 @@ class MPC:
             G = self._G(lin)
             GW = np.matmul(G.T[None, :, :], Wy)  # (N, 4, 3): G' Wy_i
             Pf = self._P_const.copy()
-            Pf[st.diag_rows, st.diag_cols] += np.matmul(GW, G).ravel()
+            Pf.ravel()[st.diag_flat] += np.matmul(GW, G).ravel()  # (Pf[diag_rows, diag_cols] += ...)
             P2 = 2.0 * Pf  # x2 for the 1/2 z'Pz convention: the objective's full matrix
-            P = P2.copy()
-            P[self._P_lower] = 0.0  # the upper part (OSQP's form)
+            P = np.where(st.upper, P2, 0.0)  # the upper part (OSQP's form)
             self._cache_P = (lin.J, Wy, P, GW, G, P2)
             self.counts["P_builds"] += 1
         e0 = y_est - G @ u_meas  # y_i = G u_i + e0
@@ -1194,8 +1198,8 @@ class MPC:
             A, jac = c[2], c[3]
         else:
             A = st.A_base.copy()
-            jac = np.stack([lin.dT_dq, lin.dbend_dq])  # (kind, j, a)
-            A[st.model_rows, st.model_cols] = np.broadcast_to(jac[:, None], (2, N, 2, 2)).ravel()
+            jac = np.array([lin.dT_dq, lin.dbend_dq])  # (kind, j, a)
+            A.ravel()[st.model_flat] = jac.ravel().take(st.model_take)  # (each step's model rows: jac)
             self._cache_A = (lin.dT_dq, lin.dbend_dq, A, jac)
         lo, hi = np.empty(st.m), np.empty(st.m)
         box1 = np.minimum(self.limits.lo, u_prev), np.maximum(self.limits.hi, u_prev)  # the box (self.box)

@@ -447,3 +447,34 @@ def test_fast_bookkeeping_is_numpys(paper_model):
         want = mpc.all_step_bounds(dirs)  # (afresh)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
         assert (want[0][:, :2][dirs > 0] == 0.0).all() and (want[1][:, :2][dirs < 0] == 0.0).all()
+
+
+def test_qp_matrices_are_the_plain_construction(paper_model):
+    """build_qp's P and A (flat puts, P's upper part by a mask) and the values handed to OSQP (flat
+    takes) are bitwise those of the plain fancy-indexed construction, on random readings and headings."""
+    mpc = _mpc(paper_model, weight_tangential=0.05)
+    st, N, n = mpc.structure, mpc.settings.horizon, mpc.structure.n
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        q, d = rng.uniform(-1.5, 1.5, 2), rng.choice([-1.0, 1.0], 2)
+        lin = mpc.lin(q, d, paper_model.p_nominal)
+        u = np.array([q[0], q[1], 0.0, 20.0])
+        y = _world(paper_model, u, d)
+        ref = np.tile(y + np.array([0.3, -0.2, 0.0]), (N, 1))
+        ref[:, 2] += rng.normal(0.0, 40.0, N)
+        qp, P, A = mpc.build_qp(lin, y, u, u, ref, np.tile(u, (N, 1)), np.tile(d, (N, 1)))
+        h = ref[:, 2]
+        ref_u = ref.copy()
+        ref_u[:, 2] = y[2] + ((h - y[2] + 180.0) % 360.0 - 180.0)
+        G = mpc._G(lin)
+        Pf = mpc._P_const.copy()
+        Pf[st.diag_rows, st.diag_cols] += np.matmul(np.matmul(G.T[None, :, :], mpc.tracking_weights(ref_u)), G).ravel()
+        want_P = 2.0 * Pf
+        want_P[np.tril_indices(n, -1)] = 0.0
+        want_A = st.A_base.copy()
+        want_A[st.model_rows, st.model_cols] = np.broadcast_to(np.stack([lin.dT_dq, lin.dbend_dq])[:, None],
+                                                               (2, N, 2, 2)).ravel()
+        assert np.array_equal(P, want_P) and np.array_equal(A, want_A)
+        assert np.array_equal(st.values(P, "P"), P[st.P_rows, st.P_cols])
+        assert np.array_equal(st.values(A, "A"), A[st.A_rows, st.A_cols])
+        assert np.array_equal(qp.P.toarray(), want_P)
