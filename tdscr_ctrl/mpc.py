@@ -7,6 +7,11 @@ Data flow, one step (:meth:`MPC.step`)::
     QP ──PersistentOSQP (one osqp.OSQP, set up once, updated in place, warm-started)──> u_1 (the first move)
        └─ or qpsolvers (a new problem every call: the selectable alternative and the fallback)
 
+Between steps (:meth:`MPC.prepare`, called by the loop after the send): the model evaluated at
+the first-cell angles each linearizer carries, which the next step's re-linearisation (its
+first of two evaluations) and a pending reversal's branches (their only one) would otherwise
+evaluate inside the step; the same numbers either way.
+
 Inputs ``u = (q1_mm, q2_mm, rot_deg, ins_mm)``; outputs the tip pose in the *world plane*
 at the current rotation, ``y = (x_mm, z_mm, phi_deg)`` with ``z = y_base + ins``
 (CONVENTIONS). The model gives ``dy/dq``; ``dz/dins = 1``; the in-plane pose does not
