@@ -393,8 +393,6 @@ def test_mpc_prepared_between_steps_commands_the_same(paper_model):
     """MPC.prepare between steps (the loop calls it after sending) changes no command: along a moving
     reading with a planned reversal pending (the branches' poses) and re-linearisations, an MPC
     prepared after every step commands and predicts bitwise what one never prepared does."""
-    from tdscr_ctrl.reversal_jump import ReversalJump  # noqa: F401  (the branches are its linearizers)
-
     settings = MPCSettings(compile=False, horizon=8)
     a, b = MPC(paper_model, settings, control_rate_hz=RATE_HZ), MPC(paper_model, settings, control_rate_hz=RATE_HZ)
     N = settings.horizon
