@@ -130,7 +130,7 @@ class MPCSettings:
     jump_share: float = 0.5  # share of a planned reversal's tip jump fed forward while the model has not flipped (reversal_jump.py; 0: off)
     play_blind: bool = True  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
     play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
-    play_blind_error_mm: float = 0.15  # ... and only while the estimate is this close to the reference (across a path)
+    play_blind_error_mm: float = 0.15  # ... and only while the estimate is this close to the reference it tracks (across a path; a reversal's jump offset included)
     play_crawl_mm_s: float = 1.0  # a tendon the plan reversed, held in its play by the filter but fed back, moves at most this fast or at the plan's pace (0: off; docs/control.md)
 
     def __post_init__(self) -> None:
@@ -929,6 +929,9 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
+            d = self.jump.offsets(u_meas[:2], model_dirs, ref_dirs)
+            if d is not None:  # the planned reversal's jump: track r_i - d_i (y_i + d_i on r_i)
+                ref_y = ref_y - d  # (before the plays: their error is against the reference tracked)
             if in_play is None or not np.asarray(in_play).any():  # (the usual case: what the two below give then)
                 blind = self._no_play()
                 self._step_move = self._step_move_full
@@ -943,9 +946,6 @@ class MPC:
                 lin = self._in_play(lin, blind)
                 pinned = (blind, self.play_inputs(u_prev, ref_u, ref_dirs))
             self.last_lin = lin
-            d = self.jump.offsets(u_meas[:2], model_dirs, ref_dirs)
-            if d is not None:  # the planned reversal's jump: track r_i - d_i (y_i + d_i on r_i)
-                ref_y = ref_y - d
             qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned)
             self.last_qp = qp
             ans = self.solve(qp, P, A)

@@ -26,7 +26,7 @@ from ..conventions import MM_PER_M, wrap_deg
 from ..errors import InputError
 from .. import residual_map
 from ..model.catheter import CatheterModel
-from ..model.effects import DriveEffects, base_from_camera, play_step
+from ..model.effects import DriveEffects, base_from_camera, inside_play, play_step
 from ..signals import CameraSample, EncoderState, Estimate
 from . import kalman
 from .adaptation import NoiseAdaptation
@@ -112,6 +112,7 @@ class TipEstimator:
         self._q_enc_last = np.full(model.nseg, np.nan)  # the last accepted encoder reading (mm)
         self._s_prev: np.ndarray | None = None
         self._tendon_prev: np.ndarray | None = None
+        self._in_known_play = np.zeros(model.nseg, dtype=bool)  # the drive inside its calibrated backlash now
         self._sol: PoseSolution | None = None  # the model at the newest step (the next step's Newton start)
         self._jump_sol: PoseSolution | None = None  # the no-play hypothesis in a camera gap (_unconfirmed_jump2)
         self._fk_key: tuple[np.ndarray, np.ndarray] | None = None  # (q_t, s) of self._sol's pose
@@ -136,10 +137,12 @@ class TipEstimator:
 
     @property
     def in_play(self) -> np.ndarray | None:
-        """Which tendons the model holds in an unknown drive play now (the encoders reversed, the
-        model's friction has not flipped yet: the tip does not respond to that drive; None before
-        the first reading)."""
-        return None if self._rev.committed is None else self._rev.waiting
+        """Which tendons sit in a drive play now, so that the tip does not respond to that drive
+        (None before the first reading): an unknown play (the encoders reversed, the model's
+        friction has not flipped yet), or the description's calibrated ``backlash`` with the drive
+        inside it (the play operator holds the tendon while the drive moves: from rest, and after
+        a reversal until the drive has crossed the play's width)."""
+        return None if self._rev.committed is None else self._rev.waiting | self._in_known_play
 
     @property
     def reversals(self) -> list[ReversalEvent]:
@@ -248,9 +251,12 @@ class TipEstimator:
             return False
         # drive effects of the model's description (calibrated): drift, then the play operator
         q_t = q_enc + self._drive.drift_mm_s * t
+        in_known_play = self._in_known_play
         if self._has_backlash:
             prev = np.zeros_like(q_t) if self._tendon_prev is None else self._tendon_prev
-            q_t = play_step(prev, q_t, self._drive.backlash_mm)
+            q_d, q_t = q_t, play_step(prev, q_t, self._drive.backlash_mm)
+            # inside the play: the tendon held off both of its edges (at an edge the drive carries it)
+            in_known_play = inside_play(q_d, q_t, self._drive.backlash_mm)
         q_drv = q_t.copy()  # the tendon as the drive side puts it (encoders + calibrated drive effects)
         n_events = len(self._rev.events)
         was_waiting = self._rev.waiting
@@ -295,6 +301,7 @@ class TipEstimator:
             C = np.zeros(8)
         self._s_prev = s
         self._q_enc_last = q_enc.copy()
+        self._in_known_play = in_known_play
         hist.append(t, m, C, Qe, q_drv, q_t)
         self._timebase.add_model(t, m)
         self._tendon_prev = q_t

@@ -38,6 +38,13 @@ def play_step(q_tendon_prev, q_drive, width_mm):
     return np.minimum(np.maximum(q_tendon_prev, q_drive - half), q_drive + half)
 
 
+def inside_play(q_drive, q_tendon, width_mm) -> np.ndarray:
+    """Bool per drive: the play operator holds the tendon off both edges of the play (the drive
+    moves without it); at an edge, to within 1e-9 mm of the operator's rounding, the drive carries it."""
+    half = 0.5 * np.asarray(width_mm, dtype=float)
+    return np.abs(np.asarray(q_drive, dtype=float) - np.asarray(q_tendon, dtype=float)) < half - 1e-9
+
+
 def backlash_sequence(q_drive_mm, width_mm, q_tendon0_mm=None) -> np.ndarray:
     """Play operator over a time-ordered sequence (N, k) -> tendon displacement (N, k).
 
