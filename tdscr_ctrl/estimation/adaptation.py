@@ -37,7 +37,7 @@ class NoiseAdaptation:
             # (a reversal renewal or a camera gap in the interval: its innovation says nothing clean about lam)
             return a.lam, a.num, a.den
         dC = meas.C[:3] - a.C[:3]
-        base = np.diag(a.P[3:, 3:]) + np.diag(meas.Qe) + np.diag(meas.R)
+        base = a.P.diagonal()[3:] + meas.Qe.diagonal() + meas.R.diagonal()
         S = base + a.lam * dC
         y2 = np.minimum(y * y, ADAPT_CLIP * S)
         w = dC / (S * S)

@@ -26,10 +26,11 @@ from ..conventions import MM_PER_M, wrap_deg
 from ..errors import InputError
 from .. import residual_map
 from ..model.catheter import CatheterModel
-from ..model.effects import DriveEffects, base_from_camera, inside_play, play_step
+from ..model.effects import DriveEffects, inside_play, play_step
 from ..signals import CameraSample, EncoderState, Estimate
 from . import kalman
 from .adaptation import NoiseAdaptation
+from .camera_frame import CameraToBase
 from .history import StepHistory
 from .kalman import Anchor, Measurement
 from .model_pose import PoseSolution, PoseSolver
@@ -92,6 +93,7 @@ class TipEstimator:
         self._has_backlash = bool(np.any(self._drive.backlash_mm > 0))
         self._has_map = any(e.name == residual_map.NAME for e in model.desc.effects)
         self._R = settings.R_camera
+        self._to_base = CameraToBase(settings.camera_frame)  # (base_from_camera with the rotation made once)
         self._gate_d2 = settings.gate_d2
         self._sb2 = np.square(np.asarray(settings.bias_sigma, dtype=float))
         self._enc_var = settings.encoder_sigma_mm**2
@@ -329,7 +331,7 @@ class TipEstimator:
         if z is None:
             if len(self._z_base) > 64:  # (samples that were never applied)
                 self._z_base.clear()
-            z = np.array(base_from_camera(x_mm, y_mm, phi_deg, *self.settings.camera_frame), dtype=float)
+            z = self._to_base(x_mm, y_mm, phi_deg)
             z.flags.writeable = False
             self._z_base[key] = z
         return z
@@ -443,11 +445,11 @@ class TipEstimator:
         if self._has_map:  # the model's data-driven camera term (residual_map.py): what the camera adds
             q_t = hist.lerp_q(hist.q, t)[None, :]
             zc = zc - residual_map.correction(self.model.desc, q_t, self._s_prev[None, :], None, zc[None, :], warn=False)[0]
-            z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
+            z_base = self._to_base(zc[0], zc[1], zc[2])
         else:
             z_base = self._z_base.pop((smp.x_mm, smp.y_mm, smp.phi_deg), None)
             if z_base is None:
-                z_base = np.array(base_from_camera(zc[0], zc[1], zc[2], *self.settings.camera_frame), dtype=float)
+                z_base = self._to_base(zc[0], zc[1], zc[2])
         m, C, Qe = hist.at(t)
         meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)
         waiting = rev.waiting
@@ -511,11 +513,11 @@ class TipEstimator:
         """Transition from anchor ``a`` to the sample, gate, update, adapt: the new anchor (None: rejected)."""
         gap = self._gap(a, meas.t_s, meas.C)
         x, P = kalman.transition(a, meas.m, meas.C, meas.Qe, self._keep, gap)
-        z, y, d2 = kalman.innovation(x, P, meas)
+        z, y, d2, S = kalman.innovation(x, P, meas)
         if gate and d2 > self._gate_d2:
             self.rejected.append(Rejection(meas.t_s, meas.t_arrival_s, "gate", d2))
             return None
-        x, P = kalman.update(x, P, z, meas.R)
+        x, P = kalman.update(x, P, z, meas.R, S)
         lam, num, den = self._adapt(a, meas, y, gap=bool(np.any(gap > 0)))
         return Anchor(meas.t_s, meas.C, x, P, lam, num, den, meas)
 

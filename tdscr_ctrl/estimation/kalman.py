@@ -146,13 +146,16 @@ def distance2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZER
     return float(y @ solve(cov + meas.R, y))
 
 
-def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement) -> tuple[np.ndarray, np.ndarray, float]:
-    """Heading-unwrapped measurement, its innovation, squared Mahalanobis distance."""
+def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement
+               ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Heading-unwrapped measurement, its innovation, squared Mahalanobis distance, and the
+    innovation covariance ``S = P[:3, :3] + R`` (for :func:`update`)."""
     z = meas.z.copy()
     z[2] = x[2] + float(wrap_deg(z[2] - x[2]))  # the camera may wrap phi to [-180, 180)
     y = z - x[:3]
-    d2 = float(y @ solve(P[:3, :3] + meas.R, y))
-    return z, y, d2
+    S = P[:3, :3] + meas.R
+    d2 = float(y @ solve(S, y))
+    return z, y, d2, S
 
 
 _kf_update = None  #: filterpy.kalman.update once :func:`load` imported it
@@ -168,19 +171,36 @@ def load():
     return _kf_update
 
 
-def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, S: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
     """The Kalman update with a camera pose ``z`` (filterpy's ``update``, Joseph form), symmetrised.
-    filterpy's own products in its order (the same numbers) without its argument handling; the
-    inverse of S by the LAPACK routine behind ``np.linalg.inv`` without its wrapper; a singular S
-    goes to filterpy itself (its fallback)."""
-    y = z - np.dot(H, x)
-    S = np.dot(np.dot(H, P), H.T) + R
+    filterpy's own products in its order (the same numbers) without its argument handling, the
+    products with ``H = [I, 0]`` on the left (``H x``, ``H P H^T``, ``P H^T``) as the slices they
+    are (the same numbers, the sign of an exact zero aside; :func:`update_plain` is the reference);
+    ``S = P[:3, :3] + R`` if not given (:func:`innovation` made it); the inverse of S by the LAPACK
+    routine behind ``np.linalg.inv`` without its wrapper; a singular S goes to filterpy itself
+    (its fallback)."""
+    y = z - x[:3]
+    if S is None:
+        S = P[:3, :3] + R
     with np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore"):
         S_inv = _umath_linalg.inv(S, signature="d->d")
     if not np.isfinite(S_inv).all():
         x, P = (_kf_update or load())(x, P, z, R, H)
         return x, 0.5 * (P + P.T)
-    K = np.dot(np.dot(P, H.T), S_inv)
+    K = np.dot(P[:, :3], S_inv)
+    x = x + np.dot(K, y)
+    I_KH = _I6 - np.dot(K, H)
+    P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)
+    return x, 0.5 * (P + P.T)
+
+
+def update_plain(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`update` with the products with ``H`` as products (filterpy's order): the reference
+    the tests pin :func:`update` against."""
+    y = z - np.dot(H, x)
+    S = np.dot(np.dot(H, P), H.T) + R
+    K = np.dot(np.dot(P, H.T), np.linalg.inv(S))
     x = x + np.dot(K, y)
     I_KH = _I6 - np.dot(K, H)
     P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)
