@@ -4,7 +4,7 @@
 ``np.tensordot`` at every call; a camera sample of the filter goes through it once per frame
 with the same (calibrated) camera frame. :class:`CameraToBase` makes the rotation once and does
 the same arithmetic (the same operations on the same operands: the same numbers, pinned in
-tests/test_estimation_camera_frame.py)."""
+tests/test_kalman_shortcuts.py)."""
 
 from __future__ import annotations
 

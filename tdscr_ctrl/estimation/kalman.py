@@ -176,7 +176,7 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, S: np.nda
     """The Kalman update with a camera pose ``z`` (filterpy's ``update``, Joseph form), symmetrised.
     filterpy's own products in its order (the same numbers) without its argument handling, the
     products with ``H = [I, 0]`` on the left (``H x``, ``H P H^T``, ``P H^T``) as the slices they
-    are (the same numbers, the sign of an exact zero aside; :func:`update_plain` is the reference);
+    are (the same numbers, the sign of an exact zero aside; tests/test_kalman_shortcuts.py);
     ``S = P[:3, :3] + R`` if not given (:func:`innovation` made it); the inverse of S by the LAPACK
     routine behind ``np.linalg.inv`` without its wrapper; a singular S goes to filterpy itself
     (its fallback)."""
@@ -189,18 +189,6 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, S: np.nda
         x, P = (_kf_update or load())(x, P, z, R, H)
         return x, 0.5 * (P + P.T)
     K = np.dot(P[:, :3], S_inv)
-    x = x + np.dot(K, y)
-    I_KH = _I6 - np.dot(K, H)
-    P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)
-    return x, 0.5 * (P + P.T)
-
-
-def update_plain(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`update` with the products with ``H`` as products (filterpy's order): the reference
-    the tests pin :func:`update` against."""
-    y = z - np.dot(H, x)
-    S = np.dot(np.dot(H, P), H.T) + R
-    K = np.dot(np.dot(P, H.T), np.linalg.inv(S))
     x = x + np.dot(K, y)
     I_KH = _I6 - np.dot(K, H)
     P = np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)
