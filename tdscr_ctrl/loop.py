@@ -288,6 +288,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)
             break
         mpc.prepare()  # the next step's model evaluations that need no new reading, after this step's stages
+        getattr(estimator, "prepare", tuple)()  # the filter's work that needs no new reading (TipEstimator.prepare)
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             w = time.perf_counter() - wall0
             progress(f"  t = {t:6.1f} s / {T:.1f} s  ({trajectory.phase_at(tau)})  wall {w:.1f} s, "

@@ -547,6 +547,28 @@ def test_replay_determinism(paper_model, settings):
         assert (ea.camera_used, ea.camera_rejected, ea.camera_dropouts, ea.ok) == (eb.camera_used, eb.camera_rejected, eb.camera_dropouts, eb.ok)
 
 
+
+def test_prepare_between_the_steps_changes_nothing(paper_model, settings):
+    """``TipEstimator.prepare`` (the loop calls it between the steps: the history's trim and the
+    time-base check's comparisons then) gives bit for bit the estimates and time-base states of
+    the same run without it, read after each step."""
+    t, q = sinus_q(400)
+    m = model_poses(paper_model, q, settings.direction_deadband_mm)
+    stream = camera_stream(m + [0.3, 0.2, -1.0], t, every=6, latency_steps=10, sigma=SIGMA, seed=9,
+                           outliers={4}, dropouts={9})
+    out = []
+    for prepare in (True, False):
+        est, got = TipEstimator(paper_model, settings), []
+        for k in range(len(t)):
+            e = est.step(EncoderState(float(t[k]), (float(q[k, 0]), float(q[k, 1]))), stream.get(k, []))
+            got.append((e.pose.tobytes(), e.std.tobytes(), e.bias.tobytes(), est.pose_cov.tobytes(), est.time_base,
+                        e.camera_used, e.camera_rejected, e.ok))
+            if prepare:
+                est.prepare()
+        out.append((got, est._timebase._pairs, len(est._hist.t)))
+    (a, pairs_a, n_a), (b, pairs_b, n_b) = out
+    assert a == b and pairs_a == pairs_b > 10 and n_a == n_b
+
 # ---- against model-alone and camera-alone, on the simulated plant ----------------------
 @pytest.mark.parametrize("plant", ["default", "compliance"])
 def test_filter_beats_model_and_camera_on_a_short_simulated_run(plant):
@@ -722,7 +744,8 @@ def test_the_time_base_check_says_nothing_before_it_has_compared_enough_frame_pa
         while k < len(frames) and frames[k][0] + latency_s <= ti:
             tb.add_sample(float(frames[k][0]), frames[k][1])
             k += 1
-        seen.append((tb._pairs, tb.state))
+        st = tb.state  # (the comparisons due made: then the pairs they counted)
+        seen.append((tb._pairs, st))
     early = [st for n, st in seen if n < MIN_PAIRS]
     late = [st for n, st in seen if n >= MIN_PAIRS]
     assert early and not any(st.informed or st.wrong for st in early)

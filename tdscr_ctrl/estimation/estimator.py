@@ -123,6 +123,7 @@ class TipEstimator:
         self._last: Estimate | None = None
         self._anchors: list[Anchor] = []
         self._streak: list[Measurement] = []
+        self._trim_due = False  # the history's trim after a good step, made by prepare() or the next step
 
     # ---- public --------------------------------------------------------------------
     @property
@@ -183,6 +184,8 @@ class TipEstimator:
         """Predict with this encoder reading, apply this step's camera samples at their
         ``t_taken_s``, and return the estimate at ``encoder.t_s`` (mm, deg). Never raises
         on bad data: ``ok=False`` then (see docs/estimation.md)."""
+        if self._trim_due:  # (no prepare() since the last step)
+            self._trim()
         self.counts.steps += 1
         if camera:
             self._pending.extend(self._time_base(camera))
@@ -215,7 +218,7 @@ class TipEstimator:
             self._anchors = [self._prior_anchor(self._hist.t[-1], m, C, Qe)]
             self._streak = []
             return self._not_ok(encoder.t_s)
-        self._trim()
+        self._trim_due = True
         self.pose_cov = cov
         est = Estimate(
             t_s=float(encoder.t_s),
@@ -230,6 +233,16 @@ class TipEstimator:
         )
         self._last = est
         return est
+
+    def prepare(self) -> None:
+        """Work between the steps that needs no new reading (a control loop calls it after the
+        step's stages): the history's trim after the step, and the time-base check's comparisons
+        the step made due (timebase.TimeBase.settle). Optional: without it the next :meth:`step`
+        trims, and the comparisons are made where the time base is read; the estimates are the
+        same either way, bit for bit."""
+        if self._trim_due:
+            self._trim()
+        self._timebase.settle()
 
     # ---- model side ------------------------------------------------------------------
     def _prior_anchor(self, t: float, m: np.ndarray, C: np.ndarray, Qe: np.ndarray) -> Anchor:
@@ -551,6 +564,7 @@ class TipEstimator:
 
     # ---- housekeeping ----------------------------------------------------------------
     def _trim(self) -> None:
+        self._trim_due = False
         t_min = self._hist.t[-1] - self.settings.history_s
         self._hist.trim(t_min)
         if len(self._anchors) > 1 and self._anchors[1].t_s <= t_min:

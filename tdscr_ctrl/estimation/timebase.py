@@ -74,10 +74,30 @@ class TimeBase:
         self._motion = 0.0
         self._pairs = 0
         self._alpha = 1.0 / MEMORY_FRAMES
-        self.state = TimeBaseState(0.0, False, False)
+        self._state = TimeBaseState(0.0, False, False)
+
+    @property
+    def state(self) -> TimeBaseState:
+        """What the check says now (the comparisons that are due made first: :meth:`settle`)."""
+        self.settle()
+        return self._state
+
+    def settle(self) -> None:
+        """Make the comparisons that are due: each finite sample once the model poses stored cover
+        its latest trial instant, in the order the samples came. :meth:`add_model` only stores the
+        pose (and settles what was due before it, before it may compact the poses); the comparisons
+        wait for this call (a control loop's work between the steps, ``TipEstimator.prepare``) or
+        for the first read of :attr:`state`: whoever reads the state sees the same as when each
+        comparison is made at the step that makes it due."""
+        if self._pending and self._n:
+            t_s = self._ts[self._n - 1]
+            while self._pending and self._pending[0][0] + OFFSETS_S[-1] <= t_s:
+                self._compare(*self._pending.popleft())
 
     def add_model(self, t_s: float, m: np.ndarray) -> None:
-        """The model's pose (mm, deg, base frame) at a control step."""
+        """The model's pose (mm, deg, base frame) at a control step (stored; the comparisons it
+        makes due wait for :meth:`settle`)."""
+        self.settle()  # (what the poses stored so far made due: before they may be compacted)
         if self._n == self._ts.size:  # keep what the history needs, at the front
             k = int(np.searchsorted(self._ts, t_s - self._history_s))
             if k == 0:  # (a control rate above 1024 poses per history: grow)
@@ -91,8 +111,6 @@ class TimeBase:
         self._ts[self._n] = t_s
         self._ms[:, self._n] = m
         self._n += 1
-        while self._pending and self._pending[0][0] + OFFSETS_S[-1] <= t_s:
-            self._compare(*self._pending.popleft())
 
     def add_sample(self, t_taken_s: float, z: np.ndarray) -> None:
         """A finite camera pose (mm, deg, base frame) stamped ``t_taken_s``; compared once the
@@ -136,4 +154,4 @@ class TimeBase:
         med = _median(self._cost)
         informed = (self._motion >= MIN_MOTION and self._pairs >= MIN_PAIRS and 0 < k < OFFSETS_S.size - 1
                     and med - float(self._cost[k]) >= CONTRAST * med)
-        self.state = TimeBaseState(float(offset), bool(informed), bool(informed and abs(offset) > TOLERANCE_S))
+        self._state = TimeBaseState(float(offset), bool(informed), bool(informed and abs(offset) > TOLERANCE_S))
