@@ -84,3 +84,26 @@ def test_turn_candidates_are_the_plain_rule(paper_desc):
         t = float(rng.uniform(0.0, 1.0))
         got, ref = rev.turn_candidates(t), _plain_turn_candidates(rev, t)
         assert got.dtype == ref.dtype and got.tolist() == ref.tolist()
+
+
+def test_wrap1_is_wrap_deg_bit_for_bit():
+    from tdscr_ctrl.conventions import wrap_deg
+
+    rng = np.random.default_rng(7)
+    values = list(rng.normal(size=2000) * 400.0) + [-180.0, 180.0, 540.0, -540.0, 0.0, -0.0, 1e-300, -1e-300, 1e300,
+                                                     359.99999999999994, math.inf, -math.inf, math.nan]
+    with np.errstate(invalid="ignore"):
+        for v in values:
+            assert _bits(kalman.wrap1_deg(float(v))) == _bits(float(wrap_deg(v)))
+
+
+def test_bias_noise_without_decay_is_the_plain_formula():
+    rng = np.random.default_rng(8)
+    for _ in range(300):
+        Ca = np.abs(rng.normal(size=8))
+        Cb = Ca + np.abs(rng.normal(size=8)) * (rng.random(8) < 0.7)
+        Cb[6] = Ca[6] + (rng.random() < 0.3)  # (a reversal in between, or none)
+        lam, keep = np.abs(rng.normal(size=3)) + 0.1, float(rng.uniform(0.5, 1.0))
+        f, q = kalman.bias_noise(Ca, Cb, lam, keep)
+        assert f == (1.0 if Cb[6] == Ca[6] else keep ** (Cb[6] - Ca[6]))
+        assert _bits(q) == _bits(lam * (Cb[:3] - f * f * Ca[:3]) + (Cb[3:6] - f * f * Ca[3:6]))

@@ -44,4 +44,4 @@ class NoiseAdaptation:
         al = self.alpha
         num = (1.0 - al) * a.num + al * w * (y2 - base)
         den = (1.0 - al) * a.den + al * w * dC
-        return np.clip(num / den, self.lo, self.hi), num, den
+        return np.minimum(np.maximum(num / den, self.lo), self.hi), num, den  # (np.clip's numbers)

@@ -444,7 +444,7 @@ class TipEstimator:
         zc = np.array([smp.x_mm, smp.y_mm, smp.phi_deg], dtype=float)
         t, t_arr = float(smp.t_taken_s), float(smp.t_arrival_s)
         hist, rev = self._hist, self._rev
-        if not (np.all(np.isfinite(zc)) and math.isfinite(t)):
+        if not (math.isfinite(zc[0]) and math.isfinite(zc[1]) and math.isfinite(zc[2]) and math.isfinite(t)):
             self.rejected.append(Rejection(t, t_arr, "non-finite"))
             return "rejected"
         if t > hist.t[-1]:
@@ -531,7 +531,7 @@ class TipEstimator:
             self.rejected.append(Rejection(meas.t_s, meas.t_arrival_s, "gate", d2))
             return None
         x, P = kalman.update(x, P, z, meas.R, S)
-        lam, num, den = self._adapt(a, meas, y, gap=bool(np.any(gap > 0)))
+        lam, num, den = self._adapt(a, meas, y, gap=gap is not kalman.ZERO3 and bool((gap > 0).any()))
         return Anchor(meas.t_s, meas.C, x, P, lam, num, den, meas)
 
     def _maybe_reacquire(self, meas: Measurement) -> None:

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.linalg import _umath_linalg  # the LAPACK solve behind np.linalg.solve (see solve)
 
-from ..conventions import wrap_deg
 
 _Z3 = np.zeros((3, 3))
 _I3 = np.eye(3)
@@ -56,6 +55,12 @@ class Anchor:
     meas: Measurement | None = None  # the sample that produced it (None: start or re-acquisition)
 
 
+def wrap1_deg(angle_deg: float) -> float:
+    """:func:`~tdscr_ctrl.conventions.wrap_deg` of one float, in Python floats: the same operations
+    (IEEE float64; Python's ``%`` of floats is numpy's ``remainder``), without numpy's scalar overhead."""
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
 def decay(Ca: np.ndarray, Cb: np.ndarray, keep: float) -> float:
     """Factor by which the model error is kept from Ca to Cb: keep ** (reversals in between)."""
     n = Cb[6] - Ca[6]
@@ -65,6 +70,8 @@ def decay(Ca: np.ndarray, Cb: np.ndarray, keep: float) -> float:
 def bias_noise(Ca: np.ndarray, Cb: np.ndarray, lam: np.ndarray, keep: float) -> tuple[float, np.ndarray]:
     """(decay, diagonal of the model-error noise) accumulated from Ca to Cb (C = [D_rw, D_rev, N])."""
     f = decay(Ca, Cb, keep)
+    if f == 1.0:  # (1.0 * C is C: the same numbers without the products)
+        return f, lam * (Cb[:3] - Ca[:3]) + (Cb[3:6] - Ca[3:6])
     return f, lam * (Cb[:3] - f * f * Ca[:3]) + (Cb[3:6] - f * f * Ca[3:6])
 
 
@@ -99,7 +106,8 @@ def transition(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: fl
     the reversals in between) and ``Q = [[dC + Q_e, dC], [dC, dC]]``, written out (F P F^T has
     the one block ``f^2 P_bb`` four times). ``extra``: more model-error variance (:func:`gap_noise`)."""
     f, q = bias_noise(a.C, C, a.lam, keep)
-    q = q + extra
+    if extra is not ZERO3:  # (q + 0 is q: q is a sum of variances, never -0)
+        q = q + extra
     b = a.x[3:] if f == 1.0 else f * a.x[3:]
     Pbb = a.P[3:, 3:] if f == 1.0 else (f * f) * a.P[3:, 3:]
     blk = Pbb + np.diag(q)
@@ -117,7 +125,8 @@ def predict_pose(a: Anchor, m: np.ndarray, C: np.ndarray, Qe: np.ndarray, keep: 
     """The pose part of :func:`transition` (the estimate of every control step): (pose, bias,
     pose covariance) = (m + f b, f b, f^2 P_bb + dC + Q_e)."""
     f, q = bias_noise(a.C, C, a.lam, keep)
-    q = q + extra
+    if extra is not ZERO3:  # (q + 0 is q: q is a sum of variances, never -0)
+        q = q + extra
     b = a.x[3:] if f == 1.0 else f * a.x[3:]
     Pbb = a.P[3:, 3:]
     cov = (Pbb if f == 1.0 else (f * f) * Pbb) + Qe
@@ -142,7 +151,7 @@ def distance2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZER
     the hypothesis tests' measure), from the pose part of the prediction only."""
     pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
     y = meas.z - pose
-    y[2] = float(wrap_deg(y[2]))
+    y[2] = wrap1_deg(float(y[2]))
     return float(y @ solve(cov + meas.R, y))
 
 
@@ -151,7 +160,7 @@ def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement
     """Heading-unwrapped measurement, its innovation, squared Mahalanobis distance, and the
     innovation covariance ``S = P[:3, :3] + R`` (for :func:`update`)."""
     z = meas.z.copy()
-    z[2] = x[2] + float(wrap_deg(z[2] - x[2]))  # the camera may wrap phi to [-180, 180)
+    z[2] = x[2] + wrap1_deg(float(z[2] - x[2]))  # the camera may wrap phi to [-180, 180)
     y = z - x[:3]
     S = P[:3, :3] + meas.R
     d2 = float(y @ solve(S, y))

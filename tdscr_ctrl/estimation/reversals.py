@@ -224,11 +224,12 @@ class ReversalTracker:
         before ``t``; or turned by the camera already (then the camera may turn it back)."""
         since = t - self.t_moved
         ok = self.turn_ok & self.moved & np.isnan(self.rev_q0) & (since > 0)
-        if ok.any():  # (else none, whatever the plays)
-            # (play_max 0: the settings say none; play_mm is the mean over the real reversals in plays)
-            free_mm = TURN_PLAY_FREE * self.tracker.deadband_mm
-            ok &= np.array([pm <= 0 or (bool(p) and play <= free_mm)
-                            for pm, p, play in zip(self.play_max.tolist(), self.plays, self.play_mm.tolist())])
+        if not ok.any():  # (none, whatever the plays and the window)
+            return np.flatnonzero(ok)
+        # (play_max 0: the settings say none; play_mm is the mean over the real reversals in plays)
+        free_mm = TURN_PLAY_FREE * self.tracker.deadband_mm
+        ok &= np.array([pm <= 0 or (bool(p) and play <= free_mm)
+                        for pm, p, play in zip(self.play_max.tolist(), self.plays, self.play_mm.tolist())])
         return np.flatnonzero(ok & ((since <= self.settings.turn_window_s) | self.early))
 
     def turn_directions(self, js) -> np.ndarray:
