@@ -131,6 +131,7 @@ class MPCSettings:
     play_blind: bool = True  # a tendon the filter holds in its drive's play moves the predicted tip by nothing and follows the plan's moves (docs/control.md)
     play_blind_max_s: float = 0.5  # ... for at most this long per stay in the play (then it is used as seen again)
     play_blind_error_mm: float = 0.15  # ... and only while the estimate is this close to the reference it tracks (across a path; a reversal's jump offset included)
+    play_hold_progress: bool = True  # while a tendon the plan reversed stands blind in its play, the error along a path costs nothing (docs/control.md)
     play_crawl_mm_s: float = 1.0  # a tendon the plan reversed, held in its play by the filter but fed back, moves at most this fast or at the plan's pace (0: off; docs/control.md)
 
     def __post_init__(self) -> None:
@@ -845,6 +846,8 @@ class MPC:
         self._cache_P: tuple | None = None  # (J, weights, P, P full)
         self._cache_A: tuple | None = None  # (dT_dq, dbend_dq, A)
         self._cache_W: tuple | None = None  # (reference headings, weights)
+        self._cache_W_held: tuple | None = None  # the same, with progress along the path held (play_hold_progress)
+        self._progress_held = False  # this step: a planned reversal pending and a tendon blind in its play (play_hold_progress)
         self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
         self._first_box: tuple | None = None  # (the last QP built, its input box): _first_move_box
         self._planned: tuple | None = None  # (the plan Z, the reading) of the last solved step: _hand_planned
@@ -946,6 +949,7 @@ class MPC:
                 lin = self._in_play(lin, blind)
                 pinned = (blind, self.play_inputs(u_prev, ref_u, ref_dirs))
             self.last_lin = lin
+            self._progress_held = bool(d is not None and blind.any() and self.settings.play_hold_progress)
             qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned)
             self.last_qp = qp
             ans = self.solve(qp, P, A)
@@ -953,6 +957,7 @@ class MPC:
             if ans.x is None and pinned is not None and ans.status != INTERRUPTED:
                 # the plan's moves of a tendon in its play do not fit (a model limit, say): free it for this step
                 self.counts["unpinned"] += 1
+                self._progress_held = False  # (the tendon is fed back this step: the path's progress with it)
                 qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
                 self.last_qp = qp
                 ans = self.solve(qp, P, A)
@@ -1241,16 +1246,20 @@ class MPC:
         computed (a weight turned by 1 deg moves 3 % of the along/across split)."""
         if self.settings.weight_tangential is None:
             return self._Wy
-        c = self._cache_W
+        held = self._progress_held  # (its weights kept apart: nothing along the path)
+        c = self._cache_W_held if held else self._cache_W
         h = ref_y[:, 2]
         if c is not None and ((h == c[0]).all() or  # (the same headings: no turn)
                               float(np.abs((h - c[0] + 180.0) % 360.0 - 180.0).max()) <= self.settings.reweight_deg):
             return c[1]
-        W = self.tracking_weights(ref_y)
-        self._cache_W = (h.copy(), W)
+        W = self.tracking_weights(ref_y, 0.0 if held else None)
+        if held:
+            self._cache_W_held = (h.copy(), W)
+        else:
+            self._cache_W = (h.copy(), W)
         return W
 
-    def tracking_weights(self, ref_y: np.ndarray) -> np.ndarray:
+    def tracking_weights(self, ref_y: np.ndarray, weight_tangential: float | None = None) -> np.ndarray:
         """The 3x3 tracking weight of each horizon step, (N, 3, 3). With ``weight_tangential`` (contouring),
         the position block is ``w_n n n' + w_t t t'`` with ``t = (sin phi_ref, cos phi_ref)`` the
         reference heading's direction in (x, z) and ``n`` its normal: an error *along* the path
@@ -1259,6 +1268,8 @@ class MPC:
         wt = self.settings.weight_tangential
         if wt is None:
             return self._Wy
+        if weight_tangential is not None:
+            wt = weight_tangential
         t, nrm = path_axes(np.asarray(ref_y[:, 2], dtype=float))  # (N, 2) each
         out = self._Wy.copy()
         out[:, :2, :2] = self._step_factor3 * (self.settings.weight_position * nrm[:, :, None] * nrm[:, None, :]

@@ -76,3 +76,33 @@ def test_a_tendon_in_its_play_is_judged_against_the_reference_it_tracks(paper_mo
     assert out.status == "solved"
     blind = bool(np.all(mpc.last_lin.J[:, 0] == 0.0))
     assert blind == (tracked == "offset")
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_progress_along_the_path_waits_while_a_reversed_tendon_stands_in_its_play(paper_model, hold):
+    """The tip 2 mm behind the (offset) reference along the path, on it across: while the
+    reversed tendon stands blind in its play the tip cannot follow the time law, and chasing it
+    with the insertion would move the tip across the path (it runs at an angle to the insertion
+    axis elsewhere), so with ``play_hold_progress`` the error along costs nothing and the
+    insertion stays; without it, the insertion chases."""
+    N = 8
+    q, s0 = np.array([1.5, -1.0]), np.array([1.0, -1.0])
+    turned = np.array([-1.0, -1.0])
+    r = td.fk(paper_model, q[0], q[1], dirs=s0)
+    jump = td.fk(paper_model, q[0], q[1], dirs=turned)
+    ins = 100.0
+    ref = np.array([r.x_mm, r.y_mm + ins, 0.0])  # heading 0: along is z, the insertion's axis
+    half = 0.5 * np.array([jump.x_mm - r.x_mm, jump.y_mm - r.y_mm, jump.phi_deg - r.phi_deg])
+    settings = MPCSettings(compile=False, horizon=N, keep_directions=False, jump_share=0.5, play_blind=True,
+                           play_blind_error_mm=0.15, weight_tangential=0.05, play_hold_progress=hold)
+    mpc = MPC(paper_model, settings, control_rate_hz=250.0)
+    y = ref - half - np.array([0.0, 2.0, 0.0])  # 2 mm behind along, on the tracked reference across
+    u = np.array([q[0], q[1], 0.0, ins])
+    out = mpc.step(y_est=y, u_meas=u, dirs=turned, u_prev=u, ref_y=np.tile(ref, (N, 1)), ref_u=np.tile(u, (N, 1)),
+                   ref_dirs=np.tile(turned, (N, 1)), model_dirs=s0, in_play=np.array([True, False]))
+    assert out.status == "solved" and np.all(mpc.last_lin.J[:, 0] == 0.0)  # tendon 1 blind either way
+    d_ins = out.u[3] - u[3]
+    if hold:
+        assert abs(d_ins) < 1e-3
+    else:
+        assert d_ins > 0.01  # towards the reference along z
