@@ -84,10 +84,11 @@ class _StepTimes:
         self.mpc: list[tuple[float, float, int]] = []  # (wall s, CPU s, kind index)
         self.est: list[tuple[float, float, bool]] = []  # (wall s, CPU s, camera sample(s) this step)
         self.prepare: list[tuple[float, float]] = []  # (wall s, CPU s) of each MPC.prepare between steps
+        self.est_prepare: list[float] = []  # CPU s of each TipEstimator.prepare between steps
 
     def __enter__(self):
-        self._orig = MPC.step, TipEstimator.step, MPC.prepare
-        mpc_step, est_step, mpc_prepare = self._orig
+        self._orig = MPC.step, TipEstimator.step, MPC.prepare, TipEstimator.prepare
+        mpc_step, est_step, mpc_prepare, est_prepare = self._orig
         log_mpc, log_est, log_prep = self.mpc.append, self.est.append, self.prepare.append
         clock, cpu = time.perf_counter, time.thread_time
 
@@ -112,11 +113,16 @@ class _StepTimes:
             t1, c1 = clock(), cpu()
             log_prep((t1 - t0, c1 - c0))
 
-        MPC.step, TipEstimator.step, MPC.prepare = timed_mpc, timed_est, timed_prepare
+        def timed_est_prepare(est):
+            c0 = cpu()
+            est_prepare(est)
+            self.est_prepare.append(cpu() - c0)
+
+        MPC.step, TipEstimator.step, MPC.prepare, TipEstimator.prepare = timed_mpc, timed_est, timed_prepare, timed_est_prepare
         return self
 
     def __exit__(self, *exc):
-        MPC.step, TipEstimator.step, MPC.prepare = self._orig
+        MPC.step, TipEstimator.step, MPC.prepare, TipEstimator.prepare = self._orig
         return None
 
 
@@ -139,6 +145,7 @@ def _closed_loop_rows(model, plan, task, rate_hz: float, duration_s: float | Non
     cpu_run = time.process_time() - c0
     m, e = np.array(log.mpc), np.array(log.est)
     pr = np.array(log.prepare).reshape(-1, 2)
+    ep = np.array(log.est_prepare)
     kind, cam = m[:, 2].astype(int), e[:, 2].astype(int)
     score = res.path_score
     load = os.getloadavg()
@@ -166,7 +173,9 @@ def _closed_loop_rows(model, plan, task, rate_hz: float, duration_s: float | Non
         timing_row(SECTION, f"filter step in the closed loop, {rate_hz:g} Hz, CPU", e[:, 1], "ms",
                    note=f"the same run; p99 {p99(e[:, 1]):.3f} ms; without / with a camera sample, CPU median/p99 ms: "
                         f"{_split(e[:, 1], cam, ('no sample', 'camera'))}; wall median "
-                        f"{np.median(e[:, 0]) * 1e3:.3f}, p99 {p99(e[:, 0]):.3f} ms",
+                        f"{np.median(e[:, 0]) * 1e3:.3f}, p99 {p99(e[:, 0]):.3f} ms"
+                        + (f"; TipEstimator.prepare between steps (after send; not in the step) CPU median "
+                           f"{np.median(ep) * 1e3:.3f}, p99 {p99(ep):.3f} ms" if len(ep) else "; no TipEstimator.prepare"),
                    extra={"p99_ms": p99(e[:, 1]), "wall_p99_ms": p99(e[:, 0]), "camera_share": float(np.mean(cam))}),
     ]
     return rows
