@@ -847,7 +847,6 @@ class MPC:
         self._cache_A: tuple | None = None  # (dT_dq, dbend_dq, A)
         self._cache_W: tuple | None = None  # (reference headings, weights)
         self._cache_W_held: tuple | None = None  # the same, with progress along the path held (play_hold_progress)
-        self._progress_held = False  # this step: a planned reversal pending and a tendon blind in its play (play_hold_progress)
         self._cache_play: tuple | None = None  # (J, tendons in play, J with their columns zero)
         self._first_box: tuple | None = None  # (the last QP built, its input box): _first_move_box
         self._planned: tuple | None = None  # (the plan Z, the reading) of the last solved step: _hand_planned
@@ -949,16 +948,16 @@ class MPC:
                 lin = self._in_play(lin, blind)
                 pinned = (blind, self.play_inputs(u_prev, ref_u, ref_dirs))
             self.last_lin = lin
-            self._progress_held = bool(d is not None and blind.any() and self.settings.play_hold_progress)
-            qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned)
+            held = bool(d is not None and blind.any() and self.settings.play_hold_progress)
+            qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned,
+                                     hold_progress=held)
             self.last_qp = qp
             ans = self.solve(qp, P, A)
             qp_time = ans.qp_time_s
             if ans.x is None and pinned is not None and ans.status != INTERRUPTED:
                 # the plan's moves of a tendon in its play do not fit (a model limit, say): free it for this step
                 self.counts["unpinned"] += 1
-                self._progress_held = False  # (the tendon is fed back this step: the path's progress with it)
-                qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)
+                qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)  # (fed back: progress counts)
                 self.last_qp = qp
                 ans = self.solve(qp, P, A)
                 qp_time += ans.qp_time_s
@@ -1173,10 +1172,12 @@ class MPC:
         G[1, 3] = 1.0  # z = y + ins
         return G
 
-    def build_qp(self, lin: Linearisation, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs=None, *, pinned=None):
+    def build_qp(self, lin: Linearisation, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs=None, *, pinned=None,
+                 hold_progress: bool = False):
         """The QP of one step (module docstring) and its dense P (upper) and A for in-place updates.
         ``pinned``: (mask (2,) bool, inputs (N, 2)): the masked tendons' inputs are fixed to those
-        (their box rows lo = hi; :meth:`play_inputs`).
+        (their box rows lo = hi; :meth:`play_inputs`). ``hold_progress``: the error along a path
+        weighs nothing this step (``MPCSettings.play_hold_progress``; :meth:`_weights`).
 
         P depends only on the Jacobian and the tracking weights, A only on the model rows'
         Jacobians: while those are the same objects as at the last call, the same P and A
@@ -1185,7 +1186,7 @@ class MPC:
         ref = ref_y.copy()
         h = ref[:, 2]
         h[:] = y_est[2] + ((h - y_est[2] + 180.0) % 360.0 - 180.0)  # unwrap headings
-        Wy = self._weights(ref)
+        Wy = self._weights(ref, hold_progress)
         c = self._cache_P
         if c is not None and c[0] is lin.J and c[1] is Wy:
             P, GW, G = c[2], c[3], c[4]
@@ -1240,20 +1241,20 @@ class MPC:
         return (np.minimum(np.maximum(qp.l[n:n + NU], box_lo), box_hi),
                 np.minimum(np.maximum(qp.u[n:n + NU], box_lo), box_hi))
 
-    def _weights(self, ref_y: np.ndarray) -> np.ndarray:
+    def _weights(self, ref_y: np.ndarray, hold_progress: bool = False) -> np.ndarray:
         """The tracking weights of this step: :meth:`tracking_weights`, kept (the same array)
         while no reference heading has turned by more than ``reweight_deg`` since they were
-        computed (a weight turned by 1 deg moves 3 % of the along/across split)."""
+        computed (a weight turned by 1 deg moves 3 % of the along/across split). ``hold_progress``:
+        with nothing along the path (kept apart from the usual ones)."""
         if self.settings.weight_tangential is None:
             return self._Wy
-        held = self._progress_held  # (its weights kept apart: nothing along the path)
-        c = self._cache_W_held if held else self._cache_W
+        c = self._cache_W_held if hold_progress else self._cache_W
         h = ref_y[:, 2]
         if c is not None and ((h == c[0]).all() or  # (the same headings: no turn)
                               float(np.abs((h - c[0] + 180.0) % 360.0 - 180.0).max()) <= self.settings.reweight_deg):
             return c[1]
-        W = self.tracking_weights(ref_y, 0.0 if held else None)
-        if held:
+        W = self.tracking_weights(ref_y, 0.0 if hold_progress else None)
+        if hold_progress:
             self._cache_W_held = (h.copy(), W)
         else:
             self._cache_W = (h.copy(), W)
