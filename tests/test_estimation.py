@@ -220,6 +220,47 @@ def test_a_reversal_waits_for_the_camera_when_the_play_is_unknown(paper_model):
     assert [e.how for e in est2.reversals if e.tendon == 1] == ["travel"]
 
 
+def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model):
+    """The play measured at earlier reversals (injected: 71 um) is shorter than this reversal's
+    (74 um): the model flips by travel one step before the tendon does, and a camera frame is
+    taken in between. That frame still shows the tip where it sat: the flip moves to the frame's
+    time (its travel joins the measured play). Without the test the frame is applied to the
+    flipped model (whose renewed model error lets it stretch that far), the estimate is dragged
+    by the friction jump and the next frames are gated out until a re-acquisition."""
+    from tdscr_ctrl.model.effects import backlash_sequence
+
+    n = 500
+    t = np.arange(n) / RATE
+    q1 = np.where(t < 1.0, 1.0 + 1.5 * t, 2.5 - 0.6 * (t - 1.0))
+    q = np.round(np.c_[q1, np.full(n, -1.0)] / RES) * RES
+    truth = model_poses(paper_model, backlash_sequence(q, np.array([0.074, 0.0]), q_tendon0_mm=q[0]), 1e-9)
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3)  # frames at k = 8 i
+    base = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                               reversal_play_max_mm=(0.3, 0.3))
+    assert base.retime_window_s == pytest.approx(1.5 / CameraSpec().rate_hz)
+
+    def go(window_s):
+        est = TipEstimator(paper_model, dataclasses.replace(base, retime_window_s=window_s))
+        rev = est.reversal_tracker
+        rev.plays[0], rev.play_mm[0] = [0.071], 0.071  # as if measured (a little short) at an earlier reversal
+        got = run(est, t, q, stream)
+        err = np.array([np.hypot(*(e.pose[:2] - truth[k, :2])) for k, e in enumerate(got)])
+        return est, err
+
+    est, err = go(1.5 * 8 / RATE)
+    ev = [e for e in est.reversals if e.tendon == 1]
+    assert [e.how for e in ev] == ["travel", "retimed"]
+    assert ev[0].t_made_s == pytest.approx(t[224])  # the drive 72 um back: the frame at k = 224 sees it still sit
+    assert ev[1].t_made_s == pytest.approx(t[224]) and ev[1].travel_mm == pytest.approx(0.072, abs=RES / 2)
+    assert est.play_mm[0] == pytest.approx((0.071 + ev[1].travel_mm) / 2) and est.counts.retimed == 1
+    off, err_off = go(0.0)
+    assert [e.how for e in off.reversals if e.tendon == 1] == ["travel"]
+    jump = np.hypot(*(truth[260, :2] - truth[220, :2]))
+    win = slice(224 + 12 + 1, 320)  # from the frame's arrival (12 steps late) on
+    assert jump > 2.0 and err_off[win].max() > 0.4 * jump  # dragged by the jump
+    assert err[win].max() < 0.05 * jump  # the filter's error stays near the camera's
+
+
 def test_a_first_motion_from_rest_does_not_count_as_the_play(paper_model):
     """Released from the straight catheter, the drive starts centred in its play of 60 um: the
     first engagement comes after ~30 um, a lower bound of the play (``play_lower_mm``), not

@@ -15,7 +15,7 @@ algebra in kalman.py, the step buffer in history.py, the noise adaptation in ada
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
+from bisect import bisect_left, bisect_right
 from dataclasses import dataclass, replace
 from typing import Literal, Sequence
 
@@ -64,6 +64,7 @@ class EstimatorCounts:
     fk_fallbacks: int = 0
     resets: int = 0
     restamped: int = 0  # camera samples applied at their stamp corrected by the time-base check
+    retimed: int = 0  # flips made by travel a camera frame showed too early (moved to its time)
 
 
 class TipEstimator:
@@ -465,6 +466,9 @@ class TipEstimator:
                 z_base = self._to_base(zc[0], zc[1], zc[2])
         m, C, Qe = hist.at(t)
         meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)
+        if not later and rev.late and self._retimed(self._anchors[k], t, t_arr, z_base, m, C, Qe):
+            m, C, Qe = hist.at(t)
+            meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)
         waiting = rev.waiting
         turning = rev.turn_candidates(t) if not later else ()
         if not later and (np.any(waiting) or len(turning)):  # a flip the encoders do not show?
@@ -521,6 +525,70 @@ class TipEstimator:
             anchors.append(self._update(anchors[-1], mm, gate=False))
         self._anchors = anchors
         return "used"
+
+    def _retimed(self, a: Anchor, t: float, t_arr: float, z_base: np.ndarray, m: np.ndarray, C: np.ndarray,
+                 Qe: np.ndarray) -> bool:
+        """A sample taken just after a flip made by travel at the measured play, which the model
+        before the flip explains better than the flipped one by ``reversal_confirm_d2`` (and
+        inside the gate): the flip came too early (this reversal's play is wider, or the drive's
+        timing is off by a step), so it moves to the sample's time and the buffered poses since
+        the old flip are recomputed (True). The encoders cannot time such a flip to better than
+        the play's spread over the drive's speed: without this test a sample in that window is
+        applied to the flipped model with the flip's renewed model error, drags the estimate by
+        the friction jump, and the next samples are gated out until a re-acquisition."""
+        hist, rev = self._hist, self._rev
+        js = rev.retime_candidates(hist, t)
+        if not js:
+            return False
+        q_h, s_h = rev.unflip_hypothesis(hist, t, js)
+        hyp = self._solve(q_h, s_h, self._sol)
+        if hyp is None:
+            return False
+        i_old = bisect_left(hist.t, min(rev.late[j].t_made_s for j in js))  # the step whose model flipped
+        C_pre = hist.C[max(i_old - 1, 0)]
+        gap = self._gap(a, t, C)
+
+        def meas(pose, Ch):
+            return Measurement(t, t_arr, z_base, self._R, pose, Ch, Qe)
+
+        # the sample tells the two poses apart (the same covariance, as a flip's confirmation), and
+        # the model before the flip is the likelier one although the flip's renewal of the model
+        # error lets the flipped model stretch further (a likelihood ratio with both covariances)
+        margin = self.settings.reversal_confirm_d2
+        d2_pre = kalman.distance2(a, meas(hyp.pose, C_pre), self._keep, gap)
+        if not (d2_pre <= self._gate_d2 and d2_pre <= kalman.distance2(a, meas(m, C_pre), self._keep, gap) - margin):
+            return False
+        if kalman.log_likelihood2(a, meas(hyp.pose, C_pre), self._keep, gap) > \
+                kalman.log_likelihood2(a, meas(m, C), self._keep, gap) - margin:
+            return False
+        before = {j: (rev.late[j].q_sat_mm, rev.late[j].direction) for j in js}
+        rev.retime(js, t, hist)
+        i_new = bisect_right(hist.t, t)  # the first step after the sample: the flip's step now
+        # the flip's renewal of the model error (and its assumed-play variance) moves with it (with
+        # keep = 1 the steps before it get their variance back exactly)
+        excess = hist.C[i_old][3:7] - C_pre[3:7] if i_old > 0 and self._keep2 == 1.0 else None
+        sol = self._sol
+        for i in range(i_old, len(hist.t)):
+            q, s = hist.qt[i].copy(), rev.committed.copy()
+            for j in js:
+                if i < i_new:
+                    q[j], s[j] = before[j]
+                else:
+                    q[j] = hist.q[i][j] + rev.offset[j]
+            got = self._solve(q, s, sol)
+            if got is not None:
+                sol = got
+                hist.m[i], hist.qt[i] = got.pose, q
+            if excess is not None and i < i_new:
+                Ci = hist.C[i].copy()
+                Ci[3:7] -= excess
+                hist.C[i] = Ci
+        if sol is not None and i_new < len(hist.t):
+            self._sol = sol  # (the newest step's: the next step's Newton start)
+        self._tendon_prev = hist.qt[-1]
+        self._fk_key = None
+        self.counts.retimed += len(js)
+        return True
 
     def _update(self, a: Anchor, meas: Measurement, gate: bool) -> Anchor | None:
         """Transition from anchor ``a`` to the sample, gate, update, adapt: the new anchor (None: rejected)."""

@@ -155,6 +155,17 @@ def distance2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZER
     return float(y @ solve(cov + meas.R, y))
 
 
+def log_likelihood2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZERO3) -> float:
+    """-2 log of the sample's likelihood under the prediction of anchor ``a`` (up to a constant):
+    :func:`distance2` plus ``log det`` of the innovation covariance. Hypotheses with different
+    covariances (a flip renews the model error) are compared with this, not the distance alone."""
+    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
+    y = meas.z - pose
+    y[2] = wrap1_deg(float(y[2]))
+    S = cov + meas.R
+    return float(y @ solve(S, y)) + float(np.linalg.slogdet(S)[1])
+
+
 def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement
                ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """Heading-unwrapped measurement, its innovation, squared Mahalanobis distance, and the

@@ -9,7 +9,7 @@ positions) and the estimator scores them with the camera."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -29,6 +29,9 @@ class ReversalEvent:
     "turn" (the camera showed the friction flipped while the encoders still stood at the turn:
     a drive without play that turned inside the direction deadband; ``t_detected_s`` is then
     the encoders' last recorded motion) or "unturn" (the camera took such a turn back).
+    A flip made by travel at the measured play (short of the bound) can be moved later:
+    "retimed" (the first camera frame after the flip still showed the tendon in its play: the
+    flip is placed at that frame's ``t_made_s``, its ``travel_mm`` a new measurement of the play).
     ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
     somewhere inside its play: its travel is not the play and is not learned as such."""
 
@@ -36,8 +39,21 @@ class ReversalEvent:
     t_detected_s: float
     t_made_s: float
     travel_mm: float
-    how: Literal["camera", "travel", "back", "turn", "unturn"]
+    how: Literal["camera", "travel", "back", "turn", "unturn", "retimed"]
     from_rest: bool = False
+
+
+@dataclass(frozen=True)
+class MadeByTravel:
+    """A wait ended by travel at the measured play: what it was, so that the camera can retime it."""
+
+    t_made_s: float  # the step whose model flipped
+    q_sat_mm: float  # the tendon where it sat in the play
+    d0_mm: float  # the drive where it turned
+    t0_s: float  # when the encoders turned
+    offset_mm: float  # the play taken up before the turn (tendon = drive + offset)
+    direction: float  # the friction direction before the flip
+    from_rest: bool
 
 
 class ReversalTracker:
@@ -71,6 +87,9 @@ class ReversalTracker:
         # per waiting tendon: its flip is too small for one camera sample to confirm, so the first
         # engagement from rest stands in for the play (set by the estimator when the wait begins)
         self.stand_in = np.zeros(nseg, dtype=bool)
+        # per tendon whose flip was made by travel at its measured play (short of the bound): the
+        # wait it ended, while a camera frame may still show it too early (:meth:`retime_candidates`)
+        self.late: dict[int, MadeByTravel] = {}
         self.events: list[ReversalEvent] = []
 
     # ---- every step ----------------------------------------------------------------
@@ -110,6 +129,10 @@ class ReversalTracker:
         if self.committed is None:
             self.committed = s_enc.copy()
         for j in range(s_enc.size):
+            lt = self.late.get(j)
+            if lt is not None and (s_enc[j] != self.committed[j] or abs(q_drv[j] - lt.d0_mm) >= self.play_max[j]
+                                   or t - lt.t_made_s > self.settings.retime_window_s + self.settings.history_s):
+                del self.late[j]  # turned back, past the bound, or no sample of the window can still come
             if self.early[j]:  # flipped by the camera at a turn inside the deadband (:meth:`turned`)
                 if s_enc[j] == self.committed[j]:  # the drive now moves the new way, as the camera said
                     self.early[j] = False
@@ -143,6 +166,10 @@ class ReversalTracker:
         travel = abs(back)
         if how == "travel" and self.play_guess(j) < self.play_max[j]:  # the expected play, not the detection lag
             back = math.copysign(min(travel, self.play_guess(j)), back)
+        if how == "travel" and self.play_limit(j) < self.play_max[j] and self.settings.retime_window_s > 0:
+            # the first camera frame after the flip may yet show it too early (:meth:`retime_candidates`)
+            self.late[j] = MadeByTravel(float(t), float(self.rev_q0[j]), float(self.rev_d0[j]), float(self.rev_t0[j]),
+                                        float(self.offset[j]), float(self.committed[j]), bool(self.rev_rest[j]))
         self.committed[j] = self.tracker.dirs[j] if direction is None else direction
         self.offset[j] = self.rev_q0[j] - self.rev_d0[j] + back  # the tendon moves on from where it sat
         rest = bool(self.rev_rest[j])
@@ -215,6 +242,49 @@ class ReversalTracker:
         for j, (t_f, d_f) in flips.items():
             self.made(j, t_f, d_f, "camera")
         return min(t_f for t_f, _ in flips.values())
+
+    def retime_candidates(self, hist: StepHistory, t: float) -> list[int]:
+        """Tendons whose flip, made by travel at the measured play, may have come too early for a
+        camera sample taken at ``t``: the model flipped at most ``retime_window_s`` (the first
+        frame after the flip) before ``t``, and the drive had not yet travelled the bound
+        ``reversal_play_max_mm`` from the turn by ``t``. Later frames see the flipped model's
+        error, which the filter estimates as such."""
+        if not self.late:
+            return []
+        q = hist.lerp_q(hist.q, t)
+        w = self.settings.retime_window_s
+        return [j for j, lt in self.late.items()
+                if lt.t_made_s <= t <= lt.t_made_s + w and abs(float(q[j]) - lt.d0_mm) < self.play_max[j]]
+
+    def unflip_hypothesis(self, hist: StepHistory, t: float, js: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(tendon positions, directions) of the model at ``t`` had the tendons ``js`` still sat in
+        their play: each where it sat, with its friction before the flip."""
+        q = hist.lerp_q(hist.qt, t).copy()
+        s = self.committed.copy()
+        for j in js:
+            q[j], s[j] = self.late[j].q_sat_mm, self.late[j].direction
+        return q, s
+
+    def retime(self, js: list[int], t: float, hist: StepHistory) -> float:
+        """The camera sample taken at ``t`` showed the tendons ``js`` still in their play after
+        their flip by travel: each flip moves to ``t`` (the play is at least the drive's travel
+        then: measured, it joins the mean the next reversal flips at), the tendon moving on from
+        where it sat with the drive from there. Returns the earliest flip moved (the buffered
+        model poses from then on are to be recomputed)."""
+        q = hist.lerp_q(hist.q, t)
+        t_old = math.inf
+        for j in js:
+            lt = self.late[j]
+            d_f = float(q[j])
+            travel = abs(d_f - lt.d0_mm)
+            self.offset[j] = lt.q_sat_mm - d_f
+            self.late[j] = replace(lt, t_made_s=float(t))  # (a frame in the window after it may move it again)
+            if not lt.from_rest:
+                self.plays[j].append(travel)
+                self.play_mm[j] = float(np.mean(self.plays[j]))
+            self.events.append(ReversalEvent(j + 1, lt.t0_s, float(t), travel, "retimed", lt.from_rest))
+            t_old = min(t_old, lt.t_made_s)
+        return t_old
 
     def turn_candidates(self, t: float) -> np.ndarray:
         """Tendons that may have turned inside the direction deadband by ``t``: no calibrated play,

@@ -47,6 +47,9 @@ FLIP_FRACTIONS = (0.0, 0.25, 0.5, 0.75)
 #: frame periods (after the latency) without an applied camera sample that make a gap: two, so that a
 #: single lost or rejected frame is not one
 GAP_FRAMES = 2.0
+#: frame periods after a flip made by travel in which a camera frame may show it too early: the
+#: first frame after it, whatever its jitter
+RETIME_FRAMES = 1.5
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,8 @@ class FilterSettings:
     #   their stamp plus the measured offset (False: only report it, est.time_base)
     gap_after_s: float = 0.0  # no camera sample applied for longer than this (s after the newest one's t_taken):
     #   the model error grows with the square of the tendon travel since (a smooth error drifting away; 0: off)
+    retime_window_s: float = 0.0  # a flip made by travel at the measured play that a camera sample taken within
+    #   this time after it shows too early is moved to that sample's time (0: off)
 
     def __post_init__(self) -> None:
         try:
@@ -118,6 +123,7 @@ class FilterSettings:
             "turn_window_s": self.turn_window_s >= 0,
             "encoder_fit_steps": self.encoder_fit_steps >= 0,
             "gap_after_s": self.gap_after_s >= 0,
+            "retime_window_s": self.retime_window_s >= 0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -217,6 +223,10 @@ def filter_settings_for(
       n >= 2 with ``outlier_prob ** n < REACQUIRE_FALSE_ALARM``;
     - history: three times (latency + camera period), at least 0.25 s; the Jacobian of
       the quantisation noise is refreshed once per camera period (it only scales Q_e);
+    - a flip made by travel at the measured play: the encoders time it only to the play's
+      spread over the drive's speed, so the first camera frame after it (within
+      :data:`RETIME_FRAMES` frame periods) moves it to its own time where the model before the
+      flip explains the frame better;
     - a camera gap (no sample applied for latency + :data:`GAP_FRAMES` periods): the model
       error is a smooth function of the configuration, not a random walk, so over a gap it
       drifts by up to its a-priori size per stroke, ``bias_sigma * travel / bias_travel_mm``,
@@ -255,5 +265,6 @@ def filter_settings_for(
         adapt_prior_travel_mm=desc.limits.q_rate_mm_s / cam.rate_hz,
         reversal_play_max_mm=tuple(0.0 if w > 0 else REVERSAL_PLAY_MAX_MM for w in DriveEffects.of(desc).backlash_mm),
         gap_after_s=cam.latency_s + GAP_FRAMES / cam.rate_hz,
+        retime_window_s=RETIME_FRAMES / cam.rate_hz,
     )
 
