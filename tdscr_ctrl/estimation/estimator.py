@@ -105,7 +105,7 @@ class TipEstimator:
         self._adapt = NoiseAdaptation(settings)
         self._rev = ReversalTracker(model.nseg, settings, self._drive.backlash_mm)
         self._fit = SubcountFit(settings.encoder_fit_steps, settings.encoder_sigma_mm * math.sqrt(12.0))
-        self._hist = StepHistory()
+        self._hist = StepHistory(resolve=self._pose_of)
         self._timebase = TimeBase(np.diag(self._R))
         self.rejected: list[Rejection] = []
         self.counts = EstimatorCounts()
@@ -422,21 +422,33 @@ class TipEstimator:
         with the model-error renewal of their reversals."""
         hist, rev = self._hist, self._rev
         s = rev.committed.copy()
-        sol = self._sol
         for i in hist.since(t0):
             q = hist.qt[i].copy()
             if moved_on:
                 for j in js:
                     q[j] = hist.q[i][j] + rev.offset[j]
-            got = self._solve(q, s, sol)
-            if got is not None:
-                sol = got
-                hist.m[i], hist.qt[i] = got.pose, q
+            self._rewrite(i, q, s)
             hist.C[i] = self._renewed(hist.C[i], len(js))
-        if sol is not None and hist.since(t0):
-            self._sol = sol  # (the newest step's, recomputed: the next step's Newton start)
         self._s_prev = s
         self._fk_key = None
+
+    def _rewrite(self, i: int, q_mm: np.ndarray, s: np.ndarray) -> None:
+        """Buffered step ``i`` is the model at tendon positions ``q_mm`` with directions ``s``: the
+        newest step is solved now (the estimate's pose and the next step's Newton start), an older
+        one when a camera sample is applied next to it (StepHistory.mark)."""
+        hist = self._hist
+        if i < len(hist.t) - 1:
+            hist.mark(i, q_mm, s)
+            return
+        got = self._solve(q_mm, s, self._sol)
+        if got is not None:
+            self._sol = got
+            hist.m[i], hist.qt[i] = got.pose, q_mm
+
+    def _pose_of(self, q_mm: np.ndarray, s: np.ndarray) -> np.ndarray | None:
+        """The model pose at (q_mm, s), Newton from the newest step's solution (StepHistory.resolve)."""
+        got = self._solve(q_mm, s, self._sol)
+        return None if got is None else got.pose
 
     # ---- camera side -----------------------------------------------------------------
     def _apply(self, smp: CameraSample) -> str:
@@ -567,7 +579,6 @@ class TipEstimator:
         # the flip's renewal of the model error (and its assumed-play variance) moves with it (with
         # keep = 1 the steps before it get their variance back exactly)
         excess = hist.C[i_old][3:7] - C_pre[3:7] if i_old > 0 and self._keep2 == 1.0 else None
-        sol = self._sol
         for i in range(i_old, len(hist.t)):
             q, s = hist.qt[i].copy(), rev.committed.copy()
             for j in js:
@@ -575,16 +586,11 @@ class TipEstimator:
                     q[j], s[j] = before[j]
                 else:
                     q[j] = hist.q[i][j] + rev.offset[j]
-            got = self._solve(q, s, sol)
-            if got is not None:
-                sol = got
-                hist.m[i], hist.qt[i] = got.pose, q
+            self._rewrite(i, q, s)
             if excess is not None and i < i_new:
                 Ci = hist.C[i].copy()
                 Ci[3:7] -= excess
                 hist.C[i] = Ci
-        if sol is not None and i_new < len(hist.t):
-            self._sol = sol  # (the newest step's: the next step's Newton start)
         self._tendon_prev = hist.qt[-1]
         self._fk_key = None
         self.counts.retimed += len(js)
