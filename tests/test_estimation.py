@@ -224,7 +224,7 @@ def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model)
     """The play measured at earlier reversals (injected: 71 um) is shorter than this reversal's
     (74 um): the model flips by travel one step before the tendon does, and a camera frame is
     taken in between. That frame still shows the tip where it sat: the flip moves to the frame's
-    time (its travel joins the measured play). Without the test the frame is applied to the
+    time. Without the test the frame is applied to the
     flipped model (whose renewed model error lets it stretch that far), the estimate is dragged
     by the friction jump and the next frames are gated out until a re-acquisition."""
     from tdscr_ctrl.model.effects import backlash_sequence
@@ -252,7 +252,7 @@ def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model)
     assert [e.how for e in ev] == ["travel", "retimed"]
     assert ev[0].t_made_s == pytest.approx(t[224])  # the drive 72 um back: the frame at k = 224 sees it still sit
     assert ev[1].t_made_s == pytest.approx(t[224]) and ev[1].travel_mm == pytest.approx(0.072, abs=RES / 2)
-    assert est.play_mm[0] == pytest.approx((0.071 + ev[1].travel_mm) / 2) and est.counts.retimed == 1
+    assert est.play_mm[0] == 0.071 and est.counts.retimed == 1  # (a lower bound of the play: not learned)
     off, err_off = go(0.0)
     assert [e.how for e in off.reversals if e.tendon == 1] == ["travel"]
     jump = np.hypot(*(truth[260, :2] - truth[220, :2]))

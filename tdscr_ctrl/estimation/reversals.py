@@ -17,7 +17,7 @@ import numpy as np
 from ..conventions import DirectionTracker
 from ..errors import InputError
 from .history import StepHistory
-from .settings import TURN_PLAY_FREE, FilterSettings
+from .settings import RETIME_PLAY_SHARE, TURN_PLAY_FREE, FilterSettings
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,8 @@ class ReversalEvent:
     the encoders' last recorded motion) or "unturn" (the camera took such a turn back).
     A flip made by travel at the measured play (short of the bound) can be moved later:
     "retimed" (the first camera frame after the flip still showed the tendon in its play: the
-    flip is placed at that frame's ``t_made_s``, its ``travel_mm`` a new measurement of the play).
+    flip is placed at that frame's ``t_made_s``, the drive's ``travel_mm`` then; a lower bound of
+    this reversal's play, not learned as a measurement).
     ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
     somewhere inside its play: its travel is not the play and is not learned as such."""
 
@@ -48,6 +49,7 @@ class MadeByTravel:
     """A wait ended by travel at the measured play: what it was, so that the camera can retime it."""
 
     t_made_s: float  # the step whose model flipped
+    travel_mm: float  # the drive's travel from the turn there (the play limit it flipped at)
     q_sat_mm: float  # the tendon where it sat in the play
     d0_mm: float  # the drive where it turned
     t0_s: float  # when the encoders turned
@@ -168,8 +170,9 @@ class ReversalTracker:
             back = math.copysign(min(travel, self.play_guess(j)), back)
         if how == "travel" and self.play_limit(j) < self.play_max[j] and self.settings.retime_window_s > 0:
             # the first camera frame after the flip may yet show it too early (:meth:`retime_candidates`)
-            self.late[j] = MadeByTravel(float(t), float(self.rev_q0[j]), float(self.rev_d0[j]), float(self.rev_t0[j]),
-                                        float(self.offset[j]), float(self.committed[j]), bool(self.rev_rest[j]))
+            self.late[j] = MadeByTravel(float(t), travel, float(self.rev_q0[j]), float(self.rev_d0[j]),
+                                        float(self.rev_t0[j]), float(self.offset[j]), float(self.committed[j]),
+                                        bool(self.rev_rest[j]))
         self.committed[j] = self.tracker.dirs[j] if direction is None else direction
         self.offset[j] = self.rev_q0[j] - self.rev_d0[j] + back  # the tendon moves on from where it sat
         rest = bool(self.rev_rest[j])
@@ -246,15 +249,17 @@ class ReversalTracker:
     def retime_candidates(self, hist: StepHistory, t: float) -> list[int]:
         """Tendons whose flip, made by travel at the measured play, may have come too early for a
         camera sample taken at ``t``: the model flipped at most ``retime_window_s`` (the first
-        frame after the flip) before ``t``, and the drive had not yet travelled the bound
-        ``reversal_play_max_mm`` from the turn by ``t``. Later frames see the flipped model's
-        error, which the filter estimates as such."""
+        frame after the flip) before ``t``, and the drive had travelled at most
+        :data:`RETIME_PLAY_SHARE` of the play more by ``t`` (the spread of a drive's play; a frame
+        that puts the flip later is the flipped model's error, which the filter estimates as such:
+        read as the play it fed on itself, a wrong model after the flip growing the play)."""
         if not self.late:
             return []
         q = hist.lerp_q(hist.q, t)
         w = self.settings.retime_window_s
         return [j for j, lt in self.late.items()
-                if lt.t_made_s <= t <= lt.t_made_s + w and abs(float(q[j]) - lt.d0_mm) < self.play_max[j]]
+                if lt.t_made_s <= t <= lt.t_made_s + w and abs(float(q[j]) - lt.d0_mm) < self.play_max[j]
+                and abs(float(q[j]) - lt.d0_mm) <= lt.travel_mm * (1.0 + RETIME_PLAY_SHARE)]
 
     def unflip_hypothesis(self, hist: StepHistory, t: float, js: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """(tendon positions, directions) of the model at ``t`` had the tendons ``js`` still sat in
@@ -267,10 +272,9 @@ class ReversalTracker:
 
     def retime(self, js: list[int], t: float, hist: StepHistory) -> float:
         """The camera sample taken at ``t`` showed the tendons ``js`` still in their play after
-        their flip by travel: each flip moves to ``t`` (the play is at least the drive's travel
-        then: measured, it joins the mean the next reversal flips at), the tendon moving on from
-        where it sat with the drive from there. Returns the earliest flip moved (the buffered
-        model poses from then on are to be recomputed)."""
+        their flip by travel: each flip moves to ``t``, the tendon moving on from where it sat
+        with the drive from there. Returns the earliest flip moved (the buffered model poses from
+        then on are to be recomputed)."""
         q = hist.lerp_q(hist.q, t)
         t_old = math.inf
         for j in js:
@@ -279,9 +283,6 @@ class ReversalTracker:
             travel = abs(d_f - lt.d0_mm)
             self.offset[j] = lt.q_sat_mm - d_f
             self.late[j] = replace(lt, t_made_s=float(t))  # (a frame in the window after it may move it again)
-            if not lt.from_rest:
-                self.plays[j].append(travel)
-                self.play_mm[j] = float(np.mean(self.plays[j]))
             self.events.append(ReversalEvent(j + 1, lt.t0_s, float(t), travel, "retimed", lt.from_rest))
             t_old = min(t_old, lt.t_made_s)
         return t_old

@@ -50,6 +50,9 @@ GAP_FRAMES = 2.0
 #: frame periods after a flip made by travel in which a camera frame may show it too early: the
 #: first frame after it, whatever its jitter
 RETIME_FRAMES = 1.5
+#: share of the play by which such a flip may come late: the spread of a drive's play from one
+#: reversal to the next (ASSUMED; the camera places a flip within half a frame's travel)
+RETIME_PLAY_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -225,8 +228,9 @@ def filter_settings_for(
       the quantisation noise is refreshed once per camera period (it only scales Q_e);
     - a flip made by travel at the measured play: the encoders time it only to the play's
       spread over the drive's speed, so the first camera frame after it (within
-      :data:`RETIME_FRAMES` frame periods) moves it to its own time where the model before the
-      flip explains the frame better;
+      :data:`RETIME_FRAMES` frame periods, the drive at most :data:`RETIME_PLAY_SHARE` of the
+      play further) moves it to its own time where the model before the flip explains the
+      frame better;
     - a camera gap (no sample applied for latency + :data:`GAP_FRAMES` periods): the model
       error is a smooth function of the configuration, not a random walk, so over a gap it
       drifts by up to its a-priori size per stroke, ``bias_sigma * travel / bias_travel_mm``,
