@@ -261,6 +261,27 @@ def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model)
     assert err[win].max() < 0.05 * jump  # the filter's error stays near the camera's
 
 
+def test_a_wiggle_from_rest_before_the_first_motion_is_still_from_rest(paper_model):
+    """A controller's first command nudges the drive 3 um the other way (past the encoders'
+    deadband) before it releases the tendon: the turn that follows is still the first motion
+    from the straight catheter (the drive started somewhere inside its 60 um play), so its
+    travel bounds the play from below and is not learned as the play."""
+    from tdscr_ctrl.model.effects import backlash_sequence
+
+    n = 300
+    t = np.arange(n) / RATE
+    q1 = np.where(t < 0.05, 0.06 * t, 0.003 - 2.0 * (t - 0.05))  # up to +3 um, then released
+    q = np.round(np.c_[q1, np.full(n, 0.0)] / RES) * RES
+    truth = model_poses(paper_model, backlash_sequence(q, np.array([0.06, 0.0])), 1e-9)
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=(0.3, 0.3))
+    est = TipEstimator(paper_model, st)
+    run(est, t, q, camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3))
+    ev = [e for e in est.reversals if e.tendon == 1]
+    assert ev and ev[0].from_rest and ev[0].t_detected_s > 0.05
+    assert est.reversal_tracker.plays[0] == [] and est.play_lower_mm[0] == ev[0].travel_mm
+
+
 def test_a_first_motion_from_rest_does_not_count_as_the_play(paper_model):
     """Released from the straight catheter, the drive starts centred in its play of 60 um: the
     first engagement comes after ~30 um, a lower bound of the play (``play_lower_mm``), not

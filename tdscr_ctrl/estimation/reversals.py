@@ -34,7 +34,9 @@ class ReversalEvent:
     flip is placed at that frame's ``t_made_s``, the drive's ``travel_mm`` then; a lower bound of
     this reversal's play, not learned as a measurement).
     ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
-    somewhere inside its play: its travel is not the play and is not learned as such."""
+    somewhere inside its play (any turn before the tendon was surely engaged: a flip made, or
+    the play's bound travelled from the straight catheter): its travel is not the play and is
+    not learned as such."""
 
     tendon: int
     t_detected_s: float
@@ -82,6 +84,9 @@ class ReversalTracker:
         self.play_lower_mm = np.full(nseg, np.nan)  # the first engagement from rest: a lower bound
         self.plays: list[list[float]] = [[] for _ in range(nseg)]
         self.moved = np.zeros(nseg, dtype=bool)  # the drive has left the straight catheter
+        # the tendon has surely been carried by its drive since rest: a flip was made, or the drive
+        # travelled the play's bound from the straight catheter (it started somewhere inside its play)
+        self.engaged = np.zeros(nseg, dtype=bool)
         self.rev_rest = np.zeros(nseg, dtype=bool)  # the waiting reversal is the first motion from rest
         self.t_moved = np.full(nseg, -math.inf)  # each drive's last motion the rule-8 tracker recorded
         self.early = np.zeros(nseg, dtype=bool)  # flipped by the camera, the encoders still at the turn
@@ -121,6 +126,7 @@ class ReversalTracker:
             self.tracker.update(q_drv)
         self._motion = None
         self.moved |= np.abs(q_drv) > self.tracker.deadband_mm
+        self.engaged |= np.abs(q_drv) >= self.play_max
 
     def _used_directions(self, s_enc: np.ndarray, q_drv: np.ndarray, t: float, moving: np.ndarray) -> np.ndarray:
         """The encoders' directions (rule 8), except that a tendon with an unknown drive play
@@ -156,7 +162,9 @@ class ReversalTracker:
             if math.isnan(self.rev_q0[j]):
                 d0 = self.tracker.ref_mm[j]  # where the drive last moved the old way
                 self.rev_d0[j], self.rev_q0[j], self.rev_t0[j] = d0, d0 + self.offset[j], t
-                self.rev_rest[j] = not self.moved[j]
+                # from rest until the tendon has surely been engaged: a turn after a few um of travel from
+                # the straight catheter (a controller's first wiggle) is still the first motion from rest
+                self.rev_rest[j] = not self.engaged[j]
             if abs(q_drv[j] - self.rev_d0[j]) >= self.play_limit(j):
                 self.made(j, t, float(q_drv[j]), "travel", s_enc[j])
         return self.committed.copy()
@@ -176,6 +184,7 @@ class ReversalTracker:
         self.committed[j] = self.tracker.dirs[j] if direction is None else direction
         self.offset[j] = self.rev_q0[j] - self.rev_d0[j] + back  # the tendon moves on from where it sat
         rest = bool(self.rev_rest[j])
+        self.engaged[j] = True
         if how == "camera":
             # a real reversal measures the play (averaged over them); the first motion from rest only
             # bounds it from below (the drive started inside it) and stands in until a real one
