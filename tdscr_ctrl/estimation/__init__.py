@@ -20,6 +20,8 @@ from .settings import (
     FLIP_FRACTIONS,
     GATE_PROBABILITY,
     MODEL_ERROR_REST_TIME_S,
+    RETIME_FRAMES,
+    RETIME_PLAY_SHARE,
     REVERSAL_PLAY_MAX_MM,
     TURN_PLAY_FREE,
     TURN_WINDOW_S,
@@ -29,7 +31,8 @@ from .settings import (
 )
 
 __all__ = [
-    "ENCODER_FIT_STEPS", "FLIP_FRACTIONS", "GATE_PROBABILITY", "MODEL_ERROR_REST_TIME_S", "REVERSAL_PLAY_MAX_MM",
-    "TURN_PLAY_FREE", "TURN_WINDOW_S", "EstimatorCounts", "FilterSettings", "Rejection", "ReversalEvent",
-    "TimeBaseState", "TipEstimator", "filter_settings_for", "model_accuracy_sigma",
+    "ENCODER_FIT_STEPS", "FLIP_FRACTIONS", "GATE_PROBABILITY", "MODEL_ERROR_REST_TIME_S", "RETIME_FRAMES",
+    "RETIME_PLAY_SHARE", "REVERSAL_PLAY_MAX_MM", "TURN_PLAY_FREE", "TURN_WINDOW_S", "EstimatorCounts",
+    "FilterSettings", "Rejection", "ReversalEvent", "TimeBaseState", "TipEstimator", "filter_settings_for",
+    "model_accuracy_sigma",
 ]
