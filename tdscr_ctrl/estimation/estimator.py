@@ -567,11 +567,10 @@ class TipEstimator:
         # the model before the flip is the likelier one although the flip's renewal of the model
         # error lets the flipped model stretch further (a likelihood ratio with both covariances)
         margin = self.settings.reversal_confirm_d2
-        d2_pre = kalman.distance2(a, meas(hyp.pose, C_pre), self._keep, gap)
+        d2_pre, nll_pre = kalman.distance2_and_nll(a, meas(hyp.pose, C_pre), self._keep, gap)
         if not (d2_pre <= self._gate_d2 and d2_pre <= kalman.distance2(a, meas(m, C_pre), self._keep, gap) - margin):
             return False
-        if kalman.log_likelihood2(a, meas(hyp.pose, C_pre), self._keep, gap) > \
-                kalman.log_likelihood2(a, meas(m, C), self._keep, gap) - margin:
+        if nll_pre > kalman.distance2_and_nll(a, meas(m, C), self._keep, gap)[1] - margin:
             return False
         before = {j: (rev.late[j].q_sat_mm, rev.late[j].direction) for j in js}
         rev.retime(js, t, hist)

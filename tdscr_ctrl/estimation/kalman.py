@@ -146,24 +146,29 @@ def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x if np.isfinite(x).all() else np.linalg.solve(A, b)
 
 
+def _pose_residual(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sample's residual from the pose part of anchor ``a``'s prediction (heading wrapped)
+    and its covariance ``S`` (the prediction's pose covariance plus R)."""
+    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
+    y = meas.z - pose
+    y[2] = wrap1_deg(float(y[2]))
+    return y, cov + meas.R
+
+
 def distance2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZERO3) -> float:
     """Squared Mahalanobis distance of a sample from the prediction of anchor ``a`` (the gate's and
     the hypothesis tests' measure), from the pose part of the prediction only."""
-    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
-    y = meas.z - pose
-    y[2] = wrap1_deg(float(y[2]))
-    return float(y @ solve(cov + meas.R, y))
+    y, S = _pose_residual(a, meas, keep, extra)
+    return float(y @ solve(S, y))
 
 
-def log_likelihood2(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZERO3) -> float:
-    """-2 log of the sample's likelihood under the prediction of anchor ``a`` (up to a constant):
-    :func:`distance2` plus ``log det`` of the innovation covariance. Hypotheses with different
-    covariances (a flip renews the model error) are compared with this, not the distance alone."""
-    pose, _, cov = predict_pose(a, meas.m, meas.C, meas.Qe, keep, extra)
-    y = meas.z - pose
-    y[2] = wrap1_deg(float(y[2]))
-    S = cov + meas.R
-    return float(y @ solve(S, y)) + float(np.linalg.slogdet(S)[1])
+def distance2_and_nll(a: Anchor, meas: Measurement, keep: float, extra: np.ndarray = ZERO3) -> tuple[float, float]:
+    """(:func:`distance2`, -2 log of the sample's likelihood up to a constant: the distance plus
+    ``log det S``). Hypotheses with different covariances (a flip renews the model error) are
+    compared with the second, not the distance alone."""
+    y, S = _pose_residual(a, meas, keep, extra)
+    d2 = float(y @ solve(S, y))
+    return d2, d2 + float(np.linalg.slogdet(S)[1])
 
 
 def innovation(x: np.ndarray, P: np.ndarray, meas: Measurement
