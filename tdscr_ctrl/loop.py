@@ -215,9 +215,14 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     u_prev = actuator.read().as_array()
     actuator.send(Setpoint.from_array(u_prev))  # start: hold where the drives are (sets the rate limits' clock)
     u_prev = actuator.last_report.sent.as_array()
+    look = mpc.horizon_s + mpc.settings.lead_s
+    if getattr(monitor, "realtime", False):  # a wall-clock run: the MPC's first-call costs before its clock starts
+        u0 = actuator.read().as_array()
+        ry, ru = trajectory.sample(look)
+        mpc.warm_up(to_world=lambda pose: world_from_base(pose, u0[3]), u_meas=u0, dirs=tracker.dirs,
+                    u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=trajectory.dirs_at(look))
     t0 = actuator.now() + dt
     actuator.wait_until(t0)
-    look = mpc.horizon_s + mpc.settings.lead_s
     sample = reference or trajectory.sample
     dirs_at = getattr(reference, "dirs_at", None) or trajectory.dirs_at  # (rig/reference_cache.py: a table)
     n_rejected = len(getattr(estimator, "rejected", ()))
@@ -255,7 +260,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
             ctrl: ControlStep = mpc.step(y_est=y_est, u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
                                          ref_u=ref_u, ref_dirs=ref_d,
                                          model_dirs=getattr(estimator, "model_directions", None),
-                                         in_play=getattr(estimator, "in_play", None))
+                                         in_play=getattr(estimator, "in_play", None),
+                                         budget_s=getattr(monitor, "budget_s", _no_budget)())
         else:
             ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":
@@ -308,6 +314,16 @@ MAX_EXTENSION_S = 30.0
 MAX_HOLD_EXTENSION_S = 300.0
 #: an alarm of the same kind and reason is raised again only after this much simulated time
 ALARM_REPEAT_S = 1.0
+
+
+def frames_per_step_cap(wanted: int, camera_rate_hz: float, control_rate_hz: float) -> int:
+    """The camera frames a real-time filter applies per step (a burst spread over the steps): ``wanted``,
+    but at least one more than a control period brings on average, so that a backlog drains."""
+    return max(int(wanted), int(camera_rate_hz // control_rate_hz) + 1)
+
+
+def _no_budget() -> None:  # (a monitor without budget_s: no budget)
+    return None
 
 
 def _alarm_onsets(monitor, status: str, rep, onsets: dict, t_s: float) -> None:
@@ -508,6 +524,8 @@ class FollowResult:
         lines = [
             f"MPC: {len(r.status)} steps at {self.control_rate_hz:g} Hz, {int(solved.sum())} solved, "
             f"{int((~solved).sum())} holds, {self.mpc_counts.get('fallback', 0)} fallbacks to qpsolvers"
+            + (f", {self.mpc_counts['cut']} QPs cut at the step's deadline (their iterate used)"
+               if self.mpc_counts.get("cut") else "")
             + (f", {self.mpc_counts['feedforward']} on the plan's inputs through its tendon reversals"
                if self.mpc_counts.get("feedforward") else ""),
             f"MPC step (linearisation + QP): median {np.median(st[solved]) if solved.any() else float('nan'):.3f} ms, "
@@ -547,6 +565,9 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     if actuator is None:
         actuator = SafeActuator(backend, model.desc, model=model, settings=session.safety if session else None)
     fs = filter_settings_for(model.desc, sensors, control_rate_hz=rate, variant=model.variant)
+    if session is not None and session.config.realtime and session.config.deadline.camera_per_step:
+        fs = replace(fs, camera_per_step=frames_per_step_cap(session.config.deadline.camera_per_step,
+                                                             sensors.camera.rate_hz, rate))
     if estimator is None:
         estimator = TipEstimator(model, fs)
     mpc_settings = config.mpc or mpc_settings_for(task)

@@ -72,7 +72,7 @@ from .errors import InputError, SolverError
 from .input_limits import InputLimits  # (below mpc.py and trajopt/, which both use it)
 from .ik.compiled import compile_function
 from .model.catheter import CatheterModel
-from .model.linearised import lin_at_tau
+from .model.linearised import FLIP_NEWTON_STEPS, lin_at_tau
 from .reversal_jump import ReversalJump
 
 QPBackend = Literal["osqp", "qpsolvers"]
@@ -81,8 +81,14 @@ NY = 3  #: outputs x_mm, z_mm, phi_deg (world plane)
 INPUT_NAMES = ("q1_mm", "q2_mm", "rot_deg", "ins_mm")
 INTERRUPTED = "interrupted"  #: a QP status: the solver caught a SIGINT (the run stops)
 _OSQP_SOLVED, _OSQP_SIGINT = osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SIGINT
+#: statuses of an OSQP solve stopped before its tolerances: under a time budget its iterate may be used
+_OSQP_CUT = (osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED, osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+             osqp.SolverStatus.OSQP_SOLVED_INACCURATE)  # (the last: stopped so, but within 10 x its tolerances)
+OSQP_NO_TIME_LIMIT_S = 1e10  #: OSQP's own default time_limit (none)
+MIN_QP_TIME_S = 5e-5  #: a budgeted QP gets at least this long (a few ADMM iterations from its warm start)
 #: a solved answer may exceed its constraints by answer_tol + this x OSQP's own residual tolerance
 ANSWER_TOL_FACTOR = 10.0
+FK_RESIDUAL_M = 1e-9  #: the tendon residual (m) a linearisation's first-cell angles must reach (model.fk's, from scratch)
 
 
 @dataclass(frozen=True)
@@ -212,8 +218,11 @@ class Linearizer:
     and likewise for tension and bending. The loop moves little per control step, so the
     first-cell angles ``tau`` are carried from the last call and corrected by one Newton
     step on ``q(tau) = q_meas`` (the Jacobian ``dq/dtau`` is at hand): one evaluation of
-    ``jac_tau`` per step. When the reading jumped (more than ``newton_max_mm`` from
-    ``q(tau)``), or on the first call, ``model.fk`` solves for ``tau`` from scratch.
+    ``jac_tau`` per step. When the friction directions flipped, Newton from the carried ``tau``
+    with the new directions (up to ``FLIP_NEWTON_STEPS``, to ``model.fk``'s accuracy); a
+    :meth:`sibling` (a reversal branch) whose own start is stale or missing tries its parent's
+    ``tau`` the same way. When those fail, when the reading jumped (more than ``newton_max_mm``
+    from ``q(tau)``), or on the first call, ``model.fk`` solves for ``tau`` from scratch.
     """
 
     def __init__(self, model: CatheterModel, newton_max_mm: float = 0.05, compile: bool = True):
@@ -230,7 +239,9 @@ class Linearizer:
         self._s: np.ndarray | None = None
         self._ahead: tuple | None = None  # (tau, s, p, outputs, inverse, finite): evaluated at the carried tau ahead (prepare)
         self._used: tuple | None = None  # (outputs, inverse of dq/dtau, all finite) of the prepared evaluation in use
-        self.full_calls = 0
+        self._seed_from: Linearizer | None = None  # a sibling's parent: its carried tau is a Newton start too
+        self.full_calls = 0  # readings solved from scratch (model.fk)
+        self.flip_calls = 0  # readings after a flip of the friction directions, tried by Newton first
         self.prepared = 0  # evaluations made ahead by prepare() and then used by a call
 
     @property
@@ -243,7 +254,8 @@ class Linearizer:
         start: another branch of directions (reversal_jump.py), nothing built or compiled again."""
         twin = copy.copy(self)
         twin._tau = twin._s = twin._ahead = twin._used = None
-        twin.full_calls = twin.prepared = 0
+        twin._seed_from = self  # (its first call, or one after a jump: Newton from this one's tau before fk)
+        twin.full_calls = twin.prepared = twin.flip_calls = 0
         return twin
 
     def pose_sibling(self) -> "PoseLinearizer":
@@ -344,18 +356,46 @@ class Linearizer:
             dq = q_m - out[1]
             if not max_abs(dq) * MM_PER_M <= self.newton_max_mm:
                 out = None
+        elif self._tau is not None and last is not None:  # the friction directions flipped: Newton from the
+            self._ahead = self._used = None  # carried tau with the new ones (FLIP_NEWTON_STEPS), fk if it fails
+            got = self._flip_newton(self._tau, q_m, s, p)
+            if got is not None:
+                return got
+        seed = None if self._seed_from is None else self._seed_from._tau
+        if out is None and seed is not None:  # a sibling (a reversal branch) first met, or after a jump: Newton
+            got = self._flip_newton(seed, q_m, s, p)  # from its parent's tau (this step's reading, or near it)
+            if got is not None:
+                return got
         if out is None:
             self.full_calls += 1
             fk = self.model.fk(q=q_m, s=s, p=p)
             tau_f, res = fk["tau"], fk["q_residual"]
             tau = np.asarray(tau_f, dtype=float).ravel()
-            if not (np.all(np.isfinite(tau)) and float(np.max(np.abs(np.asarray(res)))) < 1e-9):
+            if not (np.all(np.isfinite(tau)) and float(np.max(np.abs(np.asarray(res)))) < FK_RESIDUAL_M):
                 self.reset()
                 raise SolverError(f"the model cannot place q = {q_mm} mm (directions {dirs})",
                                   problem=(q_mm, dirs), answer=np.asarray(res))
             out = self._at(tau, s, p)
             dq = q_m - out[1]
         return out, dq, tau
+
+    def _flip_newton(self, tau: np.ndarray, q_m: np.ndarray, s: np.ndarray, p):
+        """(outputs, residual, tau) where Newton on ``q(tau) = q_m`` from ``tau`` (solved for other
+        directions) reaches ``model.fk``'s own accuracy (FK_RESIDUAL_M) within FLIP_NEWTON_STEPS;
+        None where it does not (the caller solves from scratch)."""
+        self.flip_calls += 1
+        for _ in range(FLIP_NEWTON_STEPS):
+            out = self._at(tau, s, p)
+            dq = q_m - out[1]
+            if not np.isfinite(dq).all():
+                return None
+            if max_abs(dq) < FK_RESIDUAL_M:
+                return out, dq, tau
+            inv = _inverse(out[3])
+            if inv is None:
+                return None
+            tau = tau + inv @ dq
+        return None
 
     def _linearisation(self, out, dq, tau, q_m, s, q_mm, dirs) -> Linearisation:
         """The Linearisation from the model's outputs at ``tau`` (:meth:`_evaluated`), one Newton
@@ -563,6 +603,7 @@ class QPAnswer:
     iterations: int
     qp_time_s: float
     backend: str
+    iterate: np.ndarray | None = None  # a solve cut by its time limit (or iteration cap) under a budget: its last iterate
 
 
 class PersistentOSQP:
@@ -582,17 +623,36 @@ class PersistentOSQP:
         self._y_prev: np.ndarray | None = None
         self._P_last: np.ndarray | None = None
         self._A_last: np.ndarray | None = None
+        self._time_limit_s = OSQP_NO_TIME_LIMIT_S  # the time_limit OSQP holds now
+        self._osqp_settings = None  # the extension's settings object (update_settings)
+
+    def _set_time_limit(self, t_s: float) -> None:
+        if t_s == self._time_limit_s or self.solver is None:
+            return
+        if self._ext is not None:
+            if self._osqp_settings is None:
+                self._osqp_settings = self._ext.get_settings()
+            self._osqp_settings.time_limit = t_s
+            self._ext.update_settings(self._osqp_settings)
+        else:
+            self.solver.update_settings(time_limit=t_s)
+        self._time_limit_s = t_s
 
     def _options(self) -> dict:
         s = self.settings
         return dict(verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
                     polishing=s.polishing, warm_starting=True, check_termination=s.check_termination)
 
-    def solve(self, qp: QPData, P_dense: np.ndarray, A_dense: np.ndarray) -> QPAnswer:
+    def solve(self, qp: QPData, P_dense: np.ndarray, A_dense: np.ndarray, time_limit_s: float | None = None) -> QPAnswer:
         """Update the problem in place and solve it, warm-started. ``P_dense``/``A_dense`` are
         passed to OSQP only when they are not the very arrays of the last call (the MPC
         reuses them while its linearisation and weights stand): OSQP then keeps its KKT
-        factorisation and only ``q``, ``l``, ``u`` change."""
+        factorisation and only ``q``, ``l``, ``u`` change.
+
+        ``time_limit_s``: OSQP stops after this long (its ``time_limit``; None: no limit). A solve
+        stopped by it, or by the iteration cap while a limit was given, is not solved: its last
+        iterate comes back as ``QPAnswer.iterate`` and stays the next call's warm start (the
+        next step goes on from it rather than from nothing)."""
         t0 = time.perf_counter()
         if self.solver is None:
             self.solver = self._osqp.OSQP()
@@ -624,6 +684,8 @@ class PersistentOSQP:
                     self.solver.warm_start(x=x, y=self._y_prev)
                 self.warm_starts += 1
         self._P_last, self._A_last = P_dense, A_dense
+        self._set_time_limit(OSQP_NO_TIME_LIMIT_S if time_limit_s is None
+                             else max(MIN_QP_TIME_S, float(time_limit_s) - (time.perf_counter() - t0)))
         ext = self._ext
         if ext is not None:  # osqp.OSQP.solve less building a results namespace of every info field
             ext.solve()
@@ -639,6 +701,11 @@ class PersistentOSQP:
         if status_val == _OSQP_SOLVED and np.isfinite(x_sol).all():
             self._x_prev, self._y_prev = np.array(x_sol), np.array(sol.y)
             return QPAnswer(self._x_prev.copy(), "solved", iters, dt, "osqp")
+        if time_limit_s is not None and status_val in _OSQP_CUT and np.isfinite(x_sol).all() \
+                and np.isfinite(sol.y).all():
+            self._x_prev, self._y_prev = np.array(x_sol), np.array(sol.y)
+            why = {_OSQP_CUT[0]: "time limit", _OSQP_CUT[1]: "iteration cap"}.get(status_val, "limit (inaccurate)")
+            return QPAnswer(None, f"cut by its {why}", iters, dt, "osqp", iterate=self._x_prev.copy())
         self._x_prev = self._y_prev = None
         if status_val == _OSQP_SIGINT:
             return QPAnswer(None, INTERRUPTED, iters, dt, "osqp")
@@ -859,8 +926,9 @@ class MPC:
         # steps, solved, holds, qpsolvers fallbacks, model linearisations, QPs whose P was built anew (a new
         # linearisation or new tracking weights: OSQP refactors), pinned QPs solved again unpinned, steps on
         # the plan's inputs through a planned reversal (loop.through_planned_reversal)
+        # (and, under a real-time budget, QPs cut by their time limit whose iterate was used)
         self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0, "P_builds": 0,
-                       "unpinned": 0, "feedforward": 0}
+                       "unpinned": 0, "feedforward": 0, "cut": 0}
         self.hold_reasons: dict[str, int] = {}
 
     def _branch(self) -> "PoseLinearizer":
@@ -870,6 +938,28 @@ class MPC:
         return twin
 
     # ---- public ------------------------------------------------------------------------
+    def warm_up(self, *, to_world, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None) -> ControlStep | None:
+        """One step on the state before a run (its answer is not sent), for the first-call costs a
+        real-time loop's first step would pay: the model solved from scratch at the reading (its
+        linearisation then stands for the first step), the QP set up and factorised, and its answer
+        the first step's warm start. The estimate is the model's pose at the reading
+        (``to_world(base-frame pose) -> world plane``). The counters are left as they were; a
+        reading the model cannot place warms nothing (None). Other arguments as :meth:`step`."""
+        counts, reasons = dict(self.counts), dict(self.hold_reasons)
+        try:
+            u_meas = np.asarray(u_meas, dtype=float)
+            if not np.isfinite(u_meas).all():
+                return None
+            try:
+                lin = self.linearise(u_meas[:2], dirs)
+            except SolverError:
+                return None
+            return self.step(y_est=to_world(lin.pose), u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
+                             ref_u=ref_u, ref_dirs=ref_dirs)
+        finally:
+            self.counts, self.hold_reasons = counts, reasons
+            self._planned = None  # (the plan's moves bound no re-linearisation: the run's first step makes its own)
+
     def prepare(self) -> None:
         """The next step's model evaluations that do not depend on its reading, made now: to be
         called between control steps (after the command is sent, before the next reading; the
@@ -894,7 +984,7 @@ class MPC:
             self.relin.planned(Z[:, :2] - u_meas[:2])
 
     def step(self, *, y_est, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None, model_dirs=None,
-             in_play=None) -> ControlStep:
+             in_play=None, budget_s: float | None = None) -> ControlStep:
         """One control step: the setpoint to send now.
 
         ``y_est`` (3,) estimated tip in the world plane (x_mm, z_mm, phi_deg); ``u_meas``
@@ -910,10 +1000,20 @@ class MPC:
         holds in an unknown drive play (``TipEstimator.in_play``; with ``play_blind`` they move
         the predicted tip by nothing there). Never raises on bad data or solver trouble: it
         holds ``u_prev`` and says why in ``status``.
+
+        ``budget_s``: the wall-clock time this step may take from now (a real-time loop: its
+        deadline less the send's reserve; None: no limit, simulated time). With no time left
+        the step holds at once (``hold:deadline``: the last command, on time); else the QP gets
+        what the linearisation left (OSQP's ``time_limit``), and a QP cut by it is answered by
+        its last iterate when that passes :meth:`check_answer` (``counts["cut"]``; else a hold),
+        never by the qpsolvers fallback (a cold start does not fit in a period).
         """
         t0 = time.perf_counter()
         self.counts["steps"] += 1
         u_prev = np.asarray(u_prev, dtype=float)
+        end = None if budget_s is None else t0 + float(budget_s)  # (perf_counter)
+        if end is not None and not budget_s > 0.0:
+            return self._hold(u_prev, "deadline", t0, reset=False)
         try:
             y_est, u_meas = np.asarray(y_est, dtype=float), np.asarray(u_meas, dtype=float)
             ref_y, ref_u = np.asarray(ref_y, dtype=float), np.asarray(ref_u, dtype=float)
@@ -952,19 +1052,26 @@ class MPC:
             qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned,
                                      hold_progress=held)
             self.last_qp = qp
-            ans = self.solve(qp, P, A)
+            ans = self._solve_by(qp, P, A, end)
             qp_time = ans.qp_time_s
-            if ans.x is None and pinned is not None and ans.status != INTERRUPTED:
+            if ans.x is None and pinned is not None and ans.status != INTERRUPTED and ans.iterate is None:
                 # the plan's moves of a tendon in its play do not fit (a model limit, say): free it for this step
                 self.counts["unpinned"] += 1
                 qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs)  # (fed back: progress counts)
                 self.last_qp = qp
-                ans = self.solve(qp, P, A)
+                ans = self._solve_by(qp, P, A, end)
                 qp_time += ans.qp_time_s
             if ans.status == INTERRUPTED:
                 return self._hold(u_prev, INTERRUPTED, t0, qp_time=qp_time, iterations=ans.iterations,
                                   backend=ans.backend, kind="stop")
-            if ans.x is None and self.settings.backend == "osqp" and self.settings.fallback:
+            if ans.x is None and ans.iterate is not None:  # cut by the step's budget: its iterate, if it may be used
+                wrong = self.check_answer(qp, P, ans.iterate, u_prev)
+                if wrong:
+                    return self._hold(u_prev, f"QP {ans.status}: {wrong}", t0, qp_time=qp_time,
+                                      iterations=ans.iterations, backend=ans.backend, reset=False)
+                self.counts["cut"] += 1
+                ans = QPAnswer(ans.iterate, "solved", ans.iterations, qp_time, ans.backend)
+            if ans.x is None and self.settings.backend == "osqp" and self.settings.fallback and end is None:
                 self.counts["fallback"] += 1
                 fb = self.solve_fallback(qp)
                 qp_time += fb.qp_time_s
@@ -1310,17 +1417,23 @@ class MPC:
                 return "answer worse than holding"
         return ""
 
-    def solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
-        """The QP through the chosen backend (the seam a fault injection wraps: plant/faults.py)."""
-        return self._solve(qp, P, A)
+    def _solve_by(self, qp: QPData, P: np.ndarray, A: np.ndarray, end: float | None) -> QPAnswer:
+        """:meth:`solve`, bounded to finish by ``end`` (perf_counter s; None: unbounded, called with three
+        arguments as a seam that wraps it may take)."""
+        return self.solve(qp, P, A) if end is None else self.solve(qp, P, A, end - time.perf_counter())
+
+    def solve(self, qp: QPData, P: np.ndarray, A: np.ndarray, time_limit_s: float | None = None) -> QPAnswer:
+        """The QP through the chosen backend (the seam a fault injection wraps: plant/faults.py);
+        ``time_limit_s`` bounds the persistent OSQP problem's solve (qpsolvers: not bounded)."""
+        return self._solve(qp, P, A, time_limit_s)
 
     def solve_fallback(self, qp: QPData) -> QPAnswer:
         """The same QP through qpsolvers once, after the persistent problem failed (a seam, as :meth:`solve`)."""
         return solve_with_qpsolvers(qp, self.settings)
 
-    def _solve(self, qp: QPData, P: np.ndarray, A: np.ndarray) -> QPAnswer:
-        if self.settings.backend == "osqp":
-            return self.osqp.solve(qp, P, A)
+    def _solve(self, qp: QPData, P: np.ndarray, A: np.ndarray, time_limit_s: float | None = None) -> QPAnswer:
+        if self.settings.backend == "osqp":  # (no limit: the three-argument call a test double of osqp.solve takes)
+            return self.osqp.solve(qp, P, A) if time_limit_s is None else self.osqp.solve(qp, P, A, time_limit_s)
         return solve_with_qpsolvers(qp, self.settings)
 
     def hold(self, u_prev, reason: str) -> ControlStep:
@@ -1328,10 +1441,13 @@ class MPC:
         return self._hold(u_prev, reason, time.perf_counter())
 
     def _hold(self, u_prev, reason: str, t0: float, *, qp_time: float = 0.0, iterations: int = 0,
-              backend: str = "", kind: str = "hold") -> ControlStep:
+              backend: str = "", kind: str = "hold", reset: bool = True) -> ControlStep:
+        """``reset``: forget the QP's warm start (not for a hold of the step's budget: the next step
+        goes on from the iterate it stands on)."""
         self.counts["hold"] += 1
-        key = reason.split(":")[0] if reason.startswith("linearisation") else reason
+        key = reason.split(":")[0] if reason.startswith(("linearisation", "QP cut")) else reason
         self.hold_reasons[key] = self.hold_reasons.get(key, 0) + 1
-        self.osqp.reset_warm_start()
+        if reset:
+            self.osqp.reset_warm_start()
         return ControlStep(np.asarray(u_prev, dtype=float).copy(), f"{kind}:{reason}", iterations,
                            time.perf_counter() - t0, qp_time, backend, None)

@@ -336,7 +336,7 @@ def test_counters_are_declared_and_the_fast_inverse_is_numpys(paper_model):
 
     mpc = _mpc(paper_model)
     assert {k: mpc.counts[k] for k in ("steps", "solved", "hold", "fallback", "linearisations", "P_builds",
-                                       "unpinned", "feedforward")} == dict.fromkeys(mpc.counts, 0)
+                                       "unpinned", "feedforward", "cut")} == dict.fromkeys(mpc.counts, 0)
     rng = np.random.default_rng(4)
     for M in rng.normal(size=(200, 2, 2)):  # the same numbers as np.linalg.inv (the MPC must not change)
         assert np.array_equal(_inverse(M), np.linalg.inv(M))

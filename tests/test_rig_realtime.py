@@ -219,12 +219,15 @@ def test_wall_clock_deadline_misses_are_counted(paper_model, short_plan, tmp_pat
     res = follow_on(paper_model, task, traj, tmp_path, ROOT / "rigs" / "simulated_realtime.toml", rate, 1.0,
                     lambda m: SlowMPC(m, delay))
     t = res.run.timing
-    from tdscr_ctrl.recording.read import read_run  # noqa: F401  (the recording is readable)
+    from tdscr_ctrl.recording.read import read_run
 
     assert t.steps >= 21 and t.misses >= len(slow)
     assert t.record_written + t.record_dropped == t.steps
     rec = res.recording
     assert Path(rec).exists()
+    run = read_run(rec)  # the stage times and the misses read back, step by step
+    assert run.has_timing.all() and int(run.missed.sum()) == t.misses
+    assert np.isfinite(run.timing_ms[:, 1:3]).all() and (run.timing_ms[sorted(slow), 2] >= 1.5e3 / rate).all()
 
 
 def test_wall_clock_and_simulated_time_loops_agree(paper_model, short_plan, tmp_path):

@@ -195,7 +195,11 @@ class TipEstimator:
         used = rejected = dropouts = 0
         if self._pending:
             pending, self._pending = self._pending, []
-            for smp in sorted(pending, key=lambda c: (c.t_taken_s, c.t_arrival_s)):
+            cap = self.settings.camera_per_step
+            for n, smp in enumerate(sorted(pending, key=lambda c: (c.t_taken_s, c.t_arrival_s))):
+                if cap and n >= cap:  # (a burst: the newer samples wait for the next steps, in order)
+                    self._pending.append(smp)
+                    continue
                 verdict = self._apply(smp)
                 if verdict == "pending":
                     self._pending.append(smp)

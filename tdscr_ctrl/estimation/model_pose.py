@@ -8,8 +8,8 @@ Jacobians at the new ``tau`` leave a residual ``r = q - q(tau)`` quadratic in th
 pose is then corrected to first order, ``pose(tau) + dpose/dtau (dq/dtau)^-1 r``, whose error
 is of the order ``|r|^3 / |r_prev|^2`` (the quadratic convergence measured on the step just
 taken). The next step starts from there: a Newton iteration spread over the control steps.
-A reading the carried ``tau`` does not reach within ``NEWTON_STEPS`` is solved from scratch
-(``model.fk``). Descriptions with a tip load (whose chain ``jac_tau`` does not hold) use the
+A reading the carried ``tau`` does not reach within ``NEWTON_STEPS`` (``FLIP_NEWTON_STEPS`` when
+the friction directions changed since it was taken) is solved from scratch (``model.fk``). Descriptions with a tip load (whose chain ``jac_tau`` does not hold) use the
 model's ``fk_warm``/``fk`` instead.
 """
 
@@ -23,6 +23,7 @@ from ..arrays import max_abs
 from ..conventions import DEG_PER_RAD, MM_PER_M
 from ..ik.compiled import compile_function
 from ..model.catheter import CatheterModel
+from ..model.linearised import FLIP_NEWTON_STEPS
 
 #: Newton steps from the carried solution before a reading is solved from scratch
 NEWTON_STEPS = 4
@@ -151,13 +152,15 @@ class PoseSolver:
         sol = None
         if warm is not None:
             tau, q_tau, Jqi = warm.tau, warm.q_tau, warm.Jq_inv
+            steps = NEWTON_STEPS
             if not (warm.s.shape == s.shape and (warm.s == s).all()):  # other friction directions: the chain at
                 sol, _ = self._eval(tau, s, q_m)  # the carried tau first
+                steps = FLIP_NEWTON_STEPS
                 tau, q_tau, Jqi = sol.tau, sol.q_tau, sol.Jq_inv
             r_prev = max_abs(q_m - q_tau)
             if r_prev <= self.tol_m and sol is not None:
                 return sol if self._ok(sol) else None
-            for _ in range(NEWTON_STEPS):
+            for _ in range(steps):
                 tau = tau + Jqi @ (q_m - q_tau)
                 sol, r = self._eval(tau, s, q_m)
                 if not np.isfinite(sol.pose_si).all():

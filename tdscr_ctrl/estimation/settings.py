@@ -93,6 +93,8 @@ class FilterSettings:
     #   the model error grows with the square of the tendon travel since (a smooth error drifting away; 0: off)
     retime_window_s: float = 0.0  # a flip made by travel at the measured play that a camera sample taken within
     #   this time after it shows too early is moved to that sample's time (0: off)
+    camera_per_step: int = 0  # at most this many camera samples applied per step, the oldest first; the rest wait
+    #   for the next steps (a real-time loop: a burst of late frames spread over the steps; 0: all at once)
 
     def __post_init__(self) -> None:
         try:
@@ -127,6 +129,7 @@ class FilterSettings:
             "encoder_fit_steps": self.encoder_fit_steps >= 0,
             "gap_after_s": self.gap_after_s >= 0,
             "retime_window_s": self.retime_window_s >= 0,
+            "camera_per_step": isinstance(self.camera_per_step, int) and self.camera_per_step >= 0,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -164,7 +167,7 @@ class FilterSettings:
             )
         kw = dict(d)
         tuples = {"camera_sigma", "camera_frame", "bias_sigma", "reversal_sigma", "adapt_range", "reversal_play_max_mm"}
-        ints = {"reacquire_after", "adapt_updates", "encoder_fit_steps"}
+        ints = {"reacquire_after", "adapt_updates", "encoder_fit_steps", "camera_per_step"}
         for k in tuples & set(kw):
             kw[k] = tuple(float(v) for v in kw[k])
         for k in ints & set(kw):

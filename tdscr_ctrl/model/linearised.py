@@ -14,6 +14,12 @@ import casadi as ca
 from ..errors import InputError
 from .catheter import CatheterModel
 
+#: Newton steps on ``q(tau) = q`` from first-cell angles solved for other friction directions, before
+#: a reading is solved from scratch (``model.fk``): the flipped chain starts farther than a control
+#: step's move (the paper path's reversals: residuals 80, 5, 1.8, 0.3, 0.012 mm, then 1e-12 mm: linear
+#: for three steps, then quadratic), and a solve from scratch costs ~25 of these evaluations (~1.1 ms
+#: against ~45 us compiled). The estimator's pose solver and the MPC's linearizer both use it.
+FLIP_NEWTON_STEPS = 8
 #: the outputs of :func:`lin_at_tau`, in order
 LIN_AT_TAU_OUTPUTS = ("pose", "q", "dpose_dtau", "dq_dtau", "tension", "dT_dtau", "total", "dtotal_dtau")
 

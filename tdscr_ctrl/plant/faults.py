@@ -202,8 +202,8 @@ def attach_solver_faults(mpc, plant) -> None:
     real = mpc.solve
     rng = getattr(plant, "fault_rng", None) or np.random.default_rng([int(plant.seed), 0x501])
 
-    def solve(qp, P, A):
-        ans = real(qp, P, A)
+    def solve(qp, P, A, time_limit_s=None):
+        ans = real(qp, P, A, time_limit_s)
         f = next((f for f in faults if f.active(plant.t_s)), None)
         if f is None:
             return ans

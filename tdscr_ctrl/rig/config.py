@@ -64,13 +64,17 @@ class DeadlineSettings:
     realtime_priority: int = 0  # 1..99: every thread of the control process under SCHED_FIFO (0: normal)
     control_cpus: tuple[int, ...] = ()  # CPUs of the control process's threads (rig/priority.pin; (): every CPU)
     helper_cpus: tuple[int, ...] = ()  # CPUs of the recording writer process (and a simulated device's) ((): every)
+    budget_mpc: bool = True  # the MPC's QP stops in time for the step's deadline (its iterate used when it checks out)
+    mpc_reserve_ms: float = 0.5  # ... this long before the deadline: the safety and send stages' share
+    camera_per_step: int = 1  # the filter applies at most this many camera samples per step (a burst waits; 0: all),
+    #   and at least one more than a control period brings on average (loop.frames_per_step_cap)
 
     def __post_init__(self):
-        for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority"):
+        for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority", "camera_per_step"):
             schema.whole("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
         for name in CPU_KEYS:
             object.__setattr__(self, name, cpu_list("<deadline>", f"deadline.{name}", getattr(self, name)))
-        for name in ("fault_abort_s", "late_start_hold_periods"):
+        for name in ("fault_abort_s", "late_start_hold_periods", "mpc_reserve_ms"):
             schema.number("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
 
 
@@ -96,6 +100,8 @@ DEADLINE_RANGES = {
     "fault_abort_s": Range(0.0, 3600.0, "how long a device fault may last before the run ends", low_open=True),
     "late_start_hold_periods": Range(0.0, 1.0, "periods a step may begin late and still run the MPC (0: always)"),
     "realtime_priority": Range(0, 99, "a SCHED_FIFO priority (0: normal scheduling)"),
+    "camera_per_step": Range(0, 1000, "camera samples the filter applies per control step (0: all)"),
+    "mpc_reserve_ms": Range(0.0, 1000.0, "the time kept after the MPC for the safety layer and the send"),
 }
 #: physical ranges of a rig file's [safety] numbers (actuator.SafetySettings; tdscr_ctrl.schema)
 SAFETY_RANGES = {

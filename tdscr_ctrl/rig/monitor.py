@@ -218,6 +218,7 @@ class StepMonitor:
     late_start_hold_periods: float = 0.0  # a step that begins later than this (periods) holds instead of the MPC (0: never)
     probe: object = None  # a rig.stalls.StallProbe opened on the control thread: what each step lost (summary.stalls)
     episode_gap_s: float = 1.0  # a miss streak within this long of the last one's end is the same episode (no alarm)
+    mpc_reserve_s: float | None = None  # real time: the MPC's budget ends this long before the deadline (None: no budget)
     stop: object = None  # the Fault that ended the run
     _stages: list = field(default_factory=list)
     _lateness: list = field(default_factory=list)
@@ -333,6 +334,13 @@ class StepMonitor:
             self._holding = "late"  # (no alarm: a late start after one long step is counted, late_holds)
             return LATE_START_HOLD
         return None
+
+    def budget_s(self) -> float | None:
+        """The time the MPC may take from now (s, on the actuator's clock): the step's deadline less
+        ``mpc_reserve_s``; None in simulated time or without a reserve (no budget)."""
+        if not self.realtime or self.mpc_reserve_s is None:
+            return None
+        return self._deadline - self.mpc_reserve_s - self.clock()
 
     def mark(self, stage: str) -> None:
         t = time.perf_counter()

@@ -72,7 +72,8 @@ class RigSession:
         d = cfg.deadline
         mon = StepMonitor(1.0 / float(control_rate_hz), drv.actuator.now, realtime=cfg.realtime,
                           miss_streak_hold=d.miss_streak_hold, health=drv.health, alarms_source=drv.alarms,
-                          fault_abort_s=d.fault_abort_s, late_start_hold_periods=d.late_start_hold_periods)
+                          fault_abort_s=d.fault_abort_s, late_start_hold_periods=d.late_start_hold_periods,
+                          mpc_reserve_s=d.mpc_reserve_ms * 1e-3 if d.budget_mpc else None)
         return cls(cfg, drv, mon, TimedBackend(drv.actuator, mon, host_clock=time.monotonic if cfg.realtime else None))
 
     # ---- what follow needs ------------------------------------------------------------------

@@ -1,0 +1,219 @@
+"""A real-time step within its deadline: the MPC's QP stopped by a time budget (its iterate used
+only when it checks out, never a cold fallback), a step with no time left holds at once, the
+first step's costs paid before the run's clock starts, a flip of the friction directions solved
+by Newton instead of from scratch (MPC linearisation, reversal branches, the filter's model), a
+burst of camera frames spread over the steps, and the monitor's budget."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from tdscr_ctrl.mpc import MPC, MPCSettings, PersistentOSQP, QPAnswer, Linearizer
+from tdscr_ctrl.signals import CameraSample, EncoderState
+
+RATE_HZ = 250.0
+
+
+def _mpc(model, **kw) -> MPC:
+    return MPC(model, MPCSettings(compile=False, **kw), control_rate_hz=RATE_HZ)
+
+
+def _inputs(model, mpc, u, dirs, offset=(0.5, 0.3, 2.0)):
+    o = model.tip_pose(u[:2], dirs)
+    y = np.array([o["x_mm"], o["y_mm"] + u[3], o["phi_deg"]])
+    N = mpc.settings.horizon
+    return dict(y_est=y, u_meas=u, dirs=dirs, u_prev=u, ref_y=np.tile(y + np.array(offset), (N, 1)),
+                ref_u=np.tile(u, (N, 1)))
+
+
+U = np.array([0.8, -0.4, 0.0, 30.0])
+
+
+# ---- the QP's time budget ------------------------------------------------------------------
+def test_a_qp_stopped_by_its_time_limit_gives_its_iterate_and_keeps_it_as_warm_start(paper_model):
+    mpc = _mpc(paper_model)
+    inp = _inputs(paper_model, mpc, U, [1, -1])
+    mpc.step(**inp)  # (builds the QP)
+    qp = mpc.last_qp
+    P, A = qp.P_dense, qp.A_dense
+    solver = PersistentOSQP(mpc.structure, dataclasses.replace(mpc.settings, eps_abs=1e-12, eps_rel=1e-12,
+                                                               max_iter=10**6))
+    ans = solver.solve(qp, P, A, time_limit_s=1e-6)  # a cold start to 1e-12 in 1 us: cut
+    assert ans.x is None and ans.iterate is not None and ans.status == "cut by its time limit"
+    assert np.isfinite(ans.iterate).all() and solver._x_prev is not None  # the next call goes on from it
+    free = solver.solve(qp, P, A)  # no limit again: OSQP's own default (none) restored
+    assert free.status == "solved" and free.iterate is None
+
+
+def test_without_a_budget_or_with_a_loose_one_the_commands_are_the_same(paper_model):
+    """The time limit changes no iterate that it does not stop: simulated time (no budget) and a
+    budget the QP never meets give the same commands, bit for bit."""
+    a, b = _mpc(paper_model), _mpc(paper_model)
+    inp = _inputs(paper_model, a, U, [1, -1])
+    for _ in range(4):
+        ra, rb = a.step(**inp), b.step(**inp, budget_s=10.0)
+        assert ra.status == rb.status == "solved"
+        np.testing.assert_array_equal(ra.u, rb.u)
+        inp = {**inp, "u_prev": ra.u}
+    assert b.counts["cut"] == 0
+
+
+def _cut(x):
+    return lambda qp, P, A, time_limit_s=None: QPAnswer(None, "cut by its time limit", 40, 1e-3, "osqp",
+                                                        iterate=None if x is None else np.array(x))
+
+
+def test_a_cut_qp_is_answered_by_its_iterate_when_it_checks_out_and_never_by_the_fallback(paper_model):
+    ref = _mpc(paper_model)
+    inp = _inputs(paper_model, ref, U, [1, -1])
+    good = ref.step(**inp)
+    x_good = ref.osqp._x_prev.copy()
+    mpc = _mpc(paper_model)
+    mpc.osqp.solve = _cut(x_good)
+    r = mpc.step(**inp, budget_s=1e-3)
+    assert r.status == "solved" and mpc.counts["cut"] == 1 and mpc.counts["fallback"] == 0
+    np.testing.assert_allclose(r.u, good.u, atol=1e-12)
+    # an iterate outside its constraints: a hold (the last command), no fallback, the warm start kept
+    mpc.osqp._x_prev = np.ones(3)  # (a marker: a hold of the budget must not forget it)
+    mpc.osqp.solve = _cut(x_good + 5.0)
+    r = mpc.step(**inp, budget_s=1e-3)
+    assert r.status.startswith("hold:QP cut by its time limit: answer outside")
+    np.testing.assert_array_equal(r.u, inp["u_prev"])
+    assert mpc.counts["fallback"] == 0 and mpc.osqp._x_prev is not None
+    assert mpc.hold_reasons == {"QP cut by its time limit": 1}
+    # the same failure without a budget (simulated time) falls back to qpsolvers, as before
+    sim = _mpc(paper_model)
+    sim.osqp.solve = lambda qp, P, A: QPAnswer(None, "maximum iterations reached", 1000, 1e-3, "osqp")
+    assert sim.step(**inp).status == "solved" and sim.counts["fallback"] == 1
+
+
+def test_a_step_with_no_time_left_holds_at_once(paper_model):
+    mpc = _mpc(paper_model)
+    inp = _inputs(paper_model, mpc, U, [1, -1])
+    mpc.step(**inp)
+    warm = mpc.osqp._x_prev
+    r = mpc.step(**inp, budget_s=0.0)
+    assert r.status == "hold:deadline" and r.iterations == 0
+    np.testing.assert_array_equal(r.u, inp["u_prev"])
+    assert mpc.osqp._x_prev is warm  # (the next step goes on from where it stood)
+    assert mpc.step(**inp, budget_s=1.0).status == "solved"
+
+
+def test_warm_up_pays_the_first_step_costs_and_leaves_the_counters(paper_model):
+    mpc = _mpc(paper_model)
+    inp = _inputs(paper_model, mpc, U, [1, -1], offset=(0.0, 0.0, 0.0))
+    before = dict(mpc.counts)
+    mpc.warm_up(to_world=lambda pose: np.array([pose[0], pose[1] + U[3], pose[2]]), u_meas=U, dirs=[1, -1],
+                u_prev=U, ref_y=inp["ref_y"], ref_u=inp["ref_u"])
+    assert mpc.counts == before and mpc.hold_reasons == {}
+    assert mpc.osqp.setups == 1 and mpc.lin.full_calls == 1
+    r = mpc.step(**inp)
+    assert r.status == "solved" and mpc.counts["steps"] == 1
+    assert mpc.osqp.setups == 1 and mpc.osqp.warm_starts == 1  # set up and warm before the first step
+    assert mpc.lin.full_calls == 1  # the first step solved nothing from scratch
+    # a reading the model cannot place warms nothing
+    assert _mpc(paper_model).warm_up(to_world=lambda p: p, u_meas=[np.nan] * 4, dirs=[1, 1], u_prev=U,
+                                     ref_y=inp["ref_y"], ref_u=inp["ref_u"]) is None
+
+
+# ---- a flip of the friction directions: Newton, not a solve from scratch --------------------
+def test_a_flipped_linearisation_is_newtons_and_equals_the_one_from_scratch(paper_model):
+    p = paper_model.p_nominal
+    lz = Linearizer(paper_model, compile=False)
+    q = np.array([-2.2, 3.259])
+    lz(q, [1, 1], p)
+    got = lz(q + [0.001, 0.0], [1, -1], p)  # the friction of tendon 2 flips
+    assert lz.full_calls == 1 and lz.flip_calls == 1
+    fresh = Linearizer(paper_model, compile=False)(q + [0.001, 0.0], [1, -1], p)
+    np.testing.assert_allclose(got.pose, fresh.pose, atol=1e-9)
+    np.testing.assert_allclose(got.J, fresh.J, atol=1e-7)
+    np.testing.assert_allclose(got.tension_N, fresh.tension_N, atol=1e-9)
+    # a reversal branch (a sibling) first met starts from its parent's tau, not from scratch
+    branch = lz.pose_sibling()
+    at = branch(q + [0.001, 0.0], [-1, -1], p)
+    assert branch.full_calls == 0 and branch.flip_calls == 1
+    o = paper_model.tip_pose(q + [0.001, 0.0], [-1, -1])
+    np.testing.assert_allclose(at.pose, [o["x_mm"], o["y_mm"], o["phi_deg"]], atol=1e-9)
+
+
+def test_the_filter_model_after_a_flip_is_newtons_not_a_cold_solve(paper_model):
+    from tdscr_ctrl.estimation.model_pose import PoseSolver
+
+    p = paper_model.p_nominal
+    ps = PoseSolver(paper_model, p, tol_m=1e-9, compile=False)
+    q = np.array([-2.13340837, 3.259]) * 1e-3
+    warm = ps.solve(q, np.array([1.0, 1.0]), None)
+    assert ps.cold_solves == 1
+    q2 = np.array([-2.19984779, 3.259]) * 1e-3
+    sol = ps.solve(q2, np.array([1.0, -1.0]), warm)  # (the paper path's reversal of tendon 2)
+    assert ps.cold_solves == 1
+    o = paper_model.tip_pose(q2 * 1e3, [1, -1])
+    np.testing.assert_allclose(sol.pose, [o["x_mm"], o["y_mm"], o["phi_deg"]], atol=1e-6)
+
+
+# ---- a burst of camera frames --------------------------------------------------------------
+def test_a_burst_of_camera_frames_is_applied_one_per_step_and_ends_the_same(paper_model, paper_desc):
+    from tdscr_ctrl.estimation import TipEstimator, filter_settings_for
+    from tdscr_ctrl.sensor_spec import SensorSpec
+
+    rate = 200.0
+    base = dataclasses.replace(filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=rate),
+                               reversal_play_max_mm=())
+    t = np.arange(120) / rate
+    q = np.round(np.c_[1.5 * np.sin(2 * np.pi * 0.5 * t), 1.0 * np.sin(2 * np.pi * 0.7 * t)] / 1e-3) * 1e-3
+    o = paper_model.tip_pose(q, np.where(np.gradient(q, axis=0) < 0, -1.0, 1.0))
+    truth = np.c_[o["x_mm"], o["y_mm"], o["phi_deg"]] + [0.3, -0.2, 1.0]
+    frames = {k: CameraSample(float(t[k]), float(t[k]) + 0.05, *truth[k]) for k in range(0, 100, 7)}
+    burst = {70: [frames[k] for k in (49, 56, 63)]}  # three frames held back, arriving together
+    stream = {k + 10: [f] for k, f in frames.items() if k not in (49, 56, 63)} | burst
+
+    def run(cap):
+        est = TipEstimator(paper_model, dataclasses.replace(base, camera_per_step=cap))
+        return [est.step(EncoderState(float(t[k]), tuple(q[k])), stream.get(k, [])) for k in range(len(t))]
+
+    capped, whole = run(1), run(0)
+    assert [e.camera_used for e in whole[70:73]] == [3, 0, 0]
+    assert [e.camera_used for e in capped[70:73]] == [1, 1, 1]
+    np.testing.assert_allclose(capped[-1].pose, whole[-1].pose, atol=1e-9)
+    np.testing.assert_allclose(capped[-1].std, whole[-1].std, atol=1e-9)
+
+
+# ---- the monitor's budget and the rig's keys -------------------------------------------------
+def test_the_monitor_gives_the_time_to_the_deadline_less_the_reserve():
+    from tdscr_ctrl.rig.monitor import StepMonitor
+
+    clock = {"t": 0.0}
+    mon = StepMonitor(0.004, lambda: clock["t"], realtime=True, mpc_reserve_s=0.0005)
+    mon.begin(0, 0.0, 0.0)
+    clock["t"] = 0.0015
+    assert mon.budget_s() == pytest.approx(0.004 - 0.0005 - 0.0015)
+    assert StepMonitor(0.004, lambda: 0.0, realtime=True).budget_s() is None  # no reserve: no budget
+    sim = StepMonitor(0.004, lambda: 0.0, mpc_reserve_s=0.0005)
+    sim.begin(0, 0.0, 0.0)
+    assert sim.budget_s() is None  # simulated time: no budget
+
+
+def test_the_rig_file_sets_the_budget_and_the_frames_per_step():
+    from tdscr_ctrl.errors import DescriptionError
+    from tdscr_ctrl.rig import parse_rig
+
+    base = {"driver": "tdscr_ctrl.rig.simulated:open_simulated", "realtime": True}
+    d = parse_rig(base, "rigs/x.toml").deadline
+    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (True, 0.5, 1)
+    d = parse_rig({**base, "deadline": {"budget_mpc": False, "mpc_reserve_ms": 1.0, "camera_per_step": 0}},
+                  "rigs/x.toml").deadline
+    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (False, 1.0, 0)
+    for bad in ({"mpc_reserve_ms": -1.0}, {"camera_per_step": 1.5}, {"budget_mpc": 1}):
+        with pytest.raises(DescriptionError, match="deadline"):
+            parse_rig({**base, "deadline": bad}, "rigs/x.toml")
+
+
+def test_the_frames_per_step_cap_keeps_ahead_of_the_camera():
+    from tdscr_ctrl.loop import frames_per_step_cap
+
+    assert frames_per_step_cap(1, 30.0, 250.0) == 1  # 0.12 frames a period: one a step drains a burst
+    assert frames_per_step_cap(1, 30.0, 20.0) == 2  # 1.5 frames a period: at least two a step
+    assert frames_per_step_cap(3, 30.0, 30.0) == 3
