@@ -46,7 +46,7 @@ demo-hil: $(STAMP)
 
 # The HIL figures (docs/results/hil.md): the paper path through the device process at 250 and 500 Hz.
 hil-results: $(STAMP)
-	$(BIN)/python -m tdscr_ctrl.rig.measure --rates 250 500 --out docs/results/hil.md
+	$(BIN)/python -m tdscr_ctrl.rig.measure --rates 250 500 --repeat 3 --out docs/results/hil.md
 
 # The fast suite (slow-marked tests skipped); test-all runs every test.
 # Tests run on $(TEST_WORKERS) workers (pytest-xdist), one test file per worker at a time, so a

@@ -604,6 +604,7 @@ class QPAnswer:
     qp_time_s: float
     backend: str
     iterate: np.ndarray | None = None  # a solve cut by its time limit (or iteration cap) under a budget: its last iterate
+    y: np.ndarray | None = None  # the constraints' duals of a solved answer (OSQP: > 0 upper bound active, < 0 lower)
 
 
 class PersistentOSQP:
@@ -700,12 +701,12 @@ class PersistentOSQP:
         dt = time.perf_counter() - t0
         if status_val == _OSQP_SOLVED and np.isfinite(x_sol).all():
             self._x_prev, self._y_prev = np.array(x_sol), np.array(sol.y)
-            return QPAnswer(self._x_prev.copy(), "solved", iters, dt, "osqp")
+            return QPAnswer(self._x_prev.copy(), "solved", iters, dt, "osqp", y=self._y_prev)
         if time_limit_s is not None and status_val in _OSQP_CUT and np.isfinite(x_sol).all() \
                 and np.isfinite(sol.y).all():
             self._x_prev, self._y_prev = np.array(x_sol), np.array(sol.y)
             why = {_OSQP_CUT[0]: "time limit", _OSQP_CUT[1]: "iteration cap"}.get(status_val, "limit (inaccurate)")
-            return QPAnswer(None, f"cut by its {why}", iters, dt, "osqp", iterate=self._x_prev.copy())
+            return QPAnswer(None, f"cut by its {why}", iters, dt, "osqp", iterate=self._x_prev.copy(), y=self._y_prev)
         self._x_prev = self._y_prev = None
         if status_val == _OSQP_SIGINT:
             return QPAnswer(None, INTERRUPTED, iters, dt, "osqp")
@@ -1003,7 +1004,7 @@ class MPC:
 
         ``budget_s``: the wall-clock time this step may take from now (a real-time loop: its
         deadline less the send's reserve; None: no limit, simulated time). With no time left
-        the step holds at once (``hold:deadline``: the last command, on time); else the QP gets
+        the step holds at once (``hold:deadline: no time left for the MPC``: the last command, on time); else the QP gets
         what the linearisation left (OSQP's ``time_limit``), and a QP cut by it is answered by
         its last iterate when that passes :meth:`check_answer` (``counts["cut"]``; else a hold),
         never by the qpsolvers fallback (a cold start does not fit in a period).
@@ -1013,7 +1014,7 @@ class MPC:
         u_prev = np.asarray(u_prev, dtype=float)
         end = None if budget_s is None else t0 + float(budget_s)  # (perf_counter)
         if end is not None and not budget_s > 0.0:
-            return self._hold(u_prev, "deadline", t0, reset=False)
+            return self._hold(u_prev, "deadline: no time left for the MPC", t0, reset=False)
         try:
             y_est, u_meas = np.asarray(y_est, dtype=float), np.asarray(u_meas, dtype=float)
             ref_y, ref_u = np.asarray(ref_y, dtype=float), np.asarray(ref_u, dtype=float)
@@ -1070,7 +1071,7 @@ class MPC:
                     return self._hold(u_prev, f"QP {ans.status}: {wrong}", t0, qp_time=qp_time,
                                       iterations=ans.iterations, backend=ans.backend, reset=False)
                 self.counts["cut"] += 1
-                ans = QPAnswer(ans.iterate, "solved", ans.iterations, qp_time, ans.backend)
+                ans = QPAnswer(ans.iterate, "solved", ans.iterations, qp_time, ans.backend, y=ans.y)
             if ans.x is None and self.settings.backend == "osqp" and self.settings.fallback and end is None:
                 self.counts["fallback"] += 1
                 fb = self.solve_fallback(qp)
@@ -1087,7 +1088,7 @@ class MPC:
             if wrong:
                 return self._hold(u_prev, wrong, t0, qp_time=qp_time, iterations=ans.iterations, backend=ans.backend)
             lo1, hi1 = self._first_move_box(qp, u_prev, ref_dirs)  # (u_prev + the first move's bounds, in the box)
-            u_cmd = np.minimum(np.maximum(ans.x[:NU], lo1), hi1)
+            u_cmd = self.on_active_bounds(np.minimum(np.maximum(ans.x[:NU], lo1), hi1), ans.y, lo1, hi1, qp, ans.x)
             Z = ans.x.reshape(N, NU)
             G = self._cache_P[4] if self._cache_P is not None and self._cache_P[0] is lin.J else self._G(lin)
             pred = y_est + (Z - u_meas) @ G.T + (0.0 if d is None else d)
@@ -1339,6 +1340,26 @@ class MPC:
         self._first_box = (qp, box1)
         return qp, P, A
 
+    def on_active_bounds(self, u_cmd: np.ndarray, y: np.ndarray | None, lo1: np.ndarray, hi1: np.ndarray,
+                         qp: QPData, x: np.ndarray) -> np.ndarray:
+        """The first move put exactly on a bound of its box (``lo1``, ``hi1``) that the QP's duals ``y`` say
+        is active (beyond ``ANSWER_TOL_FACTOR x eps_abs``), where the answer ``x`` lies within the solver's
+        own residual tolerance of it (:meth:`_residual_tol`). ADMM ends anywhere within its tolerance of
+        an active bound, inside it too: with one-sided moves (``keep_directions``) a tendon that should
+        stand then creeps the allowed way by up to that much a step (up to ~0.1 um at 250 Hz: 2-6 um over
+        a pose's 2 s dwell, 0.05-0.15 mm of tip). No duals (a qpsolvers answer): as it is."""
+        if y is None:
+            return u_cmd
+        n, dual = self.structure.n, ANSWER_TOL_FACTOR * self.settings.eps_abs
+        y_rate, y_box = y[n:n + NU], y[:NU]  # the first move's rate rows and its box rows
+        lower = (y_rate < -dual) | (y_box < -dual)
+        upper = (y_rate > dual) | (y_box > dual)
+        if not (lower.any() or upper.any()):
+            return u_cmd
+        tol = self._residual_tol(qp, qp.A_dense @ x)
+        low, high = lower & (u_cmd - lo1 <= tol), upper & (hi1 - u_cmd <= tol)
+        return np.where(low, lo1, np.where(high, hi1, u_cmd))
+
     def _first_move_box(self, qp: QPData, u_prev, ref_dirs) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`first_move_box` of the step whose QP ``qp`` is (its box and first rate rows: the same numbers)."""
         c = self._first_box
@@ -1393,14 +1414,7 @@ class MPC:
             return "answer non-finite"
         A = qp.A_dense
         Ax = A @ x
-        scale = float(np.abs(np.concatenate((Ax, qp.l, qp.u))).max())  # max(|Ax|, |l|, |u|) where all are finite
-        if not math.isfinite(scale):  # (the MPC's own bounds are finite)
-            b = np.concatenate([qp.l, qp.u])
-            fin = np.isfinite(b)
-            b_max = float(np.abs(b[fin]).max()) if fin.any() else 0.0
-            scale = max(float(np.abs(Ax).max()), b_max)
-        st = self.settings  # OSQP's own residual test is eps_abs + eps_rel x this scale (inf-norms)
-        tol = st.answer_tol + ANSWER_TOL_FACTOR * (st.eps_abs + st.eps_rel * scale)
+        tol = self.settings.answer_tol + ANSWER_TOL_FACTOR * self._residual_tol(qp, Ax)
         over = np.maximum(qp.l - Ax, Ax - qp.u)
         if (over > tol).any():
             i = int(np.argmax(over))
@@ -1421,6 +1435,18 @@ class MPC:
         """:meth:`solve`, bounded to finish by ``end`` (perf_counter s; None: unbounded, called with three
         arguments as a seam that wraps it may take)."""
         return self.solve(qp, P, A) if end is None else self.solve(qp, P, A, end - time.perf_counter())
+
+    def _residual_tol(self, qp: QPData, Ax: np.ndarray) -> float:
+        """OSQP's own primal residual test of an answer whose constraint values are ``Ax``:
+        ``eps_abs + eps_rel x max(|Ax|, |l|, |u|)`` (inf-norms, over the finite bounds)."""
+        scale = float(np.abs(np.concatenate((Ax, qp.l, qp.u))).max())  # max(|Ax|, |l|, |u|) where all are finite
+        if not math.isfinite(scale):  # (the MPC's own bounds are finite)
+            b = np.concatenate([qp.l, qp.u])
+            fin = np.isfinite(b)
+            b_max = float(np.abs(b[fin]).max()) if fin.any() else 0.0
+            scale = max(float(np.abs(Ax).max()), b_max)
+        st = self.settings
+        return st.eps_abs + st.eps_rel * scale
 
     def solve(self, qp: QPData, P: np.ndarray, A: np.ndarray, time_limit_s: float | None = None) -> QPAnswer:
         """The QP through the chosen backend (the seam a fault injection wraps: plant/faults.py);

@@ -75,7 +75,7 @@ def test_a_cut_qp_is_answered_by_its_iterate_when_it_checks_out_and_never_by_the
     mpc.osqp.solve = _cut(x_good)
     r = mpc.step(**inp, budget_s=1e-3)
     assert r.status == "solved" and mpc.counts["cut"] == 1 and mpc.counts["fallback"] == 0
-    np.testing.assert_allclose(r.u, good.u, atol=1e-12)
+    np.testing.assert_allclose(r.u, good.u, atol=1e-3)  # (the iterate as solved; good's is put on its active bounds)
     # an iterate outside its constraints: a hold (the last command), no fallback, the warm start kept
     mpc.osqp._x_prev = np.ones(3)  # (a marker: a hold of the budget must not forget it)
     mpc.osqp.solve = _cut(x_good + 5.0)
@@ -96,7 +96,7 @@ def test_a_step_with_no_time_left_holds_at_once(paper_model):
     mpc.step(**inp)
     warm = mpc.osqp._x_prev
     r = mpc.step(**inp, budget_s=0.0)
-    assert r.status == "hold:deadline" and r.iterations == 0
+    assert r.status == "hold:deadline: no time left for the MPC" and r.iterations == 0
     np.testing.assert_array_equal(r.u, inp["u_prev"])
     assert mpc.osqp._x_prev is warm  # (the next step goes on from where it stood)
     assert mpc.step(**inp, budget_s=1.0).status == "solved"

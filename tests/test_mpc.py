@@ -476,3 +476,21 @@ def test_qp_matrices_are_the_plain_construction(paper_model):
         assert np.array_equal(st.values(P, "P"), P[st.P_rows, st.P_cols])
         assert np.array_equal(st.values(A, "A"), A[st.A_rows, st.A_cols])
         assert np.array_equal(qp.P.toarray(), want_P)
+
+
+def test_a_tendon_held_at_its_one_sided_bound_does_not_creep(paper_model):
+    """keep_directions: both tendons may only move on (ref_dirs +1) but the target lies behind them: the
+    best is to stand. ADMM ends within its tolerance of that bound, inside it too, so without putting the
+    first move on the bound its duals say is active the command creeps the allowed way every step."""
+    mpc = _mpc(paper_model)
+    N = mpc.settings.horizon
+    u = np.array([0.32, 1.99, 0.0, 0.0])
+    target = _world(paper_model, np.array([0.30, 1.96, 0.0, 0.0]), [1, 1])
+    start = u.copy()
+    for _ in range(300):
+        y = _world(paper_model, u, [1, 1])
+        r = mpc.step(y_est=y, u_meas=u, dirs=[1, 1], u_prev=u, ref_y=np.tile(target, (N, 1)),
+                     ref_u=np.tile(start, (N, 1)), ref_dirs=np.ones((N, 2)))
+        assert r.status == "solved"
+        u = r.u
+    np.testing.assert_array_equal(u[:2], start[:2])

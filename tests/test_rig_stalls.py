@@ -149,3 +149,18 @@ def test_the_hil_page_says_what_stalled_the_steps_and_the_cpu_time():
     assert f"| deadline misses | {run.timing.misses} of 4 |" in text and run.timing.misses > 0
     assert "runnable but not running" in text and "NOT MET (deadline misses" in text
     assert "control process 1.5, writer 0.2, device 0.5, the machine busy 3.5 of 4.0 (stolen by the hypervisor 0.1)" in text
+
+
+def test_the_hil_page_gives_each_repeated_run_and_their_distribution():
+    from dataclasses import replace
+
+    from tdscr_ctrl.rig.measure import HilRun, page
+
+    summary = _probed_run(iter(np.arange(0, 10, 0.003)).__next__, 4)
+    a = HilRun(250.0, summary, 100.0, 0.3, 1.0, "up", "up", "", True, None)
+    b = replace(a, peak_mm=0.6)
+    text = page([a, b], 1.0, "python -m tdscr_ctrl.rig.measure --rates 250 --repeat 2")
+    assert "| | 250 Hz (1/2) | 250 Hz (2/2) | target |" in text
+    n = summary.misses
+    assert (f"- 250 Hz, 2 runs: deadline misses {n}, {n} (median {n:g}, max {n}); peak 0.300, 0.600 mm "
+            "(median 0.450, max 0.600); every target met in 0 of 2") in text

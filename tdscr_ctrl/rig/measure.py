@@ -1,7 +1,8 @@
 """The hardware-in-the-loop figures as one command: the paper path through the simulated device.
 
-``python -m tdscr_ctrl.rig.measure [--rates 250 500] [--out docs/results/hil.md]`` plans the
-paper path once, then for each control rate starts the simulated device process
+``python -m tdscr_ctrl.rig.measure [--rates 250 500] [--repeat N] [--out docs/results/hil.md]`` plans
+the paper path once, then for each control rate (``--repeat`` times: the page gives every run and
+the distribution over them, since a wall-clock run's figures vary with the machine) starts the simulated device process
 (``python -m tdscr_ctrl.rig.device``, its own process on a free port), follows the path
 through the socket driver (rigs/hil_socket.toml, as ``make demo-hil``) and collects what the
 run measured: deadline misses N of M, lateness, every stage's median / p99 / max, the whole
@@ -167,6 +168,12 @@ def _ms(v: float) -> str:
     return f"{1e3 * v:.2f}" if np.isfinite(v) else "-"
 
 
+def _label(run: HilRun, runs: list[HilRun]) -> str:
+    """A run's column name: its rate, and which of that rate's runs it is when there are several."""
+    same = [r for r in runs if r.rate_hz == run.rate_hz]
+    return f"{run.rate_hz:g} Hz" if len(same) == 1 else f"{run.rate_hz:g} Hz ({same.index(run) + 1}/{len(same)})"
+
+
 def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     """The Markdown page of the runs."""
     try:
@@ -181,7 +188,7 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
            "device's truth (the controller saw encoders and camera only). Deadline figures depend on the load "
            "of the machine: its `uptime` before and after each run is given.", "",
            f"Planning the path (before the runs): {plan_s:.2f} s.", "",
-           "| | " + " | ".join(f"{r.rate_hz:g} Hz" for r in runs) + " | target |",
+           "| | " + " | ".join(_label(r, runs) for r in runs) + " | target |",
            "|---|" + "---|" * len(runs) + "---|"]
 
     def row(name, cells, target):
@@ -220,12 +227,22 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
     row("simulated / wall time", [f"{r.real_time_factor:.2f} x" for r in runs], "1 x")
     row("verdict", ["MET" if all(r.met.values()) else "NOT MET (" + ", ".join(k for k, v in r.met.items() if not v)
                     + ")" for r in runs], "")
+    rates = sorted({r.rate_hz for r in runs})
+    if len(runs) > len(rates):
+        out += ["", "Over the runs of each rate:", ""]
+        for rate in rates:
+            rs = [r for r in runs if r.rate_hz == rate]
+            miss, peak = [r.timing.misses for r in rs], [r.peak_mm for r in rs]
+            out.append(f"- {rate:g} Hz, {len(rs)} runs: deadline misses {', '.join(map(str, miss))} (median "
+                       f"{np.median(miss):g}, max {max(miss)}); peak {', '.join(f'{v:.3f}' for v in peak)} mm (median "
+                       f"{np.median(peak):.3f}, max {max(peak):.3f}); every target met in "
+                       f"{sum(all(r.met.values()) for r in rs)} of {len(rs)}")
     budget = rt_budget()
     out += ["", "What stalled the control thread (rig/stalls.py, per step"
             + (f"; real-time tasks may run {budget} on each CPU" if budget else "") + "):", ""]
     for r in runs:
-        out += [f"- {r.rate_hz:g} Hz: " + "; ".join(r.timing.stall_lines()) if r.timing.stalls else
-                f"- {r.rate_hz:g} Hz: not probed"]
+        out += [f"- {_label(r, runs)}: " + "; ".join(r.timing.stall_lines()) if r.timing.stalls else
+                f"- {_label(r, runs)}: not probed"]
     out += ["", "Load of the machine (`uptime`) and CPU time of the run (s; the machine: every CPU, "
                 "the other engineers' processes included):", ""]
     for r in runs:
@@ -234,7 +251,7 @@ def page(runs: list[HilRun], plan_s: float, command: str) -> str:
                f"device {c['device_s']:.1f}, the machine busy {c['machine_busy_s']:.1f} of {c['machine_s']:.1f} "
                f"(stolen by the hypervisor {c['machine_stolen_s']:.1f})"
                if c else "")
-        out.append(f"- {r.rate_hz:g} Hz: before `{r.uptime_before}`; after `{r.uptime_after}`{cpu}")
+        out.append(f"- {_label(r, runs)}: before `{r.uptime_before}`; after `{r.uptime_after}`{cpu}")
     out.append("")
     return "\n".join(out)
 
@@ -245,8 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(ROOT / "docs" / "results" / "hil.md"), help="the page to write")
     p.add_argument("--logs", default="logs", help="folder of the runs' recordings")
     p.add_argument("--duration", type=float, default=None, help="stop each run after this long [s] (default: the path)")
+    p.add_argument("--repeat", type=int, default=1, help="runs per rate (the page gives each and their distribution)")
     p.add_argument("--strict", action="store_true", help="exit 1 when a run misses a target")
     args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error(f"--repeat must be at least 1, got {args.repeat}")
 
     model = load_model()
     t0 = time.perf_counter()
@@ -254,8 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     plan_s = time.perf_counter() - t0
     runs = []
     for rate in args.rates:
-        print(f"[hil] {rate:g} Hz ...", file=sys.stderr, flush=True)
-        runs.append(run_at(rate, model, pl, Path(args.logs), args.duration))
+        for k in range(args.repeat):
+            print(f"[hil] {rate:g} Hz ({k + 1} of {args.repeat}) ...", file=sys.stderr, flush=True)
+            runs.append(run_at(rate, model, pl, Path(args.logs), args.duration))
     cmd = "python -m tdscr_ctrl.rig.measure" + ("" if argv is None else " " + " ".join(argv))
     text = page(runs, plan_s, cmd if argv is not None else "python -m tdscr_ctrl.rig.measure " + " ".join(sys.argv[1:]))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
