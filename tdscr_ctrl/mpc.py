@@ -1089,7 +1089,7 @@ class MPC:
                 return self._hold(u_prev, wrong, t0, qp_time=qp_time, iterations=ans.iterations, backend=ans.backend)
             lo1, hi1 = self._first_move_box(qp, u_prev, ref_dirs)  # (u_prev + the first move's bounds, in the box)
             u_cmd = self.on_active_bounds(np.minimum(np.maximum(ans.x[:NU], lo1), hi1), ans.y, lo1, hi1, qp, ans.x,
-                                          still=(ref_u == ref_u[0]).all(axis=0))
+                                          still=(ref_u == ref_u[0]).all(axis=0), u_prev=u_prev)
             Z = ans.x.reshape(N, NU)
             G = self._cache_P[4] if self._cache_P is not None and self._cache_P[0] is lin.J else self._G(lin)
             pred = y_est + (Z - u_meas) @ G.T + (0.0 if d is None else d)
@@ -1342,11 +1342,12 @@ class MPC:
         return qp, P, A
 
     def on_active_bounds(self, u_cmd: np.ndarray, y: np.ndarray | None, lo1: np.ndarray, hi1: np.ndarray,
-                         qp: QPData, x: np.ndarray, still: np.ndarray) -> np.ndarray:
-        """The first move of an input the plan holds still over the horizon (``still``, (4,) bool: a
-        pose's dwell) put exactly on a bound of its box (``lo1``, ``hi1``) that the QP's duals ``y`` say is
-        active (beyond ``ANSWER_TOL_FACTOR x eps_abs``), where the answer ``x`` lies within the solver's
-        own residual tolerance of it (:meth:`_residual_tol`). ADMM ends anywhere within its tolerance of
+                         qp: QPData, x: np.ndarray, still: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """A tendon the plan holds still over the horizon (``still``, (4,) bool: a pose's dwell) kept
+        exactly on its zero-move bound (``keep_directions``: the first move's bound ``lo1`` or ``hi1`` is
+        the last command ``u_prev``) where the QP's duals ``y`` say that bound is active (beyond
+        ``ANSWER_TOL_FACTOR x eps_abs``) and the answer ``x`` lies within the solver's own residual
+        tolerance of it (:meth:`_residual_tol`). ADMM ends anywhere within its tolerance of
         an active bound, inside it too: with one-sided moves (``keep_directions``) a tendon that should
         stand then creeps the allowed way by up to that much a step (up to ~0.1 um at 250 Hz: 2-6 um over
         a pose's 2 s dwell, 0.05-0.15 mm of tip). Where the plan moves the input its answer is used as
@@ -1354,12 +1355,13 @@ class MPC:
         and putting the paper path's tendons on their bounds as they slow for a reversal held them
         until the reversal (peaks 0.54-0.65 mm on seeds 1-20 against 0.22-0.34). No duals (a
         qpsolvers answer): as it is."""
+        still = still & (np.arange(NU) < 2)  # (the tendons: the inputs whose moves are one-sided)
         if y is None or not still.any():
             return u_cmd
         n, dual = self.structure.n, ANSWER_TOL_FACTOR * self.settings.eps_abs
         y_rate, y_box = y[n:n + NU], y[:NU]  # the first move's rate rows and its box rows
-        lower = ((y_rate < -dual) | (y_box < -dual)) & still
-        upper = ((y_rate > dual) | (y_box > dual)) & still
+        lower = ((y_rate < -dual) | (y_box < -dual)) & still & (lo1 == u_prev)
+        upper = ((y_rate > dual) | (y_box > dual)) & still & (hi1 == u_prev)
         if not (lower.any() or upper.any()):
             return u_cmd
         tol = self._residual_tol(qp, qp.A_dense @ x)
