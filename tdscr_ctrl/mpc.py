@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections import deque
 import time
 import warnings
 from dataclasses import asdict, dataclass, replace
@@ -86,6 +87,8 @@ _OSQP_CUT = (osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED, osqp.SolverStatus.OSQP_M
              osqp.SolverStatus.OSQP_SOLVED_INACCURATE)  # (the last: stopped so, but within 10 x its tolerances)
 OSQP_NO_TIME_LIMIT_S = 1e10  #: OSQP's own default time_limit (none)
 MIN_QP_TIME_S = 5e-5  #: a budgeted QP gets at least this long (a few ADMM iterations from its warm start)
+#: a budgeted step begins only with the time its work before the QP took at most over this many recent steps
+PRE_QP_MEMORY = 50
 #: a solved answer may exceed its constraints by answer_tol + this x OSQP's own residual tolerance
 ANSWER_TOL_FACTOR = 10.0
 FK_RESIDUAL_M = 1e-9  #: the tendon residual (m) a linearisation's first-cell angles must reach (model.fk's, from scratch)
@@ -931,6 +934,7 @@ class MPC:
         self.counts = {"steps": 0, "solved": 0, "hold": 0, "fallback": 0, "linearisations": 0, "P_builds": 0,
                        "unpinned": 0, "feedforward": 0, "cut": 0}
         self.hold_reasons: dict[str, int] = {}
+        self._pre_qp_s: deque = deque(maxlen=PRE_QP_MEMORY)  # budgeted steps' work before the QP (s)
 
     def _branch(self) -> "PoseLinearizer":
         """A linearizer of its own for a reversal branch (reversal_jump.py needs its pose only)."""
@@ -1003,8 +1007,10 @@ class MPC:
         holds ``u_prev`` and says why in ``status``.
 
         ``budget_s``: the wall-clock time this step may take from now (a real-time loop: its
-        deadline less the send's reserve; None: no limit, simulated time). With no time left
-        the step holds at once (``hold:deadline: no time left for the MPC``: the last command, on time); else the QP gets
+        deadline less the send's reserve; None: no limit, simulated time). With less time left
+        than its work before the QP took at most over the last PRE_QP_MEMORY budgeted steps, the
+        step holds at once (``hold:deadline: no time left for the MPC``: the last command, on
+        time: a late step's answer would be late too); else the QP gets
         what the linearisation left (OSQP's ``time_limit``), and a QP cut by it is answered by
         its last iterate when that passes :meth:`check_answer` (``counts["cut"]``; else a hold),
         never by the qpsolvers fallback (a cold start does not fit in a period).
@@ -1013,7 +1019,7 @@ class MPC:
         self.counts["steps"] += 1
         u_prev = np.asarray(u_prev, dtype=float)
         end = None if budget_s is None else t0 + float(budget_s)  # (perf_counter)
-        if end is not None and not budget_s > 0.0:
+        if end is not None and not budget_s > self._pre_qp_need_s():
             return self._hold(u_prev, "deadline: no time left for the MPC", t0, reset=False)
         try:
             y_est, u_meas = np.asarray(y_est, dtype=float), np.asarray(u_meas, dtype=float)
@@ -1053,6 +1059,8 @@ class MPC:
             qp, P, A = self.build_qp(lin, y_est, u_meas, u_prev, ref_y, ref_u, ref_dirs, pinned=pinned,
                                      hold_progress=held)
             self.last_qp = qp
+            if end is not None:  # (the work before the QP: what the next budgeted step must find time for)
+                self._pre_qp_s.append(time.perf_counter() - t0)
             ans = self._solve_by(qp, P, A, end)
             qp_time = ans.qp_time_s
             if ans.x is None and pinned is not None and ans.status != INTERRUPTED and ans.iterate is None:
@@ -1438,6 +1446,13 @@ class MPC:
             if c_x > c_h + self.settings.answer_cost_tol * (1.0 + abs(c_h)):
                 return "answer worse than holding"
         return ""
+
+    def _pre_qp_need_s(self) -> float:
+        """The time a budgeted step needs to be worth beginning: the longest of its work before the QP
+        (linearisation, reversal branches, building the QP) over the last PRE_QP_MEMORY budgeted steps,
+        plus MIN_QP_TIME_S; 0 before any (a step begun without time to finish is late, not better)."""
+        q = self._pre_qp_s
+        return (max(q) + MIN_QP_TIME_S) if q else 0.0
 
     def _solve_by(self, qp: QPData, P: np.ndarray, A: np.ndarray, end: float | None) -> QPAnswer:
         """:meth:`solve`, bounded to finish by ``end`` (perf_counter s; None: unbounded, called with three

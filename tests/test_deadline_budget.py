@@ -73,13 +73,13 @@ def test_a_cut_qp_is_answered_by_its_iterate_when_it_checks_out_and_never_by_the
     x_good = ref.osqp._x_prev.copy()
     mpc = _mpc(paper_model)
     mpc.osqp.solve = _cut(x_good)
-    r = mpc.step(**inp, budget_s=1e-3)
+    r = mpc.step(**inp, budget_s=10.0)
     assert r.status == "solved" and mpc.counts["cut"] == 1 and mpc.counts["fallback"] == 0
     np.testing.assert_allclose(r.u, good.u, atol=1e-3)  # (the iterate as solved; good's is put on its active bounds)
     # an iterate outside its constraints: a hold (the last command), no fallback, the warm start kept
     mpc.osqp._x_prev = np.ones(3)  # (a marker: a hold of the budget must not forget it)
     mpc.osqp.solve = _cut(x_good + 5.0)
-    r = mpc.step(**inp, budget_s=1e-3)
+    r = mpc.step(**inp, budget_s=10.0)
     assert r.status.startswith("hold:QP cut by its time limit: answer outside")
     np.testing.assert_array_equal(r.u, inp["u_prev"])
     assert mpc.counts["fallback"] == 0 and mpc.osqp._x_prev is not None
@@ -100,6 +100,12 @@ def test_a_step_with_no_time_left_holds_at_once(paper_model):
     np.testing.assert_array_equal(r.u, inp["u_prev"])
     assert mpc.osqp._x_prev is warm  # (the next step goes on from where it stood)
     assert mpc.step(**inp, budget_s=1.0).status == "solved"
+    # a step begins only with the time its work before the QP took at most over the recent budgeted steps
+    need = max(mpc._pre_qp_s)
+    assert need > 0
+    r = mpc.step(**inp, budget_s=0.5 * need)
+    assert r.status == "hold:deadline: no time left for the MPC" and r.step_time_s < need
+    assert mpc.step(**inp, budget_s=need + 1.0).status == "solved"
 
 
 def test_warm_up_pays_the_first_step_costs_and_leaves_the_counters(paper_model):
@@ -202,7 +208,7 @@ def test_the_rig_file_sets_the_budget_and_the_frames_per_step():
 
     base = {"driver": "tdscr_ctrl.rig.simulated:open_simulated", "realtime": True}
     d = parse_rig(base, "rigs/x.toml").deadline
-    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (True, 0.5, 1)
+    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (True, 0.8, 1)
     d = parse_rig({**base, "deadline": {"budget_mpc": False, "mpc_reserve_ms": 1.0, "camera_per_step": 0}},
                   "rigs/x.toml").deadline
     assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (False, 1.0, 0)

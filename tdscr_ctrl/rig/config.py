@@ -65,7 +65,7 @@ class DeadlineSettings:
     control_cpus: tuple[int, ...] = ()  # CPUs of the control process's threads (rig/priority.pin; (): every CPU)
     helper_cpus: tuple[int, ...] = ()  # CPUs of the recording writer process (and a simulated device's) ((): every)
     budget_mpc: bool = True  # the MPC's QP stops in time for the step's deadline (its iterate used when it checks out)
-    mpc_reserve_ms: float = 0.5  # ... this long before the deadline: the safety and send stages' share
+    mpc_reserve_ms: float = 0.8  # ... this long before the deadline: the MPC's own work after its QP, the safety and send stages
     camera_per_step: int = 1  # the filter applies at most this many camera samples per step (a burst waits; 0: all),
     #   and at least one more than a control period brings on average (loop.frames_per_step_cap)
 
