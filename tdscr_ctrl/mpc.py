@@ -87,8 +87,9 @@ _OSQP_CUT = (osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED, osqp.SolverStatus.OSQP_M
              osqp.SolverStatus.OSQP_SOLVED_INACCURATE)  # (the last: stopped so, but within 10 x its tolerances)
 OSQP_NO_TIME_LIMIT_S = 1e10  #: OSQP's own default time_limit (none)
 MIN_QP_TIME_S = 5e-5  #: a budgeted QP gets at least this long (a few ADMM iterations from its warm start)
-#: a budgeted step begins only with the time its work before the QP took at most over this many recent steps
-PRE_QP_MEMORY = 50
+#: a budgeted step begins only with the time its work before the QP took at most over this many recent
+#: steps (held ones count: a hold ages the memory, so that a slow step cannot hold the MPC for good)
+PRE_QP_MEMORY = 8
 #: a solved answer may exceed its constraints by answer_tol + this x OSQP's own residual tolerance
 ANSWER_TOL_FACTOR = 10.0
 FK_RESIDUAL_M = 1e-9  #: the tendon residual (m) a linearisation's first-cell angles must reach (model.fk's, from scratch)
@@ -1008,7 +1009,8 @@ class MPC:
 
         ``budget_s``: the wall-clock time this step may take from now (a real-time loop: its
         deadline less the send's reserve; None: no limit, simulated time). With less time left
-        than its work before the QP took at most over the last PRE_QP_MEMORY budgeted steps, the
+        than its work before the QP took at most over the last PRE_QP_MEMORY budgeted steps (8; a
+        held step counts as none), the
         step holds at once (``hold:deadline: no time left for the MPC``: the last command, on
         time: a late step's answer would be late too); else the QP gets
         what the linearisation left (OSQP's ``time_limit``), and a QP cut by it is answered by
@@ -1020,6 +1022,7 @@ class MPC:
         u_prev = np.asarray(u_prev, dtype=float)
         end = None if budget_s is None else t0 + float(budget_s)  # (perf_counter)
         if end is not None and not budget_s > self._pre_qp_need_s():
+            self._pre_qp_s.append(0.0)  # (a held step ages the memory)
             return self._hold(u_prev, "deadline: no time left for the MPC", t0, reset=False)
         try:
             y_est, u_meas = np.asarray(y_est, dtype=float), np.asarray(u_meas, dtype=float)
@@ -1449,10 +1452,11 @@ class MPC:
 
     def _pre_qp_need_s(self) -> float:
         """The time a budgeted step needs to be worth beginning: the longest of its work before the QP
-        (linearisation, reversal branches, building the QP) over the last PRE_QP_MEMORY budgeted steps,
-        plus MIN_QP_TIME_S; 0 before any (a step begun without time to finish is late, not better)."""
+        (linearisation, reversal branches, building the QP) over the last PRE_QP_MEMORY budgeted steps
+        (a held one counts as 0), plus MIN_QP_TIME_S; 0 before any (a step begun without time to finish
+        is late, not better)."""
         q = self._pre_qp_s
-        return (max(q) + MIN_QP_TIME_S) if q else 0.0
+        return (max(q) + MIN_QP_TIME_S) if q and max(q) > 0.0 else 0.0
 
     def _solve_by(self, qp: QPData, P: np.ndarray, A: np.ndarray, end: float | None) -> QPAnswer:
         """:meth:`solve`, bounded to finish by ``end`` (perf_counter s; None: unbounded, called with three

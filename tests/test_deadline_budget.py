@@ -106,6 +106,13 @@ def test_a_step_with_no_time_left_holds_at_once(paper_model):
     r = mpc.step(**inp, budget_s=0.5 * need)
     assert r.status == "hold:deadline: no time left for the MPC" and r.step_time_s < need
     assert mpc.step(**inp, budget_s=need + 1.0).status == "solved"
+    # a slow step does not hold the MPC for good: a held step ages the memory (PRE_QP_MEMORY of them)
+    from tdscr_ctrl.mpc import PRE_QP_MEMORY
+
+    mpc._pre_qp_s.append(5.0)  # (as if the work before a QP had once taken 5 s)
+    status = [mpc.step(**inp, budget_s=1.0).status for _ in range(PRE_QP_MEMORY + 1)]
+    assert status[:PRE_QP_MEMORY] == ["hold:deadline: no time left for the MPC"] * PRE_QP_MEMORY
+    assert status[-1] == "solved"
 
 
 def test_warm_up_pays_the_first_step_costs_and_leaves_the_counters(paper_model):
