@@ -220,7 +220,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         u0 = actuator.read().as_array()
         ry, ru = trajectory.sample(look)
         mpc.warm_up(to_world=lambda pose: world_from_base(pose, u0[3]), u_meas=u0, dirs=tracker.dirs,
-                    u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=trajectory.dirs_at(look))
+                    u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=trajectory.dirs_at(look),
+                    model_dirs=tracker.dirs)  # (the filter's model starts on the encoders' directions)
     t0 = actuator.now() + dt
     actuator.wait_until(t0)
     sample = reference or trajectory.sample

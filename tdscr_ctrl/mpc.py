@@ -944,13 +944,16 @@ class MPC:
         return twin
 
     # ---- public ------------------------------------------------------------------------
-    def warm_up(self, *, to_world, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None) -> ControlStep | None:
+    def warm_up(self, *, to_world, u_meas, dirs, u_prev, ref_y, ref_u, ref_dirs=None,
+                model_dirs=None) -> ControlStep | None:
         """One step on the state before a run (its answer is not sent), for the first-call costs a
         real-time loop's first step would pay: the model solved from scratch at the reading (its
         linearisation then stands for the first step), the QP set up and factorised, and its answer
         the first step's warm start. The estimate is the model's pose at the reading
-        (``to_world(base-frame pose) -> world plane``). The counters are left as they were; a
-        reading the model cannot place warms nothing (None). Other arguments as :meth:`step`."""
+        (``to_world(base-frame pose) -> world plane``); ``model_dirs`` the filter's model's directions
+        it will start with (the encoders' from rest: the planned reversal's branches are then
+        linearised here too, 0.6 ms of the first step otherwise). The counters are left as they
+        were; a reading the model cannot place warms nothing (None). Other arguments as :meth:`step`."""
         counts, reasons = dict(self.counts), dict(self.hold_reasons)
         try:
             u_meas = np.asarray(u_meas, dtype=float)
@@ -961,7 +964,7 @@ class MPC:
             except SolverError:
                 return None
             return self.step(y_est=to_world(lin.pose), u_meas=u_meas, dirs=dirs, u_prev=u_prev, ref_y=ref_y,
-                             ref_u=ref_u, ref_dirs=ref_dirs)
+                             ref_u=ref_u, ref_dirs=ref_dirs, model_dirs=model_dirs)
         finally:
             self.counts, self.hold_reasons = counts, reasons
             self._planned = None  # (the plan's moves bound no re-linearisation: the run's first step makes its own)
