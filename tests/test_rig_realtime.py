@@ -121,8 +121,12 @@ def open_virtual(settings, context):
 
 
 def virtual_rig(streak=3, late_start_hold_periods=0.0):
+    """A real-time rig on the virtual clock. Its clock is not the wall clock, so it has no MPC budget
+    (``budget_mpc = false``: the budget is wall-clock time, docs/hardware.md): the deadlines counted
+    here are the virtual clock's alone, whatever the machine's speed."""
     return parse_rig({"driver": f"{__name__}:open_virtual", "realtime": True,
-                      "deadline": {"miss_streak_hold": streak, "late_start_hold_periods": late_start_hold_periods}},
+                      "deadline": {"miss_streak_hold": streak, "late_start_hold_periods": late_start_hold_periods,
+                                   "budget_mpc": False}},
                      str(ROOT / "rigs" / "virtual.toml"))
 
 
