@@ -216,7 +216,9 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     actuator.send(Setpoint.from_array(u_prev))  # start: hold where the drives are (sets the rate limits' clock)
     u_prev = actuator.last_report.sent.as_array()
     look = mpc.horizon_s + mpc.settings.lead_s
-    if getattr(monitor, "realtime", False):  # a wall-clock run: the MPC's first-call costs before its clock starts
+    if monitor is None:
+        monitor = StepMonitor(dt, actuator.now)
+    if monitor.realtime:  # a wall-clock run: the MPC's first-call costs before its clock starts
         u0 = actuator.read().as_array()
         ry, ru = trajectory.sample(look)
         mpc.warm_up(to_world=lambda pose: world_from_base(pose, u0[3]), u_meas=u0, dirs=tracker.dirs,
@@ -228,8 +230,6 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     dirs_at = getattr(reference, "dirs_at", None) or trajectory.dirs_at  # (rig/reference_cache.py: a table)
     n_rejected = len(getattr(estimator, "rejected", ()))
     onsets: dict[str, tuple[str, float]] = {}
-    if monitor is None:
-        monitor = StepMonitor(dt, actuator.now)
     for k in itertools.count():
         if k >= n_max + min(n_waited, max_waited):
             break
@@ -262,7 +262,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
                                          ref_u=ref_u, ref_dirs=ref_d,
                                          model_dirs=getattr(estimator, "model_directions", None),
                                          in_play=getattr(estimator, "in_play", None),
-                                         budget_s=getattr(monitor, "budget_s", _no_budget)())
+                                         budget_s=monitor.budget_s())
         else:
             ctrl = mpc.hold(u_prev, hold or "estimate not usable")
         if settings.feedforward_reversals and ctrl.status == "solved":
@@ -321,10 +321,6 @@ def frames_per_step_cap(wanted: int, camera_rate_hz: float, control_rate_hz: flo
     """The camera frames a real-time filter applies per step (a burst spread over the steps): ``wanted``,
     but at least one more than a control period brings on average, so that a backlog drains."""
     return max(int(wanted), int(camera_rate_hz // control_rate_hz) + 1)
-
-
-def _no_budget() -> None:  # (a monitor without budget_s: no budget)
-    return None
 
 
 def _alarm_onsets(monitor, status: str, rep, onsets: dict, t_s: float) -> None:
