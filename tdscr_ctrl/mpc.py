@@ -1079,12 +1079,8 @@ class MPC:
             if ans.status == INTERRUPTED:
                 return self._hold(u_prev, INTERRUPTED, t0, qp_time=qp_time, iterations=ans.iterations,
                                   backend=ans.backend, kind="stop")
-            if ans.x is None and ans.iterate is not None:  # cut by the step's budget: its iterate, if it may be used
-                wrong = self.check_answer(qp, P, ans.iterate, u_prev)
-                if wrong:
-                    return self._hold(u_prev, f"QP {ans.status}: {wrong}", t0, qp_time=qp_time,
-                                      iterations=ans.iterations, backend=ans.backend, reset=False)
-                self.counts["cut"] += 1
+            cut = ans.status if (ans.x is None and ans.iterate is not None) else ""  # cut by the step's budget:
+            if cut:  # its iterate is the answer, if it passes the check below (else a hold that keeps the warm start)
                 ans = QPAnswer(ans.iterate, "solved", ans.iterations, qp_time, ans.backend, y=ans.y)
             if ans.x is None and self.settings.backend == "osqp" and self.settings.fallback and end is None:
                 self.counts["fallback"] += 1
@@ -1099,8 +1095,13 @@ class MPC:
                 return self._hold(u_prev, f"QP {ans.status}", t0, qp_time=qp_time, iterations=ans.iterations,
                                   backend=ans.backend)
             wrong = self.check_answer(qp, P, ans.x, u_prev)
+            if wrong and cut:
+                return self._hold(u_prev, f"QP {cut}: {wrong}", t0, qp_time=qp_time, iterations=ans.iterations,
+                                  backend=ans.backend, reset=False)
             if wrong:
                 return self._hold(u_prev, wrong, t0, qp_time=qp_time, iterations=ans.iterations, backend=ans.backend)
+            if cut:
+                self.counts["cut"] += 1
             lo1, hi1 = self._first_move_box(qp, u_prev, ref_dirs)  # (u_prev + the first move's bounds, in the box)
             u_cmd = self.on_active_bounds(np.minimum(np.maximum(ans.x[:NU], lo1), hi1), ans.y, lo1, hi1, qp, ans.x,
                                           still=(ref_u == ref_u[0]).all(axis=0), u_prev=u_prev)
