@@ -218,8 +218,10 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
     look = mpc.horizon_s + mpc.settings.lead_s
     if monitor is None:
         monitor = StepMonitor(dt, actuator.now)
-    if monitor.realtime:  # a wall-clock run: the MPC's first-call costs before its clock starts
-        u0 = actuator.read().as_array()
+    if monitor.realtime:  # a wall-clock run: the filter's and the MPC's first-call costs before its clock starts
+        enc0 = actuator.read()
+        getattr(estimator, "warm_up", lambda _: None)(enc0)  # (TipEstimator.warm_up: the resting reading solved)
+        u0 = enc0.as_array()
         ry, ru = trajectory.sample(look)
         mpc.warm_up(to_world=lambda pose: world_from_base(pose, u0[3]), u_meas=u0, dirs=tracker.dirs,
                     u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=trajectory.dirs_at(look),
@@ -562,9 +564,11 @@ def follow(task, trajectory, model, config: FollowConfig, *, score=None, static:
     if actuator is None:
         actuator = SafeActuator(backend, model.desc, model=model, settings=session.safety if session else None)
     fs = filter_settings_for(model.desc, sensors, control_rate_hz=rate, variant=model.variant)
-    if session is not None and session.config.realtime and session.config.deadline.camera_per_step:
-        fs = replace(fs, camera_per_step=frames_per_step_cap(session.config.deadline.camera_per_step,
-                                                             sensors.camera.rate_hz, rate))
+    if session is not None and session.config.realtime:  # (recorded with the filter settings: replay does the same)
+        d = session.config.deadline
+        if d.camera_per_step:
+            fs = replace(fs, camera_per_step=frames_per_step_cap(d.camera_per_step, sensors.camera.rate_hz, rate))
+        fs = replace(fs, camera_after_send=d.camera_after_send)
     if estimator is None:
         estimator = TipEstimator(model, fs)
     mpc_settings = config.mpc or mpc_settings_for(task)

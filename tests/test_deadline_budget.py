@@ -194,6 +194,92 @@ def test_a_burst_of_camera_frames_is_applied_one_per_step_and_ends_the_same(pape
     np.testing.assert_allclose(capped[-1].std, whole[-1].std, atol=1e-9)
 
 
+# ---- camera frames after the send, the first reading before the clock -----------------------
+def _reversing_run(model, desc, after_send, prepare=True, cap=0):
+    """q1 up then back (a reversal in an unknown play: the filter's flip hypotheses at the frames),
+    camera every 7 steps, 10 steps late; the estimates and the counts of each step."""
+    from tdscr_ctrl.estimation import TipEstimator, filter_settings_for
+    from tdscr_ctrl.sensor_spec import SensorSpec
+
+    rate = 200.0
+    st = dataclasses.replace(filter_settings_for(desc, SensorSpec(), control_rate_hz=rate),
+                             camera_after_send=after_send, camera_per_step=cap)
+    t = np.arange(300) / rate
+    q1 = np.where(t < 0.7, 1.0 + 2.0 * t, 2.4 - 1.5 * (t - 0.7))
+    q = np.round(np.c_[q1, 0.8 * np.sin(2 * np.pi * 0.6 * t)] / 1e-3) * 1e-3
+    o = model.tip_pose(q, np.where(np.gradient(q, axis=0) < 0, -1.0, 1.0))
+    truth = np.c_[o["x_mm"], o["y_mm"], o["phi_deg"]] + [0.3, -0.2, 1.0]
+    rng = np.random.default_rng(4)
+    stream = {k + 10: [CameraSample(float(t[k]), float(t[k]) + 0.05, *(truth[k] + rng.normal(0, [0.05, 0.05, 0.3])))]
+              for k in range(0, 290, 7)}
+    est, got = TipEstimator(model, st), []
+    for k in range(len(t)):
+        e = est.step(EncoderState(float(t[k]), tuple(q[k])), stream.get(k, []))
+        got.append((e.pose.copy(), e.std.copy(), e.camera_used, e.camera_rejected, e.ok))
+        if prepare:
+            est.prepare()
+    return got, stream, est
+
+
+def test_camera_frames_after_the_send_give_the_same_estimates_and_a_frame_one_step_later(paper_model, paper_desc):
+    """``FilterSettings.camera_after_send`` (a real-time rig's default): a step's frames are applied in
+    ``prepare`` (after the send), so the filter makes the same computations in the same order: every
+    step without a frame has the same estimate as without the setting, a frame's step has the estimate
+    before it, the next step reports it; and without ``prepare`` calls the next step applies it first,
+    bit for bit the same (a replay that never calls prepare)."""
+    now, stream, est_now = _reversing_run(paper_model, paper_desc, after_send=False)
+    late, _, est_late = _reversing_run(paper_model, paper_desc, after_send=True)
+    unprepared, _, _ = _reversing_run(paper_model, paper_desc, after_send=True, prepare=False)
+    assert est_now.reversals and est_now.counts.camera_used > 30  # (the hypotheses were scored)
+    frame_steps = sorted(stream)
+    for k, (a, b) in enumerate(zip(now, late)):
+        if k not in stream:
+            np.testing.assert_allclose(b[0], a[0], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(b[1], a[1], rtol=0, atol=1e-9)
+    moved = [k for k in frame_steps if k + 1 < len(now) and now[k][2] == 1]
+    assert moved and all(late[k][2] == 0 and late[k + 1][2] == 1 for k in moved)
+    assert any(np.abs(late[k][0] - now[k][0]).max() > 1e-6 for k in moved)  # (the frame's step: before it)
+    assert est_late.counts.camera_used == est_now.counts.camera_used
+    assert [(r.how, r.t_made_s) for r in est_late.reversals] == [(r.how, r.t_made_s) for r in est_now.reversals]
+    for b, c in zip(late, unprepared):
+        np.testing.assert_array_equal(c[0], b[0])
+        np.testing.assert_array_equal(c[1], b[1])
+        assert c[2:] == b[2:]
+
+
+def test_the_filter_warm_up_solves_the_first_reading_before_the_clock_and_changes_nothing(paper_model, paper_desc):
+    """``TipEstimator.warm_up`` (a real-time loop, before its clock): the first step at the resting
+    reading calls no ``model.fk`` (the ~2 ms solve from scratch was made before), with bit for bit the
+    estimates and counts of an estimator that was not warmed up; another first reading is solved as before."""
+    import types
+
+    from tdscr_ctrl.estimation import TipEstimator, filter_settings_for
+    from tdscr_ctrl.sensor_spec import SensorSpec
+
+    st = filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=250.0)
+    reads = [EncoderState(k / 250.0, (1.2 + 0.002 * k, -0.7)) for k in range(20)]
+    cold, warm = TipEstimator(paper_model, st), TipEstimator(paper_model, st)
+    warm.warm_up(reads[0])
+    assert warm._solver.cold_solves == 0 and not warm._hist  # (no count, no history)
+
+    def no_fk(*a, **k):
+        raise AssertionError("model.fk called in the first step")
+
+    real = warm._solver.model
+    warm._solver.model = types.SimpleNamespace(fk=no_fk)
+    first = warm.step(reads[0], [])
+    warm._solver.model = real
+    got = [first] + [warm.step(r, []) for r in reads[1:]]
+    ref = [cold.step(r, []) for r in reads]
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.std, b.std)
+    assert warm.counts == cold.counts and warm.counts.fk_fallbacks == 1
+    other = TipEstimator(paper_model, st)
+    other.warm_up(EncoderState(0.0, (0.5, 0.5)))
+    np.testing.assert_array_equal(other.step(reads[0], []).pose, ref[0].pose)  # (solved from scratch: the same)
+
+
 # ---- the monitor's budget and the rig's keys -------------------------------------------------
 def test_the_monitor_gives_the_time_to_the_deadline_less_the_reserve():
     from tdscr_ctrl.rig.monitor import StepMonitor
@@ -215,11 +301,11 @@ def test_the_rig_file_sets_the_budget_and_the_frames_per_step():
 
     base = {"driver": "tdscr_ctrl.rig.simulated:open_simulated", "realtime": True}
     d = parse_rig(base, "rigs/x.toml").deadline
-    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (True, 0.8, 1)
-    d = parse_rig({**base, "deadline": {"budget_mpc": False, "mpc_reserve_ms": 1.0, "camera_per_step": 0}},
-                  "rigs/x.toml").deadline
-    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step) == (False, 1.0, 0)
-    for bad in ({"mpc_reserve_ms": -1.0}, {"camera_per_step": 1.5}, {"budget_mpc": 1}):
+    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step, d.camera_after_send) == (True, 0.8, 1, True)
+    d = parse_rig({**base, "deadline": {"budget_mpc": False, "mpc_reserve_ms": 1.0, "camera_per_step": 0,
+                                        "camera_after_send": False}}, "rigs/x.toml").deadline
+    assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step, d.camera_after_send) == (False, 1.0, 0, False)
+    for bad in ({"mpc_reserve_ms": -1.0}, {"camera_per_step": 1.5}, {"budget_mpc": 1}, {"camera_after_send": "yes"}):
         with pytest.raises(DescriptionError, match="deadline"):
             parse_rig({**base, "deadline": bad}, "rigs/x.toml")
 

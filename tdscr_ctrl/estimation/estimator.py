@@ -125,6 +125,8 @@ class TipEstimator:
         self._anchors: list[Anchor] = []
         self._streak: list[Measurement] = []
         self._trim_due = False  # the history's trim after a good step, made by prepare() or the next step
+        self._deferred_due = False  # camera_after_send: samples held back from the last estimate (prepare())
+        self._deferred = (0, 0, 0)  # (used, rejected, dropouts) of samples applied since the last estimate
 
     # ---- public --------------------------------------------------------------------
     @property
@@ -184,7 +186,15 @@ class TipEstimator:
     def step(self, encoder: EncoderState, camera: Sequence[CameraSample]) -> Estimate:
         """Predict with this encoder reading, apply this step's camera samples at their
         ``t_taken_s``, and return the estimate at ``encoder.t_s`` (mm, deg). Never raises
-        on bad data: ``ok=False`` then (see docs/estimation.md)."""
+        on bad data: ``ok=False`` then (see docs/estimation.md).
+
+        With ``settings.camera_after_send`` the samples are applied after the estimate, in
+        :meth:`prepare` (a real-time loop's time after the send), and reach the next step's
+        estimate: the filter makes the same computations in the same order, every estimate of
+        a step without a sample is the same, and a sample's reaches the controller one period
+        later. Without a :meth:`prepare` call the next step applies them first (the same numbers)."""
+        if self._deferred_due:  # (camera_after_send, no prepare() since the last step)
+            self._apply_deferred()
         if self._trim_due:  # (no prepare() since the last step)
             self._trim()
         self.counts.steps += 1
@@ -192,26 +202,11 @@ class TipEstimator:
             self._pending.extend(self._time_base(camera))
         if not self._model_step(encoder):
             return self._not_ok(encoder.t_s)
-        used = rejected = dropouts = 0
-        if self._pending:
-            pending, self._pending = self._pending, []
-            cap = self.settings.camera_per_step
-            for n, smp in enumerate(sorted(pending, key=lambda c: (c.t_taken_s, c.t_arrival_s))):
-                if cap and n >= cap:  # (a burst: the newer samples wait for the next steps, in order)
-                    self._pending.append(smp)
-                    continue
-                verdict = self._apply(smp)
-                if verdict == "pending":
-                    self._pending.append(smp)
-                elif verdict == "used":
-                    used += 1
-                elif verdict == "dropout":
-                    dropouts += 1
-                else:
-                    rejected += 1
-            self.counts.camera_used += used
-            self.counts.camera_rejected += rejected
-            self.counts.camera_dropouts += dropouts
+        if self.settings.camera_after_send:
+            (used, rejected, dropouts), self._deferred = self._deferred, (0, 0, 0)
+            self._deferred_due = bool(self._pending)
+        else:
+            used, rejected, dropouts = self._apply_pending() if self._pending else (0, 0, 0)
         m, C, Qe = self._hist.last  # (a confirmed reversal rewrites them)
         a = self._anchors[-1]
         gap = self._gap(a, self._hist.t[-1], C)
@@ -241,13 +236,62 @@ class TipEstimator:
 
     def prepare(self) -> None:
         """Work between the steps that needs no new reading (a control loop calls it after the
-        step's stages): the history's trim after the step, and the time-base check's comparisons
-        the step made due (timebase.TimeBase.settle). Optional: without it the next :meth:`step`
-        trims, and the comparisons are made where the time base is read; the estimates are the
-        same either way, bit for bit."""
+        step's stages): with ``settings.camera_after_send`` the step's camera samples; the
+        history's trim after the step, and the time-base check's comparisons the step made due
+        (timebase.TimeBase.settle). Optional: without it the next :meth:`step` does the same
+        work first, and the comparisons are made where the time base is read; the estimates are
+        the same either way, bit for bit."""
+        if self._deferred_due:
+            self._apply_deferred()
         if self._trim_due:
             self._trim()
         self._timebase.settle()
+
+    def warm_up(self, encoder: EncoderState) -> None:
+        """Before a real-time loop's clock starts: this (resting) encoder reading's first step made
+        once on a probe estimator that shares this one's pose solver, which keeps the model solved
+        from scratch there (model_pose.PoseSolver.keeping_cold): a first step at the same reading
+        then finds that solution instead of spending ~2 ms on it. Changes no estimate (the same call
+        with the same numbers; another reading is solved as before) and no count."""
+        if self._hist:
+            return
+        probe = TipEstimator(self.model, self.settings, self.p, compile=False)
+        probe._solver = self._solver
+        n = self._solver.cold_solves
+        with self._solver.keeping_cold():
+            probe.step(encoder, ())
+        self._solver.cold_solves = n
+
+    def _apply_pending(self) -> tuple[int, int, int]:
+        """The waiting camera samples applied in time order (at most ``camera_per_step``; the rest
+        wait, as do those taken after the newest encoder reading): (used, rejected, dropouts)."""
+        used = rejected = dropouts = 0
+        pending, self._pending = self._pending, []
+        cap = self.settings.camera_per_step
+        for n, smp in enumerate(sorted(pending, key=lambda c: (c.t_taken_s, c.t_arrival_s))):
+            if cap and n >= cap:  # (a burst: the newer samples wait for the next steps, in order)
+                self._pending.append(smp)
+                continue
+            verdict = self._apply(smp)
+            if verdict == "pending":
+                self._pending.append(smp)
+            elif verdict == "used":
+                used += 1
+            elif verdict == "dropout":
+                dropouts += 1
+            else:
+                rejected += 1
+        self.counts.camera_used += used
+        self.counts.camera_rejected += rejected
+        self.counts.camera_dropouts += dropouts
+        return used, rejected, dropouts
+
+    def _apply_deferred(self) -> None:
+        """camera_after_send: the samples held back from the last estimate, applied now; the next
+        estimate reports them."""
+        self._deferred_due = False
+        got = self._apply_pending()
+        self._deferred = tuple(a + b for a, b in zip(self._deferred, got))
 
     # ---- model side ------------------------------------------------------------------
     def _prior_anchor(self, t: float, m: np.ndarray, C: np.ndarray, Qe: np.ndarray) -> Anchor:

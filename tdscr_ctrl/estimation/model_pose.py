@@ -15,6 +15,7 @@ model's ``fk_warm``/``fk`` instead.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,8 @@ from ..model.linearised import FLIP_NEWTON_STEPS
 
 #: Newton steps from the carried solution before a reading is solved from scratch
 NEWTON_STEPS = 4
+#: readings solved from scratch a PoseSolver keeps (keeping_cold: a real-time loop's first step)
+KEPT_COLD_MAX = 8
 #: the outputs of ``model.jac_tau`` used (by name)
 JAC_OUTPUTS = ("pose", "q", "dpose_dtau", "dq_dtau")
 
@@ -94,6 +97,34 @@ class PoseSolver:
         self._nz = {i: f.sparsity_out(i).get_triplet() for i in self._out}  # (rows, cols) of the nonzeros
         self._pos2: dict[int, tuple[int, ...]] = {}  # (flat 2x2 positions of the nonzeros, _entries2)
         self._fk_tau, self._fk_res = model.fk.index_out("tau"), model.fk.index_out("q_residual")
+        self._kept: dict[bytes, np.ndarray | None] = {}  # first-cell angles solved from scratch (keeping_cold)
+        self._keep = False
+
+    @contextmanager
+    def keeping_cold(self):
+        """Inside: every reading solved from scratch is kept (its first-cell angles, by the exact
+        ``q_m`` and ``s``), and a later cold solve of the same reading takes them instead of calling
+        ``model.fk`` again: the same numbers, without the ~2 ms (a real-time loop's first step,
+        solved before the clock: TipEstimator.warm_up)."""
+        self._keep = True
+        try:
+            yield self
+        finally:
+            self._keep = False
+
+    def _cold_tau(self, q_m: np.ndarray, s: np.ndarray) -> np.ndarray | None:
+        """The first-cell angles of ``model.fk`` at (q_m, s) (None: not placed within tol_m)."""
+        key = np.asarray(q_m, dtype=float).tobytes() + np.asarray(s, dtype=float).tobytes()
+        if key in self._kept:
+            tau = self._kept[key]
+            return None if tau is None else tau.copy()
+        out = self.model.fk(q_m, s, self.p)
+        tau = np.asarray(out[self._fk_tau], dtype=float).ravel()
+        if not np.all(np.isfinite(tau)) or not np.all(np.abs(np.asarray(out[self._fk_res])) <= self.tol_m):
+            tau = None
+        if self._keep and len(self._kept) < KEPT_COLD_MAX:
+            self._kept[key] = None if tau is None else tau.copy()
+        return tau
 
     def _dense(self, i: int, v: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """Output ``i`` of jac_tau as a dense array (the compiled call gives its nonzeros only)."""
@@ -169,9 +200,8 @@ class PoseSolver:
                     return sol
                 tau, q_tau, Jqi, r_prev = sol.tau, sol.q_tau, sol.Jq_inv, r
         self.cold_solves += 1
-        out = self.model.fk(q_m, s, self.p)
-        tau = np.asarray(out[self._fk_tau], dtype=float).ravel()
-        if not np.all(np.isfinite(tau)) or not np.all(np.abs(np.asarray(out[self._fk_res])) <= self.tol_m):
+        tau = self._cold_tau(q_m, s)
+        if tau is None:
             return None
         sol, _ = self._eval(tau, s, q_m)
         return sol if self._ok(sol) else None

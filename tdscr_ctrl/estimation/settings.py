@@ -95,6 +95,8 @@ class FilterSettings:
     #   this time after it shows too early is moved to that sample's time (0: off)
     camera_per_step: int = 0  # at most this many camera samples applied per step, the oldest first; the rest wait
     #   for the next steps (a real-time loop: a burst of late frames spread over the steps; 0: all at once)
+    camera_after_send: bool = False  # a step's camera samples applied after its estimate, in prepare() (a
+    #   real-time loop's time after the send): they reach the next step's estimate, one period later
 
     def __post_init__(self) -> None:
         try:
@@ -130,6 +132,7 @@ class FilterSettings:
             "gap_after_s": self.gap_after_s >= 0,
             "retime_window_s": self.retime_window_s >= 0,
             "camera_per_step": isinstance(self.camera_per_step, int) and self.camera_per_step >= 0,
+            "camera_after_send": isinstance(self.camera_after_send, bool),
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -173,9 +176,10 @@ class FilterSettings:
         for k in ints & set(kw):
             kw[k] = int(kw[k])
         kw["variant"] = str(kw["variant"])
-        for k in {"restamp"} & set(kw):
+        bools = {"restamp", "camera_after_send"}
+        for k in bools & set(kw):
             kw[k] = bool(kw[k])
-        for k in (names - tuples - ints - {"variant", "restamp"}) & set(kw):
+        for k in (names - tuples - ints - bools - {"variant"}) & set(kw):
             kw[k] = float(kw[k])
         return cls(**kw)
 

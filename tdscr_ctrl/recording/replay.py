@@ -129,6 +129,7 @@ def replay_estimates(run: RunData, estimator: Estimator, progress: bool = False)
         rej = tuple(getattr(estimator, "rejected_t_taken_s", ()))
         rejected.append(rej[seen:])
         seen = len(rej)
+        getattr(estimator, "prepare", tuple)()  # (as the loop, after the step's record: TipEstimator.prepare)
     return out, rejected
 
 

@@ -8,7 +8,8 @@ more late re-bases the schedule, as StepMonitor.begin does; it misses when its w
 ``send`` ends after its due time plus a period) with a part of the work taken out:
 
 The step's work between the steps (after its ``record`` stage, before the loop waits for its next
-period: ``MPC.prepare``, the next step's model evaluations that need no new reading;
+period: ``MPC.prepare``, the next step's model evaluations that need no new reading, and
+``TipEstimator.prepare``, a real-time rig's camera frames (camera_after_send);
 ``after_s``, StepMonitor.waiting) delays the next step as ``record`` does and is the
 controller's computation.
 

@@ -68,6 +68,7 @@ class DeadlineSettings:
     mpc_reserve_ms: float = 0.8  # ... this long before the deadline: the MPC's own work after its QP, the safety and send stages
     camera_per_step: int = 1  # the filter applies at most this many camera samples per step (a burst waits; 0: all),
     #   and at least one more than a control period brings on average (loop.frames_per_step_cap)
+    camera_after_send: bool = True  # ... after the step's send (TipEstimator.prepare): they reach the next step's estimate
 
     def __post_init__(self):
         for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority", "camera_per_step"):

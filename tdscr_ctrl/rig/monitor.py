@@ -145,7 +145,7 @@ class TimingSummary:
                 f"(estimate + mpc stages) {f(a['controller_only'])}; with everything but it "
                 f"{f(a['without_controller'])}; steps whose controller computation alone took a period or more: "
                 f"{a['controller_over_period']} (own work read .. send: {a['own_work_over_period']}); the work "
-                "between the steps (MPC.prepare) median/p99/max (ms): "
+                "between the steps (MPC.prepare, TipEstimator.prepare) median/p99/max (ms): "
                 + "/".join(f"{v * 1e3:.3f}" for v in a.get("between_steps_s", (math.nan,) * 3))]
 
     def stall_lines(self) -> list[str]:
@@ -376,7 +376,8 @@ class StepMonitor:
 
     def waiting(self) -> None:
         """The loop is about to wait for its next period (TimedBackend.wait_until): the time since
-        :meth:`end` is the step's work between the steps (``MPC.prepare``, the progress line)."""
+        :meth:`end` is the step's work between the steps (``MPC.prepare``, ``TipEstimator.prepare``: a real-time
+        rig's camera frames, the progress line)."""
         if len(self._after) < len(self._stages):
             self._after.append(time.perf_counter() - self._t_end)
 
