@@ -226,6 +226,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         mpc.warm_up(to_world=lambda pose: world_from_base(pose, u0[3]), u_meas=u0, dirs=tracker.dirs,
                     u_prev=u_prev, ref_y=ry, ref_u=ru, ref_dirs=trajectory.dirs_at(look),
                     model_dirs=tracker.dirs)  # (the filter's model starts on the encoders' directions)
+        # the frames of the warm-up are not the run's either (rig/session.py drops those before it)
+        monitor.camera_warm_up = len(camera.poll(actuator.now()))
     t0 = actuator.now() + dt
     actuator.wait_until(t0)
     sample = reference or trajectory.sample
@@ -272,6 +274,7 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         monitor.mark("mpc")
         actuator.send(Setpoint.from_array(ctrl.u))  # actuate
         monitor.mark("send")
+        frames_now = monitor.frames_after_send(getattr(estimator, "camera_due", False))  # (recorded: replay holds them too)
         u_prev = actuator.last_report.sent.as_array()
         if supervisor is not None:  # the speed of the reference from the next step on (after send: not before it)
             speed = supervisor.step(t, est, u_meas[:2], err, dt, trajectory.phase_at(tau))
@@ -297,7 +300,10 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)
             break
         mpc.prepare()  # the next step's model evaluations that need no new reading, after this step's stages
-        getattr(estimator, "prepare", tuple)()  # the filter's work that needs no new reading (TipEstimator.prepare)
+        if frames_now:  # the filter's work that needs no new reading (TipEstimator.prepare): its camera frames
+            getattr(estimator, "prepare", tuple)()
+        else:
+            estimator.prepare(camera=False)  # (too little time left: the frames wait for the next step's)
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             w = time.perf_counter() - wall0
             progress(f"  t = {t:6.1f} s / {T:.1f} s  ({trajectory.phase_at(tau)})  wall {w:.1f} s, "

@@ -305,7 +305,9 @@ def test_the_rig_file_sets_the_budget_and_the_frames_per_step():
     d = parse_rig({**base, "deadline": {"budget_mpc": False, "mpc_reserve_ms": 1.0, "camera_per_step": 0,
                                         "camera_after_send": False}}, "rigs/x.toml").deadline
     assert (d.budget_mpc, d.mpc_reserve_ms, d.camera_per_step, d.camera_after_send) == (False, 1.0, 0, False)
-    for bad in ({"mpc_reserve_ms": -1.0}, {"camera_per_step": 1.5}, {"budget_mpc": 1}, {"camera_after_send": "yes"}):
+    assert parse_rig(base, "rigs/x.toml").deadline.camera_idle_fraction == 0.5
+    for bad in ({"mpc_reserve_ms": -1.0}, {"camera_per_step": 1.5}, {"budget_mpc": 1}, {"camera_after_send": "yes"},
+                {"camera_idle_fraction": 1.5}):
         with pytest.raises(DescriptionError, match="deadline"):
             parse_rig({**base, "deadline": bad}, "rigs/x.toml")
 

@@ -7,6 +7,7 @@ own, bitwise, for every step of the path), the camera frames from before the run
 from __future__ import annotations
 
 import gc
+import itertools
 import os
 import threading
 import time
@@ -660,3 +661,35 @@ def test_a_query_off_the_table_is_sampled_and_answers_are_copies(paper_model, sh
     got[:] = np.nan  # the loop's copy, not the table's
     assert np.all(np.isfinite(table(queries[3])[0]))
     assert np.all(np.isfinite(table(list(queries[3]))[0]))  # (another type: sampled)
+
+
+def test_camera_frames_held_after_a_long_step_are_recorded_and_replayed_bit_for_bit(paper_model, short_plan, tmp_path):
+    """A real-time step's camera frames are applied after its send (``camera_after_send``), but only with
+    ``camera_idle_fraction`` of a period left; after a step made long on purpose (0.7 periods before its
+    MPC) they wait for the next step's time, at most CAMERA_HOLD_MAX steps in a row. Which steps held is
+    recorded (``StepTiming.camera_held``), so ``tdscr replay`` holds the same frames: bit for bit."""
+    from tdscr_ctrl.recording.read import read_run
+    from tdscr_ctrl.recording.replay import replay_run
+    from tdscr_ctrl.rig.monitor import CAMERA_HOLD_MAX
+
+    task, traj = short_plan
+    rate = 100.0
+    dt = 1.0 / rate
+    long_steps = set(range(0, 60, 2)) | {31, 33, 35}  # (31..36 long in a row: the cap applies the frames)
+
+    def delay(k):
+        if k in long_steps:
+            _VIRTUAL["drv"].spend(0.7 * dt)
+
+    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(), rate, 0.6, lambda m: SlowMPC(m, delay))
+    run = read_run(res.recording)
+    assert run.filter_settings["camera_after_send"] is True
+    held = np.flatnonzero(run.camera_held)
+    assert len(held) == res.run.timing.camera_held >= 3 and res.run.timing.misses == 0
+    assert set(held) <= long_steps  # (a short step's frames are applied in its own time)
+    longest = max(len(list(g)) for _, g in itertools.groupby(run.camera_held) if _)
+    assert longest <= CAMERA_HOLD_MAX
+    for k in held:  # the held frames reached the estimate one step later than the others
+        assert run.camera_used[k + 1] == 0
+    rep = replay_run(run, write=False)
+    assert rep.identical, rep.max_abs_diff

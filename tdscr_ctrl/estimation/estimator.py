@@ -234,15 +234,24 @@ class TipEstimator:
         self._last = est
         return est
 
-    def prepare(self) -> None:
+    @property
+    def camera_due(self) -> bool:
+        """camera_after_send: the last step held camera samples back for :meth:`prepare`."""
+        return self._deferred_due
+
+    def prepare(self, camera: bool = True) -> None:
         """Work between the steps that needs no new reading (a control loop calls it after the
-        step's stages): with ``settings.camera_after_send`` the step's camera samples; the
+        step's stages): with ``settings.camera_after_send`` the step's camera samples (``camera=False``:
+        they wait for the next step's prepare, a real-time loop with too little time left); the
         history's trim after the step, and the time-base check's comparisons the step made due
         (timebase.TimeBase.settle). Optional: without it the next :meth:`step` does the same
         work first, and the comparisons are made where the time base is read; the estimates are
         the same either way, bit for bit."""
         if self._deferred_due:
-            self._apply_deferred()
+            if camera:
+                self._apply_deferred()
+            else:
+                self._deferred_due = False  # (still waiting: the next good step holds them for its prepare)
         if self._trim_due:
             self._trim()
         self._timebase.settle()

@@ -163,7 +163,8 @@ def step_batches(recs: list[StepRecord], camera_index0: int, rejected_index0: in
         rows = np.array(tim)
         tv = np.array([tuple(recs[i].timing.stage_s) + (recs[i].timing.lateness_s,) for i in rows], float)
         out.append(Batch(S.TIMING, rows, scalars=tv * 1e3,
-                          any={"missed": np.array([bool(recs[i].timing.missed) for i in rows])}))
+                          any={"missed": np.array([bool(recs[i].timing.missed) for i in rows]),
+                               "camera_held": np.array([bool(recs[i].timing.camera_held) for i in rows])}))
     alarms = [(i, a) for i, r in enumerate(recs) for a in r.alarms]
     if alarms:
         out.append(Batch(S.ALARM_LOG, np.array([i for i, _ in alarms], dtype=np.int64), text=[a for _, a in alarms]))

@@ -99,6 +99,7 @@ class RunData:
     timing_ms: np.ndarray  # (N, 7) read, estimate, mpc, safety, send, record (the previous step's), lateness at send (wall-clock runs; NaN else)
     missed: np.ndarray  # (N,) bool: the step missed its deadline (wall-clock runs)
     has_timing: np.ndarray
+    camera_held: np.ndarray  # (N,) bool: the step's camera frames waited for the next step's (real time; False else)
     shape_3d_mm: tuple[np.ndarray | None, ...]
     # static
     run_info: dict = field(default_factory=dict)  # /run: task_name, started_utc, versions, flush_steps, ...
@@ -498,9 +499,10 @@ def read_run(path: str | Path) -> RunData:
     _, iters = vec(S.SOLVER_ITERATIONS, 1)
     _, o = place(S.SOLVER_STATUS, "status", width={"status": "list"})
     status = tuple(str(_scalar(v)) if v is not None else None for v in (o["status"] or [None] * N))
-    m_tim, o = place(S.TIMING, S.SCALARS, "missed", width={"missed": "list"})
+    m_tim, o = place(S.TIMING, S.SCALARS, "missed", "camera_held", width={"missed": "list", "camera_held": "list"})
     timing = o[S.SCALARS] if o[S.SCALARS] is not None else np.full((N, 7), np.nan)
     missed = np.array([bool(_scalar(v)) if v is not None else False for v in (o["missed"] or [None] * N)], dtype=bool)
+    held = np.array([bool(_scalar(v)) if v is not None else False for v in (o["camera_held"] or [None] * N)], dtype=bool)
 
     # 3-D shapes: list<list<fixed_size_list<float32, 3>>> (one strip per row)
     shapes: list = [None] * N
@@ -552,7 +554,7 @@ def read_run(path: str | Path) -> RunData:
         solver_status=status, solver_iterations=np.where(m_sol, np.nan_to_num(iters[:, 0]), 0).astype(np.int64),
         solver_step_time_ms=stime[:, 0], solver_qp_time_ms=stime[:, 1], solver_step_time_s=ssec[:, 0],
         solver_qp_time_s=ssec[:, 1], has_solver=m_sol,
-        timing_ms=timing, missed=missed, has_timing=m_tim,
+        timing_ms=timing, missed=missed, has_timing=m_tim, camera_held=held,
         shape_3d_mm=tuple(shapes), run_info=run_info, end=end, description_toml=None if desc_text is None else _scalar(desc_text),
         task=settings("task"), filter_settings=settings("filter_settings"),
         controller_settings=settings("controller_settings"), plant=settings("plant"), extra=settings("/settings/extra"),

@@ -129,7 +129,10 @@ def replay_estimates(run: RunData, estimator: Estimator, progress: bool = False)
         rej = tuple(getattr(estimator, "rejected_t_taken_s", ()))
         rejected.append(rej[seen:])
         seen = len(rej)
-        getattr(estimator, "prepare", tuple)()  # (as the loop, after the step's record: TipEstimator.prepare)
+        if run.camera_held[i]:  # (as the loop, after the step's record: TipEstimator.prepare; frames it held wait)
+            estimator.prepare(camera=False)
+        else:
+            getattr(estimator, "prepare", tuple)()
     return out, rejected
 
 

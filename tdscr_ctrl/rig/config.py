@@ -69,13 +69,14 @@ class DeadlineSettings:
     camera_per_step: int = 1  # the filter applies at most this many camera samples per step (a burst waits; 0: all),
     #   and at least one more than a control period brings on average (loop.frames_per_step_cap)
     camera_after_send: bool = True  # ... after the step's send (TipEstimator.prepare): they reach the next step's estimate
+    camera_idle_fraction: float = 0.5  # ... when this share of a period is left after the send, else the next step's
 
     def __post_init__(self):
         for name in ("miss_streak_hold", "record_queue_steps", "realtime_priority", "camera_per_step"):
             schema.whole("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
         for name in CPU_KEYS:
             object.__setattr__(self, name, cpu_list("<deadline>", f"deadline.{name}", getattr(self, name)))
-        for name in ("fault_abort_s", "late_start_hold_periods", "mpc_reserve_ms"):
+        for name in ("fault_abort_s", "late_start_hold_periods", "mpc_reserve_ms", "camera_idle_fraction"):
             schema.number("<deadline>", f"deadline.{name}", getattr(self, name), DEADLINE_RANGES[name])
 
 
@@ -103,6 +104,7 @@ DEADLINE_RANGES = {
     "realtime_priority": Range(0, 99, "a SCHED_FIFO priority (0: normal scheduling)"),
     "camera_per_step": Range(0, 1000, "camera samples the filter applies per control step (0: all)"),
     "mpc_reserve_ms": Range(0.0, 1000.0, "the time kept after the MPC for the safety layer and the send"),
+    "camera_idle_fraction": Range(0.0, 1.0, "the share of a period left after the send for the step's camera frames (0: always)"),
 }
 #: physical ranges of a rig file's [safety] numbers (actuator.SafetySettings; tdscr_ctrl.schema)
 SAFETY_RANGES = {

@@ -38,6 +38,8 @@ from .attribution import attribution
 from .stalls import FIELDS as STALL_FIELDS
 
 STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
+#: steps in a row whose camera frames may wait for the next step's time after the send (frames_after_send)
+CAMERA_HOLD_MAX = 2
 #: the hold reason of a step that began too late to run the MPC (StepMonitor.late_start_hold_periods)
 LATE_START_HOLD = "deadline: the step began late"
 _INDEX = {s: i for i, s in enumerate(STAGES)}
@@ -52,6 +54,7 @@ class StepTiming:
     lateness_s: float = math.nan
     missed: bool = False
     start_lateness_s: float = math.nan  # how late the step began (s)
+    camera_held: bool = False  # the step's camera frames held to the next step's prepare (StepMonitor.frames_after_send)
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,7 @@ class TimingSummary:
     late_holds: int = 0  # steps held because they began late (StepMonitor.late_start_hold_periods)
     misses_carried: int = 0  # misses of steps that began later than they missed by: their own work fit the period
     stalls: dict = field(default_factory=dict)  # what stalled the steps (StepMonitor.probe; rig/stalls.py): see stall_lines
+    camera_held: int = 0  # steps whose camera frames waited for the next step's time after the send
 
     def lines(self) -> list[str]:
         ms = lambda v: f"{v * 1e3:.3f}" if np.isfinite(v) else "nan"  # noqa: E731
@@ -122,7 +126,8 @@ class TimingSummary:
         if self.reference_table:
             out.append(f"reference over the horizon: {self.reference_table[0]} steps from the table sampled before "
                        f"the run, {self.reference_table[1]} sampled in the step (rig/reference_cache.py); "
-                       f"{self.camera_before_run} camera frames from before the run dropped")
+                       f"{self.camera_before_run} camera frames from before the run dropped; "
+                       f"{self.camera_held} steps' camera frames held to the next step (too little time left)")
         out += self.attribution_lines()
         out += self.stall_lines()
         if self.alarms:
@@ -220,6 +225,9 @@ class StepMonitor:
     episode_gap_s: float = 1.0  # a miss streak within this long of the last one's end is the same episode (no alarm)
     mpc_reserve_s: float | None = None  # real time: the MPC's budget ends this long before the deadline (None: no budget)
     stop: object = None  # the Fault that ended the run
+    camera_warm_up: int = 0  # real time: camera frames that arrived during the loop's warm-up (dropped, as before it)
+    camera_idle_fraction: float = 0.0  # real time: a step's frames are applied after its send only with this much of
+    #   a period left before the next step (else held to the next step's, at most CAMERA_HOLD_MAX in a row; 0: always)
     _stages: list = field(default_factory=list)
     _lateness: list = field(default_factory=list)
     _start_late: list = field(default_factory=list)
@@ -253,6 +261,9 @@ class StepMonitor:
         self._slips = 0
         self._slip_s = 0.0
         self._p0 = None
+        self._camera_held = False  # this step's frames held (frames_after_send)
+        self._held_row = 0  # steps in a row whose frames were held
+        self._camera_held_steps = 0
 
     # ---- per step -------------------------------------------------------------------------
     def begin(self, k: int, t0_s: float, t_s: float) -> float:
@@ -273,6 +284,7 @@ class StepMonitor:
         self._late = math.nan
         self._step_alarms: list[str] = []
         self._holding = ""
+        self._camera_held = False
         self._start = math.nan if not self.realtime else now - (t0_s + t_s)
         for a in self._queued:
             self.alarm(a)
@@ -342,6 +354,23 @@ class StepMonitor:
             return None
         return self._deadline - self.mpc_reserve_s - self.clock()
 
+    def frames_after_send(self, due: bool) -> bool:
+        """After the send: whether the camera frames the estimator holds for after the estimate (``due``:
+        TipEstimator.camera_due) are applied in this step's time between the steps. Real time, with
+        ``camera_idle_fraction``: only with that share of a period left before the next step, else they
+        wait for the next step's (at most CAMERA_HOLD_MAX steps in a row): a frame near a reversal costs
+        the filter up to ~4 ms, which after a long step would make the next one late. Recorded
+        (StepTiming.camera_held), so that a replay holds the same frames."""
+        if not due or not self.realtime or self.camera_idle_fraction <= 0:
+            return True
+        if self._deadline - self.clock() >= self.camera_idle_fraction * self.period_s or self._held_row >= CAMERA_HOLD_MAX:
+            self._held_row = 0
+            return True
+        self._held_row += 1
+        self._camera_held_steps += 1
+        self._camera_held = True
+        return False
+
     def mark(self, stage: str) -> None:
         t = time.perf_counter()
         i = _INDEX[stage]
@@ -372,7 +401,7 @@ class StepMonitor:
         prev_record = self._stages[-1][_INDEX["record"]] if self._stages else math.nan
         st = list(self._cur)
         st[_INDEX["record"]] = prev_record
-        return StepTiming(tuple(st), self._late, bool(self._late > 0), self._start)
+        return StepTiming(tuple(st), self._late, bool(self._late > 0), self._start, self._camera_held)
 
     def waiting(self) -> None:
         """The loop is about to wait for its next period (TimedBackend.wait_until): the time since
@@ -423,6 +452,7 @@ class StepMonitor:
             record_dropped=int(record_dropped), record_written=int(record_written),
             slips=self._slips, slip_s=self._slip_s, streaks=self._streaks, streak_episodes=self._episodes,
             faults=self.faults, fault_episodes=self.fault_episodes, misses_carried=self._carried(),
+            camera_held=self._camera_held_steps,
             attribution=attribution(st, self.period_s, self._after_s(len(st))) if self.realtime and len(st) else {},
             stalls=stall_summary(np.array(self._probed, float).reshape(-1, len(STALL_FIELDS)), whole,
                                  self._start_late, self._lateness) if len(self._probed) == len(st) and len(st) else {},

@@ -73,7 +73,8 @@ class RigSession:
         mon = StepMonitor(1.0 / float(control_rate_hz), drv.actuator.now, realtime=cfg.realtime,
                           miss_streak_hold=d.miss_streak_hold, health=drv.health, alarms_source=drv.alarms,
                           fault_abort_s=d.fault_abort_s, late_start_hold_periods=d.late_start_hold_periods,
-                          mpc_reserve_s=d.mpc_reserve_ms * 1e-3 if d.budget_mpc else None)
+                          mpc_reserve_s=d.mpc_reserve_ms * 1e-3 if d.budget_mpc else None,
+                          camera_idle_fraction=d.camera_idle_fraction if d.camera_after_send else 0.0)
         return cls(cfg, drv, mon, TimedBackend(drv.actuator, mon, host_clock=time.monotonic if cfg.realtime else None))
 
     # ---- what follow needs ------------------------------------------------------------------
@@ -182,7 +183,7 @@ class RigSession:
                 self.driver.close()
         if self.reference is not None:
             run.timing = replace(run.timing, reference_table=(self.reference.hits, self.reference.misses),
-                                 camera_before_run=self.camera_before_run)
+                                 camera_before_run=self.camera_before_run + self.monitor.camera_warm_up)
         if sink is not None:
             run.timing = replace(run.timing, record_dropped=sink.dropped, record_written=sink.written,
                                  record_ungated=sink.ungated)
