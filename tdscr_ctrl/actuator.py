@@ -25,7 +25,8 @@ it is given: not the caller's setpoints, not the backend's clock, not its encode
    and ``bend{j}_model`` (the model's segment angle ``<= bending_limit_deg``). The model
    can only tighten the geometric limits, never loosen them.
 3. The actuator's clock is checked on every call: a non-finite time, or one earlier than
-   a time it already gave (backwards), refuses the setpoint (``refused = "clock: ..."``)
+   a time it already gave or (without a host clock) than the time the layer last waited
+   until, less half a control period (backwards), refuses the setpoint (``refused = "clock: ..."``)
    and holds; the rate limits are measured on the last valid time only. So does a clock
    that jumps *forward*: later than the loop's schedule (the time it last waited for,
    ``wait_until``) by more than ``clock_jump_periods`` control periods (the schedule's
@@ -227,6 +228,7 @@ class SafeActuator:
         self._t_command = t
         self._t_clock = t  # the latest valid time the clock gave
         self._t_wait: float | None = None  # the time the loop last waited for (its schedule)
+        self._t_reached = t  # the latest time a backend.wait_until returned for (the clock is at least there)
         self._period_s: float | None = None  # the schedule's step
         self._host_clock = getattr(backend, "host_clock", None)  # wall-clock backends: checked against it
         self._h_clock = None if self._host_clock is None else float(self._host_clock())  # host time at _t_clock
@@ -266,8 +268,10 @@ class SafeActuator:
         deadline = self._t_command + self.settings.watchdog_timeout_s
         if not self.holding and t_s > deadline:
             self.backend.wait_until(deadline)
+            self._t_reached = max(self._t_reached, deadline)
             self._watchdog(deadline, due=True)
         self.backend.wait_until(t_s)
+        self._t_reached = max(self._t_reached, t_s)
 
     def send(self, setpoint: Setpoint) -> None:
         """Make ``setpoint`` safe (refuse non-finite, clip the rest), send it, report in ``last_report``."""
@@ -346,6 +350,11 @@ class SafeActuator:
                 return None, (f"clock: the actuator's clock ran {ahead:.6g} s ahead of the host's monotonic "
                               f"clock since its last reading")
             return t, ""
+        if t < self._t_reached - 0.5 * (self._period_s or 0.0):
+            # (back behind a time it was waited until: after a reading that was not valid, the last valid
+            # one is older, and a clock that then jumps forward again would widen the next rate step)
+            return None, (f"clock: the actuator's clock reads {t:.6g} s, {self._t_reached - t:.6g} s before the "
+                          "time the layer waited until")
         if self._t_wait is not None and self._period_s is not None:
             tol = max(self.settings.clock_jump_periods * self._period_s, self.settings.max_step_s)
             if t > self._t_wait + tol:

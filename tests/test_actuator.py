@@ -374,6 +374,9 @@ def _check_sent(backend, safe, desc, model):
 @given(cmds=st.lists(st.tuples(command, fault_step), min_size=1, max_size=25))
 @example(cmds=[((1e3, -1e3, 0.0, 0.0, 0.01), (0.0, "", False))] * 20
          + [((1e3, 1e3, 0.0, 0.0, 0.01), (3.6, "", False)), ((1e3, 1e3, 0.0, 0.0, 0.2), (-3.6, "nan", False))])
+@example(cmds=[((0.0, 0.0, 0.0, 0.0, 0.0), (0.0, "", False)), ((0.0, 0.0, 0.0, 1.0, 0.3), (0.0, "", False)),
+               ((0.0, 0.0, 0.0, 0.0, 0.3), (0.0, "", False)), ((0.0, 0.0, 0.0, 0.0, 0.0), (0.0, "nan", False)),
+               ((0.0, 0.0, 0.0, 0.0, 0.0), (0.0, "back", False)), ((0.0, 0.0, 0.0, 0.0, 0.0), (0.0, "", False))])
 def test_faulty_backends_never_get_a_setpoint_outside_the_limits(tight_desc, paper_model, cmds):
     """The prior layer held at 'whatever the encoders report' and let a NaN clock disable the rate limit."""
     from tdscr_ctrl.errors import ActuatorError
