@@ -291,8 +291,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         n_rejected += len(rejected)
         _record(run, recorder, k, t, trajectory, enc, samples, est, y_est, ctrl, actuator.last_report, truth, score,
                 rejected, settings, sample, monitor, t_ref=tau)  # record
-        if mon_hold:  # a held step (deadline streak, device fault): the reference waits a period (n_waited)
-            n_waited += 1
+        if mon_hold or ctrl.budget_hold:  # a held step (deadline streak, device fault, no time left for the
+            n_waited += 1  # MPC): the catheter stands, the reference waits a period (n_waited)
         else:
             lag += (1.0 - speed) * dt
         monitor.mark("record")

@@ -778,6 +778,7 @@ class ControlStep:
     qp_time_s: float  # the QP solver's own share
     backend: str = ""
     predicted: np.ndarray | None = None  # (N, 3) predicted world-plane poses over the horizon
+    budget_hold: bool = False  # held because the step's time budget ran out (real time): the reference waits
 
     @property
     def held(self) -> bool:
@@ -1500,11 +1501,11 @@ class MPC:
     def _hold(self, u_prev, reason: str, t0: float, *, qp_time: float = 0.0, iterations: int = 0,
               backend: str = "", kind: str = "hold", reset: bool = True) -> ControlStep:
         """``reset``: forget the QP's warm start (not for a hold of the step's budget: the next step
-        goes on from the iterate it stands on)."""
+        goes on from the iterate it stands on; ``ControlStep.budget_hold`` says so)."""
         self.counts["hold"] += 1
         key = reason.split(":")[0] if reason.startswith(("linearisation", "QP cut")) else reason
         self.hold_reasons[key] = self.hold_reasons.get(key, 0) + 1
         if reset:
             self.osqp.reset_warm_start()
         return ControlStep(np.asarray(u_prev, dtype=float).copy(), f"{kind}:{reason}", iterations,
-                           time.perf_counter() - t0, qp_time, backend, None)
+                           time.perf_counter() - t0, qp_time, backend, None, budget_hold=not reset)

@@ -693,3 +693,36 @@ def test_camera_frames_held_after_a_long_step_are_recorded_and_replayed_bit_for_
         assert run.camera_used[k + 1] == 0
     rep = replay_run(run, write=False)
     assert rep.identical, rep.max_abs_diff
+
+
+class BudgetHoldMPC(SlowMPC):
+    """The real MPC, held on the steps ``held`` as a step with no time left for it is (budget_hold)."""
+
+    def __init__(self, mpc, held):
+        super().__init__(mpc, lambda k: None)
+        self._held = held
+
+    def step(self, **kw):
+        if self.k in self._held:
+            self.k += 1
+            from tdscr_ctrl.mpc import ControlStep
+
+            return ControlStep(np.asarray(kw["u_prev"], float).copy(), "hold:deadline: no time left for the MPC",
+                               0, 0.0, 0.0, budget_hold=True)
+        return super().step(**kw)
+
+
+def test_a_step_held_for_want_of_time_makes_the_reference_wait(paper_model, short_plan, tmp_path):
+    """A real-time step whose MPC had no time left holds the catheter for a period (``budget_hold``);
+    the reference waits that period too (as for a deadline streak's hold), so that a controller the
+    machine cannot keep up with follows the path slower instead of falling behind it."""
+    task, traj = short_plan
+    rate = 100.0
+    held = set(range(10, 30))
+    res = follow_on(paper_model, task, traj, tmp_path, virtual_rig(), rate, 0.6,
+                    lambda m: BudgetHoldMPC(m, held), supervise=False)
+    t_ref = np.asarray(res.run.t_ref_s)
+    steps = np.arange(len(t_ref))
+    assert np.all(np.diff(t_ref)[10:29] == 0.0)  # (the reference stood while the catheter did)
+    np.testing.assert_allclose(t_ref[30:], (steps[30:] - len(held)) / rate, atol=1e-9)
+    assert len(t_ref) == round(0.6 * rate) + 1 + len(held)  # the run lasts the held periods longer
