@@ -39,7 +39,7 @@ from .stalls import FIELDS as STALL_FIELDS
 
 STAGES = ("read", "estimate", "mpc", "safety", "send", "record")
 #: steps in a row whose camera frames may wait for the next step's time after the send (frames_after_send)
-CAMERA_HOLD_MAX = 10
+CAMERA_HOLD_MAX = 5
 #: the hold reason of a step that began too late to run the MPC (StepMonitor.late_start_hold_periods)
 LATE_START_HOLD = "deadline: the step began late"
 _INDEX = {s: i for i, s in enumerate(STAGES)}
