@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export RERUN_ANALYTICS := false
 export MPLBACKEND := Agg
 
-.PHONY: setup demo demo-calibrated demo-hil hil-results test test-all lock bench loop-seeds clean
+.PHONY: setup demo demo-calibrated demo-hil hil-results test test-all test-explore lock bench loop-seeds clean
 
 # Exact versions of every package (requirements.lock), then the project itself without
 # resolving anything again: a fresh clone gets the numbers the docs quote.
@@ -57,6 +57,10 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=15
+
+# The property tests with new random examples (make test uses the same ones on every run)
+test-explore: $(STAMP)
+	TDSCR_HYPOTHESIS=explore $(BIN)/python -m pytest -m "not slow" tests/test_actuator.py -q
 
 # Regenerate the lock from the venv (after adding or upgrading a dependency in pyproject.toml
 # and installing it): every installed package except the project itself, exact versions.

@@ -14,6 +14,15 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # linearisation and the estimator's model took ~150 s of the suite's CPU time. Runs outside the tests compile.
 os.environ.setdefault("TDSCR_NO_COMPILE", "1")
 
+# The property tests (hypothesis): the same examples on every clone and every run by default ("ci": a
+# fresh clone reproduces the suite's result); TDSCR_HYPOTHESIS=explore (make test-explore) draws new
+# ones each run, to look for what the fixed ones miss (a failing one is then kept as an @example).
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("ci", derandomize=True, database=None)
+_hypothesis_settings.register_profile("explore", derandomize=False)
+_hypothesis_settings.load_profile(os.environ.get("TDSCR_HYPOTHESIS", "ci"))
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"  # vendored test data (provenance in tests/data/README.md)
 MODELS = ROOT / "models"
