@@ -191,7 +191,7 @@ class TipEstimator:
         With ``settings.camera_after_send`` the samples are applied after the estimate, in
         :meth:`prepare` (a real-time loop's time after the send), and reach the next step's
         estimate: the filter makes the same computations in the same order, every estimate of
-        a step without a sample is the same, and a sample's reaches the controller one period
+        a step without a sample is the same, and a sample reaches the controller one period
         later. Without a :meth:`prepare` call the next step applies them first (the same numbers)."""
         if self._deferred_due:  # (camera_after_send, no prepare() since the last step)
             self._apply_deferred()
