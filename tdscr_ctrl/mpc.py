@@ -1016,7 +1016,9 @@ class MPC:
         than its work before the QP took at most over the last PRE_QP_MEMORY budgeted steps (8; a
         held step counts as none), the
         step holds at once (``hold:deadline: no time left for the MPC``: the last command, on
-        time: a late step's answer would be late too); else the QP gets
+        time: a late step's answer would be late too); one whose linearisation or reversal branches
+        left less than MIN_QP_TIME_S holds there (``hold:deadline: the work before the QP used the
+        budget``); else the QP gets
         what the linearisation left (OSQP's ``time_limit``), and a QP cut by it is answered by
         its last iterate when that passes :meth:`check_answer` (``counts["cut"]``; else a hold),
         never by the qpsolvers fallback (a cold start does not fit in a period).
@@ -1045,7 +1047,11 @@ class MPC:
                 lin = self.linearise(u_meas[:2], dirs)
             except SolverError as exc:
                 return self._hold(u_prev, f"linearisation: {exc}", t0)
+            if self._spent(end):
+                return self._hold_spent(u_prev, t0)
             d = self.jump.offsets(u_meas[:2], model_dirs, ref_dirs)
+            if self._spent(end):
+                return self._hold_spent(u_prev, t0)
             if d is not None:  # the planned reversal's jump: track r_i - d_i (y_i + d_i on r_i)
                 ref_y = ref_y - d  # (before the plays: their error is against the reference tracked)
             if in_play is None or not np.asarray(in_play).any():  # (the usual case: what the two below give then)
@@ -1462,6 +1468,18 @@ class MPC:
         is late, not better)."""
         q = self._pre_qp_s
         return (max(q) + MIN_QP_TIME_S) if q and max(q) > 0.0 else 0.0
+
+    @staticmethod
+    def _spent(end: float | None) -> bool:
+        """A budgeted step whose work so far left less than MIN_QP_TIME_S before ``end`` (perf_counter s)."""
+        return end is not None and time.perf_counter() > end - MIN_QP_TIME_S
+
+    def _hold_spent(self, u_prev, t0: float) -> ControlStep:
+        """The hold of a budgeted step whose work before the QP (the linearisation, the reversal
+        branches) used its budget: what is left would only make it later. That work is remembered
+        (PRE_QP_MEMORY) and its state kept (a linearisation is the next step's to reuse)."""
+        self._pre_qp_s.append(time.perf_counter() - t0)
+        return self._hold(u_prev, "deadline: the work before the QP used the budget", t0, reset=False)
 
     def _solve_by(self, qp: QPData, P: np.ndarray, A: np.ndarray, end: float | None) -> QPAnswer:
         """:meth:`solve`, bounded to finish by ``end`` (perf_counter s; None: unbounded, called with three

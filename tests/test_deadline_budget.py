@@ -115,6 +115,39 @@ def test_a_step_with_no_time_left_holds_at_once(paper_model):
     assert status[-1] == "solved"
 
 
+def test_a_step_whose_work_before_the_qp_used_the_budget_holds_before_building_it(paper_model):
+    import time
+
+    mpc = _mpc(paper_model)
+    inp = _inputs(paper_model, mpc, U, [1, -1])
+    mpc.step(**inp)
+    warm = mpc.osqp._x_prev
+    built = []
+    lin0, build0 = mpc.linearise, mpc.build_qp
+
+    def slow_linearise(*a, **k):  # (a linearisation that overran on a slow machine)
+        time.sleep(0.02)
+        return lin0(*a, **k)
+
+    def counted_build(*a, **k):
+        built.append(1)
+        return build0(*a, **k)
+
+    mpc.linearise, mpc.build_qp = slow_linearise, counted_build
+    r = mpc.step(**inp, budget_s=0.01)
+    assert r.status == "hold:deadline: the work before the QP used the budget" and r.budget_hold
+    assert not built and r.iterations == 0  # (neither the QP built nor solved: it would only be later)
+    np.testing.assert_array_equal(r.u, inp["u_prev"])
+    assert mpc.osqp._x_prev is warm  # (the warm start kept, as for every hold of the budget)
+    assert max(mpc._pre_qp_s) >= 0.02  # (remembered: the next step begins only with that much time)
+    mpc.linearise = lin0
+    assert mpc.step(**inp, budget_s=0.01).status == "hold:deadline: no time left for the MPC"
+    assert mpc.step(**inp, budget_s=1.0).status == "solved" and built
+    # without a budget a slow linearisation is only slow
+    mpc.linearise = slow_linearise
+    assert mpc.step(**inp).status == "solved"
+
+
 def test_warm_up_pays_the_first_step_costs_and_leaves_the_counters(paper_model):
     mpc = _mpc(paper_model)
     inp = _inputs(paper_model, mpc, U, [1, -1], offset=(0.0, 0.0, 0.0))

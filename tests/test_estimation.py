@@ -220,6 +220,42 @@ def test_a_reversal_waits_for_the_camera_when_the_play_is_unknown(paper_model):
     assert [e.how for e in est2.reversals if e.tendon == 1] == ["travel"]
 
 
+def test_a_flip_the_camera_shows_but_cannot_time_learns_the_play_s_upper_bound(paper_model):
+    """The plant's friction jump differs from the model's (its friction off: 0.8 mm across the
+    motion, 0.5 mm along it): after the flip no flip time fits the frame without the flip's renewed
+    model error, so the frame tells *that* the tendon left its play, not *when*. The likeliest
+    flip time of such a poorly fitting model is no measurement of the play: here it is the
+    previous frame's (the jump's error along the motion reads as travel), 48 um where the play is
+    60 (in a wall-clock run one put it 20 um after the turn, the drive's play 60 um: the next
+    reversal then flipped by travel 40 um early, the estimate 3 mm off for 0.35 s). The drive's
+    travel up to the frame is learned instead: an upper bound."""
+    from tdscr_ctrl.conventions import directions_from_sequence
+    from tdscr_ctrl.model.effects import backlash_sequence
+
+    play = 0.06
+    n = 500
+    t = np.arange(n) / RATE
+    q1 = np.where(t < 1.0, 1.0 + 1.5 * t, 2.5 - 0.6 * (t - 1.0))
+    q = np.round(np.c_[q1, np.full(n, -1.0)] / RES) * RES
+    q_plant = backlash_sequence(q, np.array([play, 0.0]), q_tendon0_mm=q[0])
+    truth = model_poses(paper_model, q_plant, 1e-9)
+    k_flip = int(np.flatnonzero(np.diff(directions_from_sequence(q_plant, 1e-9)[:, 0]))[0]) + 1  # the plant's
+    along = truth[k_flip + 20, :2] - truth[k_flip + 2, :2]
+    along /= np.hypot(*along)
+    truth[k_flip:, :2] += 0.8 * np.array([-along[1], along[0]]) + 0.5 * along
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3)
+    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=(0.3, 0.3))
+    est = TipEstimator(paper_model, st)
+    run(est, t, q, stream)
+    ev = [e for e in est.reversals if e.tendon == 1]
+    assert [e.how for e in ev] == ["camera"] and not ev[0].resolved
+    k_frame = 8 * (k_flip // 8 + 1)  # the first frame after the plant's flip: it confirms the flip
+    assert ev[0].t_made_s == pytest.approx(t[k_frame - 8])  # (the likeliest time: the frame before's)
+    assert ev[0].travel_mm == pytest.approx(q[:k_frame, 0].max() - q[k_frame, 0], abs=RES / 2)  # (up to the frame)
+    assert ev[0].travel_mm >= play and est.play_mm[0] == ev[0].travel_mm  # (never short: no early flip by travel)
+
+
 def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model):
     """The play measured at earlier reversals (injected: 71 um) is shorter than this reversal's
     (74 um): the model flips by travel one step before the tendon does, and a camera frame is

@@ -576,8 +576,9 @@ class TipEstimator:
                     consider(None if hyp is None else hyp.pose, len(js), "turn", js)
             if best[1] == "turn":
                 self._recompute(rev.turned(best[2], t, a.t_s), list(best[2]), moved_on=False)
-            elif best[1] == "play":
-                self._recompute(rev.confirm(best[2]), list(best[2]), moved_on=True)
+            elif best[1] == "play":  # (a flip time that fits the sample only with the flip's renewal: not told)
+                upper = None if best[0] <= self._gate_d2 else hist.lerp_q(hist.q, t)
+                self._recompute(rev.confirm(best[2], upper), list(best[2]), moved_on=True)
             if best[1] is not None:
                 m, C, Qe = hist.at(t)
                 meas = Measurement(t, t_arr, z_base, self._R, m, C, Qe)

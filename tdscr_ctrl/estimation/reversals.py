@@ -36,7 +36,11 @@ class ReversalEvent:
     ``from_rest``: the tendon's first motion from the straight catheter, whose drive started
     somewhere inside its play (any turn before the tendon was surely engaged: a flip made, or
     the play's bound travelled from the straight catheter): its travel is not the play and is
-    not learned as such."""
+    not learned as such.
+    ``resolved`` False: a "camera" flip whose time the sample did not tell (no flip time fitted it
+    without the flip's renewed model error: the flipped model's jump is the wrong size, its
+    friction off): ``t_made_s`` is the likeliest time, ``travel_mm`` the drive's travel up to the
+    sample (the tendon had flipped by then: an upper bound of the play), learned as the play."""
 
     tendon: int
     t_detected_s: float
@@ -44,6 +48,7 @@ class ReversalEvent:
     travel_mm: float
     how: Literal["camera", "travel", "back", "turn", "unturn", "retimed"]
     from_rest: bool = False
+    resolved: bool = True
 
 
 @dataclass(frozen=True)
@@ -169,11 +174,13 @@ class ReversalTracker:
                 self.made(j, t, float(q_drv[j]), "travel", s_enc[j])
         return self.committed.copy()
 
-    def made(self, j: int, t: float, q_drv_j: float, how: str, direction: float | None = None) -> None:
+    def made(self, j: int, t: float, q_drv_j: float, how: str, direction: float | None = None,
+             upper_drv_mm: float | None = None) -> None:
         """Tendon ``j`` leaves its play at ``t`` with the drive at ``q_drv_j``: the model's friction
-        flips, the tendon moves on from where it sat, the play travelled is measured."""
+        flips, the tendon moves on from where it sat, the play travelled is measured (``upper_drv_mm``:
+        the camera did not tell when; the drive where it had surely flipped, the play's upper bound)."""
         back = float(self.rev_d0[j]) - q_drv_j  # signed travel of the drive since the turn
-        travel = abs(back)
+        travel = abs(back) if upper_drv_mm is None else abs(float(self.rev_d0[j]) - float(upper_drv_mm))
         if how == "travel" and self.play_guess(j) < self.play_max[j]:  # the expected play, not the detection lag
             back = math.copysign(min(travel, self.play_guess(j)), back)
         if how == "travel" and self.play_limit(j) < self.play_max[j] and self.settings.retime_window_s > 0:
@@ -195,7 +202,8 @@ class ReversalTracker:
                 self.play_lower_mm[j] = travel
                 if not self.plays[j]:
                     self.play_mm[j] = travel  # stands in for the play until a real reversal measures it
-        self.events.append(ReversalEvent(j + 1, float(self.rev_t0[j]), float(t), travel, how, rest))  # type: ignore[arg-type]
+        self.events.append(ReversalEvent(j + 1, float(self.rev_t0[j]), float(t), travel, how, rest,  # type: ignore[arg-type]
+                                         upper_drv_mm is None))
         self._end_wait(j)
 
     def _end_wait(self, j: int) -> None:
@@ -248,11 +256,16 @@ class ReversalTracker:
             flips[int(j)] = (t_f, d_f)
         return q, s, flips
 
-    def confirm(self, flips: dict) -> float:
+    def confirm(self, flips: dict, upper_drv_mm: np.ndarray | None = None) -> float:
         """The camera saw the waiting tendons moving back: each left its play at its ``t_flip``.
+        ``upper_drv_mm`` (drive positions at the sample): given when the sample did not tell the
+        flip's time (the flipped model fits it at no ``t_flip`` without its renewed model error);
+        the play learned is then the travel up to the sample, an upper bound (the likeliest
+        ``t_flip`` of a poorly fitting model is no measurement of it: taken as one, a short play
+        flips the next reversal by travel while the tendon still sits in its play).
         Returns the earliest flip (the buffered model poses from then on are to be recomputed)."""
         for j, (t_f, d_f) in flips.items():
-            self.made(j, t_f, d_f, "camera")
+            self.made(j, t_f, d_f, "camera", upper_drv_mm=None if upper_drv_mm is None else float(upper_drv_mm[j]))
         return min(t_f for t_f, _ in flips.values())
 
     def retime_candidates(self, hist: StepHistory, t: float) -> list[int]:
