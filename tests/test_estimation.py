@@ -175,22 +175,33 @@ def test_reversal_confirmation_is_on_where_the_play_is_unknown(paper_desc):
     assert filter_settings_for(cal, SensorSpec(), control_rate_hz=RATE).reversal_play_max_mm == (0.0, REVERSAL_PLAY_MAX_MM)
 
 
-def _play_run(paper_model, play_mm, play_max):
-    """q1 pulled up, then released; the 'plant' tendon lags by a play of ``play_mm`` (its
-    friction flips only when the play is taken up). Camera every 8 steps, 12 steps late."""
+def _released(play_mm):
+    """(t, drive q, plant tendon q): q1 pulled up for 1 s, then released; the plant's tendon lags
+    by a play of ``play_mm`` (its friction flips only when the play is taken up)."""
     from tdscr_ctrl.model.effects import backlash_sequence
 
     n = 500
     t = np.arange(n) / RATE
     q1 = np.where(t < 1.0, 1.0 + 1.5 * t, 2.5 - 0.6 * (t - 1.0))
     q = np.round(np.c_[q1, np.full(n, -1.0)] / RES) * RES
-    q_plant = backlash_sequence(q, np.array([play_mm, 0.0]), q_tendon0_mm=q[0])
-    truth = model_poses(paper_model, q_plant, 1e-9)
-    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3)
-    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
+    return t, q, backlash_sequence(q, np.array([play_mm, 0.0]), q_tendon0_mm=q[0])
+
+
+def _filtered(model, t, q, truth, play_max, seed=3):
+    """(the estimator, its estimates) of drive readings ``q`` with the camera every 8 steps, 12 steps
+    late, seeing ``truth``; ``play_max``: the settings' ``reversal_play_max_mm``."""
+    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=seed)
+    st = dataclasses.replace(filter_settings_for(model.desc, SensorSpec(), control_rate_hz=RATE),
                              reversal_play_max_mm=play_max)
-    est = TipEstimator(paper_model, st)
-    got = run(est, t, q, stream)
+    est = TipEstimator(model, st)
+    return est, run(est, t, q, stream)
+
+
+def _play_run(paper_model, play_mm, play_max):
+    """:func:`_released` with a play of ``play_mm``. Camera every 8 steps, 12 steps late."""
+    t, q, q_plant = _released(play_mm)
+    truth = model_poses(paper_model, q_plant, 1e-9)
+    est, got = _filtered(paper_model, t, q, truth, play_max)
     err = np.array([np.hypot(*(e.pose[:2] - truth[k, :2])) for k, e in enumerate(got)])
     return est, err, t, truth
 
@@ -230,24 +241,15 @@ def test_a_flip_the_camera_shows_but_cannot_time_learns_the_play_s_upper_bound(p
     reversal then flipped by travel 40 um early, the estimate 3 mm off for 0.35 s). The drive's
     travel up to the frame is learned instead: an upper bound."""
     from tdscr_ctrl.conventions import directions_from_sequence
-    from tdscr_ctrl.model.effects import backlash_sequence
 
     play = 0.06
-    n = 500
-    t = np.arange(n) / RATE
-    q1 = np.where(t < 1.0, 1.0 + 1.5 * t, 2.5 - 0.6 * (t - 1.0))
-    q = np.round(np.c_[q1, np.full(n, -1.0)] / RES) * RES
-    q_plant = backlash_sequence(q, np.array([play, 0.0]), q_tendon0_mm=q[0])
+    t, q, q_plant = _released(play)
     truth = model_poses(paper_model, q_plant, 1e-9)
     k_flip = int(np.flatnonzero(np.diff(directions_from_sequence(q_plant, 1e-9)[:, 0]))[0]) + 1  # the plant's
     along = truth[k_flip + 20, :2] - truth[k_flip + 2, :2]
     along /= np.hypot(*along)
     truth[k_flip:, :2] += 0.8 * np.array([-along[1], along[0]]) + 0.5 * along
-    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3)
-    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
-                             reversal_play_max_mm=(0.3, 0.3))
-    est = TipEstimator(paper_model, st)
-    run(est, t, q, stream)
+    est, _ = _filtered(paper_model, t, q, truth, (0.3, 0.3))
     ev = [e for e in est.reversals if e.tendon == 1]
     assert [e.how for e in ev] == ["camera"] and not ev[0].resolved
     k_frame = 8 * (k_flip // 8 + 1)  # the first frame after the plant's flip: it confirms the flip
@@ -263,13 +265,8 @@ def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model)
     time. Without the test the frame is applied to the
     flipped model (whose renewed model error lets it stretch that far), the estimate is dragged
     by the friction jump and the next frames are gated out until a re-acquisition."""
-    from tdscr_ctrl.model.effects import backlash_sequence
-
-    n = 500
-    t = np.arange(n) / RATE
-    q1 = np.where(t < 1.0, 1.0 + 1.5 * t, 2.5 - 0.6 * (t - 1.0))
-    q = np.round(np.c_[q1, np.full(n, -1.0)] / RES) * RES
-    truth = model_poses(paper_model, backlash_sequence(q, np.array([0.074, 0.0]), q_tendon0_mm=q[0]), 1e-9)
+    t, q, q_plant = _released(0.074)
+    truth = model_poses(paper_model, q_plant, 1e-9)
     stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=3)  # frames at k = 8 i
     base = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
                                reversal_play_max_mm=(0.3, 0.3))
@@ -405,11 +402,7 @@ def test_a_turn_is_looked_for_once_the_camera_has_measured_no_play(paper_model):
     q_true = np.c_[2.4 + 0.023 * np.cos(2.0 * np.pi * t / 3.0), np.full(n, -1.0)]
     q = np.round(q_true / RES) * RES
     truth = model_poses(paper_model, q_true, 1e-12)
-    stream = camera_stream(truth, t, every=8, latency_steps=12, sigma=SIGMA, seed=5)
-    st = dataclasses.replace(filter_settings_for(paper_model.desc, SensorSpec(), control_rate_hz=RATE),
-                             reversal_play_max_mm=(0.3, 0.3))
-    est = TipEstimator(paper_model, st)
-    run(est, t, q, stream)
+    est, _ = _filtered(paper_model, t, q, truth, (0.3, 0.3), seed=5)
     ev = [e for e in est.reversals if e.tendon == 1]
     assert ev[0].how == "camera" and ev[0].travel_mm <= 2 * RES  # the first reversal: no play seen
     turns = [e for e in ev[1:] if e.how == "turn"]
