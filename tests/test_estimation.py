@@ -258,6 +258,25 @@ def test_a_flip_the_camera_shows_but_cannot_time_learns_the_play_s_upper_bound(p
     assert ev[0].travel_mm >= play and est.play_mm[0] == ev[0].travel_mm  # (never short: no early flip by travel)
 
 
+def test_an_untimed_flip_learns_the_upper_bound_of_a_real_reversal_only(paper_desc):
+    """The travel up to the sample is an upper bound of the play: learned as a real reversal's
+    play, never as the first motion from rest's lower bound (the likeliest time's travel there)."""
+    from tdscr_ctrl.estimation.reversals import ReversalTracker
+
+    st = dataclasses.replace(filter_settings_for(paper_desc, SensorSpec(), control_rate_hz=RATE),
+                             reversal_play_max_mm=(0.3, 0.3))
+    for rest, plays, lower in ((True, [], 0.03), (False, [0.07], math.nan)):
+        rev = ReversalTracker(2, st, np.zeros(2))
+        rev.committed = np.array([1.0, 1.0])
+        rev.rev_d0[0] = rev.rev_q0[0] = 2.5
+        rev.rev_t0[0], rev.rev_rest[0] = 1.0, rest
+        rev.confirm({0: (1.05, 2.47)}, upper_drv_mm=np.array([2.43, -1.0]))  # (likeliest: 30 um; by the sample: 70)
+        ev = rev.events[-1]
+        assert not ev.resolved and ev.from_rest == rest and ev.t_made_s == 1.05
+        assert rev.plays[0] == pytest.approx(plays) and ev.travel_mm == pytest.approx(0.03 if rest else 0.07)
+        assert np.isnan(lower) and np.isnan(rev.play_lower_mm[0]) or rev.play_lower_mm[0] == pytest.approx(lower)
+
+
 def test_a_flip_made_by_travel_too_early_is_moved_to_the_next_frame(paper_model):
     """The play measured at earlier reversals (injected: 71 um) is shorter than this reversal's
     (74 um): the model flips by travel one step before the tendon does, and a camera frame is

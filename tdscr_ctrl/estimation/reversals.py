@@ -40,7 +40,8 @@ class ReversalEvent:
     ``resolved`` False: a "camera" flip whose time the sample did not tell (no flip time fitted it
     without the flip's renewed model error: the flipped model's jump is the wrong size, its
     friction off): ``t_made_s`` is the likeliest time, ``travel_mm`` the drive's travel up to the
-    sample (the tendon had flipped by then: an upper bound of the play), learned as the play."""
+    sample (the tendon had flipped by then: an upper bound of the play), learned as the play;
+    from rest, the travel at the likeliest time as before (what is learned there is a lower bound)."""
 
     tendon: int
     t_detected_s: float
@@ -180,7 +181,9 @@ class ReversalTracker:
         flips, the tendon moves on from where it sat, the play travelled is measured (``upper_drv_mm``:
         the camera did not tell when; the drive where it had surely flipped, the play's upper bound)."""
         back = float(self.rev_d0[j]) - q_drv_j  # signed travel of the drive since the turn
-        travel = abs(back) if upper_drv_mm is None else abs(float(self.rev_d0[j]) - float(upper_drv_mm))
+        rest = bool(self.rev_rest[j])
+        # (from rest the travel is a lower bound of the play: an upper bound is no stand-in for it)
+        travel = abs(back) if upper_drv_mm is None or rest else abs(float(self.rev_d0[j]) - float(upper_drv_mm))
         if how == "travel" and self.play_guess(j) < self.play_max[j]:  # the expected play, not the detection lag
             back = math.copysign(min(travel, self.play_guess(j)), back)
         if how == "travel" and self.play_limit(j) < self.play_max[j] and self.settings.retime_window_s > 0:
@@ -190,7 +193,6 @@ class ReversalTracker:
                                         bool(self.rev_rest[j]))
         self.committed[j] = self.tracker.dirs[j] if direction is None else direction
         self.offset[j] = self.rev_q0[j] - self.rev_d0[j] + back  # the tendon moves on from where it sat
-        rest = bool(self.rev_rest[j])
         self.engaged[j] = True
         if how == "camera":
             # a real reversal measures the play (averaged over them); the first motion from rest only
