@@ -32,7 +32,7 @@ import numpy as np
 from .actuator import SafeActuator
 from .conventions import PLAN_DEADBAND_MM, DirectionTracker, direction_deadband_mm
 from .errors import InputError
-from .estimation import TipEstimator, filter_settings_for
+from .estimation import TipEstimator, filter_settings_for, prepare_between_steps
 from .mpc import MPC, ControlStep, MPCSettings
 from .paths import DEFAULT_PLANT
 from .plant import load_plant
@@ -300,10 +300,8 @@ def run_loop(*, actuator, camera, estimator, mpc: MPC, trajectory, settings: Loo
         if monitor.stop is not None or run.stopped:  # a device fault lasted too long, or a signal: end (held)
             break
         mpc.prepare()  # the next step's model evaluations that need no new reading, after this step's stages
-        if frames_now:  # the filter's work that needs no new reading (TipEstimator.prepare): its camera frames
-            getattr(estimator, "prepare", tuple)()
-        else:
-            estimator.prepare(camera=False)  # (too little time left: the frames wait for the next step's)
+        # the filter's work that needs no new reading (TipEstimator.prepare): its camera frames, unless too
+        prepare_between_steps(estimator, camera=frames_now)  # little time is left (they wait for the next step's)
         if progress and settings.progress_every_s and (k + 1) % max(1, round(settings.progress_every_s / dt)) == 0:
             w = time.perf_counter() - wall0
             progress(f"  t = {t:6.1f} s / {T:.1f} s  ({trajectory.phase_at(tau)})  wall {w:.1f} s, "

@@ -12,7 +12,7 @@
 - estimator.py: :class:`TipEstimator`, composing them.
 """
 
-from .estimator import EstimatorCounts, Rejection, TipEstimator
+from .estimator import EstimatorCounts, Rejection, TipEstimator, prepare_between_steps
 from .reversals import ReversalEvent
 from .timebase import TimeBaseState
 from .settings import (
@@ -34,5 +34,5 @@ __all__ = [
     "ENCODER_FIT_STEPS", "FLIP_FRACTIONS", "GATE_PROBABILITY", "MODEL_ERROR_REST_TIME_S", "RETIME_FRAMES",
     "RETIME_PLAY_SHARE", "REVERSAL_PLAY_MAX_MM", "TURN_PLAY_FREE", "TURN_WINDOW_S", "EstimatorCounts",
     "FilterSettings", "Rejection", "ReversalEvent", "TimeBaseState", "TipEstimator", "filter_settings_for",
-    "model_accuracy_sigma",
+    "model_accuracy_sigma", "prepare_between_steps",
 ]

@@ -714,3 +714,13 @@ class TipEstimator:
             bias=nan3.copy() if last is None else last.bias.copy(),
             ok=False,
         )
+
+
+def prepare_between_steps(estimator, camera: bool = True) -> None:
+    """The filter's work after a step's send (:meth:`TipEstimator.prepare`; an estimator without it:
+    none). ``camera`` False: the frames it holds wait for a later step's (the step's recorded
+    ``camera_held``): the control loop and the replay of a recording call this one function."""
+    if camera:
+        getattr(estimator, "prepare", tuple)()
+    else:
+        estimator.prepare(camera=False)

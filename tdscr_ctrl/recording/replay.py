@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..errors import DataError, InputError
-from ..estimation import FilterSettings, TipEstimator
+from ..estimation import FilterSettings, TipEstimator, prepare_between_steps
 from ..model import build_model
 from ..signals import CameraSample, EncoderState, Estimate
 from .read import RunData, read_run
@@ -129,10 +129,7 @@ def replay_estimates(run: RunData, estimator: Estimator, progress: bool = False)
         rej = tuple(getattr(estimator, "rejected_t_taken_s", ()))
         rejected.append(rej[seen:])
         seen = len(rej)
-        if run.camera_held[i]:  # (as the loop, after the step's record: TipEstimator.prepare; frames it held wait)
-            estimator.prepare(camera=False)
-        else:
-            getattr(estimator, "prepare", tuple)()
+        prepare_between_steps(estimator, camera=not run.camera_held[i])  # (as the loop, after the step's record)
     return out, rejected
 
 
